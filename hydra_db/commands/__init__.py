@@ -1,0 +1,1 @@
+"""Subcommands of `hydra-db`; shared option handling lives in common.py."""

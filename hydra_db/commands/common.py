@@ -1,0 +1,85 @@
+"""Options shared by several subcommands: the system, the HSM parameters and the database URL."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from ..errors import HydraInputError
+from ..params import EXTENSIONS, INTERPOLATIONS, METHODS, HSMParams
+
+DEFAULT_DB_URL = "sqlite:///hydra.db"
+
+
+def add_system_args(parser: argparse.ArgumentParser, default: str | None = "paper24") -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--system", default=None, help=f"named system: paper24, paper2d, muller-brown, disks (default {default})")
+    group.add_argument("--system-file", default=None, metavar="FILE", help="JSON system file (see README)")
+    parser.add_argument("--n", type=int, default=None, help="disks: number of particles")
+    parser.add_argument("--phi", type=float, default=None, help="disks: packing fraction")
+    parser.add_argument("--size-ratio", type=float, default=None, help="disks: large/small radius ratio (default 1.4)")
+    parser.add_argument("--alpha", type=float, default=None, help="disks: contact exponent (2 harmonic, 2.5 Hertzian)")
+    parser.add_argument("--boundary", choices=("periodic", "walls"), default=None, help="disks: box boundary")
+    parser.add_argument("--system-seed", type=int, default=None, help="disks: seed of the random packing")
+    parser.set_defaults(_default_system=default)
+
+
+def system_from_args(args: argparse.Namespace):
+    from ..systems import get_system, system_from_file
+
+    if getattr(args, "system_file", None):
+        return system_from_file(args.system_file)
+    name = args.system or args._default_system
+    if name is None:
+        raise HydraInputError("give --system NAME or --system-file FILE")
+    options = {
+        key: getattr(args, attr)
+        for key, attr in (("n", "n"), ("phi", "phi"), ("size_ratio", "size_ratio"), ("alpha", "alpha"),
+                          ("boundary", "boundary"), ("seed", "system_seed"))
+        if getattr(args, attr, None) is not None
+    }
+    return get_system(name, **options)
+
+
+# CLI flag -> HSMParams field. Flags left unset keep the parameter file's or Table 1's value.
+_HSM_FLAGS = (
+    ("--method", "method", str, METHODS),
+    ("--n-strings", "n_strings", int, None),
+    ("--extend", "extend", str, EXTENSIONS),
+    ("--dist-ext", "dist_ext", float, None),
+    ("--n-images", "n_images", int, None),
+    ("--dt", "dt", float, None),
+    ("--tol-diff", "tol_diff", float, None),
+    ("--nu", "nu", float, None),
+    ("--n-step-max", "n_step_max", int, None),
+    ("--tol", "tol", float, None),
+    ("--tol-min", "tol_min", float, None),
+    ("--tol-sad", "tol_sad", float, None),
+    ("--interp", "interp", str, INTERPOLATIONS),
+    ("--refine-tol", "refine_tol", float, None),
+    ("--mep-images", "mep_images", int, None),
+)
+
+
+def add_hsm_args(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("HSM parameters (defaults: the paper's Table 1, method fast)")
+    group.add_argument("--params", default=None, metavar="FILE", help="JSON parameter file (as written by `hydra-db tune`)")
+    for flag, dest, typ, choices in _HSM_FLAGS:
+        group.add_argument(flag, dest=f"hsm_{dest}", type=typ, choices=choices, default=None)
+
+
+def params_from_args(args: argparse.Namespace) -> HSMParams:
+    base = HSMParams.from_file(args.params) if getattr(args, "params", None) else HSMParams()
+    changes = {dest: getattr(args, f"hsm_{dest}") for _, dest, _, _ in _HSM_FLAGS if getattr(args, f"hsm_{dest}", None) is not None}
+    if "tol" in changes:
+        # a new tol also moves tol_min/tol_sad unless they were given explicitly
+        changes.setdefault("tol_min", changes["tol"])
+        changes.setdefault("tol_sad", changes["tol"])
+    if "n_images" in changes and "mep_images" not in changes and base.mep_images == base.n_images:
+        changes["mep_images"] = changes["n_images"]
+    return dataclasses.replace(base, **changes)
+
+
+def add_db_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL",
+                        help=f"SQLAlchemy URL, e.g. sqlite:///hydra.db or postgresql+psycopg://user@host/db (default {DEFAULT_DB_URL})")

@@ -1,0 +1,118 @@
+"""HSM parameters: the paper's Table 1 defaults, validated, to and from plain dicts.
+
+Every field is checked by :meth:`HSMParams.validate` before any work starts, and the error names the
+parameter and its allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from .errors import HydraInputError
+
+METHODS = ("fast", "paper")
+EXTENSIONS = ("random", "particle")
+INTERPOLATIONS = ("linear", "spline")
+
+
+@dataclass(frozen=True)
+class HSMParams:
+    """Parameters of the Hydra String Method.
+
+    Defaults are Table 1 of Moakler & Newhall (nu, dt, tol_diff, n_step_max, dist_ext, n_images,
+    n_strings, tol). ``tol_min`` and ``tol_sad`` default to ``tol``.
+    """
+
+    nu: float = 2.0
+    dt: float = 1e-3
+    tol_diff: float = 1e-8
+    n_step_max: int = 100_000
+    dist_ext: float = 0.16
+    n_images: int = 10
+    n_strings: int = 24
+    tol: float = 1e-2
+    tol_min: float | None = None
+    tol_sad: float | None = None
+    method: str = "fast"
+    extend: str = "particle"
+    interp: str = "linear"
+    # The authors' MATLAB code descends half the gradient (its dV is grad(V)/2); `paper` keeps that.
+    paper_grad_scale: float = 0.5
+    # `fast` refines the saddle and the minima until max|grad V| over free DOF is at most this.
+    refine_tol: float = 1e-10
+    # Number of images stored per half of each MEP (climb and descent); None means n_images.
+    mep_images: int | None = None
+    # A string whose energy exceeds E_min + energy_cap is a runaway. None: no cap beyond NaN/inf.
+    energy_cap: float | None = None
+    extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def __post_init__(self) -> None:
+        if self.tol_min is None:
+            object.__setattr__(self, "tol_min", self.tol)
+        if self.tol_sad is None:
+            object.__setattr__(self, "tol_sad", self.tol)
+        if self.mep_images is None:
+            object.__setattr__(self, "mep_images", self.n_images)
+        self.validate()
+
+    def validate(self) -> "HSMParams":
+        def positive(name: str) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+                raise HydraInputError(f"{name} must be a finite number > 0, got {v!r}")
+
+        def integer_at_least(name: str, low: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise HydraInputError(f"{name} must be an integer >= {low}, got {v!r}")
+
+        def choice(name: str, allowed: tuple[str, ...]) -> None:
+            v = getattr(self, name)
+            if v not in allowed:
+                raise HydraInputError(f"{name} must be one of {', '.join(allowed)}; got {v!r}")
+
+        if not isinstance(self.nu, (int, float)) or not math.isfinite(self.nu) or self.nu <= 1:
+            raise HydraInputError(f"nu must be a finite number > 1 (the climbing image must climb), got {self.nu!r}")
+        for name in ("dt", "tol_diff", "dist_ext", "tol", "tol_min", "tol_sad", "paper_grad_scale", "refine_tol"):
+            positive(name)
+        integer_at_least("n_images", 3)
+        integer_at_least("mep_images", 2)
+        integer_at_least("n_strings", 1)
+        integer_at_least("n_step_max", 1)
+        choice("method", METHODS)
+        choice("extend", EXTENSIONS)
+        choice("interp", INTERPOLATIONS)
+        if self.energy_cap is not None:
+            positive("energy_cap")
+        return self
+
+    def replace(self, **changes: Any) -> "HSMParams":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "HSMParams":
+        if not isinstance(data, dict):
+            raise HydraInputError(f"HSM parameters must be a JSON object, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise HydraInputError(f"unknown HSM parameter(s) {unknown}; allowed: {sorted(known)}")
+        return cls(**data)
+
+    @classmethod
+    def from_file(cls, path: str) -> "HSMParams":
+        try:
+            with open(path) as fh:
+                data = json.load(fh)
+        except FileNotFoundError:
+            raise HydraInputError(f"parameter file {path!r} does not exist") from None
+        except json.JSONDecodeError as exc:
+            raise HydraInputError(f"parameter file {path!r} is not valid JSON: {exc}") from None
+        return cls.from_dict(data.get("params", data) if isinstance(data, dict) else data)

@@ -1,0 +1,101 @@
+"""The protocol every potential meets.
+
+Coordinates are flat float64 arrays of length ``ndof = n_particles * dim`` (full positions, pinned
+particles included); a string of ``m`` images is an ``(m, ndof)`` array. Gradients are returned at full
+length with the components of pinned DOF set to zero, so an integrator can step every DOF and pinned
+particles never move. Hessians are over the free DOF only (``free_index``), which is where the index of a
+critical point is counted.
+
+Positions of periodic systems may be unwrapped: the potential applies the minimum image itself, and
+:meth:`displacement` gives the minimum-image difference of two configurations, which is what tangents,
+arclengths and distances must use.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+class Potential:
+    """Base class: subclasses implement ``_energy_gradient_batch`` and ``hessian``; the rest follows."""
+
+    dim: int
+    n_particles: int
+    kind: str = "abstract"
+
+    def __init__(self, dim: int, n_particles: int, free_mask: np.ndarray | None = None) -> None:
+        self.dim = int(dim)
+        self.n_particles = int(n_particles)
+        mask = np.ones(self.ndof, dtype=bool) if free_mask is None else np.asarray(free_mask, dtype=bool).copy()
+        if mask.shape != (self.ndof,):
+            raise ValueError(f"free_mask must have shape ({self.ndof},), got {mask.shape}")
+        mask.setflags(write=False)
+        self.free_mask = mask
+        self.free_index = np.flatnonzero(mask)
+        self.free_index.setflags(write=False)
+
+    @property
+    def ndof(self) -> int:
+        return self.n_particles * self.dim
+
+    @property
+    def nfree(self) -> int:
+        return int(self.free_index.size)
+
+    # -- batched evaluation: the one thing a subclass must supply -------------------------------
+    def _energy_gradient_batch(self, X: np.ndarray, E: np.ndarray, G: np.ndarray) -> None:
+        """Fill E (m,) and G (m, ndof) in place for images X (m, ndof); G zero on pinned DOF."""
+        raise NotImplementedError
+
+    def energy_gradient_batch(self, X: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None):
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.ndof:
+            raise ValueError(f"images must have shape (m, {self.ndof}), got {X.shape}")
+        if out is None:
+            out = (np.empty(X.shape[0]), np.empty_like(X))
+        self._energy_gradient_batch(X, out[0], out[1])
+        return out
+
+    def energy_batch(self, X: np.ndarray) -> np.ndarray:
+        return self.energy_gradient_batch(X)[0]
+
+    def gradient_batch(self, X: np.ndarray) -> np.ndarray:
+        return self.energy_gradient_batch(X)[1]
+
+    def energy_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        E, G = self.energy_gradient_batch(np.asarray(x, dtype=np.float64).reshape(1, -1))
+        return float(E[0]), G[0]
+
+    def energy(self, x: np.ndarray) -> float:
+        return self.energy_gradient(x)[0]
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        return self.energy_gradient(x)[1]
+
+    # -- second derivatives ------------------------------------------------------------------------
+    def hessian(self, x: np.ndarray) -> np.ndarray:
+        """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
+        raise NotImplementedError
+
+    # -- geometry ----------------------------------------------------------------------------------
+    def displacement(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """a - b, taking the minimum image per particle where the box is periodic. Works on (..., ndof)."""
+        return np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+
+    def wrap(self, x: np.ndarray) -> np.ndarray:
+        """Positions mapped into the primary box (identity for non-periodic systems)."""
+        return np.array(x, dtype=np.float64, copy=True)
+
+    def contact_pairs(self, x: np.ndarray) -> np.ndarray:
+        """Pairs (i, j), i < j, of particles in contact; none for systems without particles in contact."""
+        return np.empty((0, 2), dtype=np.int64)
+
+    def rattler_mask(self, x: np.ndarray) -> np.ndarray:
+        """True for particles that are rattlers (fewer than dim+1 contacts, removed recursively)."""
+        return np.zeros(self.n_particles, dtype=bool)
+
+    def spec(self) -> dict[str, Any]:
+        """The JSON system-file description of this potential (without positions)."""
+        raise NotImplementedError
