@@ -14,7 +14,7 @@ from .base import Potential
 
 
 @numba.njit(cache=True)
-def _paper2d_batch(X, E, G):
+def _paper2d_batch(X, E, G, args=()):
     # E = x^2 + y^2 + sin(pi x) + cos(pi y)   (Moakler & Newhall, Fig. 2)
     pi = math.pi
     for k in range(X.shape[0]):
@@ -34,7 +34,10 @@ class Paper2D(Potential):
         super().__init__(dim=2, n_particles=1)
 
     def _energy_gradient_batch(self, X, E, G):
-        _paper2d_batch(X, E, G)
+        _paper2d_batch(X, E, G, ())
+
+    def numba_kernel(self):
+        return _paper2d_batch, ()
 
     def hessian(self, x):
         x = np.asarray(x, dtype=np.float64)
@@ -52,10 +55,12 @@ MB_b = np.array([0.0, 0.0, 11.0, 0.6])
 MB_c = np.array([-10.0, -10.0, -6.5, 0.7])
 MB_x0 = np.array([1.0, 0.0, -0.5, -1.0])
 MB_y0 = np.array([0.0, 0.5, 1.5, 1.0])
+_MB_ARGS = (MB_A, MB_a, MB_b, MB_c, MB_x0, MB_y0)
 
 
 @numba.njit(cache=True)
-def _muller_brown_batch(X, E, G, A, a, b, c, x0, y0):
+def _muller_brown_batch(X, E, G, args):
+    A, a, b, c, x0, y0 = args
     for k in range(X.shape[0]):
         x = X[k, 0]
         y = X[k, 1]
@@ -83,7 +88,10 @@ class MullerBrown(Potential):
         super().__init__(dim=2, n_particles=1)
 
     def _energy_gradient_batch(self, X, E, G):
-        _muller_brown_batch(X, E, G, MB_A, MB_a, MB_b, MB_c, MB_x0, MB_y0)
+        _muller_brown_batch(X, E, G, _MB_ARGS)
+
+    def numba_kernel(self):
+        return _muller_brown_batch, _MB_ARGS
 
     def hessian(self, x):
         x = np.asarray(x, dtype=np.float64)

@@ -74,6 +74,11 @@ class Potential:
     def gradient(self, x: np.ndarray) -> np.ndarray:
         return self.energy_gradient(x)[1]
 
+    def numba_kernel(self):
+        """``(fn, args)`` such that ``fn(X, E, G, args)`` fills E (m,) and G (m, ndof) for images X and can be
+        called from nopython code, so an engine loop can be compiled end to end. G is zero on pinned DOF."""
+        raise NotImplementedError(f"{type(self).__name__} has no numba kernel")
+
     # -- second derivatives ------------------------------------------------------------------------
     def hessian(self, x: np.ndarray) -> np.ndarray:
         """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
