@@ -1,0 +1,293 @@
+"""Soft repulsive disks (2-D) or spheres (3-D) in a periodic or walled rectangular box.
+
+The paper's Eq. 2 (Moakler & Newhall) with kappa = epsilon:
+
+    V = sum_{i<j} epsilon (1 - r_ij / sigma_ij)**alpha   for r_ij < sigma_ij,   sigma_ij = R_i + R_j
+
+alpha = 2 is the harmonic law of the paper; alpha = 5/2 is Hertzian. Any alpha > 1 gives a continuous
+force. For alpha = 2 the Hessian jumps at contact (phi'' goes from 2 epsilon/sigma**2 to 0), and for
+1 < alpha < 2 it diverges there, so Hessian-based checks of configurations with a contact at r ~ sigma
+need care.
+
+In a periodic box every pair interacts through its nearest image (minimum-image convention), which is the
+full periodic potential as long as every box side is at least twice the largest sigma. In a walled box
+(walls at 0 and L on each axis) every disk also feels epsilon (1 - D/R_i)**alpha from each wall at
+distance D < R_i from its centre.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ..errors import HydraInputError
+from . import kernels
+from .base import Potential
+
+BOUNDARIES = ("periodic", "walls")
+NEIGHBOR_METHODS = ("auto", "all_pairs", "cells")
+# Above this many particles "auto" uses the cell list (measured crossover is near 100 in 2-D).
+CELL_LIST_MIN_PARTICLES = 100
+
+
+def _finite_positive(value: Any, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise HydraInputError(f"{name} must be a positive number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise HydraInputError(f"{name} must be a finite number > 0, got {value!r}")
+    return v
+
+
+class SoftDisks(Potential):
+    """Soft disks of the given radii in a rectangular box.
+
+    Parameters
+    ----------
+    radii : (n,) radii R_i > 0.
+    box : (dim,) side lengths, dim 2 (disks) or 3 (spheres).
+    boundary : "periodic" (minimum image) or "walls" (hard-soft walls at 0 and L on each axis).
+    alpha : contact exponent > 1 (2 harmonic, 2.5 Hertzian).
+    epsilon : energy scale > 0.
+    pinned : indices of particles held fixed. Default: [0] for periodic boxes (removes the dim zero modes of
+        rigid translation), none for walled boxes. Pass [] for none.
+    neighbor : "auto" (all pairs up to 100 particles, else cells), "all_pairs", or "cells". A periodic box
+        with fewer than 3 cells per side always uses all pairs.
+    """
+
+    kind = "soft_disks"
+
+    def __init__(
+        self,
+        radii: Sequence[float] | np.ndarray,
+        box: Sequence[float] | np.ndarray,
+        boundary: str = "periodic",
+        alpha: float = 2.0,
+        epsilon: float = 1.0,
+        pinned: Sequence[int] | None = None,
+        neighbor: str = "auto",
+    ) -> None:
+        radii_arr = self._validate_radii(radii)
+        box_arr = self._validate_box(box)
+        if boundary not in BOUNDARIES:
+            raise HydraInputError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+        self.alpha = _finite_positive(alpha, "alpha")
+        if self.alpha <= 1.0:
+            raise HydraInputError(f"alpha must be > 1 (2 harmonic, 2.5 Hertzian), got {alpha!r}")
+        self.epsilon = _finite_positive(epsilon, "epsilon")
+        if neighbor not in NEIGHBOR_METHODS:
+            raise HydraInputError(f"neighbor must be one of {NEIGHBOR_METHODS}, got {neighbor!r}")
+        diameter = 2.0 * float(radii_arr.max())
+        if np.any(box_arr < diameter):
+            raise HydraInputError(
+                f"box sides must be at least the largest particle diameter 2*max(radii) = {diameter:g}, got {box_arr.tolist()}"
+            )
+        n = radii_arr.size
+        dim = box_arr.size
+        pinned_list = self._validate_pinned(pinned, n, boundary)
+
+        free = np.ones((n, dim), dtype=bool)
+        free[pinned_list] = False
+        super().__init__(dim=dim, n_particles=n, free_mask=free.ravel())
+
+        radii_arr.setflags(write=False)
+        box_arr.setflags(write=False)
+        self.radii = radii_arr
+        self.box = box_arr
+        self.boundary = boundary
+        self.periodic = boundary == "periodic"
+        self.pinned = tuple(pinned_list)
+        self.neighbor = neighbor
+        # cell side >= largest sigma, so every contact lies in the same or an adjacent cell
+        self._n_cells = np.maximum(np.floor(box_arr / diameter).astype(np.int64), 1)
+        self._offsets = kernels.half_shell_offsets(dim)
+        self.uses_cells = self._choose_cells(neighbor)
+
+    # -- validation ----------------------------------------------------------------------------
+    @staticmethod
+    def _validate_radii(radii) -> np.ndarray:
+        try:
+            arr = np.array(radii, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise HydraInputError(f"radii must be a list of positive numbers, got {radii!r}") from None
+        if arr.ndim != 1 or arr.size < 1:
+            raise HydraInputError(f"radii must be a non-empty 1-D list of numbers, got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+            bad = np.flatnonzero(~np.isfinite(arr) | (arr <= 0.0))
+            raise HydraInputError(f"radii must be finite and > 0; bad entries at indices {bad[:10].tolist()}")
+        return arr
+
+    @staticmethod
+    def _validate_box(box) -> np.ndarray:
+        try:
+            arr = np.array(box, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise HydraInputError(f"box must be a list of 2 or 3 side lengths, got {box!r}") from None
+        if arr.ndim != 1 or arr.size not in (2, 3):
+            raise HydraInputError(f"box must be a list of 2 or 3 side lengths (dim 2 or 3), got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+            raise HydraInputError(f"box sides must be finite and > 0, got {arr.tolist()}")
+        return arr
+
+    @staticmethod
+    def _validate_pinned(pinned, n: int, boundary: str) -> list[int]:
+        if pinned is None:
+            return [0] if boundary == "periodic" else []
+        try:
+            items = list(pinned)
+        except TypeError:
+            raise HydraInputError(f"pinned must be a list of particle indices in [0, {n}), got {pinned!r}") from None
+        out: list[int] = []
+        for p in items:
+            if isinstance(p, (bool, np.bool_)) or not isinstance(p, (int, np.integer)):
+                raise HydraInputError(f"pinned must be a list of integer particle indices in [0, {n}), got {p!r}")
+            if not 0 <= int(p) < n:
+                raise HydraInputError(f"pinned index {int(p)} out of range: must be in [0, {n})")
+            if int(p) in out:
+                raise HydraInputError(f"pinned index {int(p)} given twice")
+            out.append(int(p))
+        return sorted(out)
+
+    def _choose_cells(self, neighbor: str) -> bool:
+        if neighbor == "all_pairs":
+            return False
+        # a periodic half-shell search visits a neighbour cell twice when a side has fewer than 3 cells
+        cells_possible = not (self.periodic and np.any(self._n_cells < 3)) and np.prod(self._n_cells) > 1
+        if neighbor == "cells":
+            return bool(cells_possible)
+        return bool(cells_possible and self.n_particles > CELL_LIST_MIN_PARTICLES)
+
+    # -- evaluation ----------------------------------------------------------------------------
+    def _energy_gradient_batch(self, X, E, G):
+        args = (X, E, G, self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon, self.free_mask)
+        if self.uses_cells:
+            kernels._energy_gradient_cells(*args, self._n_cells, self._offsets)
+        else:
+            kernels._energy_gradient_all_pairs(*args)
+
+    def _flat(self, x) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+        if x.size != self.ndof:
+            raise HydraInputError(f"positions must have {self.ndof} = n_particles*dim entries, got {x.size}")
+        return x
+
+    def contact_pairs(self, x) -> np.ndarray:
+        """(k, 2) int array of pairs i < j with r_ij < sigma_ij, sorted lexicographically."""
+        x = self._flat(x)
+        if self.uses_cells:
+            pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, self._n_cells, self._offsets)
+        else:
+            pairs = kernels._contacts_all_pairs(x, self.radii, self.box, self.periodic)
+        if pairs.shape[0]:
+            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        return pairs
+
+    def wall_contacts(self, x) -> np.ndarray:
+        """(k, 3) int rows (particle, axis, side) of disks touching a wall (side 0: wall at 0, 1: wall at L).
+        Empty for periodic boxes."""
+        x = self._flat(x)
+        if self.periodic:
+            return np.empty((0, 3), dtype=np.int64)
+        return kernels._wall_contacts(x, self.radii, self.box)
+
+    def rattler_mask(self, x) -> np.ndarray:
+        """True for rattlers: fewer than dim+1 contacts (wall contacts count), removed recursively."""
+        x = self._flat(x)
+        walls = self.wall_contacts(x)[:, 0].copy()
+        return kernels._rattlers(self.n_particles, self.dim, self.contact_pairs(x), walls)
+
+    def hessian(self, x) -> np.ndarray:
+        """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
+        x = self._flat(x)
+        H = kernels._hessian_full(x, self.contact_pairs(x), self.radii, self.box, self.periodic, not self.periodic,
+                                  self.alpha, self.epsilon)
+        idx = self.free_index
+        return H[np.ix_(idx, idx)]
+
+    # -- geometry ------------------------------------------------------------------------------
+    def displacement(self, a, b) -> np.ndarray:
+        """a - b with the minimum image per particle coordinate (periodic); plain difference for walls."""
+        d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+        if not self.periodic:
+            return d
+        if d.shape[-1] != self.ndof:
+            raise HydraInputError(f"displacement needs arrays with last axis {self.ndof}, got shape {d.shape}")
+        side = np.tile(self.box, self.n_particles)
+        return d - side * np.floor(d / side + 0.5)
+
+    def wrap(self, x) -> np.ndarray:
+        """Positions mapped into [0, L) per axis (periodic); a copy unchanged for walls."""
+        x = np.array(x, dtype=np.float64, copy=True)
+        if not self.periodic:
+            return x
+        side = np.tile(self.box, self.n_particles)
+        wrapped = x - side * np.floor(x / side)
+        # x slightly below 0 can round to exactly L; keep the half-open interval
+        return np.where(wrapped >= side, wrapped - side, wrapped)
+
+    def spec(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "radii": self.radii.tolist(),
+            "box": self.box.tolist(),
+            "boundary": self.boundary,
+            "alpha": self.alpha,
+            "epsilon": self.epsilon,
+            "pinned": list(self.pinned),
+        }
+
+    def __repr__(self) -> str:
+        return (f"SoftDisks(n={self.n_particles}, dim={self.dim}, box={self.box.tolist()}, boundary={self.boundary!r}, "
+                f"alpha={self.alpha}, epsilon={self.epsilon}, pinned={list(self.pinned)}, cells={self.uses_cells})")
+
+
+def check_positions(potential: Potential, x) -> np.ndarray:
+    """Validate a configuration for ``potential``; return it as a flat float64 array.
+
+    Raises HydraInputError for a wrong size, NaN/inf coordinates, coincident particles (distance below
+    1e-12 sigma, minimum image) and, for walled boxes, centres outside the box. Periodic positions outside
+    the box are fine (they wrap).
+    """
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise HydraInputError("positions must be an array of numbers") from None
+    if arr.size != potential.ndof or arr.ndim not in (1, 2) or (arr.ndim == 2 and arr.shape[1] != potential.dim):
+        raise HydraInputError(
+            f"positions must have shape ({potential.ndof},) or ({potential.n_particles}, {potential.dim}), got {arr.shape}"
+        )
+    flat = np.ascontiguousarray(arr.reshape(-1))
+    if not np.all(np.isfinite(flat)):
+        bad = np.flatnonzero(~np.isfinite(flat)) // potential.dim
+        raise HydraInputError(f"positions must be finite; NaN/inf for particles {np.unique(bad)[:10].tolist()}")
+    if isinstance(potential, SoftDisks):
+        pts = flat.reshape(potential.n_particles, potential.dim)
+        if not potential.periodic:
+            outside = np.flatnonzero(np.any((pts < 0.0) | (pts > potential.box), axis=1))
+            if outside.size:
+                raise HydraInputError(
+                    f"positions outside the walled box [0, L] for particles {outside[:10].tolist()} (box {potential.box.tolist()})"
+                )
+        _check_coincident(potential, flat)
+    return flat
+
+
+def _check_coincident(potential: SoftDisks, flat: np.ndarray) -> None:
+    # only pairs in contact can be closer than 1e-12 sigma, so the contact list is a complete candidate set
+    pairs = potential.contact_pairs(flat)
+    if pairs.shape[0] == 0:
+        return
+    pts = flat.reshape(potential.n_particles, potential.dim)
+    d = pts[pairs[:, 0]] - pts[pairs[:, 1]]
+    if potential.periodic:
+        d -= potential.box * np.floor(d / potential.box + 0.5)
+    r = np.sqrt(np.sum(d * d, axis=1))
+    sigma = potential.radii[pairs[:, 0]] + potential.radii[pairs[:, 1]]
+    close = np.flatnonzero(r < 1e-12 * sigma)
+    if close.size:
+        i, j = pairs[close[0]]
+        raise HydraInputError(f"positions: particles {int(i)} and {int(j)} coincide (distance {r[close[0]]:.3g})")
