@@ -1,0 +1,195 @@
+"""Experiment 2 of the paper (Sec. 4.2, Fig. 5): the radial size of the basins, and dist_ext.
+
+Each minimum is displaced by delta along ``n_directions`` random unit directions and descended; the fraction
+that returns (identity distance to the minimum at most ``tol_min``) is recorded over a grid of delta. The same
+directions are used at every delta of one minimum (common random numbers), so a curve is smooth in delta
+and its knee is not moved by sampling noise from one delta to the next.
+
+Directions are uniform on the unit sphere of the free DOF of the non-rattler particles: rattlers are left
+out of the identity distance, so a displacement of a rattler is not a displacement of the state.
+
+The suggested ``dist_ext`` is the knee (Kneedle, :mod:`hydra_db.analysis.knee`) of the mean curve: the delta
+beyond which the returning fraction falls fast (the paper's thick red line and dashed line at 0.16).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import HydraInputError
+from ..params import HSMParams
+from .knee import check_grid, find_knee
+from .progress import Progress
+
+# A mean over fewer than this many basins is not a characteristic radius.
+MIN_MINIMA_BASIN = 1
+
+
+def perturbation_directions(potential, x_min: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, ndof) unit vectors, uniform over the free DOF of non-rattler particles, zero elsewhere."""
+    movable = np.zeros(potential.ndof, dtype=bool)
+    movable[potential.free_index] = True
+    rattlers = np.asarray(potential.rattler_mask(x_min), dtype=bool)
+    if rattlers.any():
+        movable &= ~np.repeat(rattlers, potential.dim)
+    if not movable.any():
+        raise HydraInputError("the minimum has no free non-rattler degree of freedom to perturb")
+    u = np.zeros((n, potential.ndof))
+    u[:, movable] = rng.standard_normal((n, int(movable.sum())))
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
+def _engine_descend(potential, x0, params):
+    from ..engine import descend
+
+    return descend(potential, x0, params)
+
+
+@dataclass
+class BasinCurve:
+    """Return fractions of one minimum over the delta grid."""
+
+    fraction: np.ndarray  # (n_deltas,)
+    n_failed: np.ndarray  # (n_deltas,) descents that did not converge (counted as not returned)
+    n_directions: int
+
+
+def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_directions: int, params: HSMParams,
+                     seed: int | np.random.SeedSequence | np.random.Generator,
+                     descend: Callable | None = None) -> BasinCurve:
+    """Fraction of ``x_min + delta u`` (``n_directions`` random unit ``u``) that descend back to ``x_min``."""
+    from ..identity import state_distance
+
+    deltas = check_grid(deltas, "perturbation grid (--deltas)")
+    if int(n_directions) < 1:
+        raise HydraInputError(f"n_directions must be an integer >= 1, got {n_directions!r}")
+    descend = descend or _engine_descend
+    rng = np.random.default_rng(seed)
+    x_min = np.asarray(x_min, dtype=np.float64)
+    u = perturbation_directions(potential, x_min, int(n_directions), rng)
+    frac = np.empty(deltas.size)
+    failed = np.zeros(deltas.size, dtype=np.int64)
+    for i, d in enumerate(deltas):
+        back = 0
+        for k in range(u.shape[0]):
+            res = descend(potential, x_min + d * u[k], params)
+            if not res.success:
+                failed[i] += 1
+                continue
+            back += state_distance(potential, res.x, x_min) <= params.tol_min
+        frac[i] = back / u.shape[0]
+    return BasinCurve(frac, failed, int(n_directions))
+
+
+def _curve_task(args):
+    potential, x_min, deltas, n_directions, params_dict, seed_seq = args
+    return return_fractions(potential, x_min, deltas, n_directions, HSMParams.from_dict(params_dict), seed_seq)
+
+
+@dataclass
+class BasinRadiusAnalysis:
+    deltas: np.ndarray
+    minima: list  # ids (or indices) of the minima analysed
+    fraction: np.ndarray  # (n_minima, n_deltas)
+    n_failed: np.ndarray  # (n_minima, n_deltas)
+    n_directions: int
+    mean: np.ndarray  # (n_deltas,)
+    knee_index: int | None
+    knees: list  # per-minimum knee delta (None when its curve does not fall)
+    message: str
+
+    @property
+    def dist_ext(self) -> float | None:
+        return None if self.knee_index is None else float(self.deltas[self.knee_index])
+
+    def suggested(self) -> dict:
+        return {} if self.dist_ext is None else {"dist_ext": self.dist_ext}
+
+    def to_dict(self) -> dict:
+        return {
+            "deltas": self.deltas.tolist(), "minima": [m if isinstance(m, (int, str)) else repr(m) for m in self.minima],
+            "n_directions": self.n_directions, "fraction": self.fraction.tolist(), "n_failed": self.n_failed.tolist(),
+            "mean_fraction": self.mean.tolist(), "knee_per_minimum": self.knees,
+            "all_return_at_knee": None if self.knee_index is None else int(np.sum(self.fraction[:, self.knee_index] >= 1.0)),
+            "message": self.message, "suggested": self.suggested(),
+        }
+
+
+def analyze_basin_curves(deltas, fraction, n_failed=None, minima=None, n_directions: int = 0) -> BasinRadiusAnalysis:
+    """Mean curve, knees and the suggested dist_ext from per-minimum return fractions (n_minima, n_deltas)."""
+    deltas = check_grid(deltas, "perturbation grid (--deltas)", min_size=3)
+    fraction = np.atleast_2d(np.asarray(fraction, dtype=np.float64))
+    if fraction.shape[1] != deltas.size:
+        raise HydraInputError(f"fraction must have {deltas.size} columns (one per delta), got {fraction.shape}")
+    mean = fraction.mean(axis=0)
+    knee = find_knee(deltas, mean)
+    knees = []
+    for row in fraction:
+        k = find_knee(deltas, row)
+        knees.append(None if k is None else float(deltas[k]))
+    if knee is None:
+        message = ("the mean return fraction does not fall over the grid: extend --deltas to larger perturbations")
+    else:
+        message = (f"mean return fraction {mean[knee]:.2f} at the knee delta={deltas[knee]:.4g}; "
+                   f"beyond it the fraction falls to {mean[-1]:.2f} at delta={deltas[-1]:.4g}")
+    return BasinRadiusAnalysis(
+        deltas=deltas, minima=list(range(fraction.shape[0])) if minima is None else list(minima), fraction=fraction,
+        n_failed=np.zeros_like(fraction, dtype=np.int64) if n_failed is None else np.asarray(n_failed),
+        n_directions=n_directions, mean=mean, knee_index=knee, knees=knees, message=message)
+
+
+def basin_radius_analysis(potential, minima: Sequence[np.ndarray], deltas: Sequence[float], n_directions: int,
+                          params: HSMParams, seed: int, processes: int | None = 1, minimum_ids: Sequence | None = None,
+                          progress: bool = False) -> BasinRadiusAnalysis:
+    """Return-fraction curves of every minimum (in parallel over processes) and the suggested dist_ext.
+
+    Each minimum gets its own child of ``SeedSequence(seed)``, so the result does not depend on ``processes``.
+    """
+    deltas = check_grid(deltas, "perturbation grid (--deltas)", min_size=3)
+    if len(minima) < MIN_MINIMA_BASIN:
+        raise HydraInputError(f"the basin-radius analysis needs at least {MIN_MINIMA_BASIN} minimum; got {len(minima)}")
+    seeds = np.random.SeedSequence(seed).spawn(len(minima))
+    tasks = [(potential, np.asarray(x, dtype=np.float64), deltas, n_directions, params.to_dict(), s)
+             for x, s in zip(minima, seeds)]
+    processes = resolve_processes(processes, len(tasks))
+    with Progress(len(tasks), "basin radius (minima)", enabled=progress) as bar:
+        if processes == 1:
+            curves = []
+            for t in tasks:
+                curves.append(_curve_task(t))
+                bar.advance()
+        else:
+            curves = run_pool(_curve_task, tasks, processes, bar)
+    out = analyze_basin_curves(deltas, np.array([c.fraction for c in curves]), np.array([c.n_failed for c in curves]),
+                               minimum_ids, n_directions)
+    return out
+
+
+def resolve_processes(processes: int | None, n_tasks: int) -> int:
+    """None -> every core (at most one per task); an explicit count must be >= 1."""
+    if processes is None:
+        processes = os.cpu_count() or 1
+    if int(processes) < 1:
+        raise HydraInputError(f"processes must be an integer >= 1, got {processes!r}")
+    return max(1, min(int(processes), n_tasks))
+
+
+def run_pool(fn, tasks: list, processes: int, bar: Progress | None = None) -> list:
+    """``[fn(t) for t in tasks]`` on a spawn process pool, results in task order."""
+    ctx = multiprocessing.get_context("spawn")
+    results: list = [None] * len(tasks)
+    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
+        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(futures):
+            results[futures[fut]] = fut.result()
+            if bar is not None:
+                bar.advance()
+    return results
