@@ -459,3 +459,14 @@ def _rattlers(n, dim, pairs, wall_particles):
                     elif b == i and not rattler[a]:
                         count[a] -= 1
     return rattler
+
+
+@numba.njit(cache=True)
+def soft_disks_kernel(X, E, G, args):
+    """The protocol's ``numba_kernel`` entry point: ``args`` is the tuple built by SoftDisks.numba_kernel,
+    (radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets)."""
+    radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets = args
+    if use_cells:
+        _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets)
+    else:
+        _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask)

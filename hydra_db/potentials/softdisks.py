@@ -106,6 +106,8 @@ class SoftDisks(Potential):
         self._n_cells = np.maximum(np.floor(box_arr / diameter).astype(np.int64), 1)
         self._offsets = kernels.half_shell_offsets(dim)
         self.uses_cells = self._choose_cells(neighbor)
+        self._kernel_args = (self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon,
+                             self.free_mask, self.uses_cells, self._n_cells, self._offsets)
 
     # -- validation ----------------------------------------------------------------------------
     @staticmethod
@@ -162,12 +164,12 @@ class SoftDisks(Potential):
         return bool(cells_possible and self.n_particles > CELL_LIST_MIN_PARTICLES)
 
     # -- evaluation ----------------------------------------------------------------------------
+    def numba_kernel(self):
+        """``(fn, args)``: ``fn(X, E, G, args)`` fills energies and gradients from nopython code."""
+        return kernels.soft_disks_kernel, self._kernel_args
+
     def _energy_gradient_batch(self, X, E, G):
-        args = (X, E, G, self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon, self.free_mask)
-        if self.uses_cells:
-            kernels._energy_gradient_cells(*args, self._n_cells, self._offsets)
-        else:
-            kernels._energy_gradient_all_pairs(*args)
+        kernels.soft_disks_kernel(X, E, G, self._kernel_args)
 
     def _flat(self, x) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)

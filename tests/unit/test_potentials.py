@@ -292,3 +292,25 @@ def test_walled_energy_nonnegative_and_zero_iff_no_contact(xs):
     assert e >= 0.0
     touching = p.contact_pairs(x).shape[0] + p.wall_contacts(x).shape[0]
     assert (e > 0.0) == (touching > 0)
+
+
+def test_numba_kernel_callable_from_nopython_code():
+    import numba
+
+    @numba.njit
+    def call(fn, X, args):
+        E = np.empty(X.shape[0])
+        G = np.empty_like(X)
+        fn(X, E, G, args)
+        return E, G
+
+    for neighbor in ("all_pairs", "cells"):
+        system = get_system("disks", n=120, phi=0.8, seed=1)
+        p = SoftDisks(system.potential.radii, system.potential.box, neighbor=neighbor)
+        X = np.stack([system.start, system.start + 0.01])
+        fn, args = p.numba_kernel()
+        E, G = call(fn, X, args)
+        E2, G2 = p.energy_gradient_batch(X)
+        np.testing.assert_array_equal(E, E2)
+        np.testing.assert_array_equal(G, G2)
+        assert E[0] > 0
