@@ -29,8 +29,9 @@ from .base import Potential
 
 BOUNDARIES = ("periodic", "walls")
 NEIGHBOR_METHODS = ("auto", "all_pairs", "cells")
-# Above this many particles "auto" uses the cell list (measured crossover is near 100 in 2-D).
-CELL_LIST_MIN_PARTICLES = 100
+# Above this many particles "auto" uses the cell list: measured in 2-D at phi = 0.9, cells win from n = 64
+# (4.4 vs 5.7 us per image) and by 5x at n = 192.
+CELL_LIST_MIN_PARTICLES = 64
 
 
 def _finite_positive(value: Any, name: str) -> float:
@@ -55,7 +56,7 @@ class SoftDisks(Potential):
     epsilon : energy scale > 0.
     pinned : indices of particles held fixed. Default: [0] for periodic boxes (removes the dim zero modes of
         rigid translation), none for walled boxes. Pass [] for none.
-    neighbor : "auto" (all pairs up to 100 particles, else cells), "all_pairs", or "cells". A periodic box
+    neighbor : "auto" (all pairs up to 64 particles, else cells), "all_pairs", or "cells". A periodic box
         with fewer than 3 cells per side always uses all pairs.
     """
 
@@ -211,14 +212,19 @@ class SoftDisks(Potential):
         return H[np.ix_(idx, idx)]
 
     # -- geometry ------------------------------------------------------------------------------
+    def _sides(self, shape) -> np.ndarray:
+        # box side per entry of a (..., k*dim) array of flat positions (k = n_particles or any subset)
+        if len(shape) == 0 or shape[-1] % self.dim:
+            raise HydraInputError(f"positions need a last axis that is a multiple of dim={self.dim}, got shape {shape}")
+        return np.tile(self.box, shape[-1] // self.dim)
+
     def displacement(self, a, b) -> np.ndarray:
-        """a - b with the minimum image per particle coordinate (periodic); plain difference for walls."""
+        """a - b with the minimum image per particle coordinate (periodic); plain difference for walls.
+        Works on (..., ndof) arrays, and on (..., k*dim) slices of particles."""
         d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
         if not self.periodic:
             return d
-        if d.shape[-1] != self.ndof:
-            raise HydraInputError(f"displacement needs arrays with last axis {self.ndof}, got shape {d.shape}")
-        side = np.tile(self.box, self.n_particles)
+        side = self._sides(d.shape)
         return d - side * np.floor(d / side + 0.5)
 
     def wrap(self, x) -> np.ndarray:
@@ -226,7 +232,7 @@ class SoftDisks(Potential):
         x = np.array(x, dtype=np.float64, copy=True)
         if not self.periodic:
             return x
-        side = np.tile(self.box, self.n_particles)
+        side = self._sides(x.shape)
         wrapped = x - side * np.floor(x / side)
         # x slightly below 0 can round to exactly L; keep the half-open interval
         return np.where(wrapped >= side, wrapped - side, wrapped)
