@@ -118,7 +118,11 @@ def _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsi
 
 @numba.njit(cache=True, inline="always")
 def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, dim):
-    """Fill E (m,) and G (m, ndof) by a double loop over all pairs."""
+    """Fill E (m,) and G (m, ndof) by a double loop over all pairs.
+
+    The pair body is repeated in _cells_body on purpose: running all pairs through the cell kernel (one
+    cell) costs 20% at n = 24 (1.26 vs 1.03 us), and a helper taking the arrays costs 10x (reference
+    counting per call)."""
     n = radii.shape[0]
     three = dim == 3
     Lx, Ly = box[0], box[1]
@@ -189,6 +193,25 @@ def _build_cells(x, dim, box, n_cells, strides, periodic, head, nxt, cell):
 
 
 @numba.njit(cache=True)
+def _cell_workspace(n, dim, n_cells):
+    """Row-major strides, cell count, and the linked-list arrays (head per cell, next per particle)."""
+    strides = np.empty(dim, dtype=np.int64)
+    total = 1
+    for a in range(dim - 1, -1, -1):
+        strides[a] = total
+        total *= n_cells[a]
+    return (strides, total, np.empty(total, dtype=np.int64), np.empty(n, dtype=np.int64),
+            np.empty(dim, dtype=np.int64), np.empty(dim, dtype=np.int64))
+
+
+@numba.njit(cache=True)
+def _unflatten(flat, strides, c):
+    for a in range(strides.shape[0]):
+        c[a] = flat // strides[a]
+        flat -= c[a] * strides[a]
+
+
+@numba.njit(cache=True)
 def _neighbour_cell(c, off, dim, n_cells, strides, periodic):
     """Flat index of cell c + off, or -1 when it lies outside a walled box."""
     flat = 0
@@ -219,15 +242,7 @@ def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask,
     Lz = box[2] if three else 1.0
     hx, hy, hz = 0.5 * Lx, 0.5 * Ly, 0.5 * Lz
     w = np.empty(X.shape[1])
-    strides = np.empty(dim, dtype=np.int64)
-    total = 1
-    for a in range(dim - 1, -1, -1):
-        strides[a] = total
-        total *= n_cells[a]
-    head = np.empty(total, dtype=np.int64)
-    nxt = np.empty(n, dtype=np.int64)
-    cell = np.empty(dim, dtype=np.int64)
-    c = np.empty(dim, dtype=np.int64)
+    strides, total, head, nxt, cell, c = _cell_workspace(n, dim, n_cells)
     for k in range(X.shape[0]):
         g = G[k]
         g[:] = 0.0
@@ -237,10 +252,7 @@ def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask,
         for flat in range(total):
             if head[flat] < 0:
                 continue
-            rem = flat
-            for a in range(dim):
-                c[a] = rem // strides[a]
-                rem -= c[a] * strides[a]
+            _unflatten(flat, strides, c)
             # o = -1: pairs inside this cell; o >= 0: pairs with one cell of the half shell
             for o in range(-1, offsets.shape[0]):
                 other = flat if o < 0 else _neighbour_cell(c, offsets[o], dim, n_cells, strides, periodic)
@@ -274,50 +286,13 @@ def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask,
 
 
 @numba.njit(cache=True)
-def _contacts_all_pairs(x, radii, box, periodic):
-    """Contact pairs (i < j, r < sigma) and their minimum-image separation vectors x_i - x_j."""
-    n = radii.shape[0]
-    dim = box.shape[0]
-    inv_box = 1.0 / box
-    cap = 4 * n + 16
-    pairs = np.empty((cap, 2), dtype=np.int64)
-    count = 0
-    for i in range(n - 1):
-        for j in range(i + 1, n):
-            sigma = radii[i] + radii[j]
-            r2 = 0.0
-            for a in range(dim):
-                d = x[i * dim + a] - x[j * dim + a]
-                if periodic:
-                    d = _min_image(d, box[a], inv_box[a])
-                r2 += d * d
-            if r2 < sigma * sigma:
-                if count == cap:
-                    grown = np.empty((2 * cap, 2), dtype=np.int64)
-                    grown[:cap] = pairs
-                    pairs = grown
-                    cap *= 2
-                pairs[count, 0] = i
-                pairs[count, 1] = j
-                count += 1
-    return pairs[:count].copy()
-
-
-@numba.njit(cache=True)
 def _contacts_cells(x, radii, box, periodic, n_cells, offsets):
-    """Contact pairs found through a cell list; same result as _contacts_all_pairs (order may differ)."""
+    """(k, 2) contact pairs (i < j, r < sigma), unsorted, through a cell list. One cell (n_cells all 1) and
+    no offsets is the all-pairs search; contacts are not a hot path, so one routine serves both."""
     n = radii.shape[0]
     dim = box.shape[0]
     inv_box = 1.0 / box
-    strides = np.empty(dim, dtype=np.int64)
-    total = 1
-    for a in range(dim - 1, -1, -1):
-        strides[a] = total
-        total *= n_cells[a]
-    head = np.empty(total, dtype=np.int64)
-    nxt = np.empty(n, dtype=np.int64)
-    cell = np.empty(dim, dtype=np.int64)
-    c = np.empty(dim, dtype=np.int64)
+    strides, total, head, nxt, cell, c = _cell_workspace(n, dim, n_cells)
     _build_cells(x, dim, box, n_cells, strides, periodic, head, nxt, cell)
     cap = 4 * n + 16
     pairs = np.empty((cap, 2), dtype=np.int64)
@@ -325,10 +300,7 @@ def _contacts_cells(x, radii, box, periodic, n_cells, offsets):
     for flat in range(total):
         if head[flat] < 0:
             continue
-        rem = flat
-        for a in range(dim):
-            c[a] = rem // strides[a]
-            rem -= c[a] * strides[a]
+        _unflatten(flat, strides, c)
         for o in range(-1, offsets.shape[0]):
             other = flat if o < 0 else _neighbour_cell(c, offsets[o], dim, n_cells, strides, periodic)
             if other < 0:

@@ -44,6 +44,20 @@ def _finite_positive(value: Any, name: str) -> float:
     return v
 
 
+def _positive_vector(value: Any, name: str, what: str, size_ok) -> np.ndarray:
+    """A 1-D float64 array of finite entries > 0 whose size passes ``size_ok``."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise HydraInputError(f"{name} must be {what}, got {value!r}") from None
+    if arr.ndim != 1 or not size_ok(arr.size):
+        raise HydraInputError(f"{name} must be {what}, got shape {arr.shape}")
+    bad = np.flatnonzero(~np.isfinite(arr) | (arr <= 0.0))
+    if bad.size:
+        raise HydraInputError(f"{name} must be finite and > 0; bad entries at indices {bad[:10].tolist()}")
+    return arr
+
+
 class SoftDisks(Potential):
     """Soft disks of the given radii in a rectangular box.
 
@@ -113,28 +127,11 @@ class SoftDisks(Potential):
     # -- validation ----------------------------------------------------------------------------
     @staticmethod
     def _validate_radii(radii) -> np.ndarray:
-        try:
-            arr = np.array(radii, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise HydraInputError(f"radii must be a list of positive numbers, got {radii!r}") from None
-        if arr.ndim != 1 or arr.size < 1:
-            raise HydraInputError(f"radii must be a non-empty 1-D list of numbers, got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
-            bad = np.flatnonzero(~np.isfinite(arr) | (arr <= 0.0))
-            raise HydraInputError(f"radii must be finite and > 0; bad entries at indices {bad[:10].tolist()}")
-        return arr
+        return _positive_vector(radii, "radii", "a non-empty list of radii", lambda size: size >= 1)
 
     @staticmethod
     def _validate_box(box) -> np.ndarray:
-        try:
-            arr = np.array(box, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise HydraInputError(f"box must be a list of 2 or 3 side lengths, got {box!r}") from None
-        if arr.ndim != 1 or arr.size not in (2, 3):
-            raise HydraInputError(f"box must be a list of 2 or 3 side lengths (dim 2 or 3), got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
-            raise HydraInputError(f"box sides must be finite and > 0, got {arr.tolist()}")
-        return arr
+        return _positive_vector(box, "box", "a list of 2 or 3 side lengths (dim 2 or 3)", lambda size: size in (2, 3))
 
     @staticmethod
     def _validate_pinned(pinned, n: int, boundary: str) -> list[int]:
@@ -183,8 +180,9 @@ class SoftDisks(Potential):
         x = self._flat(x)
         if self.uses_cells:
             pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, self._n_cells, self._offsets)
-        else:
-            pairs = kernels._contacts_all_pairs(x, self.radii, self.box, self.periodic)
+        else:  # one cell, no neighbour cells: all pairs
+            pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, np.ones(self.dim, dtype=np.int64),
+                                            np.empty((0, self.dim), dtype=np.int64))
         if pairs.shape[0]:
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
         return pairs
