@@ -1,0 +1,169 @@
+"""Uniqueness of minima and saddles: indexed energy-window candidates, then the identity distance.
+
+Two states of one run and kind are duplicates when ``identity.state_distance`` (per-particle minimum image,
+rattlers excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles).
+
+**Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy)``; nothing scans a
+table. The half-width ``w`` follows from a Taylor bound: if ``a`` is a critical point refined to
+``|grad V| <= g`` and ``|b - a| <= tol``, then ``|V(b) - V(a)| <= g tol + 1/2 lambda_max tol^2``. We take
+
+    w = 2 * Lambda * tol^2 + 1e-4 * tol + 1e-9 * max(1, |E_0|)
+
+with ``Lambda`` the Gershgorin bound (max absolute row sum, an upper bound on |lambda|) of the Hessian at the
+run's first minimum. The factor 2 is four times the 1/2 of the bound: room for states stiffer than the
+first minimum. ``1e-4 tol`` covers gradients up to 1e-4 (``fast`` refines to 1e-10; ``paper`` stops at the
+step tolerance, about ``tol_diff/dt = 1e-5``), and the last term is float rounding of the energies. The
+window is fixed per run (stored on ``runs``) because the PostgreSQL locks below depend on it. The contact
+hash is stored and indexed for queries but is *not* used to pick candidates: it is constant on surfaces
+without contacts (so it would match everything) and flips when a marginal contact breaks.
+
+**Race-freedom.** The check and the insert run in the caller's single write transaction. On SQLite that
+transaction began with ``BEGIN IMMEDIATE`` (db.py), so writers are serialized. On PostgreSQL
+:func:`lock_energy_bins` takes ``pg_advisory_xact_lock`` on bins ``floor(E/delta)`` and ``floor(E/delta)+1``
+in ascending key order with ``delta = w``: two duplicates differ by at most ``w`` in energy, so their bins
+are equal or adjacent and the two lock pairs always share one lock.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import select, text
+from sqlalchemy.orm import Session
+
+from .arrays import from_bytes, to_bytes
+from .models import Minimum, Saddle
+
+CONTENT_KEY_GRID = 1e-6  # coordinate rounding of the content key (far above refinement noise, far below tol)
+
+
+@dataclass
+class StateRecord:
+    """A refined, verified critical point ready to be stored (coordinates already wrapped)."""
+
+    coords: np.ndarray
+    energy: float
+    eigenvalues: np.ndarray | None = None
+    n_negative: int | None = None
+    n_zero: int | None = None
+    grad_max: float | None = None
+    unstable_mode: np.ndarray | None = None
+
+
+def gershgorin_bound(hessian: np.ndarray) -> float:
+    """Upper bound on the largest |eigenvalue|: the largest absolute row sum."""
+    h = np.asarray(hessian, dtype=np.float64)
+    return float(np.max(np.sum(np.abs(h), axis=1))) if h.size else 0.0
+
+
+def energy_window(potential, x_ref: np.ndarray, energy_ref: float, tol: float) -> float:
+    """Half-width of the dedup energy window for states within ``tol`` (see the module docstring)."""
+    lam = gershgorin_bound(potential.hessian(np.asarray(x_ref, dtype=np.float64)))
+    return 2.0 * lam * tol * tol + 1e-4 * tol + 1e-9 * max(1.0, abs(float(energy_ref)))
+
+
+def content_key(coords: np.ndarray) -> int:
+    """A 63-bit key of the coordinates rounded to ``CONTENT_KEY_GRID``; independent of insertion order.
+
+    Two duplicates refined to |grad V| <= 1e-10 differ by far less than the grid, so they share the key
+    unless a coordinate sits within that difference of a rounding boundary (probability ~ ndof * 1e-4 for
+    unrefined states, far less for refined ones)."""
+    q = np.round(np.asarray(coords, dtype=np.float64) / CONTENT_KEY_GRID).astype("<i8")
+    return int.from_bytes(hashlib.blake2b(q.tobytes(), digest_size=8).digest(), "little") & ((1 << 63) - 1)
+
+
+def _bin_lock_key(run_id: int, kind: str, bin_index: int) -> int:
+    h = hashlib.blake2b(f"{run_id}:{kind}:{bin_index}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little", signed=True)
+
+
+def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, delta: float) -> None:
+    """PostgreSQL: transaction-scoped advisory locks on bins floor(E/delta) and +1 (no-op on SQLite,
+    whose BEGIN IMMEDIATE already serializes writers)."""
+    if session.get_bind().dialect.name != "postgresql":
+        return
+    b = math.floor(energy / delta)
+    for key in sorted((_bin_lock_key(run_id, kind, b), _bin_lock_key(run_id, kind, b + 1))):
+        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": key})
+
+
+def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
+                   window: float, tol: float) -> int | None:
+    """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
+    from the indexed energy range only."""
+    rows = session.execute(
+        select(model.id, model.coords).where(
+            model.run_id == run_id, model.energy >= energy - window, model.energy <= energy + window
+        )
+    ).all()
+    from ..identity import state_distance  # imported here so the schema is usable without numerics
+
+    best_id, best_d = None, math.inf
+    for row_id, blob in rows:
+        d = state_distance(potential, coords, from_bytes(blob))
+        if d <= tol and d < best_d:
+            best_id, best_d = row_id, d
+    return best_id
+
+
+def _identity_fields(potential, coords: np.ndarray) -> dict:
+    from ..identity import contact_hash
+
+    return {
+        "contact_hash": contact_hash(potential, coords),
+        "n_rattlers": int(np.count_nonzero(potential.rattler_mask(coords))),
+    }
+
+
+def _common_fields(potential, rec: StateRecord) -> dict:
+    coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
+    fields = {
+        "energy": float(rec.energy),
+        "coords": to_bytes(coords),
+        "n_particles": potential.n_particles,
+        "dim": potential.dim,
+        "eigenvalues": None if rec.eigenvalues is None else to_bytes(rec.eigenvalues),
+        "n_negative": rec.n_negative,
+        "n_zero": rec.n_zero,
+        "grad_max": None if rec.grad_max is None else float(rec.grad_max),
+    }
+    fields.update(_identity_fields(potential, coords))
+    return fields
+
+
+def insert_unique_minimum(session: Session, run, potential, rec: StateRecord, *, depth: int,
+                          found_by_saddle_id: int | None = None, tol: float) -> tuple[int, bool]:
+    """Dedup-insert a minimum inside the caller's write transaction: ``(id, is_new)``. A duplicate reached
+    along a shorter path gets its depth lowered."""
+    coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
+    lock_energy_bins(session, run.id, "minimum", rec.energy, run.energy_window_min)
+    dup = find_duplicate(session, Minimum, run.id, potential, coords, rec.energy, run.energy_window_min, tol)
+    if dup is not None:
+        existing = session.get(Minimum, dup)
+        if existing.depth > depth:
+            existing.depth = depth
+        return dup, False
+    row = Minimum(run_id=run.id, depth=depth, explore_state="new", climbs_left=0, content_key=content_key(coords),
+                  found_by_saddle_id=found_by_saddle_id, **_common_fields(potential, rec))
+    session.add(row)
+    session.flush()
+    return row.id, True
+
+
+def insert_unique_saddle(session: Session, run, potential, rec: StateRecord, *, found_from_minimum_id: int | None,
+                         tol: float) -> tuple[int, bool]:
+    """Dedup-insert a saddle inside the caller's write transaction: ``(id, is_new)``."""
+    coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
+    lock_energy_bins(session, run.id, "saddle", rec.energy, run.energy_window_sad)
+    dup = find_duplicate(session, Saddle, run.id, potential, coords, rec.energy, run.energy_window_sad, tol)
+    if dup is not None:
+        return dup, False
+    row = Saddle(run_id=run.id, found_from_minimum_id=found_from_minimum_id, descent_state="pending",
+                 unstable_mode=None if rec.unstable_mode is None else to_bytes(rec.unstable_mode),
+                 **_common_fields(potential, rec))
+    session.add(row)
+    session.flush()
+    return row.id, True

@@ -1,0 +1,313 @@
+"""The work queue in the database: claim, heartbeat, fenced completion, failure, release.
+
+Every function here takes a ``Session`` inside a write transaction opened by ``Database.write`` (so on
+SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protocol (RELIABILITY.md):
+
+* **Claim** -- one ``UPDATE tasks SET state='running', lease_token=lease_token+1, lease_expires_at=<db now>+L
+  WHERE id=(SELECT id ... WHERE state='todo' ORDER BY priority, id LIMIT 1 [FOR UPDATE SKIP LOCKED])
+  RETURNING ...``, committed at once by the caller. Expired leases are first put back to ``todo`` (or
+  ``failed`` once ``max_attempts`` claims have been used). When nothing is claimable the next minimum is
+  *opened* (its ``n_strings`` climb tasks enqueued) following the run's order and stop rules.
+* **Heartbeat** -- ``UPDATE ... SET lease_expires_at=<db now>+L WHERE id AND state='running' AND
+  lease_token=?``; touching no row means the lease was lost.
+* **Completion** -- :func:`fence_done` marks the task done with the same fence and must hit exactly one
+  row, else :class:`LeaseLost` rolls the whole transaction back (results included).
+
+Lease times are float epoch seconds from the database clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import Float, case, exists, func, literal_column, select, update
+from sqlalchemy.dialects import postgresql as pg_dialect
+from sqlalchemy.dialects import sqlite as sqlite_dialect
+from sqlalchemy.orm import Session
+
+from .models import Minimum, Run, StringAttempt, Saddle, Task, Worker
+
+PRIORITY_DESCEND = 0  # descents first: they are short and produce the minima that feed the queue
+PRIORITY_CLIMB = 1
+
+
+class LeaseLost(RuntimeError):
+    """The task's lease was taken over (or it was already finished): this worker must not commit."""
+
+
+@dataclass(frozen=True)
+class ClaimedTask:
+    id: int
+    run_id: int
+    kind: str
+    lease_token: int
+    minimum_id: int | None
+    saddle_id: int | None
+    string_index: int | None
+    seed: int
+    attempts: int
+
+
+def now_expr(session: Session):
+    """The database clock as a SQL expression (float epoch seconds)."""
+    if session.get_bind().dialect.name == "sqlite":
+        return literal_column("((julianday('now') - 2440587.5) * 86400.0)", Float)
+    return literal_column("extract(epoch from clock_timestamp())::float8", Float)
+
+
+def _is_pg(session: Session) -> bool:
+    return session.get_bind().dialect.name == "postgresql"
+
+
+def insert_ignore(session: Session, model, values: dict, conflict: list[str]) -> bool:
+    """INSERT ... ON CONFLICT (conflict) DO NOTHING; True when a row was inserted."""
+    ins = (pg_dialect.insert if _is_pg(session) else sqlite_dialect.insert)(model).values(**values)
+    result = session.execute(ins.on_conflict_do_nothing(index_elements=conflict))
+    return result.rowcount == 1
+
+
+def task_seed(run_seed: int, minimum_content_key: int, string_index: int) -> int:
+    """Seed of one string: SeedSequence([run seed, the minimum's content key, string index]).
+
+    The minimum's row id depends on which worker committed first, so it is not used; the content key is a
+    hash of its rounded coordinates (dedup.content_key) and is the same whichever duplicate got stored."""
+    words = np.random.SeedSequence([int(run_seed), int(minimum_content_key), int(string_index)]).generate_state(2, np.uint32)
+    return (int(words[0]) | (int(words[1]) << 32)) & ((1 << 63) - 1)
+
+
+# -- enqueue -------------------------------------------------------------------------------------
+def enqueue_climbs(session: Session, run: Run, minimum: Minimum, n_strings: int) -> None:
+    for i in range(n_strings):
+        insert_ignore(session, Task, dict(
+            run_id=run.id, kind="climb", task_key=f"climb:{minimum.id}:{i}", minimum_id=minimum.id, string_index=i,
+            seed=task_seed(run.seed, minimum.content_key, i), state="todo", priority=PRIORITY_CLIMB,
+            attempts=0, max_attempts=run.max_attempts, lease_token=0,
+        ), ["run_id", "task_key"])
+
+
+def enqueue_descend(session: Session, run: Run, saddle_id: int, origin_minimum_id: int) -> None:
+    insert_ignore(session, Task, dict(
+        run_id=run.id, kind="descend", task_key=f"descend:{saddle_id}", minimum_id=origin_minimum_id,
+        saddle_id=saddle_id, seed=0, state="todo", priority=PRIORITY_DESCEND, attempts=0,
+        max_attempts=run.max_attempts, lease_token=0,
+    ), ["run_id", "task_key"])
+
+
+# -- opening minima ------------------------------------------------------------------------------
+def next_openable_minimum_id(session: Session, run: Run) -> int | None:
+    """The next minimum to explore under the run's order and stop rules, or None."""
+    if run.max_minima is not None and run.n_opened >= run.max_minima:
+        return None
+    q = select(Minimum.id).where(Minimum.run_id == run.id, Minimum.explore_state == "new")
+    if run.max_energy is not None:
+        q = q.where(Minimum.energy <= run.max_energy)
+    if run.max_depth is not None:
+        q = q.where(Minimum.depth <= run.max_depth)
+    if run.explore_order == "energy":
+        q = q.order_by(Minimum.energy, Minimum.id)
+    else:  # bfs: the paper's first-found-first-explored list, by depth from the start
+        q = q.order_by(Minimum.depth, Minimum.id)
+    return session.execute(q.limit(1)).scalar()
+
+
+def _lock_run(session: Session, run_id: int) -> Run:
+    q = select(Run).where(Run.id == run_id).execution_options(populate_existing=True)
+    if _is_pg(session):
+        q = q.with_for_update()  # serializes opening minima (SQLite: BEGIN IMMEDIATE already did)
+    return session.execute(q).scalar_one()
+
+
+def open_next_minimum(session: Session, run_id: int) -> int | None:
+    """Enqueue the climb tasks of the next minimum; returns its id, or None if nothing may be opened."""
+    run = _lock_run(session, run_id)
+    mid = next_openable_minimum_id(session, run)
+    if mid is None:
+        return None
+    n_strings = int(run.params.get("n_strings", 24))
+    m = session.get(Minimum, mid)
+    m.explore_state = "exploring"
+    m.climbs_left = n_strings
+    m.opened_seq = run.n_opened
+    run.n_opened += 1
+    session.flush()
+    enqueue_climbs(session, run, m, n_strings)
+    return mid
+
+
+# -- claim ---------------------------------------------------------------------------------------
+def _claim_todo(session: Session, run_id: int, worker_id: str, lease_s: float) -> ClaimedTask | None:
+    sub = (select(Task.id).where(Task.run_id == run_id, Task.state == "todo")
+           .order_by(Task.priority, Task.id).limit(1))
+    if _is_pg(session):
+        sub = sub.with_for_update(skip_locked=True)
+    stmt = (
+        update(Task)
+        .where(Task.id == sub.scalar_subquery())
+        .values(state="running", attempts=Task.attempts + 1, lease_token=Task.lease_token + 1,
+                lease_expires_at=now_expr(session) + lease_s, worker_id=worker_id)
+        .returning(Task.id, Task.run_id, Task.kind, Task.lease_token, Task.minimum_id, Task.saddle_id,
+                   Task.string_index, Task.seed, Task.attempts)
+        .execution_options(synchronize_session=False)
+    )
+    row = session.execute(stmt).first()
+    return None if row is None else ClaimedTask(*row)
+
+
+def reap_expired(session: Session, run_id: int) -> int:
+    """Put running tasks whose lease expired back to todo (or failed after max_attempts); returns how many."""
+    now = now_expr(session)
+    expired = session.execute(
+        select(Task.id).where(Task.run_id == run_id, Task.state == "running", Task.lease_expires_at < now)
+    ).scalars().all()
+    for task_id in expired:
+        row = session.execute(
+            update(Task)
+            .where(Task.id == task_id, Task.state == "running", Task.lease_expires_at < now)
+            .values(state=case((Task.attempts >= Task.max_attempts, "failed"), else_="todo"), worker_id=None,
+                    last_error=case((Task.attempts >= Task.max_attempts,
+                                     "lease expired on every attempt (worker killed or stalled)"),
+                                    else_=Task.last_error))
+            .returning(Task.state)
+            .execution_options(synchronize_session=False)
+        ).first()
+        if row is not None and row[0] == "failed":
+            _on_task_failed(session, session.get(Task, task_id, populate_existing=True))
+    return len(expired)
+
+
+def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float) -> ClaimedTask | None:
+    """Claim the next task of the run (opening the next minimum if the queue is empty), or None."""
+    reap_expired(session, run_id)
+    task = _claim_todo(session, run_id, worker_id, lease_s)
+    if task is not None:
+        return task
+    _lock_run(session, run_id)
+    # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
+    task = _claim_todo(session, run_id, worker_id, lease_s)
+    if task is not None:
+        return task
+    if open_next_minimum(session, run_id) is None:
+        return None
+    return _claim_todo(session, run_id, worker_id, lease_s)
+
+
+# -- heartbeat, completion, failure, release -----------------------------------------------------
+def _fenced(task: ClaimedTask):
+    return (Task.id == task.id, Task.state == "running", Task.lease_token == task.lease_token)
+
+
+def heartbeat(session: Session, task: ClaimedTask, lease_s: float) -> bool:
+    """Extend the lease; False when the lease is no longer ours."""
+    result = session.execute(
+        update(Task).where(*_fenced(task)).values(lease_expires_at=now_expr(session) + lease_s)
+        .execution_options(synchronize_session=False)
+    )
+    return result.rowcount == 1
+
+
+def fence_done(session: Session, task: ClaimedTask) -> None:
+    """Mark the task done; raises LeaseLost (rolling back the caller's transaction) unless exactly one row
+    matched id, state='running' and our lease token."""
+    result = session.execute(
+        update(Task).where(*_fenced(task)).values(state="done", finished_at=now_expr(session), lease_expires_at=None)
+        .execution_options(synchronize_session=False)
+    )
+    if result.rowcount != 1:
+        raise LeaseLost(f"task {task.id}: lease token {task.lease_token} no longer holds; result abandoned")
+
+
+def mark_minimum_climb_finished(session: Session, minimum_id: int) -> None:
+    """One of the minimum's climb tasks is finished (done or failed); the last one makes it explored."""
+    session.execute(
+        update(Minimum).where(Minimum.id == minimum_id)
+        .values(climbs_left=Minimum.climbs_left - 1,
+                explore_state=case((Minimum.climbs_left <= 1, "explored"), else_=Minimum.explore_state))
+        .execution_options(synchronize_session=False)
+    )
+
+
+def _on_task_failed(session: Session, task: Task) -> None:
+    """Bookkeeping for a task that will not be retried."""
+    if task.kind == "climb":
+        session.add(StringAttempt(run_id=task.run_id, minimum_id=task.minimum_id, string_index=task.string_index,
+                                  seed=task.seed, outcome="task_failed", status="error",
+                                  message=(task.last_error or "")[:2000], worker_id=task.worker_id))
+        mark_minimum_climb_finished(session, task.minimum_id)
+    elif task.kind == "descend" and task.saddle_id is not None:
+        session.execute(update(Saddle).where(Saddle.id == task.saddle_id).values(descent_state="failed")
+                        .execution_options(synchronize_session=False))
+
+
+def fail_task(session: Session, task: ClaimedTask, error: str) -> str | None:
+    """Record an exception: back to todo, or failed once max_attempts is used. Returns the new state, or
+    None when the lease was already lost (nothing changed)."""
+    row = session.execute(
+        update(Task).where(*_fenced(task))
+        .values(state=case((Task.attempts >= Task.max_attempts, "failed"), else_="todo"),
+                last_error=error[:4000], lease_expires_at=None, finished_at=now_expr(session))
+        .returning(Task.state)
+        .execution_options(synchronize_session=False)
+    ).first()
+    if row is None:
+        return None
+    if row[0] == "failed":
+        _on_task_failed(session, session.get(Task, task.id, populate_existing=True))
+    return row[0]
+
+
+def release_task(session: Session, task: ClaimedTask) -> bool:
+    """Give a claimed task back unfinished (shutdown); the claim does not count as an attempt."""
+    result = session.execute(
+        update(Task).where(*_fenced(task))
+        .values(state="todo", attempts=Task.attempts - 1, worker_id=None, lease_expires_at=None)
+        .execution_options(synchronize_session=False)
+    )
+    return result.rowcount == 1
+
+
+# -- workers -------------------------------------------------------------------------------------
+def register_worker(session: Session, worker_id: str, run_id: int | None, host: str, pid: int) -> None:
+    now = now_expr(session)
+    session.execute(Worker.__table__.insert().values(id=worker_id, run_id=run_id, host=host, pid=pid,
+                                                     started_at=now, last_heartbeat=now, state="running", tasks_done=0))
+
+
+def worker_heartbeat(session: Session, worker_id: str, *, done_delta: int = 0, state: str | None = None) -> None:
+    values = {"last_heartbeat": now_expr(session), "tasks_done": Worker.tasks_done + done_delta}
+    if state is not None:
+        values["state"] = state
+    session.execute(update(Worker).where(Worker.id == worker_id).values(**values)
+                    .execution_options(synchronize_session=False))
+
+
+def expire_dead_local_workers(session: Session, run_id: int, host: str, is_alive) -> int:
+    """Workers of this host whose process is gone: expire their leases now (the next claim reaps them)
+    instead of waiting out the lease. ``is_alive(pid) -> bool``. Returns the number of dead workers."""
+    rows = session.execute(select(Worker.id, Worker.pid).where(Worker.run_id == run_id, Worker.state == "running",
+                                                               Worker.host == host)).all()
+    dead = [wid for wid, pid in rows if not is_alive(pid)]
+    for wid in dead:
+        session.execute(update(Task).where(Task.worker_id == wid, Task.state == "running")
+                        .values(lease_expires_at=now_expr(session) - 1.0).execution_options(synchronize_session=False))
+        session.execute(update(Worker).where(Worker.id == wid).values(state="dead")
+                        .execution_options(synchronize_session=False))
+    return len(dead)
+
+
+# -- progress ------------------------------------------------------------------------------------
+def run_finished(session: Session, run_id: int) -> bool:
+    """No task todo or running and no minimum that may still be opened: a stop rule (or an empty queue)
+    holds."""
+    busy = session.execute(select(exists().where(Task.run_id == run_id, Task.state.in_(("todo", "running"))))).scalar()
+    if busy:
+        return False
+    run = session.get(Run, run_id, populate_existing=True)
+    return next_openable_minimum_id(session, run) is None
+
+
+def task_counts(session: Session, run_id: int) -> dict[str, int]:
+    rows = session.execute(select(Task.state, func.count()).where(Task.run_id == run_id).group_by(Task.state)).all()
+    out = {s: 0 for s in ("todo", "running", "done", "failed")}
+    out.update({s: int(n) for s, n in rows})
+    return out

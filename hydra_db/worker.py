@@ -1,0 +1,305 @@
+"""One queue worker: claim a task, run the engine with no transaction open, commit the result fenced.
+
+``run_worker(db_url, run_id)`` is what ``hydra-db worker`` and each process of ``hydra-db explore`` run. The
+loop (RELIABILITY.md):
+
+1. claim (one short write transaction, committed at once);
+2. read the task's inputs (one short read);
+3. compute with a heartbeat thread extending the lease, fenced by the lease token; a heartbeat that touches
+   no row means the lease was lost and the result will be abandoned;
+4. commit everything in one transaction whose first statement marks the task done ``WHERE id AND
+   state='running' AND lease_token=?`` (exactly one row, else nothing is written);
+5. an exception is recorded (``last_error``) and the task retried until ``max_attempts``, then ``failed``.
+
+SIGTERM (or SIGINT): the first one lets the current task finish and then stops; a second one interrupts
+the computation, releases the task back to the queue and stops.
+
+The work itself is an :class:`Executor`. :class:`EngineExecutor` (the default) calls ``hydra_db.engine``;
+tests may pass another executor to exercise queue semantics.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+import uuid
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from .errors import HydraInputError
+from .params import HSMParams
+from .store.arrays import from_bytes
+from .store.db import Database, open_db
+from .store.dedup import StateRecord
+from .store.models import Minimum, Saddle
+from .store.queue import (
+    ClaimedTask,
+    LeaseLost,
+    claim_task,
+    fail_task,
+    heartbeat,
+    register_worker,
+    release_task,
+    run_finished,
+    worker_heartbeat,
+)
+from .store.results import ClimbRecord, DescentRecord, complete_climb, complete_descend
+from .store.runs import select_run
+
+DEFAULT_LEASE_S = 120.0
+
+# Engine status -> string-attempt outcome (models.ATTEMPT_OUTCOMES); `converged` becomes new_saddle or
+# duplicate once the store has checked uniqueness.
+_CLIMB_OUTCOMES = {
+    "not_converged": "not_converged", "index_not_one": "index_not_one", "runaway": "runaway",
+    "not_linked": "not_linked", "left_basin": "left_basin", "collapsed": "collapsed",
+}
+
+
+class WorkerInterrupted(BaseException):
+    """Raised in the main thread by a second SIGTERM/SIGINT: abandon the computation and release the task."""
+
+
+@dataclass
+class TaskInput:
+    """What a task needs, read before the computation starts."""
+
+    task: ClaimedTask
+    x_min: np.ndarray | None = None  # climb: the minimum; descend: the origin minimum
+    saddle: np.ndarray | None = None
+    unstable_mode: np.ndarray | None = None
+
+
+class Executor(Protocol):
+    def climb(self, inp: TaskInput) -> ClimbRecord: ...
+
+    def descend(self, inp: TaskInput) -> DescentRecord: ...
+
+
+class EngineExecutor:
+    """Runs ``hydra_db.engine.climb`` / ``descend_from_saddle`` and converts results to store records."""
+
+    def __init__(self, potential, params: HSMParams) -> None:
+        self.potential = potential
+        self.params = params
+
+    def climb(self, inp: TaskInput) -> ClimbRecord:
+        from .engine import climb
+
+        r = climb(self.potential, inp.x_min, self.params, int(inp.task.seed))
+        rec = ClimbRecord(outcome=_CLIMB_OUTCOMES.get(r.status, "not_converged"), status=r.status, message=r.message,
+                          n_cuts=r.n_cuts, steps=r.steps, grad_calls=r.grad_calls, wall_s=r.wall_s)
+        if r.success:
+            rec.saddle = StateRecord(coords=r.saddle, energy=r.energy, eigenvalues=r.eigenvalues,
+                                     n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max,
+                                     unstable_mode=r.unstable_mode)
+            rec.path_images, rec.path_energies = r.path, r.path_energies
+        return rec
+
+    def descend(self, inp: TaskInput) -> DescentRecord:
+        from .engine import descend_from_saddle
+
+        r = descend_from_saddle(self.potential, inp.saddle, inp.x_min, self.params, unstable_mode=inp.unstable_mode)
+        rec = DescentRecord(status=r.status, message=r.message)
+        if r.success:
+            rec.minimum = StateRecord(coords=r.minimum, energy=r.energy, eigenvalues=r.eigenvalues,
+                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max)
+            rec.path_images, rec.path_energies = r.path, r.path_energies
+        return rec
+
+
+@dataclass
+class WorkerSummary:
+    worker_id: str
+    run_id: int
+    done: int = 0
+    failed_attempts: int = 0  # exceptions recorded (task retried or failed)
+    abandoned: int = 0  # results dropped because the lease was lost
+    released: int = 0
+    climbs: int = 0
+    descents: int = 0
+    new_minima: int = 0
+    new_saddles: int = 0
+    busy_s: float = 0.0  # time in executor calls
+    db_s: float = 0.0  # time in claim/read/commit transactions
+    stopped_by: str = ""
+    events: list = field(default_factory=list)
+
+
+class _Heartbeat(threading.Thread):
+    """Extends the lease every ``interval`` s; sets ``lost`` when the fenced update touches no row."""
+
+    def __init__(self, db: Database, task: ClaimedTask, lease_s: float, interval: float, worker_id: str) -> None:
+        super().__init__(daemon=True, name=f"heartbeat-{task.id}")
+        self.db, self.task, self.lease_s, self.interval, self.worker_id = db, task, lease_s, interval, worker_id
+        self.lost = threading.Event()
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self.interval):
+            try:
+                if not self.db.write(heartbeat, self.task, self.lease_s):
+                    self.lost.set()
+                    return
+                self.db.write(worker_heartbeat, self.worker_id)
+            except Exception:  # a transient DB failure: try again next beat; the fence protects the commit
+                continue
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(timeout=30)
+
+
+def _load_input(session, task: ClaimedTask) -> TaskInput:
+    inp = TaskInput(task=task)
+    m = session.get(Minimum, task.minimum_id)
+    inp.x_min = from_bytes(m.coords)
+    if task.kind == "descend":
+        s = session.get(Saddle, task.saddle_id)
+        inp.saddle = from_bytes(s.coords)
+        inp.unstable_mode = from_bytes(s.unstable_mode)
+    return inp
+
+
+class _Signals:
+    """SIGTERM/SIGINT: first -> stop after this task; second -> interrupt now (main thread only)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.previous = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.count += 1
+        if self.count >= 2:
+            raise WorkerInterrupted(signal.Signals(signum).name)
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAULT_LEASE_S,
+               heartbeat_s: float | None = None, poll_s: float = 0.5, exit_when_done: bool = True,
+               max_tasks: int | None = None, idle_timeout_s: float | None = None,
+               executor_factory: Callable[[object, HSMParams], Executor] | None = None,
+               stop: Callable[[], bool] | None = None) -> WorkerSummary:
+    """Work on one run until it is finished (a stop rule holds and nothing is in flight), ``max_tasks`` tasks
+    are done, ``stop()`` returns True, or a signal arrives. Returns counters of what this worker did."""
+    from .systems import system_from_spec
+
+    if not (lease_s > 0):
+        raise HydraInputError(f"--lease must be > 0 seconds, got {lease_s!r}")
+    db = open_db(db_url, create=False, write=True)
+    try:
+        run = db.read(select_run, run_id)
+        if run is None:
+            raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")
+        system = system_from_spec(run.system_spec)
+        params = HSMParams.from_dict(run.params)
+        potential = system.potential
+        executor = (executor_factory or EngineExecutor)(potential, params)
+        worker_id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        db.write(register_worker, worker_id, run.id, socket.gethostname(), os.getpid())
+        summary = WorkerSummary(worker_id=worker_id, run_id=run.id)
+        interval = heartbeat_s if heartbeat_s is not None else max(0.05, lease_s / 4.0)
+        idle_since = None
+        with _Signals() as signals:
+            try:
+                while True:
+                    if signals.count:
+                        summary.stopped_by = "signal"
+                        break
+                    if stop is not None and stop():
+                        summary.stopped_by = "stop"
+                        break
+                    if max_tasks is not None and summary.done >= max_tasks:
+                        summary.stopped_by = "max_tasks"
+                        break
+                    t0 = time.perf_counter()
+                    task = db.write(claim_task, run.id, worker_id, lease_s)
+                    summary.db_s += time.perf_counter() - t0
+                    if task is None:
+                        if exit_when_done and db.read(run_finished, run.id):
+                            summary.stopped_by = "finished"
+                            break
+                        idle_since = idle_since or time.monotonic()
+                        if idle_timeout_s is not None and time.monotonic() - idle_since > idle_timeout_s:
+                            summary.stopped_by = "idle"
+                            break
+                        time.sleep(poll_s)
+                        continue
+                    idle_since = None
+                    _work_one(db, executor, potential, params, task, lease_s, interval, worker_id, summary)
+            except WorkerInterrupted:
+                summary.stopped_by = "signal"
+        try:
+            db.write(worker_heartbeat, worker_id, state="stopped")
+        except Exception:
+            pass
+        return summary
+    finally:
+        db.dispose()
+
+
+def _work_one(db: Database, executor: Executor, potential, params: HSMParams, task: ClaimedTask, lease_s: float,
+              interval: float, worker_id: str, summary: WorkerSummary) -> None:
+    t0 = time.perf_counter()
+    beat = _Heartbeat(db, task, lease_s, interval, worker_id)
+    beat.start()
+    try:
+        inp = db.read(_load_input, task)
+        summary.db_s += time.perf_counter() - t0
+        t1 = time.perf_counter()
+        try:
+            record = executor.climb(inp) if task.kind == "climb" else executor.descend(inp)
+        finally:
+            summary.busy_s += time.perf_counter() - t1
+    except WorkerInterrupted:
+        beat.stop()
+        if db.write(release_task, task):
+            summary.released += 1
+        raise
+    except Exception:
+        beat.stop()
+        summary.failed_attempts += 1
+        db.write(fail_task, task, traceback.format_exc())
+        return
+    beat.stop()
+    if beat.lost.is_set():
+        summary.abandoned += 1
+        summary.events.append(("lease_lost_heartbeat", task.id))
+        return
+    t2 = time.perf_counter()
+    try:
+        if task.kind == "climb":
+            outcome, _ = db.write(complete_climb, potential, task, record, worker_id=worker_id, tol_sad=params.tol_sad)
+            summary.climbs += 1
+            summary.new_saddles += outcome == "new_saddle"
+        else:
+            _, is_new = db.write(complete_descend, potential, task, record, tol_min=params.tol_min)
+            summary.descents += 1
+            summary.new_minima += bool(is_new)
+        summary.done += 1
+        db.write(worker_heartbeat, worker_id, done_delta=1)
+    except LeaseLost:
+        summary.abandoned += 1
+        summary.events.append(("lease_lost_commit", task.id))
+    except Exception:
+        # storing the result failed (not a lost lease): count it as a failed attempt of the task
+        summary.failed_attempts += 1
+        db.write(fail_task, task, traceback.format_exc())
+    finally:
+        summary.db_s += time.perf_counter() - t2
