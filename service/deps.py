@@ -1,0 +1,134 @@
+"""Dependencies of the routes: the read session, the run, the system's potential, the token check.
+
+Everything hangs off ``request.app.state`` (built by ``create_app``); nothing is module-level.
+"""
+
+from __future__ import annotations
+
+import hmac
+import threading
+from collections import OrderedDict
+from typing import Annotated, Any, Iterator
+
+from fastapi import Depends, HTTPException, Path, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import event
+from sqlalchemy.orm import Session
+
+from hydra_db.errors import HydraInputError
+from hydra_db.store.db import Database
+from hydra_db.store.models import Run
+
+from .settings import ServiceSettings
+
+
+def open_database(settings: ServiceSettings) -> Database:
+    """The store's Database with a read pool as large as the endpoint thread pool.
+
+    A SQLAlchemy pool smaller than the thread pool can deadlock: every thread holds a request, none can
+    get a connection. SQLite readers get the service's own ``busy_timeout`` (a request should fail fast
+    with 503 rather than hang a minute) and ``query_only``, so a bug in a read path cannot write.
+    """
+    db = Database(settings.db_url, create=False, write=settings.writable, pool_size=settings.threads)
+    if db.is_sqlite:
+        busy_ms = settings.busy_timeout_ms
+
+        @event.listens_for(db.reader, "connect")
+        def _reader_pragmas(dbapi_conn, _record):
+            cur = dbapi_conn.cursor()
+            cur.execute(f"PRAGMA busy_timeout = {int(busy_ms)}")
+            cur.execute("PRAGMA query_only = ON")
+            cur.close()
+
+    return db
+
+
+class PotentialCache:
+    """Potentials built from run specs, kept for the few runs a service shows (building one is cheap but not free)."""
+
+    def __init__(self, size: int = 8) -> None:
+        self._size = size
+        self._items: OrderedDict[int, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, run: Run):
+        from hydra_db.systems import system_from_spec
+
+        with self._lock:
+            if run.id in self._items:
+                self._items.move_to_end(run.id)
+                return self._items[run.id]
+        system = system_from_spec(run.system_spec)
+        with self._lock:
+            self._items[run.id] = system.potential
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+        return system.potential
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """One short read transaction per request (rolled back at the end; the reader never writes)."""
+    db: Database = request.app.state.db
+    with Session(db.reader, expire_on_commit=False) as session:
+        try:
+            yield session
+        finally:
+            session.rollback()
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+RunId = Annotated[int, Path(ge=1, le=2**62, description="run id")]
+
+
+def get_run(run: RunId, session: SessionDep) -> Run:
+    row = session.get(Run, run)
+    if row is None:
+        raise HTTPException(status_code=404, detail=f"run {run} not found")
+    return row
+
+
+RunDep = Annotated[Run, Depends(get_run)]
+
+
+def get_run_briefly(request: Request, run: RunId) -> Run:
+    """The run, read in its own short transaction: for endpoints that do their own paged reads (a held
+    request session would keep one snapshot open for the whole stream)."""
+    row = request.app.state.db.read(lambda s: s.get(Run, run))
+    if row is None:
+        raise HTTPException(status_code=404, detail=f"run {run} not found")
+    return row
+
+
+BriefRunDep = Annotated[Run, Depends(get_run_briefly)]
+
+
+def get_settings(request: Request) -> ServiceSettings:
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[ServiceSettings, Depends(get_settings)]
+
+_bearer = HTTPBearer(auto_error=False, description="the token given to `hydra-db serve --token`")
+
+
+def require_token(request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+    """401 without a bearer token, 403 with a wrong one. Constant-time comparison."""
+    expected: str | None = request.app.state.settings.token
+    if expected is None:  # the write routes are not mounted then; this is a second lock on the door
+        raise HTTPException(status_code=403, detail="this service is read-only (started without --token)")
+    if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
+        raise HTTPException(status_code=401, detail="missing bearer token (Authorization: Bearer <token>)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not hmac.compare_digest(credentials.credentials.encode(), expected.encode()):
+        raise HTTPException(status_code=403, detail="wrong token")
+
+
+def potential_for(request: Request, run: Run):
+    try:
+        return request.app.state.potentials.get(run)
+    except HydraInputError as exc:
+        raise HTTPException(status_code=422, detail=f"run {run.id}: its system spec cannot be rebuilt: {exc}") from None
+
+
+__all__ = ["open_database", "SessionDep", "RunDep", "BriefRunDep", "RunId", "SettingsDep", "require_token", "PotentialCache",
+           "potential_for"]

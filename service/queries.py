@@ -1,0 +1,332 @@
+"""Read queries of the service. Each function takes a Session inside one short read transaction.
+
+Every query is bounded: counts run on covering indexes, lists are keyset-paged (``WHERE (energy, id) >
+(:e, :i) ORDER BY energy, id LIMIT n``), recent-activity figures look at the newest rows by primary key
+only. Nothing scans a table in Python, and nothing holds a snapshot longer than one request.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections import defaultdict
+from typing import Iterable, Sequence
+
+import numpy as np
+from sqlalchemy import func, select, tuple_
+from sqlalchemy.orm import Session
+
+from hydra_db.store.arrays import from_bytes
+from hydra_db.store.db import db_now
+from hydra_db.store.models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Task, Worker
+
+from . import schemas
+from .routes.common import encode_cursor, utc
+
+# Recent-activity figures read at most this many newest rows per table; above it the rates are lower bounds.
+RECENT_ROWS_CAP = 20_000
+ID_CHUNK = 500  # ids per IN (...) list
+SADDLE_OUTCOMES = ("new_saddle", "duplicate")
+
+
+def chunks(ids: Sequence[int], size: int = ID_CHUNK) -> Iterable[Sequence[int]]:
+    for i in range(0, len(ids), size):
+        yield ids[i:i + size]
+
+
+def run_ndof(run: Run) -> int | None:
+    positions = run.system_spec.get("positions")
+    return int(np.size(positions)) if positions is not None else None
+
+
+def run_out(run: Run) -> schemas.RunOut:
+    spec = {k: v for k, v in run.system_spec.items() if k != "positions"}  # the start is not needed to draw
+    return schemas.RunOut(
+        id=run.id, system=run.system_name, system_spec=spec, ndof=run_ndof(run), parameters=run.params,
+        method=run.method, seed=run.seed, state=run.state, explore_order=run.explore_order,
+        max_minima=run.max_minima, max_energy=run.max_energy, max_depth=run.max_depth, created_at=utc(run.created_at),
+    )
+
+
+def list_runs(session: Session) -> list[schemas.RunOut]:
+    return [run_out(r) for r in session.execute(select(Run).order_by(Run.id)).scalars()]
+
+
+# -- status ------------------------------------------------------------------------------------------
+def _recent_times(session: Session, model, run_id: int, since_utc: dt.datetime) -> tuple[list[dt.datetime], bool]:
+    """created_at of the newest rows of ``model`` (by id, newest first) back to ``since_utc``; at most
+    RECENT_ROWS_CAP rows are read, and the flag says the cap was hit inside the window."""
+    rows = session.execute(select(model.created_at).where(model.run_id == run_id)
+                           .order_by(model.id.desc()).limit(RECENT_ROWS_CAP)).scalars().all()
+    recent = [t for t in map(utc, rows) if t >= since_utc]
+    return recent, len(rows) == RECENT_ROWS_CAP and len(recent) == len(rows)
+
+
+def status(session: Session, run: Run, *, window_min: int, worker_stale_s: float) -> schemas.StatusOut:
+    rid = run.id
+    now = db_now(session)
+    now_utc = utc(now)
+
+    by_state = dict(session.execute(select(Minimum.explore_state, func.count()).where(Minimum.run_id == rid)
+                                    .group_by(Minimum.explore_state)).all())
+    minima = schemas.MinimaCounts(total=sum(by_state.values()), unexplored=by_state.get("new", 0),
+                                  in_progress=by_state.get("exploring", 0), explored=by_state.get("explored", 0))
+    n_saddles = session.execute(select(func.count()).select_from(Saddle).where(Saddle.run_id == rid)).scalar_one()
+    n_edges = session.execute(select(func.count()).select_from(Edge).where(Edge.run_id == rid)).scalar_one()
+    # A saddle links two distinct minima once its second edge exists; every saddle stores the edge to the
+    # minimum it was found from, so the second edges are the edges beyond one per saddle that has any.
+    n_with_edge = session.execute(select(func.count(func.distinct(Edge.saddle_id))).where(Edge.run_id == rid)).scalar_one()
+
+    tasks = {s: 0 for s in ("todo", "running", "done", "failed")}
+    tasks.update(dict(session.execute(select(Task.state, func.count()).where(Task.run_id == rid).group_by(Task.state)).all()))
+    by_kind: dict[str, dict[str, int]] = defaultdict(dict)
+    for kind, state, n in session.execute(select(Task.kind, Task.state, func.count())
+                                          .where(Task.run_id == rid, Task.state.in_(("todo", "running")))
+                                          .group_by(Task.kind, Task.state)):
+        by_kind[kind][state] = n
+
+    workers = []
+    for w in session.execute(select(Worker).where(Worker.run_id == rid).order_by(Worker.last_heartbeat.desc()).limit(200)).scalars():
+        alive = w.state == "running" and now - w.last_heartbeat <= worker_stale_s
+        workers.append(schemas.WorkerOut(id=w.id, name=f"{w.host}:{w.pid}", state=w.state, alive=alive,
+                                         last_heartbeat=utc(w.last_heartbeat), tasks_done=w.tasks_done))
+
+    outcomes = dict(session.execute(select(StringAttempt.outcome, func.count()).where(StringAttempt.run_id == rid)
+                                    .group_by(StringAttempt.outcome)).all())
+    n_strings = sum(outcomes.values())
+    recent_cost = session.execute(
+        select(func.avg(StringAttempt.wall_s), func.avg(StringAttempt.grad_calls)).where(
+            StringAttempt.id.in_(select(StringAttempt.id).where(StringAttempt.run_id == rid)
+                                 .order_by(StringAttempt.id.desc()).limit(1000)))).one()
+    strings = schemas.StringStats(
+        total=n_strings, outcomes=outcomes,
+        saddle_rate=sum(outcomes.get(o, 0) for o in SADDLE_OUTCOMES) / n_strings if n_strings else 0.0,
+        new_saddle_rate=outcomes.get("new_saddle", 0) / n_strings if n_strings else 0.0,
+        mean_wall_s=recent_cost[0], mean_grad_calls=recent_cost[1],
+    )
+
+    return schemas.StatusOut(
+        run_id=rid, state=run.state, minima=minima, saddles=n_saddles, edges=n_edges,
+        connections=max(0, n_edges - n_with_edge), tasks=tasks, tasks_by_kind=dict(by_kind), workers=workers,
+        workers_alive=sum(w.alive for w in workers), throughput=throughput(session, rid, now_utc, window_min),
+        strings=strings, generated_at=now_utc,
+    )
+
+
+def throughput(session: Session, run_id: int, now_utc: dt.datetime, window_min: int) -> schemas.Throughput:
+    start = (now_utc - dt.timedelta(minutes=window_min - 1)).replace(second=0, microsecond=0)
+    series = {}
+    capped = False
+    for name, model in (("minima", Minimum), ("saddles", Saddle), ("strings", StringAttempt)):
+        times, hit_cap = _recent_times(session, model, run_id, start)
+        capped |= hit_cap
+        counts = [0] * window_min
+        for t in times:
+            k = int((t - start).total_seconds() // 60)
+            if 0 <= k < window_min:
+                counts[k] += 1
+        series[name] = counts
+    bins = [schemas.ThroughputBin(minute=start + dt.timedelta(minutes=k), minima=series["minima"][k],
+                                  saddles=series["saddles"][k], strings=series["strings"][k]) for k in range(window_min)]
+    # rates over the completed minutes plus the running one, weighted by the time actually covered
+    covered = max(1e-9, (now_utc - start).total_seconds() / 60)
+    return schemas.Throughput(window_min=window_min, minutes=bins, capped=capped,
+                              minima_per_min=sum(series["minima"]) / covered,
+                              saddles_per_min=sum(series["saddles"]) / covered,
+                              strings_per_min=sum(series["strings"]) / covered)
+
+
+# -- minima ------------------------------------------------------------------------------------------
+def _keyset(query, model, sort: str, cursor, limit: int):
+    if sort == "energy":
+        if cursor is not None:
+            query = query.where(tuple_(model.energy, model.id) > tuple_(cursor[0], cursor[1]))
+        return query.order_by(model.energy, model.id).limit(limit + 1)
+    if cursor is not None:
+        query = query.where(model.id > cursor[1])
+    return query.order_by(model.id).limit(limit + 1)
+
+
+def _next_after(rows, sort: str, limit: int) -> str | None:
+    if len(rows) <= limit:
+        return None
+    last = rows[limit - 1]
+    return encode_cursor(sort, last.energy, last.id)
+
+
+def minimum_summary(m: Minimum) -> schemas.MinimumSummary:
+    return schemas.MinimumSummary(id=m.id, energy=m.energy, state=m.explore_state, depth=m.depth, n_rattlers=m.n_rattlers,
+                                  contact_hash=m.contact_hash, created_at=utc(m.created_at))
+
+
+def minima_page(session: Session, run_id: int, *, limit: int, sort: str, cursor, emin: float | None, emax: float | None,
+                state: str | None) -> schemas.MinimaPage:
+    q = select(Minimum).where(Minimum.run_id == run_id)
+    if state is not None:
+        q = q.where(Minimum.explore_state == state)
+    if emin is not None:
+        q = q.where(Minimum.energy >= emin)
+    if emax is not None:
+        q = q.where(Minimum.energy <= emax)
+    rows = session.execute(_keyset(q, Minimum, sort, cursor, limit)).scalars().all()
+    return schemas.MinimaPage(limit=limit, next_after=_next_after(rows, sort, limit),
+                              items=[minimum_summary(m) for m in rows[:limit]])
+
+
+def _structure(potential, coords: np.ndarray) -> tuple[list[tuple[int, int]], list[int]]:
+    pairs = potential.contact_pairs(coords)
+    rattlers = np.flatnonzero(potential.rattler_mask(coords))
+    return [(int(i), int(j)) for i, j in np.asarray(pairs).reshape(-1, 2)], [int(i) for i in rattlers]
+
+
+def _eigen(blob: bytes | None) -> list[float]:
+    values = from_bytes(blob)
+    return [] if values is None else values.tolist()
+
+
+def minimum_detail(session: Session, m: Minimum, potential) -> schemas.MinimumDetail:
+    coords = from_bytes(m.coords)
+    contacts, rattlers = _structure(potential, coords)
+    mine = session.execute(select(Edge.saddle_id, Edge.barrier, Saddle.energy, Saddle.descent_minimum_id,
+                                  Saddle.found_from_minimum_id)
+                           .join(Saddle, Saddle.id == Edge.saddle_id)
+                           .where(Edge.minimum_id == m.id).order_by(Saddle.energy, Edge.saddle_id)).all()
+    saddle_ids = [r.saddle_id for r in mine]
+    other: dict[int, tuple[int, float]] = {}
+    for part in chunks(saddle_ids):
+        for sid, mid, barrier in session.execute(select(Edge.saddle_id, Edge.minimum_id, Edge.barrier)
+                                                 .where(Edge.saddle_id.in_(part), Edge.minimum_id != m.id)):
+            other[sid] = (mid, barrier)
+    paths = dict(session.execute(select(Path.saddle_id, Path.id).where(Path.minimum_id == m.id)).all())
+    neighbours = []
+    for r in mine:
+        if r.saddle_id in other:
+            nb_id, back = other[r.saddle_id]
+        elif r.descent_minimum_id == m.id and r.found_from_minimum_id == m.id:
+            nb_id, back = m.id, r.barrier  # both descents fell back into this minimum
+        else:
+            nb_id, back = None, None
+        neighbours.append(schemas.Neighbour(saddle_id=r.saddle_id, saddle_energy=r.energy, barrier=r.barrier,
+                                            minimum_id=nb_id, barrier_back=back, path_id=paths.get(r.saddle_id)))
+    return schemas.MinimumDetail(
+        **minimum_summary(m).model_dump(), coords=coords.tolist(), n_particles=m.n_particles, dim=m.dim,
+        contacts=contacts, rattlers=rattlers, eigenvalues=_eigen(m.eigenvalues), n_negative=m.n_negative,
+        n_zero=m.n_zero, grad_max=m.grad_max, found_by_saddle_id=m.found_by_saddle_id, neighbours=neighbours,
+    )
+
+
+# -- saddles -----------------------------------------------------------------------------------------
+def _saddle_minima(session: Session, saddle_ids: Sequence[int]) -> dict[int, list[tuple[int, float]]]:
+    """saddle id -> [(minimum id, barrier)], origin first."""
+    out: dict[int, list[tuple[int, float]]] = defaultdict(list)
+    for part in chunks(list(saddle_ids)):
+        for sid, mid, barrier in session.execute(select(Edge.saddle_id, Edge.minimum_id, Edge.barrier)
+                                                 .where(Edge.saddle_id.in_(part)).order_by(Edge.saddle_id, Edge.id)):
+            out[sid].append((mid, barrier))
+    return out
+
+
+def saddle_summary(s: Saddle, ends: list[tuple[int, float]]) -> schemas.SaddleSummary:
+    ends = sorted(ends, key=lambda e: e[0] != s.found_from_minimum_id)
+    return schemas.SaddleSummary(id=s.id, energy=s.energy, minima=[e[0] for e in ends], descent_state=s.descent_state,
+                                 n_negative=s.n_negative, created_at=utc(s.created_at))
+
+
+def saddles_page(session: Session, run_id: int, *, limit: int, sort: str, cursor, emin: float | None,
+                 emax: float | None) -> schemas.SaddlesPage:
+    q = select(Saddle).where(Saddle.run_id == run_id)
+    if emin is not None:
+        q = q.where(Saddle.energy >= emin)
+    if emax is not None:
+        q = q.where(Saddle.energy <= emax)
+    rows = session.execute(_keyset(q, Saddle, sort, cursor, limit)).scalars().all()
+    ends = _saddle_minima(session, [s.id for s in rows[:limit]])
+    return schemas.SaddlesPage(limit=limit, next_after=_next_after(rows, sort, limit),
+                               items=[saddle_summary(s, ends.get(s.id, [])) for s in rows[:limit]])
+
+
+def saddle_detail(session: Session, s: Saddle, potential) -> schemas.SaddleDetail:
+    coords = from_bytes(s.coords)
+    contacts, rattlers = _structure(potential, coords)
+    ends = sorted(_saddle_minima(session, [s.id]).get(s.id, []), key=lambda e: e[0] != s.found_from_minimum_id)
+    paths = session.execute(select(Path.id, Path.minimum_id).where(Path.saddle_id == s.id).order_by(Path.id)).all()
+    origin_path = next((pid for pid, mid in paths if mid == s.found_from_minimum_id), paths[0][0] if paths else None)
+    summary = saddle_summary(s, ends)
+    return schemas.SaddleDetail(
+        **summary.model_dump(), coords=coords.tolist(), n_particles=s.n_particles, dim=s.dim, contacts=contacts,
+        rattlers=rattlers, eigenvalues=_eigen(s.eigenvalues), n_zero=s.n_zero, grad_max=s.grad_max,
+        found_from_minimum_id=s.found_from_minimum_id, barriers=[e[1] for e in ends], path_id=origin_path,
+        path_ids=[pid for pid, _ in paths],
+    )
+
+
+# -- paths -------------------------------------------------------------------------------------------
+def mep(session: Session, path: Path, potential) -> schemas.PathOut:
+    """The whole MEP through ``path``'s saddle: this half (minimum -> saddle), then the other stored half
+    reversed (saddle -> other minimum). The reaction coordinate is the arclength by minimum image."""
+    first = from_bytes(path.images).reshape(path.n_images, -1)
+    ndof = first.shape[1]
+    energies = from_bytes(path.energies)
+    other = session.execute(select(Path).where(Path.saddle_id == path.saddle_id, Path.id != path.id)
+                            .order_by(Path.id).limit(1)).scalar()
+    minima, halves = [path.minimum_id], [path.id]
+    images, energy = first, energies
+    saddle_index = path.n_images - 1
+    if other is not None:
+        second = from_bytes(other.images).reshape(other.n_images, ndof)[::-1]
+        second_e = from_bytes(other.energies)[::-1]
+        # both halves end on the saddle image; keep it once
+        images = np.vstack([first, second[1:]])
+        energy = np.concatenate([energies, second_e[1:]])
+        minima.append(other.minimum_id)
+        halves.append(other.id)
+    steps = np.array([np.linalg.norm(potential.displacement(images[i], images[i + 1])) for i in range(len(images) - 1)])
+    s = np.concatenate([[0.0], np.cumsum(steps)])
+    total = float(s[-1])
+    s = s / total if total > 0 else s
+    return schemas.PathOut(id=path.id, saddle_id=path.saddle_id, minima=minima, half_ids=halves, n_images=len(images),
+                           saddle_index=saddle_index, s=s.tolist(), arclength=total, energies=energy.tolist(),
+                           images=images.tolist())
+
+
+# -- the network the dashboard draws ---------------------------------------------------------------
+def _xy(blob: bytes, two_d: bool):
+    if not two_d:
+        return None
+    c = from_bytes(blob)
+    return (float(c[0]), float(c[1]))
+
+
+def network(session: Session, run: Run, max_minima: int) -> schemas.NetworkOut:
+    """The lowest ``max_minima`` minima and the saddles among them (both ends inside)."""
+    rid = run.id
+    two_d = run_ndof(run) == 2
+    total = session.execute(select(func.count()).select_from(Minimum).where(Minimum.run_id == rid)).scalar_one()
+    n_saddles = session.execute(select(func.count()).select_from(Saddle).where(Saddle.run_id == rid)).scalar_one()
+    cols = [Minimum.id, Minimum.energy, Minimum.explore_state] + ([Minimum.coords] if two_d else [])
+    rows = session.execute(select(*cols).where(Minimum.run_id == rid).order_by(Minimum.energy, Minimum.id)
+                           .limit(max_minima)).all()
+    minima = [schemas.NetworkMinimum(id=r.id, energy=r.energy, state=r.explore_state,
+                                     xy=_xy(r.coords, two_d) if two_d else None) for r in rows]
+    included = {m.id for m in minima}
+    ends: dict[int, list[int]] = defaultdict(list)
+    for part in chunks(sorted(included)):
+        for sid, mid in session.execute(select(Edge.saddle_id, Edge.minimum_id).where(Edge.minimum_id.in_(part))):
+            ends[sid].append(mid)
+    saddle_ids = sorted(ends)
+    # a saddle is drawn only when all its minima are drawn: fetch the edges of the candidates once more
+    full = _saddle_minima(session, saddle_ids)
+    saddles = []
+    for part in chunks(saddle_ids):
+        cols = [Saddle.id, Saddle.energy, Saddle.found_from_minimum_id] + ([Saddle.coords] if two_d else [])
+        for r in session.execute(select(*cols).where(Saddle.id.in_(part))):
+            mids = sorted((mid for mid, _ in full.get(r.id, [])), key=lambda mid: mid != r.found_from_minimum_id)
+            if mids and all(mid in included for mid in mids):
+                saddles.append(schemas.NetworkSaddle(id=r.id, energy=r.energy, minima=mids,
+                                                     xy=_xy(r.coords, two_d) if two_d else None))
+    saddles.sort(key=lambda s: s.id)
+    return schemas.NetworkOut(total_minima=total, total_saddles=n_saddles, truncated=total > len(minima),
+                              minima=minima, saddles=saddles)
+
+
+__all__ = ["list_runs", "run_out", "status", "minima_page", "minimum_detail", "saddles_page", "saddle_detail", "mep",
+           "network"]

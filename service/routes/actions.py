@@ -1,0 +1,82 @@
+"""State-changing endpoints. Mounted only when the service has a token; every one needs the bearer token.
+
+Each action is one short write transaction through the store (``Database.write``: BEGIN IMMEDIATE on
+SQLite, retried on lock/serialization errors), the same path the CLI and the workers take.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+
+from hydra_db.store import queue as store_queue
+from hydra_db.store import runs as store_runs
+from hydra_db.store.models import Minimum, Run
+
+from ..deps import RunId, require_token
+from ..schemas import ActionResult, Error
+from .common import ObjectId
+
+router = APIRouter(
+    tags=["actions"], dependencies=[Depends(require_token)],
+    responses={401: {"model": Error, "description": "no bearer token"}, 403: {"model": Error, "description": "wrong token"},
+               404: {"model": Error, "description": "no such run or minimum"},
+               409: {"model": Error, "description": "the run is done / the minimum is already explored"},
+               503: {"model": Error, "description": "the database is busy; retry"}},
+)
+
+
+def _load_run(session, run_id: int) -> Run:
+    run = session.get(Run, run_id)
+    if run is None:
+        raise HTTPException(status_code=404, detail=f"run {run_id} not found")
+    return run
+
+
+def _set_state(request: Request, run_id: int, state: str, allowed_from: tuple[str, ...]) -> ActionResult:
+    def change(session):
+        run = _load_run(session, run_id)
+        if run.state == state:
+            return ActionResult(run_id=run.id, state=run.state, detail=f"run {run.id} was already {state}")
+        if run.state not in allowed_from:
+            raise HTTPException(status_code=409, detail=f"run {run.id} is {run.state}; cannot set it {state}")
+        store_runs.update_stop_rules(session, run.id, state=state)
+        return ActionResult(run_id=run.id, state=state, detail=f"run {run.id} is now {state}")
+
+    return request.app.state.db.write(change)
+
+
+@router.post("/runs/{run}/pause", response_model=ActionResult)
+def pause_run(request: Request, run: RunId) -> ActionResult:
+    """Workers stop claiming new tasks of this run (tasks already running finish)."""
+    return _set_state(request, run, "paused", ("running",))
+
+
+@router.post("/runs/{run}/resume", response_model=ActionResult)
+def resume_run(request: Request, run: RunId) -> ActionResult:
+    return _set_state(request, run, "running", ("paused",))
+
+
+@router.post("/runs/{run}/minima/{minimum}/enqueue", response_model=ActionResult)
+def enqueue_minimum(request: Request, run: RunId, minimum: ObjectId) -> ActionResult:
+    """Explore this minimum next: enqueue its climb tasks now, whatever the run's order (stop rules aside)."""
+
+    def enqueue(session):
+        r = _load_run(session, run)
+        m = session.get(Minimum, minimum)
+        if m is None or m.run_id != r.id:
+            raise HTTPException(status_code=404, detail=f"minimum {minimum} not found in run {r.id}")
+        if r.state == "done":
+            raise HTTPException(status_code=409, detail=f"run {r.id} is done; resume it first")
+        if m.explore_state != "new":
+            raise HTTPException(status_code=409, detail=f"minimum {m.id} is already {m.explore_state}")
+        n_strings = int(r.params.get("n_strings", 24))
+        # the same bookkeeping as queue.open_next_minimum, for a chosen minimum instead of the next one
+        m.explore_state = "exploring"
+        m.climbs_left = n_strings
+        m.opened_seq = r.n_opened
+        r.n_opened += 1
+        session.flush()
+        store_queue.enqueue_climbs(session, r, m, n_strings)
+        return ActionResult(run_id=r.id, state=r.state, detail=f"minimum {m.id}: {n_strings} climb tasks enqueued")
+
+    return request.app.state.db.write(enqueue)

@@ -1,0 +1,84 @@
+"""Runs and what the dashboard shows about one: status, the drawn network, the disconnectivity tree, the surface."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import networkx as nx
+import numpy as np
+from fastapi import APIRouter, Query, Request
+
+from hydra_db.analysis.disconnectivity import disconnectivity_tree
+
+from .. import queries
+from ..deps import RunDep, SessionDep, SettingsDep, potential_for
+from ..schemas import DisconnectivityOut, NetworkOut, RunOut, StatusOut, SurfaceOut, TreeNode
+from .common import READ_RESPONSES, bad_param
+
+router = APIRouter(tags=["runs"], responses=READ_RESPONSES)
+
+MaxMinima = Annotated[int | None, Query(ge=1, le=100_000, description="draw at most this many minima (the lowest); default: the service setting")]
+
+
+@router.get("/runs", response_model=list[RunOut])
+def list_runs(session: SessionDep) -> list[RunOut]:
+    """Every run in the database: system, HSM parameters, method, state."""
+    return queries.list_runs(session)
+
+
+@router.get("/runs/{run}", response_model=RunOut)
+def get_run(run: RunDep) -> RunOut:
+    return queries.run_out(run)
+
+
+@router.get("/runs/{run}/status", response_model=StatusOut)
+def run_status(run: RunDep, session: SessionDep, settings: SettingsDep) -> StatusOut:
+    """Counts of minima by state, saddles, edges, tasks; live workers; recent throughput; string outcomes."""
+    return queries.status(session, run, window_min=settings.status_window_min, worker_stale_s=settings.worker_stale_s)
+
+
+@router.get("/runs/{run}/network", response_model=NetworkOut)
+def run_network(run: RunDep, session: SessionDep, settings: SettingsDep, max_minima: MaxMinima = None) -> NetworkOut:
+    """The lowest minima and the saddles joining them, as the dashboard draws them."""
+    return queries.network(session, run, max_minima or settings.network_max_minima)
+
+
+@router.get("/runs/{run}/disconnectivity", response_model=DisconnectivityOut)
+def run_disconnectivity(run: RunDep, session: SessionDep, settings: SettingsDep, max_minima: MaxMinima = None,
+                        levels: Annotated[int, Query(ge=2, le=200, description="number of energy levels")] = 20) -> DisconnectivityOut:
+    """Disconnectivity tree (hydra_db.analysis.disconnectivity) of the lowest minima, laid out for drawing."""
+    net = queries.network(session, run, max_minima or settings.network_max_minima)
+    if not net.minima:
+        return DisconnectivityOut(levels=[], n_minima=0, total_minima=net.total_minima, truncated=False, nodes=[])
+    graph = nx.Graph()
+    for m in net.minima:
+        graph.add_node(("m", m.id), kind="minimum", energy=m.energy, minimum_id=m.id)
+    for s in net.saddles:
+        graph.add_node(("s", s.id), kind="saddle", energy=s.energy)
+        graph.add_edges_from((("s", s.id), ("m", mid)) for mid in s.minima)
+    tree = disconnectivity_tree(graph, levels=levels)
+    nodes = [TreeNode(id=n["id"], parent=n["parent"], level=n["level"], energy=n["energy"], x=n["x"],
+                      minimum_id=n["minima"][0][1] if n["leaf"] else None, size=len(n["minima"])) for n in tree.nodes]
+    return DisconnectivityOut(levels=tree.levels.tolist(), n_minima=tree.n_minima, total_minima=net.total_minima,
+                              truncated=net.truncated, nodes=nodes)
+
+
+@router.get("/runs/{run}/surface", response_model=SurfaceOut,
+            responses={422: {"description": "the run's system is not a 2-D surface"}})
+def run_surface(request: Request, run: RunDep, session: SessionDep, settings: SettingsDep,
+                n: Annotated[int, Query(ge=8, le=200, description="grid points per axis")] = 60) -> SurfaceOut:
+    """Energy on a grid around the found minima and saddles, for systems with two coordinates."""
+    if queries.run_ndof(run) != 2:
+        raise bad_param("path", "run", f"run {run.id} ({run.system_name}) is not a 2-D surface; no energy grid")
+    potential = potential_for(request, run)
+    net = queries.network(session, run, settings.network_max_minima)
+    pts = np.array([m.xy for m in net.minima] + [s.xy for s in net.saddles if s.xy] or [[0.0, 0.0]], dtype=float)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.15 * np.maximum(hi - lo, 0.5) + 0.2
+    side = float(np.max(hi - lo + 2 * pad))  # square cells, so the picture is not distorted
+    centre = (lo + hi) / 2
+    x = np.linspace(centre[0] - side / 2, centre[0] + side / 2, n)
+    y = np.linspace(centre[1] - side / 2, centre[1] + side / 2, n)
+    X, Y = np.meshgrid(x, y)
+    energy = potential.energy_batch(np.column_stack([X.ravel(), Y.ravel()])).reshape(n, n)
+    return SurfaceOut(x=x.tolist(), y=y.tolist(), energy=energy.tolist())

@@ -1,0 +1,273 @@
+"""Response (and request) models of the HTTP API. Routes return these, never ORM rows.
+
+Floats that may be NaN/inf in the database are sent as null (JSON has neither); ``Finite`` marks them.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Annotated, Any, Literal, Optional
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isfinite(value):
+        return None
+    return value
+
+
+# A float that is null when the stored value is not finite.
+Finite = Annotated[Optional[float], BeforeValidator(_finite_or_none)]
+MinimumState = Literal["new", "exploring", "explored"]
+
+
+class Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Error(Model):
+    detail: str = Field(description="what went wrong, naming the parameter or the missing object")
+
+
+class Health(Model):
+    status: Literal["ok"]
+    database: Literal["ok", "unavailable"]
+    writable: bool = Field(description="true when the state-changing endpoints are mounted (a token was given)")
+    version: str
+
+
+class RunOut(Model):
+    id: int
+    system: str = Field(description="system name (paper24, paper2d, disks, ...)")
+    system_spec: dict[str, Any] = Field(description="the potential's spec (kind, radii, box, boundary, pinned, ...)")
+    ndof: Optional[int] = Field(description="coordinates per configuration (n_particles * dim), null before the first minimum")
+    parameters: dict[str, Any] = Field(description="HSM parameters (HSMParams.to_dict())")
+    method: str
+    seed: int
+    state: str = Field(description="running, paused or done")
+    explore_order: str
+    max_minima: Optional[int]
+    max_energy: Finite
+    max_depth: Optional[int]
+    created_at: dt.datetime
+
+
+class MinimaCounts(Model):
+    total: int
+    unexplored: int = Field(description="found, climbs not yet enqueued (state new)")
+    in_progress: int = Field(description="climbs enqueued, not all finished (state exploring)")
+    explored: int
+
+
+class WorkerOut(Model):
+    id: str
+    name: str = Field(description="host:pid")
+    state: str
+    alive: bool = Field(description="running and its last heartbeat is within the lease window")
+    last_heartbeat: dt.datetime
+    tasks_done: int
+
+
+class ThroughputBin(Model):
+    minute: dt.datetime = Field(description="start of the minute (UTC)")
+    minima: int
+    saddles: int
+    strings: int
+
+
+class Throughput(Model):
+    window_min: int
+    minutes: list[ThroughputBin]
+    minima_per_min: float
+    saddles_per_min: float
+    strings_per_min: float
+    capped: bool = Field(description="true when more rows arrived in the window than the service counts; rates are lower bounds")
+
+
+class StringStats(Model):
+    total: int
+    outcomes: dict[str, int]
+    saddle_rate: float = Field(description="share of strings that reached a verified saddle (new or duplicate)")
+    new_saddle_rate: float
+    mean_wall_s: Finite
+    mean_grad_calls: Finite
+
+
+class StatusOut(Model):
+    run_id: int
+    state: str
+    minima: MinimaCounts
+    saddles: int
+    edges: int = Field(description="minimum-saddle links")
+    connections: int = Field(description="saddles whose two descents reached two distinct minima")
+    tasks: dict[str, int] = Field(description="tasks by state (todo, running, done, failed)")
+    tasks_by_kind: dict[str, dict[str, int]]
+    workers: list[WorkerOut]
+    workers_alive: int
+    throughput: Throughput
+    strings: StringStats
+    generated_at: dt.datetime
+
+
+class MinimumSummary(Model):
+    id: int
+    energy: Finite
+    state: MinimumState
+    depth: int
+    n_rattlers: int
+    contact_hash: str
+    created_at: dt.datetime
+
+
+class Page(Model):
+    limit: int
+    next_after: Optional[str] = Field(description="pass as `after` to get the next page; null on the last page")
+
+
+class MinimaPage(Page):
+    items: list[MinimumSummary]
+
+
+class Neighbour(Model):
+    saddle_id: int
+    saddle_energy: Finite
+    barrier: Finite = Field(description="E_saddle - E_this")
+    minimum_id: Optional[int] = Field(description="the minimum on the other side, null if the descent has not reached one")
+    barrier_back: Finite = Field(description="E_saddle - E_other")
+    path_id: Optional[int] = Field(description="half-path from this minimum to the saddle")
+
+
+class MinimumDetail(MinimumSummary):
+    coords: list[float]
+    n_particles: int
+    dim: int
+    contacts: list[tuple[int, int]] = Field(description="pairs of particles in contact (rattlers excluded)")
+    rattlers: list[int]
+    eigenvalues: list[Finite] = Field(description="lowest Hessian eigenvalues, ascending")
+    n_negative: Optional[int]
+    n_zero: Optional[int]
+    grad_max: Finite
+    found_by_saddle_id: Optional[int]
+    neighbours: list[Neighbour]
+
+
+class SaddleSummary(Model):
+    id: int
+    energy: Finite
+    minima: list[int] = Field(description="the minima its descents reached (origin first)")
+    descent_state: str
+    n_negative: Optional[int]
+    created_at: dt.datetime
+
+
+class SaddlesPage(Page):
+    items: list[SaddleSummary]
+
+
+class SaddleDetail(SaddleSummary):
+    coords: list[float]
+    n_particles: int
+    dim: int
+    contacts: list[tuple[int, int]]
+    rattlers: list[int]
+    eigenvalues: list[Finite]
+    n_zero: Optional[int]
+    grad_max: Finite
+    found_from_minimum_id: Optional[int]
+    barriers: list[Finite] = Field(description="E_saddle - E_minimum for each of `minima`")
+    path_id: Optional[int] = Field(description="a half-path of this saddle; /paths/{path_id} gives the whole MEP")
+    path_ids: list[int]
+
+
+class PathOut(Model):
+    id: int
+    saddle_id: int
+    minima: list[int] = Field(description="start minimum, then the other end when that half is stored")
+    half_ids: list[int] = Field(description="the stored half-paths joined here")
+    n_images: int
+    saddle_index: int = Field(description="index of the saddle image")
+    s: list[float] = Field(description="reaction coordinate: arclength (minimum image) normalised to [0, 1]")
+    arclength: float = Field(description="total arclength before normalisation")
+    energies: list[Finite]
+    images: list[list[float]]
+
+
+class NetworkMinimum(Model):
+    id: int
+    energy: Finite
+    state: MinimumState
+    xy: Optional[tuple[float, float]] = Field(description="the coordinates, for 2-D surfaces only")
+
+
+class NetworkSaddle(Model):
+    id: int
+    energy: Finite
+    minima: list[int]
+    xy: Optional[tuple[float, float]]
+
+
+class NetworkOut(Model):
+    total_minima: int
+    total_saddles: int
+    truncated: bool = Field(description="true when only the lowest `max_minima` minima are included")
+    minima: list[NetworkMinimum]
+    saddles: list[NetworkSaddle] = Field(description="saddles whose minima are all included")
+
+
+class TreeNode(Model):
+    id: int
+    parent: Optional[int]
+    level: int = Field(description="index into `levels`; -1 for a leaf (a minimum)")
+    energy: float
+    x: float
+    minimum_id: Optional[int] = Field(description="for a leaf, its minimum")
+    size: int = Field(description="minima in this basin")
+
+
+class DisconnectivityOut(Model):
+    levels: list[float]
+    n_minima: int
+    total_minima: int
+    truncated: bool
+    nodes: list[TreeNode]
+
+
+class SurfaceOut(Model):
+    x: list[float]
+    y: list[float]
+    energy: list[list[Finite]] = Field(description="energy[j][i] at (x[i], y[j])")
+
+
+class RouteStep(Model):
+    from_minimum: int
+    saddle_id: int
+    to_minimum: int
+    saddle_energy: float
+    barrier: float = Field(description="E_saddle - E_from")
+    barrier_back: float = Field(description="E_saddle - E_to")
+
+
+class RouteOut(Model):
+    source: int
+    target: int
+    minima: list[int]
+    steps: list[RouteStep]
+    highest_saddle_energy: Optional[float] = Field(description="the minimax value: lowest possible highest saddle on any path")
+    max_barrier: Optional[float] = Field(description="largest single forward barrier along the route")
+
+
+# -- requests of the state-changing endpoints --------------------------------------------------------
+class RunCreate(Model):
+    system: str = Field(description="named system (paper24, paper2d, muller-brown, disks)", min_length=1, max_length=64)
+    system_options: dict[str, Any] = Field(default_factory=dict, description="options of get_system (n, phi, ...)")
+    parameters: dict[str, Any] = Field(default_factory=dict, description="HSM parameters overriding Table 1")
+    seed: int = Field(0, ge=0, le=2**62)
+    max_minima: Optional[int] = Field(None, ge=1, le=10**9)
+
+
+class ActionResult(Model):
+    run_id: int
+    state: str
+    detail: str
