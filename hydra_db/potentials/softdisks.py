@@ -101,6 +101,13 @@ class SoftDisks(Potential):
             raise HydraInputError(
                 f"box sides must be at least the largest particle diameter 2*max(radii) = {diameter:g}, got {box_arr.tolist()}"
             )
+        if boundary == "periodic" and np.any(box_arr < 2.0 * diameter):
+            # The minimum image sees one copy of each neighbour only when the contact range 2*max(R) <= L/2;
+            # a smaller periodic box would silently drop a particle's overlaps with its other images.
+            raise HydraInputError(
+                f"periodic box sides must be at least twice the largest contact distance 2*(2*max(radii)) = "
+                f"{2.0 * diameter:g} for the minimum-image convention, got {box_arr.tolist()}"
+            )
         n = radii_arr.size
         dim = box_arr.size
         pinned_list = self._validate_pinned(pinned, n, boundary)

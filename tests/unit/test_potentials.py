@@ -56,7 +56,7 @@ SOFT_CASES = [
     dict(boundary="walls", alpha=2.0),
     dict(boundary="walls", alpha=2.5),
     dict(boundary="walls", alpha=2.0, pinned=[1, 4]),
-    dict(boundary="periodic", alpha=2.0, dim=3, n=16),
+    dict(boundary="periodic", alpha=2.0, dim=3, n=40),
     dict(boundary="walls", alpha=2.5, dim=3, n=16),
 ]
 
@@ -314,3 +314,12 @@ def test_numba_kernel_callable_from_nopython_code():
         np.testing.assert_array_equal(E, E2)
         np.testing.assert_array_equal(G, G2)
         assert E[0] > 0
+
+
+def test_periodic_box_too_small_for_the_minimum_image_is_refused():
+    # Two disks of radius 0.3 in a unit box: sigma = 0.6 > L/2, so a disk overlaps two images of the other
+    # and the minimum-image energy would be wrong. The error names the box and the bound.
+    with pytest.raises(HydraInputError, match="periodic box sides must be at least twice"):
+        SoftDisks([0.3, 0.3], [1.0, 1.0])
+    # The same disks between walls are a valid system.
+    SoftDisks([0.3, 0.3], [1.0, 1.0], boundary="walls")

@@ -86,7 +86,7 @@ def test_unknown_names_and_options():
     lambda: get_system("paper2d"),
     lambda: get_system("muller-brown"),
     lambda: get_system("disks", n=20, phi=0.8, alpha=2.5, boundary="walls", seed=2),
-    lambda: get_system("disks", n=9, phi=0.5, dim=3),
+    lambda: get_system("disks", n=40, phi=0.5, dim=3),
 ])
 def test_spec_round_trip(make, tmp_path):
     s = make()
