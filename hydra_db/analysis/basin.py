@@ -64,7 +64,7 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
                      seed: int | np.random.SeedSequence | np.random.Generator,
                      descend: Callable | None = None) -> BasinCurve:
     """Fraction of ``x_min + delta u`` (``n_directions`` random unit ``u``) that descend back to ``x_min``."""
-    from ..identity import state_distance
+    from .distances import identity_distance
 
     deltas = check_grid(deltas, "perturbation grid (--deltas)")
     if int(n_directions) < 1:
@@ -73,6 +73,7 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
     rng = np.random.default_rng(seed)
     x_min = np.asarray(x_min, dtype=np.float64)
     u = perturbation_directions(potential, x_min, int(n_directions), rng)
+    rattlers = potential.rattler_mask(x_min)
     frac = np.empty(deltas.size)
     failed = np.zeros(deltas.size, dtype=np.int64)
     for i, d in enumerate(deltas):
@@ -82,7 +83,7 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
             if not res.success:
                 failed[i] += 1
                 continue
-            back += state_distance(potential, res.x, x_min) <= params.tol_min
+            back += identity_distance(potential, res.x, x_min, (potential.rattler_mask(res.x), rattlers)) <= params.tol_min
         frac[i] = back / u.shape[0]
     return BasinCurve(frac, failed, int(n_directions))
 
@@ -106,7 +107,7 @@ class BasinRadiusAnalysis:
 
     @property
     def dist_ext(self) -> float | None:
-        return None if self.knee_index is None else float(self.deltas[self.knee_index])
+        return None if self.knee_index is None else float(np.round(self.deltas[self.knee_index], 12))
 
     def suggested(self) -> dict:
         return {} if self.dist_ext is None else {"dist_ext": self.dist_ext}
@@ -132,7 +133,7 @@ def analyze_basin_curves(deltas, fraction, n_failed=None, minima=None, n_directi
     knees = []
     for row in fraction:
         k = find_knee(deltas, row)
-        knees.append(None if k is None else float(deltas[k]))
+        knees.append(None if k is None else float(np.round(deltas[k], 12)))
     if knee is None:
         message = ("the mean return fraction does not fall over the grid: extend --deltas to larger perturbations")
     else:

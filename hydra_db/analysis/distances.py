@@ -34,28 +34,44 @@ LOG_FLOOR = 1e-16
 MIN_POINTS_PAIRWISE = 4
 
 
-def pairwise_distances(points: Sequence[np.ndarray] | np.ndarray, distance: Callable[[np.ndarray, np.ndarray], float],
-                       progress: Progress | None = None) -> np.ndarray:
-    """Condensed pairwise distances (scipy ``pdist`` order: (0,1), (0,2), ..., (1,2), ...) under ``distance``."""
-    pts = [np.asarray(p, dtype=np.float64) for p in points]
-    n = len(pts)
+def condensed(n: int, pair: Callable[[int, int], float], progress: Progress | None = None) -> np.ndarray:
+    """``pair(i, j)`` for i < j in scipy ``pdist`` order: (0,1), (0,2), ..., (1,2), ..."""
     out = np.empty(n * (n - 1) // 2)
     k = 0
     for i in range(n):
         for j in range(i + 1, n):
-            out[k] = distance(pts[i], pts[j])
+            out[k] = pair(i, j)
             k += 1
         if progress is not None:
             progress.advance()
     return out
 
 
-def state_pairwise_distances(potential, points, progress: Progress | None = None) -> np.ndarray:
-    """Pairwise distances under :func:`hydra_db.identity.state_distance`, the distance uniqueness uses
-    (per-particle minimum image, rattlers excluded)."""
+def pairwise_distances(points: Sequence[np.ndarray] | np.ndarray, distance: Callable[[np.ndarray, np.ndarray], float],
+                       progress: Progress | None = None) -> np.ndarray:
+    """Condensed pairwise distances (scipy ``pdist`` order) under ``distance(a, b)``."""
+    pts = [np.asarray(p, dtype=np.float64) for p in points]
+    return condensed(len(pts), lambda i, j: distance(pts[i], pts[j]), progress)
+
+
+def identity_distance(potential, a: np.ndarray, b: np.ndarray, masks: tuple | None = None) -> float:
+    """:func:`hydra_db.identity.state_distance` with the union of both states' rattlers excluded.
+
+    ``masks`` may carry precomputed ``(rattler_mask(a), rattler_mask(b))``. On surfaces without particles in
+    contact (analytic surfaces) nothing is excluded and this is the minimum-image Euclidean distance.
+    """
     from ..identity import state_distance
 
-    return pairwise_distances(points, lambda a, b: state_distance(potential, a, b), progress)
+    ma, mb = masks if masks is not None else (potential.rattler_mask(a), potential.rattler_mask(b))
+    exclude = np.asarray(ma, dtype=bool) | np.asarray(mb, dtype=bool)
+    return state_distance(potential, a, b, exclude=exclude if exclude.any() else None)
+
+
+def state_pairwise_distances(potential, points, progress: Progress | None = None) -> np.ndarray:
+    """Pairwise :func:`identity_distance` (per-particle minimum image, rattlers of either state excluded)."""
+    pts = [np.asarray(p, dtype=np.float64) for p in points]
+    masks = [np.asarray(potential.rattler_mask(p), dtype=bool) for p in pts]
+    return condensed(len(pts), lambda i, j: identity_distance(potential, pts[i], pts[j], (masks[i], masks[j])), progress)
 
 
 def log10_distances(distances: np.ndarray) -> np.ndarray:

@@ -25,13 +25,15 @@ class Progress:
         self.done = 0
         self._start = time.perf_counter()
         self._last_draw = -float("inf")
+        # On a terminal the bar redraws in place; in a log file only the final line is written.
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def __enter__(self) -> "Progress":
         self._draw(force=True)
         return self
 
     def __exit__(self, *exc) -> None:
-        self._draw(force=True)
+        self._draw(force=True, final=True)
         if self.enabled:
             self.stream.write("\n")
             self.stream.flush()
@@ -40,8 +42,8 @@ class Progress:
         self.done += n
         self._draw()
 
-    def _draw(self, force: bool = False) -> None:
-        if not self.enabled:
+    def _draw(self, force: bool = False, final: bool = False) -> None:
+        if not self.enabled or (not self._tty and not final):
             return
         now = time.perf_counter()
         if not force and now - self._last_draw < self.min_interval and self.done < self.total:
@@ -51,6 +53,6 @@ class Progress:
         filled = int(round(self.width * min(frac, 1.0)))
         elapsed = now - self._start
         eta = elapsed / frac - elapsed if 0 < frac < 1 else 0.0
-        self.stream.write(f"\r{self.label}: [{'#' * filled}{'.' * (self.width - filled)}] "
+        self.stream.write(f"{chr(13) if self._tty else ''}{self.label}: [{'#' * filled}{'.' * (self.width - filled)}] "
                           f"{self.done}/{self.total} {elapsed:6.1f}s elapsed, {eta:6.1f}s left")
         self.stream.flush()

@@ -68,8 +68,12 @@ def add_hsm_args(parser: argparse.ArgumentParser) -> None:
         group.add_argument(flag, dest=f"hsm_{dest}", type=typ, choices=choices, default=None)
 
 
-def params_from_args(args: argparse.Namespace) -> HSMParams:
-    base = HSMParams.from_file(args.params) if getattr(args, "params", None) else HSMParams()
+def params_from_args(args: argparse.Namespace, base: HSMParams | None = None) -> HSMParams:
+    """HSM parameters: ``--params FILE`` (else ``base``, else Table 1) with the flags given on top."""
+    if getattr(args, "params", None):
+        base = HSMParams.from_file(args.params)
+    elif base is None:
+        base = HSMParams()
     changes = {dest: getattr(args, f"hsm_{dest}") for _, dest, _, _ in _HSM_FLAGS if getattr(args, f"hsm_{dest}", None) is not None}
     if "tol" in changes:
         # a new tol also moves tol_min/tol_sad unless they were given explicitly
