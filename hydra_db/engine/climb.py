@@ -1,0 +1,269 @@
+"""One climbing string: extend from a minimum, climb, cut, (fast: refine), verify index 1, check the link.
+
+``paper`` is the authors' algorithm (Moakler & Newhall, Sec. 2; their ``climb.m``): explicit Euler with
+``dt`` on ``paper_grad_scale * grad V``, Eq. 1 on the last image, re-interpolation every step, the
+monotonicity cut, and the ``tol_diff`` stopping rule.
+
+``fast`` follows the same climbing flow from the same initial string, with three changes (ENGINE-NOTES):
+
+1. the Euler step is set by the stiffness, ``FAST_STEP / lambda_max`` with lambda_max from the analytic Hessian
+   at the two ends of the initial string (the paper's effective step is ~15x below the stability limit);
+   the step stays below 1/lambda_max so stiff components relax without oscillating, and an oscillating energy
+   profile cannot trigger spurious monotonicity cuts;
+2. once the climbing image's max |grad V| is below a hand-off threshold, a P-RFO refinement with mode
+   following (trust radius) takes it to ``refine_tol``; the hand-off is guarded: the refined point must have
+   Hessian index 1 and lie within ``HANDOFF_RADIUS * dist_ext`` of the climbing image, else the climb resumes
+   with a 10x tighter hand-off threshold;
+3. the descents (link check and the next minimum) are compiled flows finished by Newton steps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import HydraInputError
+from ..identity import rattler_mask, state_distance
+from . import loops
+from .adapter import kernel_of, period_of
+from .descent import check_positions, descend_along, resample_path, stiffness
+from .refine import refine_saddle
+from .results import ClimbResult, Status
+from .strings import INTERP_CODES
+from .verify import free_grad_max, verify
+
+# fast-method settings (measured on paper24, see benchmarks/bench_engine.py)
+FAST_STEP = 1.0  # Euler step in units of 1/lambda_max (non-oscillatory limit; stability limit is 2)
+HANDOFF_GTOL = 1e-2  # first hand-off when the climbing image's max |grad V| <= HANDOFF_GTOL * lambda_max**0 scale
+HANDOFF_ATTEMPTS = 4  # each failed hand-off tightens the threshold 10x
+HANDOFF_RADIUS = 0.25  # the refined saddle must lie within this fraction of dist_ext of the climbing image
+
+
+def as_rng(seed) -> tuple[np.random.Generator, int | None]:
+    if isinstance(seed, np.random.Generator):
+        return seed, None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or int(seed) < 0:
+        raise HydraInputError(f"seed must be a non-negative integer, got {seed!r}")
+    return np.random.default_rng(int(seed)), int(seed)
+
+
+def extension_end(potential, x_min, params, rng: np.random.Generator) -> np.ndarray:
+    """End point of the initial string, dist_ext from x_min.
+
+    ``random``: a uniformly random unit direction in free-DOF space. ``particle`` (the authors' code): one random
+    free particle displaced by dist_ext in a uniformly random direction."""
+    x_end = np.array(x_min, dtype=np.float64)
+    free = potential.free_mask
+    if params.extend == "random":
+        d = rng.standard_normal(potential.ndof)
+        d[~free] = 0.0
+    else:
+        movable = np.flatnonzero(free.reshape(potential.n_particles, potential.dim).any(axis=1))
+        i = int(rng.choice(movable))
+        d = np.zeros(potential.ndof)
+        block = slice(i * potential.dim, (i + 1) * potential.dim)
+        d[block] = rng.standard_normal(potential.dim)
+        d[~free] = 0.0
+    x_end += params.dist_ext * d / np.linalg.norm(d)
+    return x_end
+
+
+def initial_string(potential, x_min, x_end, m: int) -> np.ndarray:
+    """m images on the straight line from x_min to x_end (minimum-image difference)."""
+    step = potential.displacement(x_end, x_min)
+    return np.ascontiguousarray(x_min[None, :] + np.linspace(0.0, 1.0, m)[:, None] * step[None, :])
+
+
+def state_gap(potential, a, b) -> float:
+    """Minimum-image distance between two states, rattlers of either state excluded (hydra_db.identity)."""
+    exclude = rattler_mask(potential, a) | rattler_mask(potential, b)
+    return float(state_distance(potential, a, b, exclude=exclude))
+
+
+class ClimbingString:
+    """The climbing string state, evolved by the compiled loop in chunks, or one step at a time by ``irun``.
+
+    ``X`` (m, ndof), ``E`` (m,), ``G`` (m, ndof) are always consistent; counters are [steps, grad_calls, n_cuts].
+    """
+
+    def __init__(self, potential, X, params, h: float, energy_cap: float) -> None:
+        self.potential = potential
+        self.params = params
+        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        self.E, self.G = potential.energy_gradient_batch(self.X)
+        self.h = float(h)
+        self.energy_cap = float(energy_cap)
+        self.counters = np.array([0, self.X.shape[0], 0], dtype=np.int64)
+        self.period = period_of(potential)
+        self.fn, self.args = kernel_of(potential)
+        self.interp = INTERP_CODES[params.interp]
+        self.min_length = 1e-12 * max(1.0, params.dist_ext)
+
+    def run(self, n_step_max: int, handoff_gtol: float = 0.0, tol_diff: float | None = None) -> int:
+        """Advance until a stopping rule fires; returns a loops.CODE_* value."""
+        loop = loops.compiled("climb", self.args)
+        return loop(self.fn, self.args, self.X, self.E, self.G, self.period, self.h, float(self.params.nu),
+                    float(self.params.tol_diff if tol_diff is None else tol_diff), int(n_step_max), self.interp,
+                    float(handoff_gtol), self.energy_cap, self.min_length, self.counters)
+
+    def irun(self, n_step_max: int | None = None):
+        """Generator: one step per iteration (ASE ``irun`` style); yields (step, code or None)."""
+        limit = self.params.n_step_max if n_step_max is None else n_step_max
+        while self.counters[0] < limit:
+            code = self.run(self.counters[0] + 1)
+            done = code != loops.CODE_MAX_STEPS
+            yield int(self.counters[0]), (code if done else None)
+            if done:
+                return
+
+    @property
+    def steps(self) -> int:
+        return int(self.counters[0])
+
+    @property
+    def grad_calls(self) -> int:
+        return int(self.counters[1])
+
+    @property
+    def n_cuts(self) -> int:
+        return int(self.counters[2])
+
+
+_CODE_STATUS = {
+    loops.CODE_RUNAWAY: (Status.RUNAWAY, "the string produced NaN/inf or passed the energy cap"),
+    loops.CODE_COLLAPSED: (Status.COLLAPSED, "the string shrank to zero length"),
+    loops.CODE_MAX_STEPS: (Status.NOT_CONVERGED, "n_step_max reached before the string stopped moving"),
+}
+
+
+def climb(potential, x_min, params, seed) -> ClimbResult:
+    """One string from the minimum ``x_min``: see the module docstring. A failure is a status, not an exception."""
+    params.validate()
+    x_min = check_positions(potential, x_min, "x_min")
+    rng, seed_int = as_rng(seed)
+    t0 = time.perf_counter()
+    timings = {}
+    x_end = extension_end(potential, x_min, params, rng)
+    X = initial_string(potential, x_min, x_end, params.n_images)
+    e_cap = float("inf") if params.energy_cap is None else params.energy_cap
+    paper_h = params.dt * params.paper_grad_scale
+    if params.method == "paper":
+        string = ClimbingString(potential, X, params, paper_h, e_cap)
+        code = string.run(params.n_step_max)
+        saddle = string.X[-1].copy()
+        refine_iter = 0
+        refine_calls = 0
+        check = None
+    else:
+        lam_max = max(stiffness(potential, x_min)[1], stiffness(potential, x_end)[1])
+        h = max(FAST_STEP / lam_max, paper_h) if np.isfinite(lam_max) and lam_max > 0 else paper_h
+        string = ClimbingString(potential, X, params, h, e_cap)
+        code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params)
+    timings["climb_s"] = time.perf_counter() - t0
+    steps_climb = string.steps
+
+    def result(status, message, linked=False, link_distance=float("nan"), ver=None, mode=None, link_calls=0):
+        path = string.X.copy()
+        path[-1] = saddle
+        if params.mep_images != path.shape[0] and np.all(np.isfinite(path)):
+            path = resample_path(potential, path, params.mep_images)
+        finite = np.all(np.isfinite(path))
+        path_e = potential.energy_batch(path) if finite else np.full(path.shape[0], np.nan)
+        energy, g = potential.energy_gradient(saddle) if np.all(np.isfinite(saddle)) else (float("nan"), saddle)
+        timings["total_s"] = time.perf_counter() - t0
+        return ClimbResult(
+            status=status, message=message, seed=-1 if seed_int is None else seed_int, method=params.method,
+            saddle=saddle, energy=float(energy), grad_max=free_grad_max(potential, g) if finite else float("nan"),
+            path=path, path_energies=path_e,
+            unstable_mode=np.zeros(potential.ndof) if mode is None else mode,
+            n_cuts=string.n_cuts, steps=string.steps + refine_iter, grad_calls=string.grad_calls + refine_calls + link_calls,
+            wall_s=time.perf_counter() - t0,
+            n_negative=-1 if ver is None else ver.n_negative, n_zero=-1 if ver is None else ver.n_zero,
+            eigenvalues=np.empty(0) if ver is None else ver.eigenvalues[:6].copy(),
+            linked=linked, link_distance=link_distance, refine_steps=refine_iter, climb_steps=steps_climb,
+            link_grad_calls=link_calls, timings=dict(timings),
+        )
+
+    if code in _CODE_STATUS:
+        status, message = _CODE_STATUS[code]
+        if code == loops.CODE_RUNAWAY:
+            saddle = np.where(np.isfinite(saddle), saddle, 0.0)
+            string.X[:] = np.where(np.isfinite(string.X), string.X, 0.0)
+        return result(status, f"{message} (after {string.steps} steps)")
+    if check is None:  # paper: verify and link-check the string's stopping point
+        t1 = time.perf_counter()
+        check = check_saddle(potential, saddle, x_min, params)
+        timings["link_s"] = time.perf_counter() - t1
+    return result(check.status, check.message, linked=check.linked, link_distance=check.distance, ver=check.ver,
+                  mode=check.mode, link_calls=check.grad_calls)
+
+
+@dataclass(frozen=True)
+class SaddleCheck:
+    status: str
+    message: str
+    ver: object = None
+    mode: np.ndarray | None = None
+    linked: bool = False
+    distance: float = float("nan")
+    grad_calls: int = 0
+
+
+def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
+    """Index 1 at the saddle, then the link: the steepest descent from the saddle on the origin side (unstable
+    mode pointing towards x_min) must come back to x_min within tol_min (rattlers excluded)."""
+    ver = verify(potential, saddle, 1)
+    if not ver.ok:
+        return SaddleCheck(Status.INDEX_NOT_ONE, f"stopping point: {ver.message}", ver)
+    mode = ver.lowest_mode.copy()
+    if float(mode @ potential.displacement(saddle, x_min)) < 0.0:
+        mode = -mode
+    back = descend_along(potential, saddle, -mode, params)
+    if back.status != Status.CONVERGED:
+        return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin did not reach a minimum: {back.message}",
+                           ver, mode, grad_calls=back.grad_calls)
+    dist = state_gap(potential, back.minimum, x_min)
+    if dist > params.tol_min:
+        return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin reached a minimum {dist:.3g} from x_min "
+                           f"(tol_min {params.tol_min:g})", ver, mode, False, dist, back.grad_calls)
+    return SaddleCheck(Status.CONVERGED, f"index-1 saddle linked to x_min ({ver.message})", ver, mode, True, dist,
+                       back.grad_calls)
+
+
+def _fast_climb(potential, string: ClimbingString, x_min, params):
+    """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
+    HANDOFF_RADIUS * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
+    resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
+    gtol = HANDOFF_GTOL
+    iters = calls = 0
+    radius = HANDOFF_RADIUS * params.dist_ext
+    failure = None
+    for attempt in range(HANDOFF_ATTEMPTS + 1):
+        final = attempt == HANDOFF_ATTEMPTS
+        code = string.run(params.n_step_max, handoff_gtol=0.0 if final else gtol)
+        if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
+            return code, string.X[-1].copy(), iters, calls, None
+        start = string.X[-1].copy()
+        tau = potential.displacement(string.X[-1], string.X[-2])
+        ref = refine_saddle(potential, start, tau, params.refine_tol, trust=0.05 * params.dist_ext,
+                            max_trust=0.1 * params.dist_ext, max_distance=radius)
+        iters += ref.iterations
+        calls += ref.grad_calls
+        if ref.converged:
+            check = check_saddle(potential, ref.x, x_min, params)
+            calls += check.grad_calls
+            if check.status == Status.CONVERGED:
+                return loops.CODE_CONVERGED, ref.x, iters, calls, check
+            failure = (ref.x, check)
+        elif failure is None or failure[1].status == Status.LEFT_BASIN:
+            status = Status.LEFT_BASIN if "max_distance" in ref.message else Status.NOT_CONVERGED
+            message = (f"refined saddle moved beyond {HANDOFF_RADIUS} dist_ext from the climbing image"
+                       if status == Status.LEFT_BASIN else f"saddle refinement: {ref.message}")
+            failure = (start, SaddleCheck(status, message))
+        if code == loops.CODE_CONVERGED:
+            break  # the string itself has stopped moving: no closer hand-off point will come
+        gtol *= 0.1
+    saddle, check = failure
+    return loops.CODE_CONVERGED, saddle, iters, calls, check

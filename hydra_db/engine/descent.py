@@ -1,0 +1,220 @@
+"""Descents: to a local minimum from any start (``descend``) and from a saddle along its unstable mode
+(``descend_from_saddle``), which gives the second half of the MEP.
+
+``paper`` follows the authors' code: explicit Euler on ``paper_grad_scale * grad V`` with ``dt`` (a string
+with the saddle fixed for the descent from a saddle), stopped by ``tol_diff``. ``fast`` follows the same
+steepest-descent flow compiled end to end with a step set by the stiffness (1.5 / lambda_max of the analytic
+Hessian, halved whenever the energy would rise), until the gradient is small enough that the basin is
+decided, then Newton steps on the Hessian to ``refine_tol``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import HydraInputError
+from . import loops
+from .adapter import kernel_of, period_of
+from .refine import refine_minimum
+from .results import DescentResult, MinimizeResult, Status
+from .strings import INTERP_CODES, INTERP_LINEAR, reinterpolate
+from .verify import free_grad_max, verify
+
+# A configuration with energy below this and zero Hessian modes is an unjammed packing (flat zero-energy
+# region): there is no isolated minimum to converge to.
+UNJAMMED_ENERGY = 1e-14
+# Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * max(1, lambda_max).
+HANDOFF_REL = 1e-5
+# Points kept along a descent trajectory before re-sampling it to mep_images images.
+PATH_BUFFER = 4096
+
+
+def check_positions(potential, x, name: str = "x") -> np.ndarray:
+    """Flat float64 copy of x (ndof,), or HydraInputError naming ``name``."""
+    try:
+        arr = np.array(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise HydraInputError(f"{name} must be an array of {potential.ndof} numbers") from None
+    if arr.size != potential.ndof:
+        raise HydraInputError(f"{name} must have n_particles*dim = {potential.ndof} entries, got shape {arr.shape}")
+    arr = arr.reshape(potential.ndof)
+    if not np.all(np.isfinite(arr)):
+        raise HydraInputError(f"{name} has NaN or infinite coordinates")
+    return arr
+
+
+def stiffness(potential, x) -> tuple[float, float]:
+    """(lambda_min, lambda_max) of the free-DOF Hessian at x."""
+    lam = np.linalg.eigvalsh(potential.hessian(x))
+    return float(lam[0]), float(lam[-1])
+
+
+def flow_step(potential, x, params) -> float:
+    """Explicit-Euler step for the steepest-descent flow near x: 1.5/lambda_max (stable below 2/lambda_max)."""
+    lam_max = stiffness(potential, x)[1]
+    paper_h = params.dt * params.paper_grad_scale
+    if not np.isfinite(lam_max) or lam_max <= 0.0:
+        return paper_h
+    return max(1.5 / lam_max, paper_h)
+
+
+def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
+    """n images equally spaced in minimum-image arclength along the polyline ``points`` (k, ndof)."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    out = np.empty((n, pts.shape[1]))
+    if pts.shape[0] == 1:
+        out[:] = pts[0]
+        return out
+    reinterpolate(pts, pts.shape[0], n, period_of(potential), INTERP_LINEAR, out)
+    return out
+
+
+def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds):
+    fn, args = kernel_of(potential)
+    path = np.empty((PATH_BUFFER, potential.ndof))
+    counters = np.zeros(3, dtype=np.int64)
+    code = loops.compiled("flow", args)(fn, args, x, float(h), float(gtol), float(tol_move), int(n_step_max),
+                                        float(record_ds), path, counters)
+    return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
+
+
+def _minimum_status(potential, x, energy, ver, converged: bool, what: str):
+    if ver.status == Status.RUNAWAY:
+        return Status.RUNAWAY, ver.message
+    if energy <= UNJAMMED_ENERGY and ver.n_zero > 0:
+        return Status.UNJAMMED, (f"energy {energy:.3g} <= {UNJAMMED_ENERGY:g} with {ver.n_zero} zero Hessian modes: "
+                                 "unjammed packing, no isolated minimum")
+    if ver.n_negative > 0:
+        return Status.NOT_MINIMUM, f"{what} stopped at a point with {ver.n_negative} negative Hessian modes"
+    if not converged:
+        return Status.NOT_CONVERGED, f"{what} did not converge (max |grad V| = {ver.grad_max:.3g})"
+    return Status.CONVERGED, f"minimum, {ver.message}"
+
+
+def _descend_point(potential, x, params, record_ds=0.0):
+    """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory)."""
+    n_step_max = params.n_step_max * max(1, params.n_images)
+    if params.method == "paper":
+        h = params.dt * params.paper_grad_scale
+        code, steps, calls, traj = _flow(potential, x, h, params.tol_diff / params.paper_grad_scale, 0.0,
+                                         n_step_max, record_ds)
+        return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
+    lam_max = max(stiffness(potential, x)[1], 1.0)
+    h = flow_step(potential, x, params)
+    gtol = HANDOFF_REL * lam_max
+    steps = calls = 0
+    trajs = []
+    for attempt in range(4):
+        code, s, c, traj = _flow(potential, x, h, max(gtol, params.refine_tol), 0.0, n_step_max - steps, record_ds)
+        steps += s
+        calls += c
+        trajs.append(traj)
+        if code == loops.CODE_RUNAWAY:
+            return x, False, steps, calls, np.concatenate(trajs), code
+        ref = refine_minimum(potential, x, params.refine_tol, trust=0.1 * params.dist_ext)
+        calls += ref.grad_calls
+        steps += ref.iterations
+        if ref.converged:
+            x[:] = ref.x
+            trajs.append(ref.x[None, :])
+            return x, True, steps, calls, np.concatenate(trajs), loops.CODE_CONVERGED
+        if code == loops.CODE_MAX_STEPS or steps >= n_step_max:
+            break
+        gtol *= 1e-2  # Newton met negative curvature or stalled: keep following the flow, closer this time
+    return x, False, steps, calls, np.concatenate(trajs), code
+
+
+def descend(potential, x0, params) -> MinimizeResult:
+    """Descend from x0 to a local minimum (``fast``: max |grad V| over free DOF <= params.refine_tol).
+
+    Unjammed configurations (energy ~0 with zero Hessian modes) come back with status ``unjammed``."""
+    params.validate()
+    x = check_positions(potential, x0, "x0")
+    t0 = time.perf_counter()
+    x, converged, steps, calls, _, code = _descend_point(potential, x, params)
+    energy, g = potential.energy_gradient(x)
+    if code == loops.CODE_RUNAWAY or not np.all(np.isfinite(x)):
+        return MinimizeResult(Status.RUNAWAY, "descent produced non-finite coordinates or energy", x, float(energy),
+                              float("nan"), steps, calls, time.perf_counter() - t0)
+    ver = verify(potential, x, 0)
+    status, message = _minimum_status(potential, x, energy, ver, converged, "descent")
+    return MinimizeResult(status, message, potential.wrap(x), float(energy), free_grad_max(potential, g), steps,
+                          calls, time.perf_counter() - t0, ver)
+
+
+def oriented_mode(potential, saddle, origin, mode=None) -> np.ndarray:
+    """Unit unstable mode at the saddle (lowest Hessian eigenvector unless given), pointing AWAY from origin."""
+    if mode is None:
+        mode = verify(potential, saddle, 1).lowest_mode
+    mode = np.asarray(mode, dtype=np.float64).copy()
+    mode[~potential.free_mask] = 0.0
+    mode /= np.linalg.norm(mode)
+    if float(mode @ potential.displacement(saddle, origin)) < 0.0:
+        mode = -mode
+    return mode
+
+
+def descend_along(potential, saddle, direction, params, step_off: float | None = None) -> DescentResult:
+    """Step off the saddle by ``step_off`` along the unit vector ``direction``, descend to the minimum, and keep the
+    path as ``mep_images`` images (saddle first, minimum last) equally spaced in arclength."""
+    t0 = time.perf_counter()
+    saddle = np.asarray(saddle, dtype=np.float64)
+    e_sad = potential.energy(saddle)
+    delta = params.dist_ext / (params.n_images - 1) if step_off is None else step_off
+    calls = 1
+    if params.method == "paper":
+        m = params.n_images
+        X = saddle[None, :] + np.linspace(0.0, delta, m)[:, None] * direction[None, :]
+        E = np.empty(m)
+        G = np.empty_like(X)
+        fn, args = kernel_of(potential)
+        counters = np.zeros(3, dtype=np.int64)
+        X = np.ascontiguousarray(X)
+        code = loops.compiled("descent_string", args)(
+            fn, args, X, E, G, period_of(potential), float(params.dt * params.paper_grad_scale),
+            float(params.paper_grad_scale), float(params.tol_diff), int(params.n_step_max), INTERP_CODES[params.interp],
+            counters)
+        steps, calls = int(counters[0]), calls + int(counters[1])
+        x_end = X[-1].copy()
+        converged = code == loops.CODE_CONVERGED
+        traj = X
+    else:
+        # stay in the saddle's quadratic region: a step that does not lower the energy is halved
+        if step_off is None:
+            delta = 0.1 * delta
+        x_start = saddle + delta * direction
+        for _ in range(30):
+            if potential.energy(x_start) < e_sad:
+                break
+            delta *= 0.5
+            x_start = saddle + delta * direction
+        calls += 30
+        x_end = x_start.copy()
+        record_ds = params.dist_ext / 200.0
+        x_end, converged, steps, c, traj, code = _descend_point(potential, x_end, params, record_ds=record_ds)
+        calls += c
+        traj = np.concatenate([saddle[None, :], traj])
+    wall = time.perf_counter() - t0
+    if code == loops.CODE_RUNAWAY or not np.all(np.isfinite(x_end)):
+        nan = np.full((0, potential.ndof), np.nan)
+        return DescentResult(Status.RUNAWAY, "descent produced non-finite coordinates or energy", x_end, float("nan"),
+                             float("nan"), nan, np.empty(0), steps, calls, wall, -1, -1, np.empty(0))
+    energy, g = potential.energy_gradient(x_end)
+    ver = verify(potential, x_end, 0)
+    status, message = _minimum_status(potential, x_end, energy, ver, converged, "descent from the saddle")
+    path = resample_path(potential, traj, params.mep_images)
+    path[-1] = x_end
+    path_e = potential.energy_batch(path)
+    return DescentResult(status, message, x_end, float(energy), free_grad_max(potential, g), path, path_e, steps, calls,
+                         time.perf_counter() - t0, ver.n_negative, ver.n_zero, ver.eigenvalues[:6].copy())
+
+
+def descend_from_saddle(potential, saddle, origin, params, unstable_mode=None) -> DescentResult:
+    """Step off ``saddle`` along its unstable eigenvector AWAY from ``origin`` and descend to the next minimum."""
+    params.validate()
+    saddle = check_positions(potential, saddle, "saddle")
+    origin = check_positions(potential, origin, "origin")
+    direction = oriented_mode(potential, saddle, origin, unstable_mode)
+    return descend_along(potential, saddle, direction, params)

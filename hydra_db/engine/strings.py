@@ -1,0 +1,237 @@
+"""Numba kernels of the string: minimum-image geometry, re-interpolation, monotonicity cut, climbing step.
+
+Shapes: a string ``X`` is ``(m, ndof)`` (image 0 is the fixed minimum); ``period`` is ``(ndof,)`` with the box
+side of each coordinate for periodic systems and 0 where a coordinate is not periodic. Every difference of
+configurations goes through :func:`min_image`, so unwrapped positions and particles that cross the boundary
+are handled (the authors' MATLAB code used the wrapped difference for the climbing tangent, which jumps to
+length ~1 when a particle crosses the boundary).
+
+The small kernels here take no potential and are cached on disk. The loops that call the potential's kernel
+(``fn(X, E, G, args)``) live in :mod:`hydra_db.engine.loops`; numba cannot cache those (the dispatcher
+argument is keyed by address), so they are kept thin and call these cached helpers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+INTERP_LINEAR = 0
+INTERP_SPLINE = 1
+INTERP_CODES = {"linear": INTERP_LINEAR, "spline": INTERP_SPLINE}
+
+
+@numba.njit(cache=True)
+def min_image(d, period):
+    """In place: d (ndof,) -> its minimum image (coordinates with period 0 are left alone)."""
+    for k in range(d.shape[0]):
+        L = period[k]
+        if L > 0.0:
+            d[k] -= L * math.floor(d[k] / L + 0.5)
+
+
+@numba.njit(cache=True)
+def displacement(a, b, period, out):
+    for k in range(a.shape[0]):
+        out[k] = a[k] - b[k]
+    min_image(out, period)
+
+
+@numba.njit(cache=True)
+def unwrap_chain(X, k, period, U):
+    """U[0] = X[0], U[j+1] = U[j] + min_image(X[j+1] - X[j]) for the first k images: a continuous polyline."""
+    ndof = X.shape[1]
+    d = np.empty(ndof)
+    for q in range(ndof):
+        U[0, q] = X[0, q]
+    for j in range(1, k):
+        displacement(X[j], X[j - 1], period, d)
+        for q in range(ndof):
+            U[j, q] = U[j - 1, q] + d[q]
+
+
+@numba.njit(cache=True)
+def _cumulative_arclength(U, k, s):
+    s[0] = 0.0
+    for j in range(1, k):
+        acc = 0.0
+        for q in range(U.shape[1]):
+            t = U[j, q] - U[j - 1, q]
+            acc += t * t
+        s[j] = s[j - 1] + math.sqrt(acc)
+
+
+@numba.njit(cache=True)
+def _natural_spline_second_derivatives(s, y, k, M, c, dd):
+    """Second derivatives M of the natural cubic spline through (s[j], y[j]), j < k (Thomas algorithm)."""
+    M[0] = 0.0
+    M[k - 1] = 0.0
+    if k < 3:
+        return
+    # tridiagonal system for M[1..k-2]
+    for j in range(1, k - 1):
+        h0 = s[j] - s[j - 1]
+        h1 = s[j + 1] - s[j]
+        a = h0 / 6.0
+        b = (h0 + h1) / 3.0
+        cc = h1 / 6.0
+        r = (y[j + 1] - y[j]) / h1 - (y[j] - y[j - 1]) / h0
+        if j == 1:
+            c[j] = cc / b
+            dd[j] = r / b
+        else:
+            den = b - a * c[j - 1]
+            c[j] = cc / den
+            dd[j] = (r - a * dd[j - 1]) / den
+    M[k - 2] = dd[k - 2]
+    for j in range(k - 3, 0, -1):
+        M[j] = dd[j] - c[j] * M[j + 1]
+
+
+@numba.njit(cache=True)
+def reinterpolate(X, k, m, period, interp, out):
+    """Re-sample the first k images of X to m images equally spaced in arclength (image 0 kept exactly).
+
+    ``interp`` is INTERP_LINEAR (the paper's choice) or INTERP_SPLINE (natural cubic spline in arclength,
+    coordinate by coordinate). Returns the total arclength; ``out`` (m, ndof) may not alias X.
+    """
+    ndof = X.shape[1]
+    U = np.empty((k, ndof))
+    unwrap_chain(X, k, period, U)
+    s = np.empty(k)
+    _cumulative_arclength(U, k, s)
+    total = s[k - 1]
+    if not total > 0.0:
+        for i in range(m):
+            for q in range(ndof):
+                out[i, q] = U[0, q]
+        return 0.0
+    # drop repeated knots (zero-length segments) so the parametrisation is strictly increasing
+    keep = np.empty(k, dtype=np.int64)
+    nk = 0
+    for j in range(k):
+        if j == 0 or s[j] > s[keep[nk - 1]]:
+            keep[nk] = j
+            nk += 1
+    sk = np.empty(nk)
+    for j in range(nk):
+        sk[j] = s[keep[j]]
+    use_spline = interp == INTERP_SPLINE and nk >= 3
+    if use_spline:
+        M = np.empty((ndof, nk))
+        y = np.empty(nk)
+        c = np.empty(nk)
+        dd = np.empty(nk)
+        Mq = np.empty(nk)
+        for q in range(ndof):
+            for j in range(nk):
+                y[j] = U[keep[j], q]
+            _natural_spline_second_derivatives(sk, y, nk, Mq, c, dd)
+            for j in range(nk):
+                M[q, j] = Mq[j]
+    seg = 0
+    for i in range(m):
+        target = total * i / (m - 1)
+        if i == 0:
+            for q in range(ndof):
+                out[0, q] = U[0, q]
+            continue
+        while seg < nk - 2 and sk[seg + 1] < target:
+            seg += 1
+        j0 = keep[seg]
+        j1 = keep[seg + 1]
+        h = sk[seg + 1] - sk[seg]
+        t = (target - sk[seg]) / h
+        if i == m - 1:
+            t = 1.0
+        if not use_spline:
+            for q in range(ndof):
+                out[i, q] = U[j0, q] + t * (U[j1, q] - U[j0, q])
+        else:
+            A = 1.0 - t
+            B = t
+            for q in range(ndof):
+                out[i, q] = (A * U[j0, q] + B * U[j1, q]
+                             + ((A * A * A - A) * M[q, seg] + (B * B * B - B) * M[q, seg + 1]) * h * h / 6.0)
+    return total
+
+
+@numba.njit(cache=True)
+def first_cut(E, m):
+    """The authors' monotonicity rule: the first k >= 2 with E[k+1] < E[k]; keep images 0..k. -1 if none.
+
+    (MATLAB: ``nn1 = find(de1 < 0); nn1 = nn1(find(nn1 > 2, 1))`` -- a fall right after image 0 or 1 is ignored,
+    so a cut string keeps at least 3 images.)"""
+    for k in range(2, m - 1):
+        if E[k + 1] < E[k]:
+            return k
+    return -1
+
+
+@numba.njit(cache=True)
+def climbing_tangent(X, m, period, tau):
+    """Unit tangent at the climbing image: min_image(X[m-1] - X[m-2]) normalised. Returns its length."""
+    displacement(X[m - 1], X[m - 2], period, tau)
+    nrm = 0.0
+    for q in range(tau.shape[0]):
+        nrm += tau[q] * tau[q]
+    nrm = math.sqrt(nrm)
+    if nrm > 0.0:
+        for q in range(tau.shape[0]):
+            tau[q] /= nrm
+    return nrm
+
+
+@numba.njit(cache=True)
+def euler_climb_step(X, G, m, h, nu, tau):
+    """Explicit Euler on the climbing string: images 1..m-2 descend, image m-1 follows Eq. 1 with tangent tau.
+
+    G is zero on pinned DOF, and so is tau (pinned coordinates never move), so pinned particles stay put."""
+    ndof = X.shape[1]
+    for i in range(1, m - 1):
+        for q in range(ndof):
+            X[i, q] -= h * G[i, q]
+    gt = 0.0
+    for q in range(ndof):
+        gt += G[m - 1, q] * tau[q]
+    for q in range(ndof):
+        X[m - 1, q] += h * (-G[m - 1, q] + nu * gt * tau[q])
+
+
+@numba.njit(cache=True)
+def max_move(X, X0, period):
+    """max over images and coordinates of |min_image(X - X0)| (the authors' stopping measure)."""
+    ndof = X.shape[1]
+    d = np.empty(ndof)
+    worst = 0.0
+    for i in range(X.shape[0]):
+        displacement(X[i], X0[i], period, d)
+        for q in range(ndof):
+            a = abs(d[q])
+            if a > worst:
+                worst = a
+    return worst
+
+
+@numba.njit(cache=True)
+def row_abs_max(G, i):
+    worst = 0.0
+    for q in range(G.shape[1]):
+        a = abs(G[i, q])
+        if a > worst:
+            worst = a
+    return worst
+
+
+@numba.njit(cache=True)
+def all_finite(X, E):
+    for i in range(E.shape[0]):
+        if not math.isfinite(E[i]):
+            return False
+    for i in range(X.shape[0]):
+        for q in range(X.shape[1]):
+            if not math.isfinite(X[i, q]):
+                return False
+    return True
