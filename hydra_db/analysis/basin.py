@@ -147,10 +147,12 @@ def analyze_basin_curves(deltas, fraction, n_failed=None, minima=None, n_directi
 
 def basin_radius_analysis(potential, minima: Sequence[np.ndarray], deltas: Sequence[float], n_directions: int,
                           params: HSMParams, seed: int, processes: int | None = 1, minimum_ids: Sequence | None = None,
-                          progress: bool = False) -> BasinRadiusAnalysis:
+                          progress: bool = False, descend: Callable | None = None) -> BasinRadiusAnalysis:
     """Return-fraction curves of every minimum (in parallel over processes) and the suggested dist_ext.
 
     Each minimum gets its own child of ``SeedSequence(seed)``, so the result does not depend on ``processes``.
+    ``descend(potential, x0, params) -> result with .x, .success`` replaces the engine's descent (for
+    reference flows in tests); with it the work runs in this process.
     """
     deltas = check_grid(deltas, "perturbation grid (--deltas)", min_size=3)
     if len(minima) < MIN_MINIMA_BASIN:
@@ -160,10 +162,10 @@ def basin_radius_analysis(potential, minima: Sequence[np.ndarray], deltas: Seque
              for x, s in zip(minima, seeds)]
     processes = resolve_processes(processes, len(tasks))
     with Progress(len(tasks), "basin radius (minima)", enabled=progress) as bar:
-        if processes == 1:
+        if processes == 1 or descend is not None:
             curves = []
             for t in tasks:
-                curves.append(_curve_task(t))
+                curves.append(return_fractions(t[0], t[1], t[2], t[3], params, t[5], descend))
                 bar.advance()
         else:
             curves = run_pool(_curve_task, tasks, processes, bar)

@@ -1,0 +1,131 @@
+"""`hydra-db analyze ...`, `hydra-db tune`, `hydra-db plot ...` end to end on a stored paper2d run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hydra_db.analysis.dbread import load_run
+from hydra_db.cli import main
+from hydra_db.params import HSMParams
+
+from .conftest import build_run
+
+
+def run_cli(*argv) -> int:
+    return main([str(a) for a in argv])
+
+
+def read(path):
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def test_analyze_pairwise_from_the_store(paper2d_db, tmp_path, capsys):
+    assert run_cli("analyze", "pairwise", "--db", paper2d_db, "--out", tmp_path, "--no-progress") == 0
+    data = read(tmp_path / "pairwise.json")
+    assert (tmp_path / "pairwise.png").stat().st_size > 5000
+    run = load_run(paper2d_db)
+    sets = {s["kind"]: s for s in data["sets"]}
+    assert sets["minima"]["n_points"] == len(run.minima) and sets["saddles"]["n_points"] == len(run.saddles)
+    n = len(run.minima)
+    assert sets["minima"]["n_pairs"] == n * (n - 1) // 2 == sum(sets["minima"]["histogram"]["counts"])
+    # the stored minima are distinct under the run's tol, so the suggestion must keep them apart
+    assert data["suggested"]["tol_min"] < 10 ** min(sets["minima"]["log10_distances"])
+    assert data["suggested"]["tol"] == min(data["suggested"]["tol_min"], data["suggested"]["tol_sad"])
+    assert "suggested" in capsys.readouterr().out
+
+
+def test_analyze_basin_radius_from_the_store(paper2d_db, tmp_path):
+    assert run_cli("analyze", "basin-radius", "--db", paper2d_db, "--out", tmp_path, "--deltas", "0.1:1.2:12",
+                   "--n-directions", "8", "--processes", "1", "--no-progress") == 0
+    data = read(tmp_path / "basin-radius.json")
+    assert (tmp_path / "basin-radius.png").exists()
+    f = np.array(data["fraction"])
+    assert f.shape == (len(load_run(paper2d_db).minima), 12)
+    assert np.allclose(data["mean_fraction"], f.mean(axis=0))
+    assert data["suggested"]["dist_ext"] in data["deltas"]
+    assert f[:, 0].min() == 1.0  # a 0.1 kick stays inside every paper2d basin (nearest saddles are >= 0.58 away)
+
+
+def test_analyze_saddles_uses_the_stored_attempts(paper2d_db, tmp_path, capsys):
+    assert run_cli("analyze", "saddles", "--db", paper2d_db, "--out", tmp_path, "--grid", "4,8,12", "--no-progress") == 0
+    data = read(tmp_path / "saddles.json")
+    for name in ("saddles.png", "saddles-histograms.png", "saddles-efficiency.png", "saddles-barrier.png"):
+        assert (tmp_path / name).exists()
+    assert "no strings recomputed" in data["source"]
+    run = load_run(paper2d_db)
+    # recompute n_unique at K=12 directly from the stored attempt rows
+    for mid, counts in zip(data["minima"], data["n_unique"]):
+        stored = {sid for _, sid, _ in run.attempts[mid][:12] if sid is not None}
+        assert counts[-1] == len(stored)
+    K = np.array(data["K"])
+    n_unique = np.array([[len({sid for _, sid, _ in run.attempts[m][:k] if sid is not None}) for k in K]
+                         for m in data["minima"]])
+    assert np.allclose(data["efficiency"], (n_unique / K).mean(axis=0))
+    assert data["suggested"]["n_strings"] >= 1
+
+
+def test_plots_of_the_store(paper2d_db, tmp_path):
+    assert run_cli("plot", "disconnectivity", "--db", paper2d_db, "--out", tmp_path, "--levels", "10") == 0
+    tree = read(tmp_path / "disconnectivity.json")
+    run = load_run(paper2d_db, states=False)
+    assert tree["n_minima"] == len(run.minima)
+    leaves = [n for n in tree["nodes"] if n["leaf"]]
+    assert sorted(n["minima"][0] for n in leaves) == sorted(m.id for m in run.minima)
+    assert run_cli("plot", "network", "--db", paper2d_db, "--out", tmp_path) == 0
+    net = read(tmp_path / "network.json")
+    assert {n["id"] for n in net["nodes"]} == {m.id for m in run.minima}
+    assert run_cli("plot", "path", "1", "--db", paper2d_db, "--out", tmp_path) == 0
+    path = read(tmp_path / "path.json")
+    assert path["s"][0] == 0.0 and path["s"][-1] == pytest.approx(1.0)
+    assert np.all(np.diff(path["s"]) >= 0)
+    saddle = next(s for s in run.saddles if s.id == path["saddle_id"])
+    assert max(path["energy"]) == pytest.approx(saddle.energy, abs=1e-9)
+
+
+def test_tune_writes_a_parameter_file_explore_accepts(tmp_path, capsys):
+    out = tmp_path / "tune"
+    assert run_cli("tune", "--system", "paper2d", "--dist-ext", "0.3", "--n-minima", "2", "--grid", "4,8",
+                   "--deltas", "0.1:1.2:12", "--n-directions", "6", "--processes", "1", "--out", out,
+                   "--no-progress") == 0
+    p = HSMParams.from_file(str(out / "params.json"))
+    t = read(out / "tune.json")
+    assert t["suggested"]["dist_ext"] == p.dist_ext == read(out / "basin-radius.json")["suggested"]["dist_ext"]
+    assert t["suggested"]["n_strings"] == p.n_strings == read(out / "saddles.json")["suggested"]["n_strings"]
+    assert p.tol <= read(out / "pairwise.json")["suggested"]["tol"]  # rounded down to one significant digit
+    assert "explore --params" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ bad input
+def test_unknown_run_is_a_clear_error(paper2d_db, tmp_path, capsys):
+    assert run_cli("analyze", "pairwise", "--db", paper2d_db, "--run", "99", "--out", tmp_path) == 2
+    assert "no run 99" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("grid, message", [("", "at least 1"), ("8,4", "strictly increasing"), ("4,x", "cannot read"),
+                                           ("0.5,2", "integers")])
+def test_bad_string_grid_is_a_clear_error(paper2d_db, tmp_path, capsys, grid, message):
+    assert run_cli("analyze", "saddles", "--db", paper2d_db, "--grid", grid, "--out", tmp_path) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_delta_grid_is_a_clear_error(paper2d_db, tmp_path, capsys):
+    assert run_cli("analyze", "basin-radius", "--db", paper2d_db, "--deltas", "0.3,0.2,0.1", "--out", tmp_path) == 2
+    assert "strictly increasing" in capsys.readouterr().err
+
+
+def test_too_few_minima_says_how_many_are_needed(tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'one.db'}"
+    build_run(url, max_minima=1, n_strings=6)
+    assert run_cli("analyze", "saddles", "--db", url, "--grid", "3,6", "--stored-only", "--out", tmp_path) == 2
+    err = capsys.readouterr().err
+    assert "at least 2 minima with 6 stored string attempts" in err
+    # One explored paper2d minimum has 2 saddles on its basin boundary, so the run holds at most 3 minima
+    # and 2 saddles: too few for a pairwise histogram.
+    run = load_run(url)
+    assert len(run.minima) <= 3 and len(run.saddles) <= 2
+    assert run_cli("analyze", "pairwise", "--db", url, "--out", tmp_path) == 2
+    assert "needs at least 4 minima or 4 saddles" in capsys.readouterr().err
