@@ -94,27 +94,44 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
                    window: float, tol: float) -> int | None:
     """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
     from the indexed energy range only."""
+    from ..identity import state_distance  # imported here so the schema is usable without numerics
+
     rows = session.execute(
-        select(model.id, model.coords).where(
+        select(model.id, model.coords, model.rattlers).where(
             model.run_id == run_id, model.energy >= energy - window, model.energy <= energy + window
         )
     ).all()
-    from ..identity import state_distance  # imported here so the schema is usable without numerics
-
+    if not rows:
+        return None
+    mine = np.asarray(potential.rattler_mask(coords), dtype=bool)
     best_id, best_d = None, math.inf
-    for row_id, blob in rows:
-        d = state_distance(potential, coords, from_bytes(blob))
+    for row_id, blob, rattlers in rows:
+        # rattlers of either state are excluded (identity.py's convention)
+        exclude = mine | unpack_mask(rattlers, potential.n_particles)
+        d = state_distance(potential, coords, from_bytes(blob), exclude=exclude)
         if d <= tol and d < best_d:
             best_id, best_d = row_id, d
     return best_id
 
 
+def pack_mask(mask: np.ndarray) -> bytes:
+    return np.asarray(mask, dtype=bool).astype(np.uint8).tobytes()
+
+
+def unpack_mask(blob: bytes | None, n: int) -> np.ndarray:
+    if blob is None:
+        return np.zeros(n, dtype=bool)
+    return np.frombuffer(blob, dtype=np.uint8).astype(bool)
+
+
 def _identity_fields(potential, coords: np.ndarray) -> dict:
     from ..identity import contact_hash
 
+    mask = np.asarray(potential.rattler_mask(coords), dtype=bool)
     return {
         "contact_hash": contact_hash(potential, coords),
-        "n_rattlers": int(np.count_nonzero(potential.rattler_mask(coords))),
+        "n_rattlers": int(np.count_nonzero(mask)),
+        "rattlers": pack_mask(mask),
     }
 
 

@@ -116,6 +116,7 @@ class Minimum(Base):
     content_key: Mapped[int] = mapped_column(BigInteger)
     contact_hash: Mapped[str] = mapped_column(String(64))
     n_rattlers: Mapped[int] = mapped_column(Integer, default=0)
+    rattlers: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # uint8 per particle, 1 = rattler
     eigenvalues: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # lowest, ascending
     n_negative: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     n_zero: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
@@ -146,6 +147,7 @@ class Saddle(Base):
     dim: Mapped[int] = mapped_column(Integer)
     contact_hash: Mapped[str] = mapped_column(String(64))
     n_rattlers: Mapped[int] = mapped_column(Integer, default=0)
+    rattlers: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # uint8 per particle, 1 = rattler
     eigenvalues: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)
     n_negative: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     n_zero: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)

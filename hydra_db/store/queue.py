@@ -63,8 +63,9 @@ def _is_pg(session: Session) -> bool:
 def insert_ignore(session: Session, model, values: dict, conflict: list[str]) -> bool:
     """INSERT ... ON CONFLICT (conflict) DO NOTHING; True when a row was inserted."""
     ins = (pg_dialect.insert if _is_pg(session) else sqlite_dialect.insert)(model).values(**values)
-    result = session.execute(ins.on_conflict_do_nothing(index_elements=conflict))
-    return result.rowcount == 1
+    # RETURNING rather than rowcount: with implicit RETURNING the driver's rowcount is not reliable
+    row = session.execute(ins.on_conflict_do_nothing(index_elements=conflict).returning(model.id)).first()
+    return row is not None
 
 
 def task_seed(run_seed: int, minimum_content_key: int, string_index: int) -> int:

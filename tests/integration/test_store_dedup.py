@@ -1,0 +1,174 @@
+"""Uniqueness of stored states and the query plans of every hot-path statement."""
+
+from __future__ import annotations
+
+import math
+import re
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from sqlalchemy import event, select, text
+
+from hydra_db.store import open_db
+from hydra_db.store.dedup import StateRecord, content_key, energy_window, gershgorin_bound, insert_unique_minimum, insert_unique_saddle
+from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
+from hydra_db.store.queue import claim_task, heartbeat, reap_expired, run_finished, task_counts
+from hydra_db.store.read import iter_graph, page_edges, page_minima, run_status
+from hydra_db.store.results import ClimbRecord, DescentRecord, complete_climb, complete_descend
+from hydra_db.systems import get_system
+
+from test_queue import make_run
+
+TOL = 1e-2
+
+
+def _run(run_id, window=1e-3):
+    return SimpleNamespace(id=run_id, energy_window_min=window, energy_window_sad=window)
+
+
+def test_energy_window_follows_the_taylor_bound():
+    system = get_system("paper2d")
+    pot, x = system.potential, system.start
+    e0 = pot.energy(x)
+    w = energy_window(pot, x, e0, TOL)
+    lam = float(np.max(np.abs(np.linalg.eigvalsh(pot.hessian(x)))))
+    assert gershgorin_bound(pot.hessian(x)) >= lam - 1e-12
+    # every point within TOL of the (critical) start differs in energy by less than the window
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        d = rng.normal(size=2)
+        y = x + TOL * rng.uniform() * d / np.linalg.norm(d)
+        assert abs(pot.energy(y) - e0) <= w
+    assert w <= 2 * lam * TOL**2 + 1e-4 * TOL + 1e-9 * max(1, abs(e0)) + 1e-15
+
+
+def test_duplicates_within_tol_and_energy_window(db_url):
+    db = open_db(db_url, create=True)
+    pot = get_system("paper2d").potential
+    run_id = make_run(db, n_minima=0)
+    run = _run(run_id, window=1e-3)
+    x = np.array([0.3, -0.2])
+    a, new_a = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=1.0), depth=0, tol=TOL)
+    # within tol and energy window: the same minimum
+    b, new_b = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x + [0.006, 0.006], energy=1.0009),
+                        depth=0, tol=TOL)
+    # same energy, 2 tol away: a new minimum
+    c, new_c = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x + [0.02, 0.0], energy=1.0), depth=0, tol=TOL)
+    assert (new_a, new_b, new_c) == (True, False, True) and b == a and c != a
+    # saddles are deduplicated separately from minima
+    s, new_s = db.write(insert_unique_saddle, run, pot, StateRecord(coords=x, energy=1.0), found_from_minimum_id=a, tol=TOL)
+    assert new_s
+    assert db.read(lambda q: q.execute(select(Minimum.id)).scalars().all()) == sorted([a, c])
+    db.dispose()
+
+
+def test_duplicate_lowers_depth(sqlite_url):
+    db = open_db(sqlite_url, create=True)
+    pot = get_system("paper2d").potential
+    run = _run(make_run(db, n_minima=0))
+    x = np.array([0.5, 0.5])
+    a, _ = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=0.0), depth=4, tol=TOL)
+    db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=0.0), depth=2, tol=TOL)
+    db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=0.0), depth=3, tol=TOL)
+    assert db.read(lambda s: s.get(Minimum, a).depth) == 2
+    db.dispose()
+
+
+def test_periodic_images_are_duplicates(sqlite_url):
+    system = get_system("disks", n=8, phi=0.5, seed=1)
+    pot = system.potential
+    db = open_db(sqlite_url, create=True)
+    run = _run(make_run(db, n_minima=0))
+    x = np.array(system.start, dtype=float)
+    y = x.copy()
+    y[0] += 1.0  # particle 0 one box length away (unit box): the same configuration
+    y[3] -= 1.0
+    a, _ = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=0.5), depth=0, tol=TOL)
+    b, new = db.write(insert_unique_minimum, run, pot, StateRecord(coords=y, energy=0.5), depth=0, tol=TOL)
+    assert b == a and not new
+    stored = db.read(lambda s: np.frombuffer(s.get(Minimum, a).coords))
+    np.testing.assert_allclose(stored, pot.wrap(x))
+    assert content_key(pot.wrap(x)) == content_key(pot.wrap(y))
+    db.dispose()
+
+
+# -- query plans ---------------------------------------------------------------------------------
+def _capture(engine):
+    statements = []
+
+    @event.listens_for(engine, "before_cursor_execute")
+    def grab(conn, cursor, statement, parameters, context, executemany):
+        statements.append((statement, parameters))
+
+    return statements
+
+
+def _workflow(db, run_id, pot):
+    """One climb with a new saddle, one duplicate, a descent, heartbeat, reap, status, paging."""
+    rec_saddle = StateRecord(coords=np.array([0.4, 0.0]), energy=0.7, eigenvalues=np.array([-1.0, 2.0]),
+                             n_negative=1, n_zero=0, grad_max=1e-12, unstable_mode=np.array([1.0, 0.0]))
+    path = np.array([[0.0, 0.0], [0.2, 0.0], [0.4, 0.0]])
+    t = db.write(claim_task, run_id, "w", 30.0)
+    db.write(heartbeat, t, 30.0)
+    db.write(complete_climb, pot, t, ClimbRecord(outcome="not_converged", saddle=rec_saddle, path_images=path,
+                                                   path_energies=np.array([0.0, 0.3, 0.7])), worker_id="w", tol_sad=TOL)
+    t = db.write(claim_task, run_id, "w", 30.0)  # the descend task comes first
+    assert t.kind == "descend"
+    db.write(complete_descend, pot, t, DescentRecord(minimum=StateRecord(coords=np.array([0.9, 0.0]), energy=0.1),
+                                                       path_images=np.array([[0.4, 0.0], [0.65, 0.0], [0.9, 0.0]]), path_energies=np.array([0.7, 0.3, 0.1])),
+             tol_min=TOL)
+    t = db.write(claim_task, run_id, "w", 30.0)
+    db.write(complete_climb, pot, t, ClimbRecord(outcome="not_converged", saddle=rec_saddle, path_images=path,
+                                                   path_energies=np.array([0.0, 0.3, 0.7])), worker_id="w", tol_sad=TOL)
+    db.write(reap_expired, run_id)
+    db.read(run_finished, run_id)
+    db.read(task_counts, run_id)
+    page_minima(db, run_id, 0, 10, with_coords=True)
+    page_edges(db, run_id, 0, 10, with_paths=True)
+    list(iter_graph(db, run_id, page=2))
+
+
+def test_no_hot_path_statement_scans_a_table(sqlite_url):
+    db = open_db(sqlite_url, create=True)
+    pot = get_system("paper2d").potential
+    run_id = make_run(db, n_minima=1, n_strings=3)
+    w_statements = _capture(db.writer)
+    r_statements = _capture(db.reader)
+    _workflow(db, run_id, pot)
+    seen, scans = 0, []
+    with db.reader.connect() as conn:
+        for statement, params in w_statements + r_statements:
+            if not re.match(r"\s*(SELECT|UPDATE|DELETE|INSERT)", statement, re.I) or "sqlite_master" in statement:
+                continue
+            seen += 1
+            plan = conn.exec_driver_sql("EXPLAIN QUERY PLAN " + statement, params).all()
+            for row in plan:
+                detail = row[-1]
+                # any SCAN (even "USING INDEX": a walk over the whole index) reads a whole table; only
+                # SEARCH (an index range/equality lookup) is allowed, and constant rows
+                if detail.startswith("SCAN") and "CONSTANT ROW" not in detail:
+                    scans.append((statement.split()[0:6], detail))
+    assert seen > 20
+    assert scans == [], scans
+    db.dispose()
+
+
+def test_status_and_pages_after_workflow(db_url):
+    db = open_db(db_url, create=True)
+    pot = get_system("paper2d").potential
+    run_id = make_run(db, n_minima=1, n_strings=3)
+    _workflow(db, run_id, pot)
+    st = run_status(db, run_id)
+    assert st["minima"]["total"] == 2 and st["saddles"] == 1 and st["edges"] == 2
+    assert st["strings"] == {"new_saddle": 1, "duplicate": 1}
+    edges = page_edges(db, run_id, 0, 10, with_paths=True)
+    assert len(edges) == 2
+    for e in edges:
+        # every path runs from the minimum to the saddle
+        mins = {m["id"]: m for m in page_minima(db, run_id, 0, 10, with_coords=True)}
+        np.testing.assert_allclose(e["path"][0], np.ravel(mins[e["minimum_id"]]["coords"]))
+        np.testing.assert_allclose(e["path"][-1], [0.4, 0.0])
+        assert e["path_energies"][-1] == pytest.approx(0.7)
+        assert e["barrier"] == pytest.approx(0.7 - mins[e["minimum_id"]]["energy"])
+    db.dispose()
