@@ -9,6 +9,8 @@ per page), the one source ``hydra-db export`` also writes from:
   attributes from either (a test checks it). The file export builds the graph in memory and lets networkx
   write it; here elements are written as they come, because GraphML and GEXF only need the attribute keys
   up front. The keys are the store's known fields plus whatever a first sample of rows carries.
+  GEXF edge ids are the only difference: networkx numbers edges in its adjacency order, which a stream
+  cannot know in advance, so the stream uses the edge's database id.
 """
 
 from __future__ import annotations
@@ -194,7 +196,7 @@ def _gexf_pieces(db, run_id: int, page: int) -> Iterator[str]:
             out.append(f'          <attvalue for="{aid}" value={quoteattr(value)} />\n')
         return f"        <attvalues>\n{''.join(out)}        </attvalues>\n" if out else ""
 
-    section, edge_id = "nodes", 0
+    section = "nodes"
     yield "    <nodes>\n"
     for what, attrs in store_read.iter_graph(db, run_id, page=page):
         attrs = flat(attrs)
@@ -206,7 +208,8 @@ def _gexf_pieces(db, run_id: int, page: int) -> Iterator[str]:
             yield "    </nodes>\n    <edges>\n"
             section = "edges"
         src, dst = quoteattr(str(attrs.pop("source"))), quoteattr(str(attrs.pop("target")))
-        yield f'      <edge source={src} target={dst} id="{edge_id}">\n{attvalues("edge", attrs)}      </edge>\n'
-        edge_id += 1
+        # GEXF needs an edge id; networkx numbers edges in its adjacency order, which a stream cannot know
+        # in advance, so the database id is used (also kept as the db_id attribute)
+        yield f'      <edge source={src} target={dst} id="{attrs["db_id"]}">\n{attvalues("edge", attrs)}      </edge>\n'
     yield "    </nodes>\n    <edges>\n" if section == "nodes" else ""
     yield "    </edges>\n  </graph>\n</gexf>\n"

@@ -41,7 +41,7 @@ class ServiceSettings:
     status_window_min: int = 15
     network_max_minima: int = 2000
     page_size: int = 2000
-    worker_stale_s: float = 60.0
+    worker_stale_s: float = 120.0  # the workers' default lease; an idle worker heartbeats less often
     title: str = "hydra-db"
 
     def __post_init__(self) -> None:

@@ -155,7 +155,7 @@ function renderStatus(s) {
   $("c-minima-bar").querySelector(".b-progress").style.width = pct(m.in_progress);
   $("c-minima-sub").textContent = m.explored + " explored · " + m.in_progress + " in progress · " + m.unexplored + " unexplored";
   $("c-saddles").textContent = s.saddles;
-  $("c-edges").textContent = s.edges + " edges between distinct minima";
+  $("c-edges").textContent = s.connections + " join two minima · " + s.edges + " edges";
   const tasks = s.tasks || {};
   const active = (tasks.todo || 0) + (tasks.running || 0);
   $("c-tasks").textContent = active;
@@ -331,7 +331,7 @@ function drawNetwork() {
   }
 
   const gEdges = el("g", {}, svg), gNodes = el("g", {}, svg);
-  const radius = Math.max(2.5, Math.min(7, 120 / Math.sqrt(minima.length + 1)));
+  const radius = Math.max(2.5, Math.min(9, 160 / Math.sqrt(minima.length + 1)));
   for (const s of links) {
     const a = byId.get(s.minima[0]), b = byId.get(s.minima[1]);
     if (ui.layout === "coords" && s.xy) {  // through the saddle itself: the picture of the surface
@@ -358,15 +358,25 @@ function drawNetwork() {
     fmt(emin) + " … " + fmt(emax) + ' <span class="spacer"></span> dashed ring: not yet explored';
 }
 
+// Colours by rank (histogram equalisation): a surface whose corners climb steeply still shows its valleys.
+function surfaceRanks(surface) {
+  if (surface._rank) return surface._rank;
+  const flat = [];
+  surface.energy.forEach((row, j) => row.forEach((v, i) => flat.push([v === null ? Infinity : v, j, i])));
+  flat.sort((a, b) => a[0] - b[0]);
+  const rank = surface.energy.map(row => row.map(() => 1));
+  flat.forEach((item, k) => { rank[item[1]][item[2]] = k / Math.max(1, flat.length - 1); });
+  surface._rank = rank;
+  return rank;
+}
+
 function drawSurface(svg, surface, sx, sy) {
-  const nx = surface.x.length, ny = surface.y.length;
-  let lo = Infinity, hi = -Infinity;
-  for (const row of surface.energy) for (const v of row) { if (v < lo) lo = v; if (v > hi) hi = v; }
-  const g = el("g", {opacity: 0.35}, svg);
+  const nx = surface.x.length, ny = surface.y.length, rank = surfaceRanks(surface);
+  const g = el("g", {opacity: 0.4}, svg);
   const dxh = (surface.x[1] - surface.x[0]) / 2, dyh = (surface.y[1] - surface.y[0]) / 2;
   for (let j = 0; j < ny; j++) for (let i = 0; i < nx; i++) {
     const x0 = sx(surface.x[i] - dxh), x1 = sx(surface.x[i] + dxh), y0 = sy(surface.y[j] + dyh), y1 = sy(surface.y[j] - dyh);
-    el("rect", {x: x0, y: y0, width: x1 - x0 + 0.5, height: y1 - y0 + 0.5, fill: colour((surface.energy[j][i] - lo) / ((hi - lo) || 1))}, g);
+    el("rect", {x: x0, y: y0, width: x1 - x0 + 0.5, height: y1 - y0 + 0.5, fill: colour(rank[j][i])}, g);
   }
 }
 
@@ -407,7 +417,7 @@ function neighbourTable(box, m) {
 
 // A configuration to scale: disks with their radii in their box, periodic images where a disk crosses an
 // edge, contacts as lines; for a 2-D surface, the point on the surface.
-function drawConfiguration(svg, coords, contacts, rattlers) {
+function drawConfiguration(svg, coords, contacts, rattlers, trail) {
   clear(svg);
   const spec = ui.run.system_spec || {};
   if (isDisks(ui.run)) {
@@ -438,7 +448,7 @@ function drawConfiguration(svg, coords, contacts, rattlers) {
         el("title", {}, c).textContent = "particle " + i + " r = " + r + (rat.has(i) ? " (rattler)" : "") + (pinned.has(i) ? " (pinned)" : "");
       }
     }
-    const width = 0.12 * rmin;
+    const width = 0.05 * rmin;
     for (const [i, j] of contacts) {
       const [xi, yi] = pos(i), [xj, yj] = pos(j);
       let dx = xj - xi, dy = yj - yi;
@@ -448,14 +458,14 @@ function drawConfiguration(svg, coords, contacts, rattlers) {
       if (periodic) el("line", {class: "contact", x1: xj, y1: Ly - yj, x2: xj - dx, y2: Ly - (yj - dy), "stroke-width": width}, g);
     }
   } else if (coords.length === 2) {
-    drawPointOnSurface(svg, coords);
+    drawPointOnSurface(svg, coords, trail);
   } else {
     svg.setAttribute("viewBox", "0 0 300 40");
     el("text", {x: 6, y: 24, "font-size": 11, fill: "#6b7480"}, svg).textContent = coords.length + " coordinates (no picture for this system)";
   }
 }
 
-function drawPointOnSurface(svg, coords) {
+function drawPointOnSurface(svg, coords, trail) {
   const W = 300, H = 220;
   svg.setAttribute("viewBox", "0 0 " + W + " " + H);
   const s = ui.surface;
@@ -466,6 +476,9 @@ function drawPointOnSurface(svg, coords) {
   const sx = v => 30 + (v - x0) * scale, sy = v => H - 20 - (v - y0) * scale;
   if (s) drawSurface(svg, s, sx, sy);
   drawAxes(svg, linearScale(x0, x1, sx(x0), sx(x1)), linearScale(y0, y1, sy(y0), sy(y1)), {l: sx(x0), r: sx(x1), t: sy(y1), b: sy(y0)}, "", "");
+  if (trail && trail.length > 1) {
+    el("path", {d: trail.map((p, i) => (i ? "L" : "M") + sx(p[0]) + "," + sy(p[1])).join(""), fill: "none", stroke: "#2a6fdb", "stroke-width": 1.5}, svg);
+  }
   el("circle", {cx: sx(coords[0]), cy: sy(coords[1]), r: 5, fill: "#c8453b", stroke: "#fff", "stroke-width": 1.5, class: "point"}, svg);
   el("text", {x: sx(coords[0]) + 8, y: sy(coords[1]) - 6, "font-size": 10}, svg).textContent = "(" + fmt(coords[0], 4) + ", " + fmt(coords[1], 4) + ")";
 }
@@ -490,7 +503,7 @@ async function selectSaddle(id) {
     const caption = document.createElement("div"); caption.className = "muted";
     const show = () => {
       const i = Number(slider.value);
-      drawConfiguration(config, p.images[i], [], []);
+      drawConfiguration(config, p.images[i], [], [], p.images);
       caption.textContent = "image " + i + " of " + (p.images.length - 1) + ": s = " + fmt(p.s[i], 3) + ", E = " + fmt(p.energies[i]);
       const marker = chart.querySelector(".cursor");
       if (marker) { marker.setAttribute("cx", chart._x(p.s[i])); marker.setAttribute("cy", chart._y(p.energies[i])); }

@@ -1,0 +1,319 @@
+"""The JSON API over a database filled by a real exploration: every figure is checked against the store,
+the potential, or an independent computation."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import networkx as nx
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from hydra_db.store.arrays import from_bytes
+from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
+from hydra_db.systems import get_system
+
+
+def count(store_db, model, **where):
+    def q(s):
+        stmt = select(func.count()).select_from(model)
+        for k, v in where.items():
+            stmt = stmt.where(getattr(model, k) == v)
+        return s.execute(stmt).scalar_one()
+    return store_db.read(q)
+
+
+def all_rows(store_db, model, run_id):
+    return store_db.read(lambda s: s.execute(select(model).where(model.run_id == run_id).order_by(model.id)).scalars().all())
+
+
+def test_health_reports_database_and_mode(client):
+    body = client.get("/health").json()
+    assert body["status"] == "ok" and body["database"] == "ok"
+    assert body["writable"] is False
+
+
+def test_runs_list_matches_the_store(client, runs, store_db):
+    from hydra_db.store.read import list_runs
+
+    api = {r["id"]: r for r in client.get("/runs").json()}
+    stored = {r["id"]: r for r in list_runs(store_db)}
+    assert set(api) == set(stored) == set(runs.values())
+    for rid, r in stored.items():
+        assert api[rid]["system"] == r["system_name"]
+        assert api[rid]["parameters"] == r["params"]
+        assert api[rid]["method"] == r["method"] and api[rid]["state"] == r["state"]
+    assert api[runs["paper2d"]]["ndof"] == 2
+    assert api[runs["paper24"]]["ndof"] == 48
+    assert api[runs["paper24"]]["system_spec"]["kind"] == "soft_disks"
+    assert "positions" not in api[runs["paper24"]]["system_spec"]
+
+
+@pytest.mark.parametrize("system", ["paper2d", "paper24"])
+def test_status_counts_equal_the_tables(client, runs, store_db, system):
+    rid = runs[system]
+    s = client.get(f"/runs/{rid}/status").json()
+    m = s["minima"]
+    assert m["total"] == count(store_db, Minimum, run_id=rid) > 0
+    assert m["explored"] == count(store_db, Minimum, run_id=rid, explore_state="explored")
+    assert m["unexplored"] == count(store_db, Minimum, run_id=rid, explore_state="new")
+    assert m["in_progress"] == count(store_db, Minimum, run_id=rid, explore_state="exploring")
+    assert m["total"] == m["explored"] + m["unexplored"] + m["in_progress"]
+    assert s["saddles"] == count(store_db, Saddle, run_id=rid) > 0
+    assert s["edges"] == count(store_db, Edge, run_id=rid)
+    # connections: saddles with two edges, counted here the slow, obvious way
+    per_saddle = {}
+    for e in all_rows(store_db, Edge, rid):
+        per_saddle.setdefault(e.saddle_id, set()).add(e.minimum_id)
+    assert s["connections"] == sum(len(v) == 2 for v in per_saddle.values())
+    assert sum(s["tasks"].values()) == count(store_db, Task, run_id=rid)
+    assert s["tasks"]["done"] == count(store_db, Task, run_id=rid, state="done")
+    attempts = all_rows(store_db, StringAttempt, rid)
+    assert s["strings"]["total"] == len(attempts)
+    for outcome in {a.outcome for a in attempts}:
+        assert s["strings"]["outcomes"][outcome] == sum(a.outcome == outcome for a in attempts)
+    reached = sum(a.outcome in ("new_saddle", "duplicate") for a in attempts)
+    assert s["strings"]["saddle_rate"] == pytest.approx(reached / len(attempts))
+    # the exploration just ran: its minima were all found within the throughput window
+    assert sum(b["minima"] for b in s["throughput"]["minutes"]) == m["total"]
+    assert s["workers_alive"] == 0 and all(w["state"] == "stopped" for w in s["workers"])  # the worker has exited
+    assert len(s["workers"]) >= 1
+
+
+def walk(client, path, **params):
+    items, after, pages = [], None, 0
+    while True:
+        query = dict(params, **({"after": after} if after else {}))
+        page = client.get(path, params=query).json()
+        items += page["items"]
+        pages += 1
+        after = page["next_after"]
+        if after is None:
+            return items, pages
+
+
+@pytest.mark.parametrize("sort", ["energy", "id"])
+def test_minima_keyset_pages_cover_every_minimum_once(client, runs, store_db, sort):
+    rid = runs["paper24"]
+    stored = all_rows(store_db, Minimum, rid)
+    items, pages = walk(client, f"/runs/{rid}/minima", limit=3, sort=sort)
+    assert [i["id"] for i in items] == [m.id for m in sorted(stored, key=(lambda m: (m.energy, m.id)) if sort == "energy" else (lambda m: m.id))]
+    assert pages == math.ceil(len(stored) / 3) + (len(stored) % 3 == 0)  # a full last page is followed by an empty one at most
+    energies = [i["energy"] for i in items]
+    if sort == "energy":
+        assert energies == sorted(energies)
+
+
+def test_minima_filters_by_energy_and_state(client, runs, store_db):
+    rid = runs["paper24"]
+    stored = all_rows(store_db, Minimum, rid)
+    energies = sorted(m.energy for m in stored)
+    lo, hi = energies[1], energies[-2]
+    items, _ = walk(client, f"/runs/{rid}/minima", limit=1000, emin=lo, emax=hi)
+    assert {i["id"] for i in items} == {m.id for m in stored if lo <= m.energy <= hi}
+    items, _ = walk(client, f"/runs/{rid}/minima", state="explored")
+    assert {i["id"] for i in items} == {m.id for m in stored if m.explore_state == "explored"}
+
+
+def test_saddle_pages_cover_every_saddle(client, runs, store_db):
+    rid = runs["paper24"]
+    stored = all_rows(store_db, Saddle, rid)
+    items, _ = walk(client, f"/runs/{rid}/saddles", limit=2)
+    assert [i["id"] for i in items] == [s.id for s in sorted(stored, key=lambda s: (s.energy, s.id))]
+
+
+@pytest.mark.parametrize("system", ["paper2d", "paper24"])
+def test_minimum_detail_is_a_verified_minimum_of_the_potential(client, runs, store_db, system):
+    rid = runs[system]
+    potential = get_system(system).potential
+    for m in all_rows(store_db, Minimum, rid):
+        d = client.get(f"/runs/{rid}/minima/{m.id}").json()
+        x = np.array(d["coords"])
+        assert x.size == potential.ndof
+        assert d["energy"] == pytest.approx(potential.energy(x), rel=1e-12, abs=1e-12)
+        assert np.max(np.abs(potential.gradient(x))) < 1e-6  # a refined minimum
+        lowest = np.linalg.eigvalsh(potential.hessian(x))[:len(d["eigenvalues"])]
+        assert np.allclose(d["eigenvalues"], lowest, rtol=1e-6, atol=1e-8)
+        assert d["n_negative"] == 0
+        assert sorted(map(tuple, d["contacts"])) == sorted(map(tuple, potential.contact_pairs(x).tolist()))
+        assert d["rattlers"] == np.flatnonzero(potential.rattler_mask(x)).tolist()
+        for nb in d["neighbours"]:
+            saddle = client.get(f"/runs/{rid}/saddles/{nb['saddle_id']}").json()
+            assert nb["barrier"] == pytest.approx(saddle["energy"] - d["energy"])
+            if nb["minimum_id"] is not None and nb["minimum_id"] != m.id:
+                other = client.get(f"/runs/{rid}/minima/{nb['minimum_id']}").json()
+                assert nb["barrier_back"] == pytest.approx(saddle["energy"] - other["energy"])
+                assert set(saddle["minima"]) == {m.id, nb["minimum_id"]}
+
+
+def test_every_stored_saddle_is_index_one(client, runs, store_db):
+    rid = runs["paper24"]
+    potential = get_system("paper24").potential
+    for s in all_rows(store_db, Saddle, rid):
+        d = client.get(f"/runs/{rid}/saddles/{s.id}").json()
+        x = np.array(d["coords"])
+        ev = np.linalg.eigvalsh(potential.hessian(x))
+        assert d["n_negative"] == 1 == int(np.sum(ev < -1e-8))
+        assert d["eigenvalues"][0] < 0 < d["eigenvalues"][1]
+        minima = {mid: client.get(f"/runs/{rid}/minima/{mid}").json()["energy"] for mid in d["minima"]}
+        assert d["barriers"] == pytest.approx([d["energy"] - minima[mid] for mid in d["minima"]])
+        assert d["minima"][0] == s.found_from_minimum_id
+
+
+def test_path_runs_minimum_saddle_minimum_on_the_normalised_arclength(client, runs, store_db):
+    rid = runs["paper24"]
+    potential = get_system("paper24").potential
+    paths = all_rows(store_db, Path, rid)
+    assert paths
+    for path in paths:
+        p = client.get(f"/runs/{rid}/paths/{path.id}").json()
+        s, e, images = np.array(p["s"]), np.array(p["energies"]), np.array(p["images"])
+        assert s[0] == 0.0 and s[-1] == pytest.approx(1.0) and np.all(np.diff(s) > 0)
+        # arclength by minimum image, recomputed here
+        steps = [np.linalg.norm(potential.displacement(images[i], images[i + 1])) for i in range(len(images) - 1)]
+        assert p["arclength"] == pytest.approx(sum(steps))
+        assert np.allclose(e, potential.energy_batch(images), atol=1e-9)
+        saddle = client.get(f"/runs/{rid}/saddles/{path.saddle_id}").json()
+        assert e[p["saddle_index"]] == pytest.approx(saddle["energy"], abs=1e-8)
+        start = client.get(f"/runs/{rid}/minima/{path.minimum_id}").json()
+        assert e[0] == pytest.approx(start["energy"], abs=1e-8)
+        assert p["minima"][0] == path.minimum_id
+        if len(p["minima"]) == 2:
+            end = client.get(f"/runs/{rid}/minima/{p['minima'][1]}").json()
+            assert e[-1] == pytest.approx(end["energy"], abs=1e-8)
+            assert p["half_ids"] == sorted(p["half_ids"], key=lambda h: h != path.id)
+
+
+def test_graph_json_is_byte_identical_to_the_file_export(client, runs, store_db, tmp_path):
+    from hydra_db.store.read import export_graph
+
+    for rid in runs.values():
+        export_graph(store_db, rid, "json", str(tmp_path / "g.json"))
+        r = client.get(f"/runs/{rid}/graph", params={"format": "json"})
+        assert r.status_code == 200 and r.headers["content-type"].startswith("application/json")
+        assert r.content == (tmp_path / "g.json").read_bytes()
+
+
+@pytest.mark.parametrize("fmt,reader", [("graphml", nx.read_graphml), ("gexf", nx.read_gexf)])
+def test_graph_xml_holds_the_same_graph_as_the_file_export(client, runs, store_db, tmp_path, fmt, reader):
+    from hydra_db.store.read import export_graph
+
+    rid = runs["paper24"]
+    export_graph(store_db, rid, fmt, str(tmp_path / f"g.{fmt}"))
+    streamed = reader(io.BytesIO(client.get(f"/runs/{rid}/graph", params={"format": fmt}).content))
+    written = reader(str(tmp_path / f"g.{fmt}"))
+    assert dict(streamed.nodes(data=True)) == dict(written.nodes(data=True))
+    strip = lambda g: sorted((u, v, {k: w for k, w in d.items() if k != "id"}) for u, v, d in g.edges(data=True))
+    assert strip(streamed) == strip(written)  # GEXF edge ids are positional in networkx, database ids here
+    assert streamed.graph == written.graph
+    assert streamed.number_of_nodes() == count(store_db, Minimum, run_id=rid) + count(store_db, Saddle, run_id=rid)
+
+
+def test_route_is_the_minimax_path(client, runs, store_db):
+    from hydra_db.analysis.disconnectivity import merge_energies
+
+    rid = runs["paper24"]
+    g = nx.Graph()
+    minima = all_rows(store_db, Minimum, rid)
+    for m in minima:
+        g.add_node(("m", m.id), kind="minimum", energy=m.energy)
+    for s in all_rows(store_db, Saddle, rid):
+        g.add_node(("s", s.id), kind="saddle", energy=s.energy)
+    for e in all_rows(store_db, Edge, rid):
+        g.add_edge(("m", e.minimum_id), ("s", e.saddle_id))
+    merged = merge_energies(g)  # the analysis module's own union-find: the minimax saddle energy per pair
+    checked = 0
+    for a in minima:
+        for b in minima:
+            if a.id >= b.id:
+                continue
+            r = client.get(f"/runs/{rid}/route", params={"source": a.id, "target": b.id})
+            key = frozenset((("m", a.id), ("m", b.id)))
+            if key not in merged:
+                assert r.status_code == 404
+                continue
+            body = r.json()
+            assert body["highest_saddle_energy"] == pytest.approx(merged[key])
+            assert body["minima"][0] == a.id and body["minima"][-1] == b.id
+            assert len(body["steps"]) == len(body["minima"]) - 1
+            for step in body["steps"]:
+                sad = client.get(f"/runs/{rid}/saddles/{step['saddle_id']}").json()
+                assert {step["from_minimum"], step["to_minimum"]} == set(sad["minima"])
+            checked += 1
+    assert checked >= 3
+
+
+def test_route_to_itself_and_to_unknown_minima(client, runs):
+    rid = runs["paper2d"]
+    first = client.get(f"/runs/{rid}/minima", params={"limit": 1}).json()["items"][0]["id"]
+    same = client.get(f"/runs/{rid}/route", params={"source": first, "target": first}).json()
+    assert same["minima"] == [first] and same["steps"] == []
+    r = client.get(f"/runs/{rid}/route", params={"source": first, "target": 10**9})
+    assert r.status_code == 404 and "target" in r.json()["detail"]
+
+
+def test_network_and_disconnectivity_cover_every_minimum(client, runs, store_db):
+    for system, rid in runs.items():
+        net = client.get(f"/runs/{rid}/network").json()
+        n_min = count(store_db, Minimum, run_id=rid)
+        assert len(net["minima"]) == net["total_minima"] == n_min and not net["truncated"]
+        assert all(len(s["minima"]) >= 1 for s in net["saddles"])
+        assert (net["minima"][0]["xy"] is not None) == (system == "paper2d")
+        dg = client.get(f"/runs/{rid}/disconnectivity").json()
+        leaves = [n for n in dg["nodes"] if n["level"] == -1]
+        assert sorted(n["minimum_id"] for n in leaves) == sorted(m["id"] for m in net["minima"])
+        assert all(n["energy"] == pytest.approx(next(m["energy"] for m in net["minima"] if m["id"] == n["minimum_id"])) for n in leaves)
+    truncated = client.get(f"/runs/{runs['paper24']}/network", params={"max_minima": 2}).json()
+    assert truncated["truncated"] and len(truncated["minima"]) == 2
+    kept = {m["id"] for m in truncated["minima"]}
+    assert all(set(s["minima"]) <= kept for s in truncated["saddles"])
+
+
+def test_surface_grid_is_the_potential(client, runs):
+    rid = runs["paper2d"]
+    surf = client.get(f"/runs/{rid}/surface", params={"n": 12}).json()
+    assert len(surf["x"]) == len(surf["y"]) == 12 and len(surf["energy"]) == 12
+    potential = get_system("paper2d").potential
+    assert surf["energy"][3][7] == pytest.approx(potential.energy(np.array([surf["x"][7], surf["y"][3]])))
+    r = client.get(f"/runs/{runs['paper24']}/surface")
+    assert r.status_code == 422 and "2-D" in r.text
+
+
+@pytest.mark.parametrize("path,param", [
+    ("/runs/{rid}/minima?limit=0", "limit"), ("/runs/{rid}/minima?limit=1001", "limit"),
+    ("/runs/{rid}/minima?sort=size", "sort"), ("/runs/{rid}/minima?after=nonsense", "after"),
+    ("/runs/{rid}/minima?emin=2&emax=1", "emin"), ("/runs/{rid}/minima?emin=nan", "emin"),
+    ("/runs/{rid}/minima?state=lost", "state"), ("/runs/{rid}/saddles?after=1:x", "after"),
+    ("/runs/{rid}/minima?sort=id&after=0.5:3", "after"), ("/runs/{rid}/graph?format=pdf", "format"),
+    ("/runs/{rid}/route?source=1", "target"), ("/runs/{rid}/minima/abc", "minimum"),
+    ("/runs/0/status", "run"), ("/runs/{rid}/surface?n=3", "n"),
+])
+def test_bad_parameters_get_422_naming_the_parameter(client, runs, path, param):
+    r = client.get(path.format(rid=runs["paper2d"]))
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert any(param in err["loc"] for err in detail), detail
+
+
+@pytest.mark.parametrize("path", ["/runs/999/status", "/runs/999/minima", "/runs/{rid}/minima/999999", "/runs/{rid}/saddles/999999",
+                                  "/runs/{rid}/paths/999999", "/runs/999/graph", "/runs/999/route?source=1&target=2"])
+def test_unknown_ids_get_404(client, runs, path):
+    r = client.get(path.format(rid=runs["paper2d"]))
+    assert r.status_code == 404 and r.json()["detail"]
+
+
+def test_an_id_of_another_run_is_404(client, runs, store_db):
+    other = all_rows(store_db, Minimum, runs["paper24"])[0].id
+    assert client.get(f"/runs/{runs['paper2d']}/minima/{other}").status_code == 404
+
+
+def test_openapi_documents_the_read_endpoints(client):
+    spec = client.get("/openapi.json").json()
+    for p in ("/health", "/runs", "/runs/{run}/status", "/runs/{run}/minima", "/runs/{run}/minima/{minimum}",
+              "/runs/{run}/saddles", "/runs/{run}/saddles/{saddle}", "/runs/{run}/paths/{path}", "/runs/{run}/graph",
+              "/runs/{run}/route"):
+        assert p in spec["paths"], p
+    assert not any("pause" in p for p in spec["paths"])  # read-only service: no state-changing routes
+    assert client.get("/docs").status_code == 200
