@@ -68,10 +68,25 @@ def identity_distance(potential, a: np.ndarray, b: np.ndarray, masks: tuple | No
 
 
 def state_pairwise_distances(potential, points, progress: Progress | None = None) -> np.ndarray:
-    """Pairwise :func:`identity_distance` (per-particle minimum image, rattlers of either state excluded)."""
-    pts = [np.asarray(p, dtype=np.float64) for p in points]
-    masks = [np.asarray(potential.rattler_mask(p), dtype=bool) for p in pts]
-    return condensed(len(pts), lambda i, j: identity_distance(potential, pts[i], pts[j], (masks[i], masks[j])), progress)
+    """Pairwise :func:`identity_distance` (per-particle minimum image, rattlers of either state excluded),
+    condensed order, one vectorised row at a time (equal to the per-pair function; tested)."""
+    X = np.array([np.asarray(p, dtype=np.float64) for p in points]).reshape(len(points), potential.ndof)
+    n = X.shape[0]
+    masks = np.array([np.asarray(potential.rattler_mask(x), dtype=bool) for x in X]).reshape(n, potential.n_particles)
+    out = np.empty(n * (n - 1) // 2)
+    k = 0
+    for i in range(n - 1):
+        rest = X[i + 1:]
+        d = potential.displacement(np.broadcast_to(X[i], rest.shape), rest)
+        per_particle = np.sum(d.reshape(rest.shape[0], potential.n_particles, potential.dim) ** 2, axis=2)
+        keep = ~(masks[i] | masks[i + 1:])
+        out[k:k + rest.shape[0]] = np.sqrt(np.sum(per_particle * keep, axis=1))
+        k += rest.shape[0]
+        if progress is not None:
+            progress.advance()
+    if progress is not None and n:
+        progress.advance()
+    return out
 
 
 def log10_distances(distances: np.ndarray) -> np.ndarray:

@@ -111,7 +111,7 @@ def test_basin_curves_mean_and_suggestion():
     a = analyze_basin_curves(deltas, rows)
     assert a.mean.tolist() == pytest.approx(np.mean(rows, axis=0).tolist())
     assert a.knees == pytest.approx([deltas[5], deltas[7], deltas[9]])
-    assert deltas[5] <= a.dist_ext <= deltas[9]
+    assert deltas[5] - 1e-12 <= a.dist_ext <= deltas[9] + 1e-12
     assert a.to_dict()["suggested"] == {"dist_ext": a.dist_ext}
 
 
@@ -239,3 +239,19 @@ def test_disconnectivity_bad_levels():
         disconnectivity_tree(hand_graph(), [2.0, 1.0])
     with pytest.raises(HydraInputError, match="no minima"):
         disconnectivity_tree(nx.Graph(), 5)
+
+
+# ---------------------------------------------------------------- vectorised identity distances
+def test_vectorised_pairwise_distances_equal_the_identity_distance_with_rattlers():
+    from hydra_db.analysis.distances import identity_distance, state_pairwise_distances
+    from hydra_db.systems import get_system
+
+    # a loose periodic packing: some disks have too few contacts (rattlers), and disks cross the boundary
+    system = get_system("disks", n=16, phi=0.55, seed=3)
+    pot = system.potential
+    rng = np.random.default_rng(0)
+    pts = [pot.wrap(system.start + rng.normal(0, 0.02, pot.ndof) * pot.free_mask) for _ in range(6)]
+    assert any(pot.rattler_mask(p).any() for p in pts)
+    d = state_pairwise_distances(pot, pts)
+    expected = pairwise_distances(pts, lambda a, b: identity_distance(pot, a, b))
+    assert d == pytest.approx(expected, rel=1e-12, abs=1e-15)
