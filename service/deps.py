@@ -127,7 +127,7 @@ def potential_for(request: Request, run: Run):
     try:
         return request.app.state.potentials.get(run)
     except HydraInputError as exc:
-        raise HTTPException(status_code=422, detail=f"run {run.id}: its system spec cannot be rebuilt: {exc}") from None
+        raise HTTPException(status_code=409, detail=f"run {run.id}: its stored system spec cannot be rebuilt: {exc}") from None
 
 
 __all__ = ["open_database", "SessionDep", "RunDep", "BriefRunDep", "RunId", "SettingsDep", "require_token", "PotentialCache",

@@ -146,11 +146,11 @@ def _keyset(query, model, sort: str, cursor, limit: int):
     return query.order_by(model.id).limit(limit + 1)
 
 
-def _next_after(rows, sort: str, limit: int) -> str | None:
+def _next_after(rows, limit: int) -> str | None:
     if len(rows) <= limit:
         return None
     last = rows[limit - 1]
-    return encode_cursor(sort, last.energy, last.id)
+    return encode_cursor(last.energy, last.id)
 
 
 def minimum_summary(m: Minimum) -> schemas.MinimumSummary:
@@ -168,7 +168,7 @@ def minima_page(session: Session, run_id: int, *, limit: int, sort: str, cursor,
     if emax is not None:
         q = q.where(Minimum.energy <= emax)
     rows = session.execute(_keyset(q, Minimum, sort, cursor, limit)).scalars().all()
-    return schemas.MinimaPage(limit=limit, next_after=_next_after(rows, sort, limit),
+    return schemas.MinimaPage(limit=limit, next_after=_next_after(rows, limit),
                               items=[minimum_summary(m) for m in rows[:limit]])
 
 
@@ -240,7 +240,7 @@ def saddles_page(session: Session, run_id: int, *, limit: int, sort: str, cursor
         q = q.where(Saddle.energy <= emax)
     rows = session.execute(_keyset(q, Saddle, sort, cursor, limit)).scalars().all()
     ends = _saddle_minima(session, [s.id for s in rows[:limit]])
-    return schemas.SaddlesPage(limit=limit, next_after=_next_after(rows, sort, limit),
+    return schemas.SaddlesPage(limit=limit, next_after=_next_after(rows, limit),
                                items=[saddle_summary(s, ends.get(s.id, [])) for s in rows[:limit]])
 
 

@@ -11,7 +11,7 @@ from hydra_db.store.models import Minimum
 from .. import queries
 from ..deps import RunDep, SessionDep, potential_for
 from ..schemas import MinimaPage, MinimumDetail
-from .common import READ_RESPONSES, After, EnergyBound, Limit, ObjectId, SortKey, check_energy_range, decode_cursor, not_found
+from .common import READ_RESPONSES, After, EnergyBound, Limit, ObjectId, SortKey, decode_cursor, empty_energy_range, not_found
 
 router = APIRouter(tags=["minima"], responses=READ_RESPONSES)
 
@@ -22,8 +22,9 @@ def list_minima(run: RunDep, session: SessionDep, limit: Limit = 100, after: Aft
                 emin: EnergyBound = None, emax: EnergyBound = None,
                 state: Annotated[Literal["new", "exploring", "explored"] | None, Query(description="explore state")] = None) -> MinimaPage:
     """Minima in pages: pass `next_after` back as `after` for the next page (keyset paging, no OFFSET)."""
-    check_energy_range(emin, emax)
-    return queries.minima_page(session, run.id, limit=limit, sort=sort, cursor=decode_cursor(sort, after),
+    if empty_energy_range(emin, emax):
+        return MinimaPage(limit=limit, next_after=None, items=[])
+    return queries.minima_page(session, run.id, limit=limit, sort=sort, cursor=decode_cursor(after),
                                emin=emin, emax=emax, state=state)
 
 

@@ -6,14 +6,14 @@ from typing import Annotated
 
 import networkx as nx
 import numpy as np
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 
 from hydra_db.analysis.disconnectivity import disconnectivity_tree
 
 from .. import queries
 from ..deps import RunDep, SessionDep, SettingsDep, potential_for
-from ..schemas import DisconnectivityOut, NetworkOut, RunOut, StatusOut, SurfaceOut, TreeNode
-from .common import READ_RESPONSES, bad_param
+from ..schemas import DisconnectivityOut, Error, NetworkOut, RunOut, StatusOut, SurfaceOut, TreeNode
+from .common import READ_RESPONSES
 
 router = APIRouter(tags=["runs"], responses=READ_RESPONSES)
 
@@ -64,12 +64,12 @@ def run_disconnectivity(run: RunDep, session: SessionDep, settings: SettingsDep,
 
 
 @router.get("/runs/{run}/surface", response_model=SurfaceOut,
-            responses={422: {"description": "the run's system is not a 2-D surface"}})
+            responses={404: {"model": Error, "description": "no such run, or its system is not a 2-D surface"}})
 def run_surface(request: Request, run: RunDep, session: SessionDep, settings: SettingsDep,
                 n: Annotated[int, Query(ge=8, le=200, description="grid points per axis")] = 60) -> SurfaceOut:
     """Energy on a grid around the found minima and saddles, for systems with two coordinates."""
     if queries.run_ndof(run) != 2:
-        raise bad_param("path", "run", f"run {run.id} ({run.system_name}) is not a 2-D surface; no energy grid")
+        raise HTTPException(status_code=404, detail=f"run {run.id} ({run.system_name}) is not a 2-D surface; it has no energy grid")
     potential = potential_for(request, run)
     net = queries.network(session, run, settings.network_max_minima)
     pts = np.array([m.xy for m in net.minima] + [s.xy for s in net.saddles if s.xy] or [[0.0, 0.0]], dtype=float)

@@ -11,7 +11,7 @@ from hydra_db.store.models import Saddle
 from .. import queries
 from ..deps import RunDep, SessionDep, potential_for
 from ..schemas import SaddleDetail, SaddlesPage
-from .common import READ_RESPONSES, After, EnergyBound, Limit, ObjectId, SortKey, check_energy_range, decode_cursor, not_found
+from .common import READ_RESPONSES, After, EnergyBound, Limit, ObjectId, SortKey, decode_cursor, empty_energy_range, not_found
 
 router = APIRouter(tags=["saddles"], responses=READ_RESPONSES)
 
@@ -21,8 +21,9 @@ def list_saddles(run: RunDep, session: SessionDep, limit: Limit = 100, after: Af
                  sort: Annotated[SortKey, Query(description="energy (then id) or id")] = "energy",
                  emin: EnergyBound = None, emax: EnergyBound = None) -> SaddlesPage:
     """Saddles in pages: pass `next_after` back as `after` for the next page."""
-    check_energy_range(emin, emax)
-    return queries.saddles_page(session, run.id, limit=limit, sort=sort, cursor=decode_cursor(sort, after),
+    if empty_energy_range(emin, emax):
+        return SaddlesPage(limit=limit, next_after=None, items=[])
+    return queries.saddles_page(session, run.id, limit=limit, sort=sort, cursor=decode_cursor(after),
                                 emin=emin, emax=emax)
 
 

@@ -278,15 +278,20 @@ def test_surface_grid_is_the_potential(client, runs):
     potential = get_system("paper2d").potential
     assert surf["energy"][3][7] == pytest.approx(potential.energy(np.array([surf["x"][7], surf["y"][3]])))
     r = client.get(f"/runs/{runs['paper24']}/surface")
-    assert r.status_code == 422 and "2-D" in r.text
+    assert r.status_code == 404 and "2-D" in r.text
+
+
+def test_an_empty_energy_range_is_an_empty_page(client, runs):
+    page = client.get(f"/runs/{runs['paper2d']}/minima", params={"emin": 2, "emax": 1}).json()
+    assert page["items"] == [] and page["next_after"] is None
 
 
 @pytest.mark.parametrize("path,param", [
     ("/runs/{rid}/minima?limit=0", "limit"), ("/runs/{rid}/minima?limit=1001", "limit"),
     ("/runs/{rid}/minima?sort=size", "sort"), ("/runs/{rid}/minima?after=nonsense", "after"),
-    ("/runs/{rid}/minima?emin=2&emax=1", "emin"), ("/runs/{rid}/minima?emin=nan", "emin"),
+    ("/runs/{rid}/minima?emin=nan", "emin"), ("/runs/{rid}/minima?emax=inf", "emax"),
     ("/runs/{rid}/minima?state=lost", "state"), ("/runs/{rid}/saddles?after=1:x", "after"),
-    ("/runs/{rid}/minima?sort=id&after=0.5:3", "after"), ("/runs/{rid}/graph?format=pdf", "format"),
+    ("/runs/{rid}/minima?after=nan:3", "after"), ("/runs/{rid}/graph?format=pdf", "format"),
     ("/runs/{rid}/route?source=1", "target"), ("/runs/{rid}/minima/abc", "minimum"),
     ("/runs/0/status", "run"), ("/runs/{rid}/surface?n=3", "n"),
 ])
