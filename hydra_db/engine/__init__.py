@@ -11,7 +11,7 @@ Public API (see docs/ARCHITECTURE.md):
 The engine never imports storage, service or command code.
 """
 
-from .climb import ClimbingString, climb, extension_end, initial_string
+from .climbing import ClimbingString, climb, extension_end, initial_string
 from .descent import descend, descend_from_saddle
 from .hydra import hydra_step, string_seed
 from .results import (
@@ -23,7 +23,7 @@ from .results import (
     StringRecord,
     Verification,
 )
-from .verify import verify
+from .verification import verify
 
 __all__ = [
     "ClimbResult", "ClimbingString", "DescentResult", "HydraStepResult", "MinimizeResult", "Status", "StringRecord",

@@ -32,13 +32,17 @@ from .descent import check_positions, descend_along, resample_path, stiffness
 from .refine import refine_saddle
 from .results import ClimbResult, Status
 from .strings import INTERP_CODES
-from .verify import free_grad_max, verify
+from .verification import free_grad_max, verify
 
 # fast-method settings (measured on paper24, see benchmarks/bench_engine.py)
 FAST_STEP = 1.0  # Euler step in units of 1/lambda_max (non-oscillatory limit; stability limit is 2)
 HANDOFF_GTOL = 1e-2  # first hand-off when the climbing image's max |grad V| <= HANDOFF_GTOL * lambda_max**0 scale
 HANDOFF_ATTEMPTS = 4  # each failed hand-off tightens the threshold 10x
-HANDOFF_RADIUS = 0.25  # the refined saddle must lie within this fraction of dist_ext of the climbing image
+HANDOFF_RADIUS = 0.25
+FAST_INTEGRATOR = "rkl"  # "rkl" (Runge-Kutta-Legendre, stiffness-stabilised) or "euler"
+MOVE_CAP = 0.5  # RKL: no image moves more than MOVE_CAP * (dist_ext / (n_images - 1)) in one step
+H_CAP = 1.0  # RKL: largest time step (in units of the flow's time, i.e. of grad V)  # the refined saddle must lie within this fraction of dist_ext of the climbing image
+REFINE_MAX_ITER = 30  # a hand-off that has not converged after this many P-RFO steps started too far away
 
 
 def as_rng(seed) -> tuple[np.random.Generator, int | None]:
@@ -108,6 +112,13 @@ class ClimbingString:
                     float(self.params.tol_diff if tol_diff is None else tol_diff), int(n_step_max), self.interp,
                     float(handoff_gtol), self.energy_cap, self.min_length, self.counters)
 
+    def run_rkl(self, n_step_max: int, lam_max: float, move_cap: float, h_cap: float, handoff_gtol: float = 0.0) -> int:
+        """Like :meth:`run` with the RKL1 integrator (see loops.climb_rkl_loop)."""
+        loop = loops.compiled("climb_rkl", self.args)
+        return loop(self.fn, self.args, self.X, self.E, self.G, self.period, float(lam_max), float(move_cap),
+                    float(h_cap), float(self.params.nu), float(self.params.tol_diff), int(n_step_max), self.interp,
+                    float(handoff_gtol), self.energy_cap, self.min_length, self.counters)
+
     def irun(self, n_step_max: int | None = None):
         """Generator: one step per iteration (ASE ``irun`` style); yields (step, code or None)."""
         limit = self.params.n_step_max if n_step_max is None else n_step_max
@@ -158,9 +169,10 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
         check = None
     else:
         lam_max = max(stiffness(potential, x_min)[1], stiffness(potential, x_end)[1])
-        h = max(FAST_STEP / lam_max, paper_h) if np.isfinite(lam_max) and lam_max > 0 else paper_h
-        string = ClimbingString(potential, X, params, h, e_cap)
-        code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params)
+        if not (np.isfinite(lam_max) and lam_max > 0):
+            lam_max = 1.0 / paper_h
+        string = ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap)
+        code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params, lam_max)
     timings["climb_s"] = time.perf_counter() - t0
     steps_climb = string.steps
 
@@ -232,7 +244,7 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
                        back.grad_calls)
 
 
-def _fast_climb(potential, string: ClimbingString, x_min, params):
+def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     HANDOFF_RADIUS * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
     resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
@@ -242,13 +254,17 @@ def _fast_climb(potential, string: ClimbingString, x_min, params):
     failure = None
     for attempt in range(HANDOFF_ATTEMPTS + 1):
         final = attempt == HANDOFF_ATTEMPTS
-        code = string.run(params.n_step_max, handoff_gtol=0.0 if final else gtol)
+        if FAST_INTEGRATOR == "rkl":
+            code = string.run_rkl(params.n_step_max, lam_max, MOVE_CAP * params.dist_ext / (params.n_images - 1),
+                                  H_CAP, handoff_gtol=0.0 if final else gtol)
+        else:
+            code = string.run(params.n_step_max, handoff_gtol=0.0 if final else gtol)
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
         tau = potential.displacement(string.X[-1], string.X[-2])
         ref = refine_saddle(potential, start, tau, params.refine_tol, trust=0.05 * params.dist_ext,
-                            max_trust=0.1 * params.dist_ext, max_distance=radius)
+                            max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER)
         iters += ref.iterations
         calls += ref.grad_calls
         if ref.converged:

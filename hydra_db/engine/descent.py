@@ -17,16 +17,24 @@ import numpy as np
 from ..errors import HydraInputError
 from . import loops
 from .adapter import kernel_of, period_of
+from .linalg import eigvalsh
 from .refine import refine_minimum
 from .results import DescentResult, MinimizeResult, Status
 from .strings import INTERP_CODES, INTERP_LINEAR, reinterpolate
-from .verify import free_grad_max, verify
+from .verification import free_grad_max, verify
 
 # A configuration with energy below this and zero Hessian modes is an unjammed packing (flat zero-energy
 # region): there is no isolated minimum to converge to.
 UNJAMMED_ENERGY = 1e-14
 # Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * max(1, lambda_max).
 HANDOFF_REL = 1e-5
+# ... and once it is at most PEAK_FRAC of the largest gradient met on the way (a descent from next to a saddle
+# starts with a tiny gradient and must first fall off the saddle)
+PEAK_FRAC = 0.1
+# Fast descents integrate the flow with RKL1 (see loops.climb_rkl_loop): no step moves the point more than
+# FLOW_MOVE_CAP * dist_ext / (n_images - 1), and no time step exceeds FLOW_H_CAP.
+FLOW_MOVE_CAP = 0.5
+FLOW_H_CAP = 1.0
 # Points kept along a descent trajectory before re-sampling it to mep_images images.
 PATH_BUFFER = 4096
 
@@ -47,17 +55,8 @@ def check_positions(potential, x, name: str = "x") -> np.ndarray:
 
 def stiffness(potential, x) -> tuple[float, float]:
     """(lambda_min, lambda_max) of the free-DOF Hessian at x."""
-    lam = np.linalg.eigvalsh(potential.hessian(x))
+    lam = eigvalsh(potential.hessian(x))
     return float(lam[0]), float(lam[-1])
-
-
-def flow_step(potential, x, params) -> float:
-    """Explicit-Euler step for the steepest-descent flow near x: 1.5/lambda_max (stable below 2/lambda_max)."""
-    lam_max = stiffness(potential, x)[1]
-    paper_h = params.dt * params.paper_grad_scale
-    if not np.isfinite(lam_max) or lam_max <= 0.0:
-        return paper_h
-    return max(1.5 / lam_max, paper_h)
 
 
 def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
@@ -71,12 +70,13 @@ def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds):
+def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0, lam_max=0.0, move_cap=0.0):
     fn, args = kernel_of(potential)
     path = np.empty((PATH_BUFFER, potential.ndof))
     counters = np.zeros(3, dtype=np.int64)
-    code = loops.compiled("flow", args)(fn, args, x, float(h), float(gtol), float(tol_move), int(n_step_max),
-                                        float(record_ds), path, counters)
+    code = loops.compiled("flow", args)(fn, args, x, float(h), float(lam_max), float(move_cap), float(gtol),
+                                        float(peak_frac), float(tol_move), int(n_step_max), float(record_ds), path,
+                                        counters)
     return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
 
 
@@ -102,12 +102,13 @@ def _descend_point(potential, x, params, record_ds=0.0):
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
     lam_max = max(stiffness(potential, x)[1], 1.0)
-    h = flow_step(potential, x, params)
     gtol = HANDOFF_REL * lam_max
+    move_cap = FLOW_MOVE_CAP * params.dist_ext / (params.n_images - 1)
     steps = calls = 0
     trajs = []
     for attempt in range(4):
-        code, s, c, traj = _flow(potential, x, h, max(gtol, params.refine_tol), 0.0, n_step_max - steps, record_ds)
+        code, s, c, traj = _flow(potential, x, FLOW_H_CAP, max(gtol, params.refine_tol), 0.0, n_step_max - steps,
+                                 record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
         steps += s
         calls += c
         trajs.append(traj)

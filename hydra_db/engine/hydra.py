@@ -14,10 +14,10 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from .climb import as_rng, climb, state_gap
+from .climbing import as_rng, climb, state_gap
 from .descent import check_positions, descend_from_saddle
 from .results import HydraStepResult, Status, StringRecord
-from .verify import free_grad_max
+from .verification import free_grad_max
 
 # Below this many expected CPU-seconds of climbing, a process pool (spawn + numba compile, ~2-4 s per worker)
 # costs more than it saves; the fast method climbs in milliseconds, so it runs serially unless asked.

@@ -26,6 +26,7 @@ from .strings import (
     max_move,
     reinterpolate,
     row_abs_max,
+    string_force,
 )
 
 CODE_CONVERGED = 0
@@ -88,6 +89,99 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
     return CODE_MAX_STEPS
 
 
+def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_diff, n_step_max, interp,
+                   handoff_gtol, energy_cap, min_length, counters):
+    """The fast method's climb: the same climbing-string flow as :func:`climb_loop`, integrated by the first-order
+    Runge-Kutta-Legendre scheme RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102 (2012); J. Comput. Phys. 257, 594
+    (2014)) instead of explicit Euler.
+
+    RKL1 with s stages is stable for h * lambda_max <= s^2 + s at s gradient evaluations per step, so the step is
+    not tied to the stiffest contact: h is set by accuracy (no image moves more than ``move_cap`` per step,
+    h <= ``h_cap``) and s by stability (s^2 + s >= 1.25 h lambda_max). s = 1 is explicit Euler. A step in which
+    an image moves more than 4x what the force predicts (lambda_max was underestimated: a new stiff contact) is
+    undone and lambda_max doubled. Re-interpolation, the monotonicity cut and the stopping tests follow every
+    step exactly as in climb_loop.
+    """
+    m = X.shape[0]
+    ndof = X.shape[1]
+    tau = np.empty(ndof)
+    X0 = np.empty_like(X)
+    E0 = np.empty_like(E)
+    G0 = np.empty_like(G)
+    Xn = np.empty_like(X)
+    Yp = np.empty_like(X)
+    Ypp = np.empty_like(X)
+    F = np.empty_like(X)
+    Es = np.empty_like(E)
+    Gs = np.empty_like(G)
+    e_limit = E[0] + energy_cap
+    lam = lam_max
+    while counters[0] < n_step_max:
+        string_force(X, G, m, nu, period, tau, F)
+        fmax = 0.0
+        for i in range(1, m):
+            a = row_abs_max(F, i)
+            if a > fmax:
+                fmax = a
+        h = h_cap
+        if fmax > 0.0 and move_cap / fmax < h:
+            h = move_cap / fmax
+        s = 1
+        while s * s + s < 1.25 * h * lam:
+            s += 1
+        w1 = 2.0 / (s * s + s)
+        X0[:, :] = X
+        E0[:] = E
+        G0[:, :] = G
+        # stage 1 from the force at X; stages j >= 2 by the Legendre three-term recurrence
+        Ypp[:, :] = X
+        for i in range(1, m):
+            for q in range(ndof):
+                Yp[i, q] = X[i, q] + w1 * h * F[i, q]
+        Yp[0, :] = X[0]
+        for j in range(2, s + 1):
+            fn(Yp, Es, Gs, args)
+            counters[1] += m
+            string_force(Yp, Gs, m, nu, period, tau, F)
+            mu = (2.0 * j - 1.0) / j
+            nuj = (1.0 - j) / j
+            for i in range(1, m):
+                for q in range(ndof):
+                    y = mu * Yp[i, q] + nuj * Ypp[i, q] + mu * w1 * h * F[i, q]
+                    Ypp[i, q] = Yp[i, q]
+                    Yp[i, q] = y
+        X[:, :] = Yp
+        moved = max_move(X, X0, period)
+        if not moved <= 4.0 * h * fmax + 1e-300 or not all_finite(X, E):
+            X[:, :] = X0
+            E[:] = E0
+            G[:, :] = G0
+            lam *= 2.0
+            if lam > 1e300:
+                return CODE_RUNAWAY
+            continue
+        length = reinterpolate(X, m, m, period, interp, Xn)
+        X[:, :] = Xn
+        counters[0] += 1
+        _evaluate(fn, args, X, E, G, counters)
+        if not all_finite(X, E) or E[m - 1] > e_limit:
+            return CODE_RUNAWAY
+        if length < min_length:
+            return CODE_COLLAPSED
+        k = first_cut(E, m)
+        if k >= 0:
+            counters[2] += 1
+            reinterpolate(X, k + 1, m, period, interp, Xn)
+            X[:, :] = Xn
+            _evaluate(fn, args, X, E, G, counters)
+            continue
+        if max_move(X, X0, period) < tol_diff:
+            return CODE_CONVERGED
+        if handoff_gtol > 0.0 and row_abs_max(G, m - 1) < handoff_gtol:
+            return CODE_HANDOFF
+    return CODE_MAX_STEPS
+
+
 def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_step_max, interp, counters):
     """The authors' descent string: image 0 fixed (the saddle), images 1..m-1 descend (the last one free),
     re-interpolation each step; stop when no image moves more than tol_diff and the last image's scaled
@@ -113,12 +207,16 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
     return CODE_MAX_STEPS
 
 
-def flow_loop(fn, args, x, h, gtol, tol_move, n_step_max, record_ds, path, counters):
-    """Steepest descent x' = -grad V by explicit Euler with step h, in place on x (ndof,).
+def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max, record_ds, path, counters):
+    """Steepest descent x' = -grad V, in place on x (ndof,): explicit Euler with step h when lam_max <= 0, else
+    RKL1 (see climb_rkl_loop) with time step min(h, move_cap / max|grad V|) and as many stages as stability at
+    lam_max needs.
 
-    Stops when max |grad V| <= gtol (CODE_CONVERGED) or, if tol_move > 0, when the step moves no coordinate
-    more than tol_move. An energy increase halves h and retries the step (explicit Euler decreases the energy
-    below the stability limit, so an increase means h was too large for the local curvature). Points at
+    Stops (CODE_CONVERGED) when max |grad V| <= gtol and also <= peak_frac times the largest max |grad V| met so
+    far -- so a start next to a saddle, where the gradient is small, first has to fall off it -- or, if
+    tol_move > 0, when the step moves no coordinate more than tol_move. An energy increase halves h (Euler) or
+    doubles lam_max (RKL) and retries the step: below the stability limit both decrease the energy, so an
+    increase means the step was too large for the local curvature. Points at
     least ``record_ds`` apart (Euclidean, unwrapped trajectory) are recorded into ``path``; the number of rows
     written is returned in counters[2] (the last row is always the final point).
     """
@@ -129,6 +227,9 @@ def flow_loop(fn, args, x, h, gtol, tol_move, n_step_max, record_ds, path, count
     Xt = np.empty((1, ndof))
     Et = np.empty(1)
     Gt = np.empty((1, ndof))
+    Yp = np.empty((1, ndof))
+    Ypp = np.empty((1, ndof))
+    lam = lam_max
     fn(X, E, G, args)
     counters[1] += 1
     n_rec = 0
@@ -136,29 +237,60 @@ def flow_loop(fn, args, x, h, gtol, tol_move, n_step_max, record_ds, path, count
     n_rec = 1
     last = x.copy()
     cap = path.shape[0]
+    peak = 0.0
     while True:
         if not (math.isfinite(E[0])):
             counters[2] = n_rec
             return CODE_RUNAWAY
         gmax = row_abs_max(G, 0)
-        if gmax <= gtol:
+        if gmax > peak:
+            peak = gmax
+        if gmax <= gtol and gmax <= peak_frac * peak:
             code = CODE_CONVERGED
             break
         if counters[0] >= n_step_max:
             code = CODE_MAX_STEPS
             break
-        for q in range(ndof):
-            Xt[0, q] = X[0, q] - h * G[0, q]
+        hs = h
+        if lam > 0.0:
+            if gmax > 0.0 and move_cap / gmax < hs:
+                hs = move_cap / gmax
+            st = 1
+            while st * st + st < 1.25 * hs * lam:
+                st += 1
+            w1 = 2.0 / (st * st + st)
+            for q in range(ndof):
+                Ypp[0, q] = X[0, q]
+                Yp[0, q] = X[0, q] - w1 * hs * G[0, q]
+            for j in range(2, st + 1):
+                fn(Yp, Et, Gt, args)
+                counters[1] += 1
+                mu = (2.0 * j - 1.0) / j
+                nuj = (1.0 - j) / j
+                for q in range(ndof):
+                    y = mu * Yp[0, q] + nuj * Ypp[0, q] - mu * w1 * hs * Gt[0, q]
+                    Ypp[0, q] = Yp[0, q]
+                    Yp[0, q] = y
+            Xt[0, :] = Yp[0]
+        else:
+            for q in range(ndof):
+                Xt[0, q] = X[0, q] - hs * G[0, q]
         fn(Xt, Et, Gt, args)
         counters[1] += 1
         if not Et[0] <= E[0] + 1e-14 * abs(E[0]):
-            h *= 0.5
-            if h < 1e-300:
-                counters[2] = n_rec
-                return CODE_RUNAWAY
+            if lam > 0.0:
+                lam *= 2.0
+                if lam > 1e300:
+                    counters[2] = n_rec
+                    return CODE_RUNAWAY
+            else:
+                h *= 0.5
+                if h < 1e-300:
+                    counters[2] = n_rec
+                    return CODE_RUNAWAY
             continue
         counters[0] += 1
-        moved = h * gmax
+        moved = hs * gmax
         X[0, :] = Xt[0]
         E[0] = Et[0]
         G[0, :] = Gt[0]
@@ -190,14 +322,16 @@ _IV = types.int64[::1]
 def _signature(name, kt, at):
     if name == "climb":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _IV)
+    if name == "climb_rkl":
+        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _IV)
     if name == "descent_string":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _IV)
     if name == "flow":
-        return _I8(kt, at, _V, _F8, _F8, _F8, _I8, _F8, _M, _IV)
+        return _I8(kt, at, _V, _F8, _F8, _F8, _F8, _F8, _F8, _I8, _F8, _M, _IV)
     raise KeyError(name)
 
 
-_PY_LOOPS = {"climb": climb_loop, "descent_string": descent_string_loop, "flow": flow_loop}
+_PY_LOOPS = {"climb": climb_loop, "climb_rkl": climb_rkl_loop, "descent_string": descent_string_loop, "flow": flow_loop}
 
 
 @functools.lru_cache(maxsize=None)
@@ -208,4 +342,13 @@ def _compiled(name: str, args_type):
 
 def compiled(name: str, args):
     """The cached compiled loop ``name`` ('climb', 'descent_string', 'flow') for a kernel whose args are ``args``."""
-    return _compiled(name, numba.typeof(args))
+    # numba.typeof of a tuple of arrays costs ~100 us; remember it per args object (kept alive in the entry)
+    key = (name, id(args))
+    entry = _BY_ARGS_ID.get(key)
+    if entry is None or entry[0] is not args:
+        entry = (args, _compiled(name, numba.typeof(args)))
+        _BY_ARGS_ID[key] = entry
+    return entry[1]
+
+
+_BY_ARGS_ID: dict = {}

@@ -11,11 +11,14 @@ Banerjee, Adams, Simons & Shepard, J. Phys. Chem. 89, 52 (1985).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from .verify import zero_threshold
+from .linalg import eigh
+from .verification import zero_threshold
 
 
 @dataclass(frozen=True)
@@ -29,26 +32,31 @@ class Refinement:
     message: str
 
 
-def _lowest_rfo_shift(lam: np.ndarray, F: np.ndarray) -> float:
-    """The root lambda < min(lam) of lambda = sum F_i^2 / (lambda - lam_i) (RFO minimisation shift)."""
-    if lam.size == 0:
+@numba.njit(cache=True)
+def _rfo_f(l, lam, F2):
+    acc = l
+    for i in range(lam.shape[0]):
+        acc -= F2[i] / (l - lam[i])
+    return acc
+
+
+@numba.njit(cache=True)
+def _lowest_rfo_shift(lam, F):
+    """The root lambda < min(lam) of lambda = sum F_i^2 / (lambda - lam_i) (RFO minimisation shift), by bisection:
+    the left side minus the right side increases monotonically on (-inf, min lam)."""
+    if lam.shape[0] == 0:
         return 0.0
-    lo_bound = float(lam.min())
     F2 = F * F
+    lo_bound = lam.min()
     hi = lo_bound - 1e-14 * max(1.0, abs(lo_bound))
-    # f(l) = l - sum F^2/(l - lam) increases on (-inf, min lam); bracket from below
-    lo = min(lo_bound, 0.0) - 1.0 - float(np.sqrt(F2.sum()))
-
-    def f(l):
-        return l - float(np.sum(F2 / (l - lam)))
-
-    while f(lo) > 0.0:
+    lo = min(lo_bound, 0.0) - 1.0 - math.sqrt(F2.sum())
+    while _rfo_f(lo, lam, F2) > 0.0:
         lo = 2.0 * lo - 1.0
-    if f(hi) < 0.0:  # F on the lowest mode is ~0: the shift is pinned at (just below) min(lam)
+    if _rfo_f(hi, lam, F2) < 0.0:  # F on the lowest mode is ~0: the shift sits just below min(lam)
         return min(hi, 0.0)
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if f(mid) > 0.0:
+        if _rfo_f(mid, lam, F2) > 0.0:
             hi = mid
         else:
             lo = mid
@@ -79,7 +87,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        lam, V = np.linalg.eigh(potential.hessian(x))
+        lam, V = eigh(potential.hessian(x))
         F = V.T @ gf
         if follow is None:
             k = 0
@@ -95,7 +103,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         denom_k = lam[k] - lam_p
         step_coef[k] = -F[k] / denom_k if denom_k != 0.0 else 0.0
         if active.any():
-            lam_n = _lowest_rfo_shift(lam[active], F[active])
+            lam_n = _lowest_rfo_shift(np.ascontiguousarray(lam[active]), np.ascontiguousarray(F[active]))
             step_coef[active] = -F[active] / (lam[active] - lam_n)
         step = V @ step_coef
         length = float(np.linalg.norm(step))
@@ -137,7 +145,7 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50) 
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        lam, V = np.linalg.eigh(potential.hessian(x))
+        lam, V = eigh(potential.hessian(x))
         thr = zero_threshold(lam)
         if np.any(lam < -thr):
             return Refinement(False, x, energy, gmax, it, calls, "negative curvature")

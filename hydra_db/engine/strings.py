@@ -235,3 +235,21 @@ def all_finite(X, E):
             if not math.isfinite(X[i, q]):
                 return False
     return True
+
+
+@numba.njit(cache=True)
+def string_force(X, G, m, nu, period, tau, F):
+    """F = the climbing-string force field at X given gradients G: -G for images 1..m-2, Eq. 1 for image m-1
+    (tangent from the minimum-image difference to image m-2), 0 for the fixed image 0."""
+    ndof = X.shape[1]
+    climbing_tangent(X, m, period, tau)
+    for q in range(ndof):
+        F[0, q] = 0.0
+    for i in range(1, m - 1):
+        for q in range(ndof):
+            F[i, q] = -G[i, q]
+    gt = 0.0
+    for q in range(ndof):
+        gt += G[m - 1, q] * tau[q]
+    for q in range(ndof):
+        F[m - 1, q] = -G[m - 1, q] + nu * gt * tau[q]

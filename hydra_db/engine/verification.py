@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .linalg import eigh
 from .results import Status, Verification
 
 # |lambda| <= ZERO_REL * max(1, max |lambda|) counts as a zero mode: rounding in an analytic Hessian is
@@ -47,7 +48,7 @@ def verify(potential, x, expected_index: int, grad_tol: float | None = None) -> 
     if not (np.all(np.isfinite(H)) and np.isfinite(energy) and np.isfinite(gmax)):
         return Verification(Status.RUNAWAY, "non-finite energy, gradient or Hessian", expected_index, -1, -1, -1, 0,
                             gmax, float("nan"), np.full(potential.nfree, np.nan))
-    lam, vec = np.linalg.eigh(H)
+    lam, vec = eigh(H)
     n_neg, n_zero, n_pos, tol = classify(lam)
     n_rat = rattler_dof(potential, x)
     mode = np.zeros(potential.ndof)
