@@ -5,8 +5,16 @@ that returns (identity distance to the minimum at most ``tol_min``) is recorded 
 directions are used at every delta of one minimum (common random numbers), so a curve is smooth in delta
 and its knee is not moved by sampling noise from one delta to the next.
 
-Directions are uniform on the unit sphere of the free DOF of the non-rattler particles: rattlers are left
-out of the identity distance, so a displacement of a rattler is not a displacement of the state.
+Perturbations are made the way the strings are extended (``params.extend``), since dist_ext is the length of
+that extension and must keep the string's end in the basin:
+
+- ``random``: uniform on the unit sphere of the free DOF of the non-rattler particles;
+- ``particle`` (the authors' code, the default): one random free non-rattler particle moved by delta in a
+  uniformly random direction.
+
+Rattlers are left out of the identity distance, so a displacement of a rattler is not a displacement of the
+state. The end point of every converged descent is kept (``endpoints``): the returning ones are degenerate
+copies of the minimum, which the pairwise-distance experiment needs.
 
 The suggested ``dist_ext`` is the knee (Kneedle, :mod:`hydra_db.analysis.knee`) of the mean curve: the delta
 beyond which the returning fraction falls fast (the paper's thick red line and dashed line at 0.16).
@@ -31,8 +39,18 @@ from .progress import Progress
 MIN_MINIMA_BASIN = 1
 
 
-def perturbation_directions(potential, x_min: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, ndof) unit vectors, uniform over the free DOF of non-rattler particles, zero elsewhere."""
+PERTURBATIONS = ("random", "particle")
+
+
+def perturbation_directions(potential, x_min: np.ndarray, n: int, rng: np.random.Generator,
+                            mode: str = "random") -> np.ndarray:
+    """(n, ndof) unit vectors over the free DOF of non-rattler particles (zero elsewhere).
+
+    ``random``: uniform on that unit sphere. ``particle``: one uniformly chosen free non-rattler particle,
+    uniform direction in its ``dim`` coordinates (the authors' string extension).
+    """
+    if mode not in PERTURBATIONS:
+        raise HydraInputError(f"perturbation mode must be one of {PERTURBATIONS}, got {mode!r}")
     movable = np.zeros(potential.ndof, dtype=bool)
     movable[potential.free_index] = True
     rattlers = np.asarray(potential.rattler_mask(x_min), dtype=bool)
@@ -41,7 +59,14 @@ def perturbation_directions(potential, x_min: np.ndarray, n: int, rng: np.random
     if not movable.any():
         raise HydraInputError("the minimum has no free non-rattler degree of freedom to perturb")
     u = np.zeros((n, potential.ndof))
-    u[:, movable] = rng.standard_normal((n, int(movable.sum())))
+    if mode == "random":
+        u[:, movable] = rng.standard_normal((n, int(movable.sum())))
+    else:
+        per_particle = movable.reshape(potential.n_particles, potential.dim)
+        candidates = np.flatnonzero(per_particle.any(axis=1))
+        for k, i in enumerate(rng.choice(candidates, size=n)):
+            block = slice(i * potential.dim, (i + 1) * potential.dim)
+            u[k, block] = rng.standard_normal(potential.dim) * per_particle[i]
     return u / np.linalg.norm(u, axis=1, keepdims=True)
 
 
@@ -58,6 +83,7 @@ class BasinCurve:
     fraction: np.ndarray  # (n_deltas,)
     n_failed: np.ndarray  # (n_deltas,) descents that did not converge (counted as not returned)
     n_directions: int
+    endpoints: np.ndarray | None = None  # (k, ndof) minima reached by converged descents (copies included)
 
 
 def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_directions: int, params: HSMParams,
@@ -72,10 +98,11 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
     descend = descend or _engine_descend
     rng = np.random.default_rng(seed)
     x_min = np.asarray(x_min, dtype=np.float64)
-    u = perturbation_directions(potential, x_min, int(n_directions), rng)
+    u = perturbation_directions(potential, x_min, int(n_directions), rng, params.extend)
     rattlers = potential.rattler_mask(x_min)
     frac = np.empty(deltas.size)
     failed = np.zeros(deltas.size, dtype=np.int64)
+    ends = []
     for i, d in enumerate(deltas):
         back = 0
         for k in range(u.shape[0]):
@@ -83,9 +110,11 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
             if not res.success:
                 failed[i] += 1
                 continue
+            ends.append(np.asarray(res.x, dtype=np.float64))
             back += identity_distance(potential, res.x, x_min, (potential.rattler_mask(res.x), rattlers)) <= params.tol_min
         frac[i] = back / u.shape[0]
-    return BasinCurve(frac, failed, int(n_directions))
+    endpoints = np.array(ends).reshape(len(ends), potential.ndof)
+    return BasinCurve(frac, failed, int(n_directions), endpoints)
 
 
 def _curve_task(args):
@@ -104,6 +133,8 @@ class BasinRadiusAnalysis:
     knee_index: int | None
     knees: list  # per-minimum knee delta (None when its curve does not fall)
     message: str
+    perturbation: str = "random"
+    endpoints: list | None = None  # per minimum: (k, ndof) minima reached (not in the JSON)
 
     @property
     def dist_ext(self) -> float | None:
@@ -118,7 +149,7 @@ class BasinRadiusAnalysis:
             "n_directions": self.n_directions, "fraction": self.fraction.tolist(), "n_failed": self.n_failed.tolist(),
             "mean_fraction": self.mean.tolist(), "knee_per_minimum": self.knees,
             "all_return_at_knee": None if self.knee_index is None else int(np.sum(self.fraction[:, self.knee_index] >= 1.0)),
-            "message": self.message, "suggested": self.suggested(),
+            "perturbation": self.perturbation, "message": self.message, "suggested": self.suggested(),
         }
 
 
@@ -171,6 +202,8 @@ def basin_radius_analysis(potential, minima: Sequence[np.ndarray], deltas: Seque
             curves = run_pool(_curve_task, tasks, processes, bar)
     out = analyze_basin_curves(deltas, np.array([c.fraction for c in curves]), np.array([c.n_failed for c in curves]),
                                minimum_ids, n_directions)
+    out.perturbation = params.extend
+    out.endpoints = [c.endpoints for c in curves]
     return out
 
 

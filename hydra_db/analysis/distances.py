@@ -5,9 +5,11 @@ between clearly distinct states, and the small ones between copies of one state 
 directions. The uniqueness tolerance ``tol`` belongs in the gap between them.
 
 Gap rule (documented in docs/paper-reproduction.md): sort the log10 distances and take the widest interval
-that holds at most ``noise`` of them (``noise = floor(noise_fraction * n)``, so a few stray pairs do not
-hide the gap) with more than ``noise`` distances on each side. A gap narrower than ``min_gap_decades`` is
-not a gap. The suggested tolerance is half a decade below the upper edge of the gap (the closest clearly
+that holds none of them (or, with ``noise_fraction > 0``, at most ``floor(noise_fraction * n)`` of them, so a
+few stray pairs do not split the gap) with more than that many distances on each side. A gap narrower than
+``min_gap_decades`` is not a gap. The default allows no stray pairs: pair counts are weighted by how often
+each state was found (two saddles reached by 10 strings each give 100 pairs), so a "noise" allowance in pairs
+can swallow a real pair of close, distinct saddles. The suggested tolerance is half a decade below the upper edge of the gap (the closest clearly
 distinct pair), or the gap's geometric middle if the gap is narrower than one decade:
 
     log10 tol = upper - min(0.5, (upper - lower) / 2)
@@ -111,7 +113,7 @@ class Gap:
         return self.upper - self.lower
 
 
-def find_gap(distances: np.ndarray, noise_fraction: float = 1e-3, min_gap_decades: float = 0.5) -> Gap | None:
+def find_gap(distances: np.ndarray, noise_fraction: float = 0.0, min_gap_decades: float = 0.5) -> Gap | None:
     """The widest low-density interval of log10 distance between two populations, or None.
 
     ``noise_fraction`` of the distances may lie inside the gap; each side must hold more than that many.
@@ -150,7 +152,7 @@ class TolSuggestion:
         return d
 
 
-def suggest_tol(distances: np.ndarray, noise_fraction: float = 1e-3, min_gap_decades: float = 0.5) -> TolSuggestion:
+def suggest_tol(distances: np.ndarray, noise_fraction: float = 0.0, min_gap_decades: float = 0.5) -> TolSuggestion:
     """Suggested uniqueness tolerance from a sample of pairwise distances (rule in the module docstring)."""
     d = np.asarray(distances, dtype=np.float64).ravel()
     if d.size == 0:
@@ -207,7 +209,7 @@ class PairwiseSet:
 
 
 def analyze_pairwise_set(kind: str, points, distance_fn: Callable[[list], np.ndarray], bin_width: float = 0.1,
-                         noise_fraction: float = 1e-3, min_gap_decades: float = 0.5) -> PairwiseSet:
+                         noise_fraction: float = 0.0, min_gap_decades: float = 0.5) -> PairwiseSet:
     n = len(points)
     if n < MIN_POINTS_PAIRWISE:
         return PairwiseSet(kind, n, np.zeros(0), None,

@@ -28,7 +28,7 @@ def choose(n_items: int, n_max: int | None, seed: int) -> list[int]:
 
 
 def pairwise_experiment(potential, minima: Sequence[np.ndarray], saddles: Sequence[np.ndarray],
-                        bin_width: float = 0.1, noise_fraction: float = 1e-3, min_gap_decades: float = 0.5,
+                        bin_width: float = 0.1, noise_fraction: float = 0.0, min_gap_decades: float = 0.5,
                         progress: bool = False, source: str = "") -> dict:
     """Fig. 4 for minima and for saddles; ``suggested`` = {tol_min, tol_sad, tol}."""
     if len(minima) < MIN_POINTS_PAIRWISE and len(saddles) < MIN_POINTS_PAIRWISE:
@@ -48,10 +48,13 @@ def pairwise_experiment(potential, minima: Sequence[np.ndarray], saddles: Sequen
 
 def basin_experiment(potential, minima: Sequence[np.ndarray], deltas: Sequence[float], n_directions: int,
                      params: HSMParams, seed: int, processes: int | None = 1, minimum_ids: Sequence | None = None,
-                     progress: bool = False, source: str = "") -> dict:
-    """Fig. 5; ``suggested`` = {dist_ext}."""
+                     progress: bool = False, source: str = "", endpoints: list | None = None) -> dict:
+    """Fig. 5; ``suggested`` = {dist_ext}. If ``endpoints`` is a list, the minima every converged descent
+    reached are appended to it (degenerate copies included, for the pairwise experiment)."""
     a = basin_radius_analysis(potential, list(minima), deltas, n_directions, params, seed, processes,
                               minimum_ids, progress)
+    if endpoints is not None:
+        endpoints.extend(x for block in a.endpoints for x in block)
     return {"analysis": "basin-radius", "source": source, "tol_min": params.tol_min, "seed": seed, **a.to_dict()}
 
 

@@ -5,8 +5,9 @@ One round:
    uniqueness tolerance lowered to ``min(tol, CONSERVATIVE_TOL)`` so degenerate copies are not merged before
    the pairwise experiment has seen them;
 2. ``max(grid)`` climbing strings from each of those minima (raw outcomes kept);
-3. the three experiments on that sample: pairwise distances of the minima and of every converged string's
-   saddle (tol), the basin radius (dist_ext), and distinct saddles against strings sent (n_strings);
+3. the three experiments on that sample: the basin radius (dist_ext); pairwise distances (tol) of the minima
+   (with the end points of the basin-radius descents, i.e. degenerate copies) and of every converged
+   string's saddle; distinct saddles against strings sent (n_strings);
 4. the suggestions replace tol / tol_min / tol_sad, dist_ext and n_strings for the next round.
 
 The parameter file is ``{"params": {...}, "tune": {...}}``; ``HSMParams.from_file`` (and so
@@ -23,11 +24,13 @@ import numpy as np
 
 from ..errors import HydraInputError
 from ..params import HSMParams
-from .experiments import basin_experiment, pairwise_experiment, saddles_experiment
+from .experiments import basin_experiment, choose, pairwise_experiment, saddles_experiment
 from .report import write_basin, write_json, write_pairwise, write_saddles
 from .sampling import climb_from_minima, explore_minima
 
 CONSERVATIVE_TOL = 1e-3
+# At most this many basin-radius descent end points join the minima of the pairwise experiment.
+MAX_ENDPOINTS = 1500
 
 
 def _round_tol(tol: float) -> float:
@@ -75,11 +78,16 @@ def tune(system, params: HSMParams, out_dir: str, n_minima: int = 4, grid=(10, 2
                                   "(try a larger dist_ext or more strings)")
         sample = climb_from_minima(system.potential, minima, int(grid[-1]), conservative, rseed, processes,
                                    progress=progress)
-        pairwise = pairwise_experiment(system.potential, ex.minima, sample.raw_saddles(), progress=progress,
-                                       source=f"tune round {r + 1}: {len(ex.minima)} minima, "
-                                              f"{len(sample.raw_saddles())} converged strings")
+        ends: list = []
         basin = basin_experiment(system.potential, minima, deltas, n_directions, conservative, rseed, processes,
-                                 progress=progress, source=f"tune round {r + 1}")
+                                 progress=progress, source=f"tune round {r + 1}", endpoints=ends)
+        # minima: the short run's distinct minima plus a sample of the basin-radius descents' end points
+        # (copies of the minima, and the neighbours a long kick reached)
+        pick = choose(len(ends), MAX_ENDPOINTS, rseed)
+        pair_minima = list(ex.minima) + [ends[i] for i in pick]
+        pairwise = pairwise_experiment(system.potential, pair_minima, sample.raw_saddles(), progress=progress,
+                                       source=f"tune round {r + 1}: {len(ex.minima)} minima + {len(pick)} descent "
+                                              f"end points, {len(sample.raw_saddles())} converged strings' saddles")
         saddles = saddles_experiment(sample.attempts, grid, source=f"tune round {r + 1}")
         current, changes = suggested_params(current, pairwise, basin, saddles)
         wall = time.perf_counter() - t0

@@ -220,8 +220,8 @@ def register(subparsers) -> None:
     pw = sub.add_parser("pairwise", help="histogram of log10 pairwise distances of minima and saddles; suggests tol")
     _common(pw)
     pw.add_argument("--bin-width", type=float, default=0.1, help="histogram bin width in decades (default 0.1)")
-    pw.add_argument("--noise-fraction", type=float, default=1e-3,
-                    help="fraction of distances allowed inside the gap (default 1e-3)")
+    pw.add_argument("--noise-fraction", type=float, default=0.0,
+                    help="fraction of distances allowed inside the gap (default 0: an empty gap)")
     pw.add_argument("--min-gap", type=float, default=0.5, help="narrowest gap in decades (default 0.5)")
     pw.add_argument("--max-points", type=int, default=2000, help="seeded sample of at most this many points per kind")
     pw.add_argument("--strings", type=int, default=None, help="from scratch: strings per minimum (default n_strings)")

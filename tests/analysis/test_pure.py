@@ -255,3 +255,21 @@ def test_vectorised_pairwise_distances_equal_the_identity_distance_with_rattlers
     d = state_pairwise_distances(pot, pts)
     expected = pairwise_distances(pts, lambda a, b: identity_distance(pot, a, b))
     assert d == pytest.approx(expected, rel=1e-12, abs=1e-15)
+
+
+@pytest.mark.parametrize("mode", ["random", "particle"])
+def test_perturbations_are_unit_and_leave_pinned_particles_alone(mode):
+    from hydra_db.analysis.basin import perturbation_directions
+    from hydra_db.systems import get_system
+
+    system = get_system("paper24")  # particle 0 pinned
+    pot = system.potential
+    u = perturbation_directions(pot, system.start, 200, np.random.default_rng(1), mode)
+    assert np.allclose(np.linalg.norm(u, axis=1), 1.0)
+    assert np.all(u[:, ~pot.free_mask] == 0.0)
+    moved = (u.reshape(200, pot.n_particles, pot.dim) != 0).any(axis=2).sum(axis=1)
+    if mode == "particle":
+        assert np.all(moved == 1)  # one disk per perturbation, as the authors' string extension
+        assert len(np.unique(np.flatnonzero(u)[::1] // pot.dim)) > 10  # and not always the same one
+    else:
+        assert np.all(moved == pot.n_particles - 1)
