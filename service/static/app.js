@@ -203,7 +203,7 @@ function renderWorkers(workers) {
   const body = $("workers").querySelector("tbody"); clear(body);
   for (const w of workers.slice(0, 12)) {
     const tr = document.createElement("tr");
-    tr.innerHTML = "<td>" + esc(w.name) + "</td><td>" + (w.alive ? "alive" : "gone") + "</td><td>" + ago(w.last_heartbeat) + "</td>";
+    tr.innerHTML = "<td>" + esc(w.name) + "</td><td>" + (w.alive ? "alive" : esc(w.state)) + "</td><td>" + ago(w.last_heartbeat) + "</td>";
     body.appendChild(tr);
   }
   if (!workers.length) body.innerHTML = '<tr><td colspan="3" class="muted">no workers registered</td></tr>';
@@ -528,45 +528,28 @@ function drawProfile(svg, p) {
 }
 
 // ---------------------------------------------------------------- disconnectivity graph
-// The tree comes from the server (basins merged level by level); here it is laid out as pele draws it:
-// leaves in tree order, a basin at the mean x of its children, lines from each basin down to its children.
+// Tree and layout come from the server (hydra_db.analysis.disconnectivity: superbasins level by level, x of a
+// basin = mean x of its leaves); drawn as pele draws it, a line from each node up to its parent basin.
 function drawDisconnectivity(dg) {
   const svg = $("dgraph"); clear(svg);
   const W = svg.clientWidth || 800, H = svg.clientHeight || 360, box = {l: 60, r: W - 12, t: 12, b: H - 16};
   svg.setAttribute("viewBox", "0 0 " + W + " " + H);
   if (!dg.nodes.length) { $("dg-info").textContent = "no minima yet"; return; }
-  $("dg-info").textContent = dg.n_minima + " minima, " + dg.levels.length + " levels" + (dg.truncated ? " (lowest " + dg.n_minima + " of " + dg.total_minima + ")" : "");
+  $("dg-info").textContent = dg.n_minima + " minima, " + dg.levels.length + " levels" + (dg.truncated ? " (the lowest " + dg.n_minima + " of " + dg.total_minima + ")" : "");
   const nodes = new Map(dg.nodes.map(n => [n.id, n]));
-  const roots = dg.nodes.filter(n => n.parent === null);
-  let leaf = 0;
-  const xs = new Map();
-  const place = n => {
-    if (!n.children.length) { xs.set(n.id, leaf++); return xs.get(n.id); }
-    const kids = n.children.map(c => nodes.get(c)).sort((a, b) => a.min_energy - b.min_energy);
-    // lowest child in the middle, as pele's "center_gmin" ordering does
-    const ordered = [];
-    kids.forEach((k, i) => { if (i % 2) ordered.push(k); else ordered.unshift(k); });
-    const v = ordered.map(place);
-    xs.set(n.id, (Math.min(...v) + Math.max(...v)) / 2);
-    return xs.get(n.id);
-  };
-  roots.sort((a, b) => a.min_energy - b.min_energy).forEach(place);
-  const energies = dg.nodes.map(n => n.energy);
-  const elo = Math.min(...energies), ehi = Math.max(...energies), pad = 0.03 * ((ehi - elo) || 1);
-  const x = linearScale(-0.5, Math.max(0.5, leaf - 0.5), box.l, box.r), y = linearScale(elo - pad, ehi + pad, box.b, box.t);
+  const xs = dg.nodes.map(n => n.x), es = dg.nodes.map(n => n.energy);
+  const x0 = Math.min(...xs), x1 = Math.max(...xs), elo = Math.min(...es), ehi = Math.max(...es), pad = 0.03 * ((ehi - elo) || 1);
+  const x = linearScale(x0 - 0.5, x1 + 0.5, box.l, box.r), y = linearScale(elo - pad, ehi + pad, box.b, box.t);
   drawAxes(svg, {ticks: () => []}, y, box, "", "energy");
   const g = el("g", {}, svg);
   for (const n of dg.nodes) {
-    if (n.parent === null) {
-      el("line", {x1: x(xs.get(n.id)), x2: x(xs.get(n.id)), y1: y(n.energy), y2: y(ehi + pad), stroke: "#1d2430", "stroke-width": 1}, g);
-      continue;
-    }
-    const parent = nodes.get(n.parent);
-    el("line", {x1: x(xs.get(parent.id)), y1: y(parent.energy), x2: x(xs.get(n.id)), y2: y(n.energy), stroke: "#1d2430", "stroke-width": 1}, g);
+    if (n.parent === null) continue;
+    const p = nodes.get(n.parent);
+    el("line", {x1: x(n.x), y1: y(n.energy), x2: x(p.x), y2: y(p.energy), stroke: "#1d2430", "stroke-width": 1}, g);
   }
   for (const n of dg.nodes) {
     if (n.minimum_id === null) continue;
-    const c = el("circle", {cx: x(xs.get(n.id)), cy: y(n.energy), r: 2.2, fill: "#21918c", "data-minimum": n.minimum_id, style: "cursor:pointer"}, g);
+    const c = el("circle", {cx: x(n.x), cy: y(n.energy), r: 3, fill: "#21918c", "data-minimum": n.minimum_id, style: "cursor:pointer"}, g);
     c.onclick = () => selectMinimum(n.minimum_id);
     el("title", {}, c).textContent = "minimum " + n.minimum_id + "  E = " + fmt(n.energy);
   }

@@ -1,4 +1,7 @@
-"""Headless Chromium for the dashboard tests: uvicorn in a thread on a free port, a selenium driver."""
+"""Support of the service tests: row counts straight from the tables; uvicorn in a thread; headless Chromium.
+
+(Not a package: a tests/service/__init__.py would make this directory import as `service`, shadowing the app.)
+"""
 
 from __future__ import annotations
 
@@ -10,6 +13,21 @@ import tempfile
 import threading
 import time
 from typing import Iterator
+
+from sqlalchemy import func, select
+
+def count(store_db, model, **where) -> int:
+    def q(s):
+        stmt = select(func.count()).select_from(model)
+        for k, v in where.items():
+            stmt = stmt.where(getattr(model, k) == v)
+        return s.execute(stmt).scalar_one()
+    return store_db.read(q)
+
+
+def all_rows(store_db, model, run_id: int) -> list:
+    return store_db.read(lambda s: s.execute(select(model).where(model.run_id == run_id).order_by(model.id)).scalars().all())
+
 
 CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome")
 CHROMEDRIVER_CANDIDATES = ("/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver")

@@ -9,24 +9,11 @@ import math
 import networkx as nx
 import numpy as np
 import pytest
-from sqlalchemy import func, select
 
 from hydra_db.store.arrays import from_bytes
 from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
 from hydra_db.systems import get_system
-
-
-def count(store_db, model, **where):
-    def q(s):
-        stmt = select(func.count()).select_from(model)
-        for k, v in where.items():
-            stmt = stmt.where(getattr(model, k) == v)
-        return s.execute(stmt).scalar_one()
-    return store_db.read(q)
-
-
-def all_rows(store_db, model, run_id):
-    return store_db.read(lambda s: s.execute(select(model).where(model.run_id == run_id).order_by(model.id)).scalars().all())
+from svc_support import all_rows, count
 
 
 def test_health_reports_database_and_mode(client):

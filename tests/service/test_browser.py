@@ -1,0 +1,130 @@
+"""The dashboard in real headless Chromium against uvicorn on a free localhost port."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from svc_support import chromium_driver, count, find_chromium, serve_in_thread
+
+pytestmark = pytest.mark.browser
+
+binary, driver_path = find_chromium()
+if binary is None or driver_path is None:
+    pytest.skip("headless Chromium tests need chromium and chromedriver (Debian: apt-get install chromium chromium-driver); "
+                f"found chromium={binary}, chromedriver={driver_path}", allow_module_level=True)
+
+
+def wait_for(predicate, timeout=20.0, what="condition"):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def severe_logs(driver):
+    return [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+
+
+@pytest.fixture(scope="module")
+def dashboard(app):
+    with serve_in_thread(app) as base, chromium_driver() as driver:
+        yield base, driver
+
+
+def click(driver, element):
+    # SVG elements: dispatch the click the way a user's click arrives (a WebDriver click needs a visible box)
+    driver.execute_script("arguments[0].dispatchEvent(new MouseEvent('click', {bubbles: true}))", element)
+
+
+def test_dashboard_draws_the_network_and_a_disk_configuration(dashboard, runs, store_db, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    from hydra_db.store.models import Minimum, Saddle
+
+    base, d = dashboard
+    rid = runs["paper24"]
+    d.get(f"{base}/?run={rid}")
+    n_minima = count(store_db, Minimum, run_id=rid)
+    nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network [data-minimum]"), what="network nodes")
+    assert len(nodes) == n_minima
+    # live counts: the cards show the database's numbers
+    wait_for(lambda: d.find_element(By.ID, "c-minima").text == str(n_minima), what="minima count card")
+    assert d.find_element(By.ID, "c-saddles").text == str(count(store_db, Saddle, run_id=rid))
+    # the disconnectivity graph has one leaf per minimum
+    wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, "#dgraph [data-minimum]")) == n_minima, what="disconnectivity leaves")
+
+    click(d, nodes[0])
+    mid = int(nodes[0].get_attribute("data-minimum"))
+    wait_for(lambda: d.find_element(By.ID, "detail-title").text == f"minimum {mid}".upper()
+             or d.find_element(By.ID, "detail-title").text.lower() == f"minimum {mid}", what="detail title")
+    # 24 disks, plus their periodic images where they cross the box edge
+    disks = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#config circle.disk"), what="disks")
+    assert len(disks) >= 24
+    centres = {(c.get_attribute("cx"), c.get_attribute("cy")) for c in disks}
+    assert len(centres) == len(disks)
+    radii = sorted({round(float(c.get_attribute("r")), 4) for c in disks})
+    assert radii == [0.0954, 0.1336]  # the paper's R_S and R_L (Sec. "Test System")
+    detail = d.execute_script(f"return fetch('runs/{rid}/minima/{mid}').then(r => r.json())")
+    lines = d.find_elements(By.CSS_SELECTOR, "#config line.contact")
+    assert len(lines) >= len(detail["contacts"]) > 0  # one line per contact, two for one across the edge
+    shot = tmp_path / "dashboard_paper24.png"
+    d.save_screenshot(str(shot))
+    assert shot.stat().st_size > 10_000
+    assert severe_logs(d) == []
+
+
+def test_clicking_an_edge_draws_the_mep_profile(dashboard, runs, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    base, d = dashboard
+    rid = runs["paper2d"]
+    d.get(f"{base}/?run={rid}")
+    edges = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network path.edge"), what="edges on the 2-D surface")
+    click(d, edges[0])
+    sid = int(edges[0].get_attribute("data-saddle"))
+    profile = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#profile path"), what="profile")
+    assert profile
+    saddle = d.execute_script(f"return fetch('runs/{rid}/saddles/{sid}').then(r => r.json())")
+    path = d.execute_script(f"return fetch('runs/{rid}/paths/{saddle['path_id']}').then(r => r.json())")
+    assert len(d.find_elements(By.CSS_SELECTOR, "#profile circle:not(.cursor)")) == path["n_images"]
+    # the surface is drawn behind the network, and the point moves with the slider
+    assert len(d.find_elements(By.CSS_SELECTOR, "#network rect")) > 100
+    point = d.find_element(By.CSS_SELECTOR, "#path-config circle.point")
+    before = point.get_attribute("cx")
+    d.execute_script("const s = document.querySelector('#detail input[type=range]'); s.value = 0; s.dispatchEvent(new Event('input'));")
+    assert d.find_element(By.CSS_SELECTOR, "#path-config circle.point").get_attribute("cx") != before
+    d.save_screenshot(str(tmp_path / "dashboard_paper2d.png"))
+    assert severe_logs(d) == []
+
+
+def test_counts_refresh_while_the_run_grows(dashboard, runs, db_copy):
+    """A second service over a private copy: a minimum written by a 'worker' shows up without a reload."""
+    import numpy as np
+    from selenium.webdriver.common.by import By
+
+    from hydra_db.store import open_db
+    from hydra_db.store.arrays import to_bytes
+    from hydra_db.store.models import Minimum
+    from service import ServiceSettings, create_app
+
+    base_unused, d = dashboard
+    rid = runs["paper2d"]
+    with serve_in_thread(create_app(ServiceSettings(db_url=db_copy))) as base:
+        d.get(f"{base}/?run={rid}")
+        card = d.find_element(By.ID, "c-minima")
+        before = int(wait_for(lambda: card.text if card.text.isdigit() else None, what="first count"))
+        db = open_db(db_copy)
+        try:
+            db.write(lambda s: s.add(Minimum(run_id=rid, energy=5.0, coords=to_bytes(np.array([3.0, 3.0])), n_particles=1,
+                                             dim=2, content_key=12345, contact_hash="x")))
+        finally:
+            db.dispose()
+        wait_for(lambda: card.text == str(before + 1), timeout=15, what="the count to refresh")
+        wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, "#network [data-minimum]")) == before + 1, timeout=20,
+                 what="the new minimum to be drawn")
+        assert severe_logs(d) == []
