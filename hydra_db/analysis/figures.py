@@ -89,7 +89,7 @@ def draw_efficiency(data: dict, ax) -> None:
     ax.plot(g, np.asarray(data["efficiency"], dtype=float)[g - 1], "o", color="k")
     ns = data.get("n_strings_half_efficiency")
     if ns is not None:
-        ax.axvline(ns, color="red", ls="--", label=f"half max at K = {ns:.1f}")
+        ax.axvline(ns, color="red", ls="--", label=f"expectation at half max: K = {ns:.1f}")
     ax.set_xlabel("strings sent per minimum K")
     ax.set_ylabel("efficiency (distinct saddles / K)")
     ax.set_ylim(0, 1.05)
@@ -107,7 +107,7 @@ def draw_barrier(data: dict, ax, max_lines: int = 20) -> None:
     ax.plot(K, np.asarray(data["mean_barrier"], dtype=float), color="firebrick", lw=2.2, label="mean over minima")
     p = data.get("barrier_plateau_strings")
     if p is not None:
-        ax.axvline(p, color="k", ls="--", lw=1, label=f"within 5% of final from K = {p:.0f}")
+        ax.axvline(p, color="k", ls="--", lw=1, label=f"within 10% of final from K = {p:.0f}")
     ax.set_xlabel("strings sent per minimum K")
     ax.set_ylabel("mean barrier E_s - E_min")
     ax.set_title("mean energy barrier against strings sent")

@@ -8,12 +8,16 @@ strings of each minimum:
 - efficiency ``n_unique(K) / K``: the fraction of strings that found a saddle not found before (Fig. 7);
 - mean barrier ``mean(E_s - E_min)`` over the distinct saddles found (Fig. 8).
 
-The suggested ``n_strings`` is the K at which the efficiency, averaged over minima, falls to half its
-maximum (the paper: "choosing an efficiency of 50% (half the maximum) would dictate n_s = 20").
-
-Next to the sequential count (the paper's definition: first string, then a second, a third...) we also
-report the order-free expectation over random orderings of the same attempts (rarefaction, Hurlbert 1971):
+Next to the sequential count (the paper's definition: first string, then a second, a third...) we report
+its expectation over random orderings of the same attempts (rarefaction, Hurlbert 1971):
 E[n_unique(K)] = sum_s [1 - C(N - n_s, K) / C(N, K)] with n_s the number of the N strings that reached s.
+It estimates the same quantity with less noise: one early repeat in the sequential count can move the
+crossing below by several strings when there are few minima.
+
+The suggested ``n_strings`` is the K at which that expected efficiency, averaged over minima, falls to half
+its maximum (the paper: "choosing an efficiency of 50% (half the maximum) would dictate n_s = 20"); the
+sequential crossing is reported beside it. The mean barrier "levels off" (Fig. 8) at the smallest K after
+which it stays within 10% of its value at the largest K.
 """
 
 from __future__ import annotations
@@ -112,7 +116,7 @@ def suggest_n_strings(K: np.ndarray, efficiency: np.ndarray) -> tuple[float | No
     return float(k_half), f"efficiency falls to half its maximum ({half:.2f}) at K={k_half:.1f}"
 
 
-def plateau_strings(K: np.ndarray, curve: np.ndarray, rel_tol: float = 0.05) -> float | None:
+def plateau_strings(K: np.ndarray, curve: np.ndarray, rel_tol: float = 0.1) -> float | None:
     """Smallest K after which ``curve`` stays within ``rel_tol`` of its final value (where Fig. 8 levels off)."""
     c = np.asarray(curve, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64)
@@ -135,10 +139,11 @@ class SaddleCountAnalysis:
     efficiency_expected: np.ndarray  # (K_max,) same with the rarefaction expectation
     barrier: np.ndarray  # (n_minima, K_max) mean barrier of the distinct saddles found in the first K
     mean_barrier: np.ndarray  # (K_max,) nanmean over minima
-    suggested_n_strings: float | None
+    suggested_n_strings: float | None  # half-maximum crossing of efficiency_expected
     message: str
     barrier_plateau: float | None
     success_fraction: float  # fraction of all strings that reached a saddle
+    sequential_n_strings: float | None = None  # half-maximum crossing of the sequential efficiency
 
     def suggested(self) -> dict:
         return {} if self.suggested_n_strings is None else {"n_strings": int(np.ceil(self.suggested_n_strings))}
@@ -158,6 +163,7 @@ class SaddleCountAnalysis:
             "mean_barrier": clean(self.mean_barrier),
             "success_fraction": self.success_fraction,
             "n_strings_half_efficiency": self.suggested_n_strings,
+            "n_strings_half_efficiency_sequential": self.sequential_n_strings,
             "barrier_plateau_strings": self.barrier_plateau,
             "message": self.message,
             "suggested": self.suggested(),
@@ -190,10 +196,11 @@ def analyze_saddle_counts(attempts: Sequence[MinimumAttempts], grid: Sequence[in
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             mean_barrier = np.nanmean(barrier, axis=0)
-    suggestion, message = suggest_n_strings(K, efficiency)
+    suggestion, message = suggest_n_strings(K, efficiency_expected)
+    sequential, _ = suggest_n_strings(K, efficiency)
     n_success = sum(k is not None for a in usable for k in a.keys[:k_max])
     return SaddleCountAnalysis(
         grid=g, minima=[a.minimum for a in usable], n_unique=uniq[:, g - 1], K_all=K, efficiency=efficiency,
         efficiency_expected=efficiency_expected, barrier=barrier, mean_barrier=mean_barrier,
         suggested_n_strings=suggestion, message=message, barrier_plateau=plateau_strings(K, mean_barrier),
-        success_fraction=n_success / (k_max * len(usable)))
+        success_fraction=n_success / (k_max * len(usable)), sequential_n_strings=sequential)

@@ -154,9 +154,15 @@ def test_efficiency_and_half_maximum_on_known_lists():
     expected = (np.minimum(K, 4) / K + np.minimum(K, 2) / K) / 2
     assert a.efficiency == pytest.approx(expected)
     assert a.n_unique.tolist() == [[2, 4, 4, 4, 4], [2, 2, 2, 2, 2]]
-    # max efficiency 1 at K<=2; 0.5 is crossed between K=4 (0.75) and K=6 (0.5 exactly at K=6)
-    assert a.suggested_n_strings == pytest.approx(6.0)
-    assert a.suggested() == {"n_strings": 6}
+    # sequential: max efficiency 1 at K<=2; 0.5 is crossed between K=4 (0.75) and K=6 (0.5 exactly at K=6)
+    assert a.sequential_n_strings == pytest.approx(6.0)
+    # expectation over orderings, by hand: m1 (a x7, b, c, d): E[n] = 1 - C(3,K)/C(10,K) + 3K/10;
+    # m2 (x x9, y): E[n] = 1 - C(1,K)/C(10,K) + K/10. Mean efficiency: K=1: 1; K=3: (1.891667/3 + 1.3/3)/2
+    # = 0.531944; K=4: (2.2/4 + 1.4/4)/2 = 0.45; half max 0.5 crossed at K = 3 + 0.031944/0.081944.
+    assert a.efficiency_expected[0] == pytest.approx(1.0)
+    assert a.efficiency_expected[2] == pytest.approx((1 - 1 / 120 + 0.9 + 1.3) / 6)
+    assert a.suggested_n_strings == pytest.approx(3 + (0.531944444 - 0.5) / (0.531944444 - 0.45), rel=1e-6)
+    assert a.suggested() == {"n_strings": 4}
     assert a.mean_barrier[-1] == pytest.approx((2.5 + 2.0) / 2)
     assert a.success_fraction == 1.0
 
@@ -175,6 +181,7 @@ def test_plateau_of_a_levelling_curve():
     K = np.arange(1, 11)
     curve = np.array([1.0, 1.5, 1.8, 1.95, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0])
     assert plateau_strings(K, curve, rel_tol=0.05) == 4  # |1.95 - 2| <= 0.1, |1.8 - 2| > 0.1
+    assert plateau_strings(K, curve) == 3  # default 10%: |1.8 - 2| <= 0.2, |1.5 - 2| > 0.2
 
 
 def test_saddle_counts_need_enough_minima_with_enough_strings():
