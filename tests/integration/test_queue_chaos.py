@@ -1,0 +1,116 @@
+"""Chaos: workers SIGKILLed at random moments (claiming, computing, committing) during a real paper2d run.
+
+At the end every minimum must be explored exactly once (one string attempt per (minimum, string index)),
+no state stored twice, no task lost, and the SQLite file must pass ``PRAGMA integrity_check``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select, text
+
+from hydra_db.explore import prepare_run
+from hydra_db.params import HSMParams
+from hydra_db.store import open_db
+from hydra_db.store.models import Minimum, Saddle, StringAttempt, Task
+from hydra_db.store.queue import run_finished
+from hydra_db.systems import get_system
+from hydra_db.worker import run_worker
+
+CTX = mp.get_context("spawn")
+LEASE_S = 2.0
+N_WORKERS = 3
+MAX_KILLS = int(os.environ.get("HYDRA_CHAOS_KILLS", "12"))
+
+
+def _worker(url, run_id):
+    run_worker(url, run_id, lease_s=LEASE_S, poll_s=0.05)
+
+
+def _pairwise_min(coords: list[np.ndarray]) -> float:
+    a = np.array(coords)
+    if len(a) < 2:
+        return np.inf
+    d = np.linalg.norm(a[:, None, :] - a[None, :, :], axis=2)
+    return float(d[~np.eye(len(a), dtype=bool)].min())
+
+
+def _chaos(url):
+    params = HSMParams()
+    db = open_db(url, create=True)
+    run_id = prepare_run(db, get_system("paper2d"), params, max_attempts=50)
+    rng = np.random.default_rng(2026)
+    procs = [CTX.Process(target=_worker, args=(url, run_id)) for _ in range(N_WORKERS)]
+    for p in procs:
+        p.start()
+    kills, started = 0, N_WORKERS
+    deadline = time.monotonic() + 400
+    while time.monotonic() < deadline:
+        if kills < MAX_KILLS:
+            time.sleep(rng.uniform(0.4, 1.5))
+            alive = [p for p in procs if p.is_alive()]
+            if alive:
+                victim = alive[rng.integers(len(alive))]
+                os.kill(victim.pid, signal.SIGKILL)
+                victim.join()
+                kills += 1
+        else:
+            time.sleep(0.2)
+        # keep N workers running (dead or finished ones are replaced until the run is finished)
+        finished = db.read(run_finished, run_id)
+        procs = [p for p in procs if p.is_alive()]
+        if finished and kills >= MAX_KILLS:
+            break
+        while len(procs) < N_WORKERS and not finished:
+            p = CTX.Process(target=_worker, args=(url, run_id))
+            p.start()
+            procs.append(p)
+            started += 1
+    for p in procs:
+        p.join(60)
+    assert db.read(run_finished, run_id), "chaos run did not finish in time"
+
+    def facts(s):
+        tasks = s.execute(select(Task.kind, Task.state, Task.attempts)).all()
+        attempts = s.execute(select(StringAttempt.minimum_id, StringAttempt.string_index)).all()
+        minima = s.execute(select(Minimum.id, Minimum.explore_state, Minimum.coords)).all()
+        saddles = s.execute(select(Saddle.id, Saddle.descent_state, Saddle.coords)).all()
+        return tasks, attempts, minima, saddles
+
+    tasks, attempts, minima, saddles = db.read(facts)
+    integrity = "ok"
+    if db.is_sqlite:
+        with db.reader.connect() as conn:
+            integrity = conn.exec_driver_sql("PRAGMA integrity_check").scalar()
+    db.dispose()
+    re_executions = sum(a - 1 for _, _, a in tasks)
+    lost = sum(1 for _, st, _ in tasks if st != "done") + (len(minima) * params.n_strings - len(set(attempts)))
+    duplicated = len(attempts) - len(set(attempts))
+    print(f"\nchaos ({url.split(':')[0]}): workers started {started}, kills {kills}, tasks {len(tasks)}, "
+          f"re-executions {re_executions}, lost {lost}, duplicated {duplicated}, minima {len(minima)}, "
+          f"saddles {len(saddles)}, integrity {integrity}")
+    assert kills == MAX_KILLS
+    assert integrity == "ok"
+    assert lost == 0 and duplicated == 0
+    assert all(st == "explored" for _, st, _ in minima)
+    assert all(st == "done" for _, st, _ in saddles)
+    # no state stored twice: stored states are pairwise further apart than the tolerance
+    assert _pairwise_min([np.frombuffer(c) for _, _, c in minima]) > params.tol_min
+    assert _pairwise_min([np.frombuffer(c) for _, _, c in saddles]) > params.tol_sad
+    assert (len(minima), len(saddles)) == (4, 4)  # the surface's analytic count (test_explore.py)
+    return re_executions
+
+
+def test_chaos_sqlite(sqlite_url):
+    _chaos(sqlite_url)
+
+
+@pytest.mark.postgres
+def test_chaos_postgres(pg_url):
+    _chaos(pg_url)
