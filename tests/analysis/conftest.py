@@ -12,28 +12,20 @@ PAPER2D_PARAMS = dict(n_strings=12, dist_ext=0.3)
 
 
 def build_run(url: str, system_name: str = "paper2d", max_minima: int = 4, seed: int = 0, **params) -> int:
-    from hydra_db.engine import descend
+    """Create the run (explore.prepare_run) and work it to completion with one in-process worker."""
+    from hydra_db.explore import prepare_run
     from hydra_db.store.db import open_db
-    from hydra_db.store.dedup import StateRecord, energy_window
-    from hydra_db.store.queue import open_next_minimum
-    from hydra_db.store.runs import create_run
     from hydra_db.systems import get_system
     from hydra_db.worker import run_worker
 
     system = get_system(system_name)
-    p = HSMParams(**{**PAPER2D_PARAMS, **params})
-    first = descend(system.potential, system.start, p)
-    assert first.success, first.message
-    rec = StateRecord(first.x, first.energy, n_negative=first.n_negative, n_zero=first.n_zero, grad_max=first.grad_max)
-    w = energy_window(system.potential, first.x, first.energy, p.tol)
     db = open_db(url, create=True)
     try:
-        run_id = db.write(lambda s: create_run(s, system=system, params=p, seed=seed, first=rec, energy_window_min=w,
-                                               energy_window_sad=w, max_minima=max_minima))
-        db.write(open_next_minimum, run_id)
+        run_id = prepare_run(db, system, HSMParams(**{**PAPER2D_PARAMS, **params}), seed=seed, max_minima=max_minima)
     finally:
         db.dispose()
-    run_worker(url, run_id, poll_s=0.01, idle_timeout_s=30)
+    summary = run_worker(url, run_id, poll_s=0.01, idle_timeout_s=30)
+    assert summary.stopped_by == "finished", summary
     return run_id
 
 
