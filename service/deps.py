@@ -8,7 +8,7 @@ from __future__ import annotations
 import hmac
 import threading
 from collections import OrderedDict
-from typing import Annotated, Any, Iterator
+from typing import Annotated, Any, Callable, TypeVar
 
 from fastapi import Depends, HTTPException, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -20,6 +20,8 @@ from hydra_db.store.db import Database
 from hydra_db.store.models import Run
 
 from .settings import ServiceSettings
+
+T = TypeVar("T")
 
 
 def open_database(settings: ServiceSettings) -> Database:
@@ -66,40 +68,44 @@ class PotentialCache:
         return system.potential
 
 
-def get_session(request: Request) -> Iterator[Session]:
-    """One short read transaction per request (rolled back at the end; the reader never writes)."""
-    db: Database = request.app.state.db
-    with Session(db.reader, expire_on_commit=False) as session:
+class Reader:
+    """Runs a read function in one short transaction on the reader engine, inside the calling thread.
+
+    Endpoints do *all* their database work in one such call. A session held across the dependency and the
+    endpoint would keep its connection while the request waits for a thread of the pool; with every thread
+    waiting for a connection, that deadlocks (a test drives 96 requests through 3 threads to show it does not).
+    """
+
+    def __init__(self, request: Request) -> None:
+        self.db: Database = request.app.state.db
+        self._potentials: PotentialCache = request.app.state.potentials
+
+    def __call__(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        return self.db.read(fn, *args, **kwargs)
+
+    def potential(self, run: Run):
         try:
-            yield session
-        finally:
-            session.rollback()
+            return self._potentials.get(run)
+        except HydraInputError as exc:
+            raise HTTPException(status_code=409, detail=f"run {run.id}: its stored system spec cannot be rebuilt: {exc}") from None
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
+ReadDep = Annotated[Reader, Depends(Reader)]
 RunId = Annotated[int, Path(ge=1, le=2**62, description="run id")]
 
 
-def get_run(run: RunId, session: SessionDep) -> Run:
-    row = session.get(Run, run)
+def load_run(session: Session, run_id: int) -> Run:
+    row = session.get(Run, run_id)
     if row is None:
-        raise HTTPException(status_code=404, detail=f"run {run} not found")
+        raise HTTPException(status_code=404, detail=f"run {run_id} not found")
     return row
 
 
-RunDep = Annotated[Run, Depends(get_run)]
-
-
-def get_run_briefly(request: Request, run: RunId) -> Run:
-    """The run, read in its own short transaction: for endpoints that do their own paged reads (a held
-    request session would keep one snapshot open for the whole stream)."""
-    row = request.app.state.db.read(lambda s: s.get(Run, run))
-    if row is None:
-        raise HTTPException(status_code=404, detail=f"run {run} not found")
+def load_row(session: Session, model, ident: int, run: Run, what: str):
+    row = session.get(model, ident)
+    if row is None or row.run_id != run.id:
+        raise HTTPException(status_code=404, detail=f"{what} {ident} not found in run {run.id}")
     return row
-
-
-BriefRunDep = Annotated[Run, Depends(get_run_briefly)]
 
 
 def get_settings(request: Request) -> ServiceSettings:
@@ -123,12 +129,5 @@ def require_token(request: Request, credentials: Annotated[HTTPAuthorizationCred
         raise HTTPException(status_code=403, detail="wrong token")
 
 
-def potential_for(request: Request, run: Run):
-    try:
-        return request.app.state.potentials.get(run)
-    except HydraInputError as exc:
-        raise HTTPException(status_code=409, detail=f"run {run.id}: its stored system spec cannot be rebuilt: {exc}") from None
-
-
-__all__ = ["open_database", "SessionDep", "RunDep", "BriefRunDep", "RunId", "SettingsDep", "require_token", "PotentialCache",
-           "potential_for"]
+__all__ = ["open_database", "Reader", "ReadDep", "RunId", "load_run", "load_row", "SettingsDep", "require_token",
+           "PotentialCache"]

@@ -26,10 +26,6 @@ EnergyBound = Annotated[float | None, Query(allow_inf_nan=False, description="en
 SortKey = Literal["energy", "id"]
 
 
-def not_found(what: str, ident: int, run_id: int) -> HTTPException:
-    return HTTPException(status_code=404, detail=f"{what} {ident} not found in run {run_id}")
-
-
 def bad_param(where: str, name: str, message: str) -> HTTPException:
     """A 422 in FastAPI's own validation-error shape, so clients parse one format."""
     return HTTPException(status_code=422, detail=[{"loc": [where, name], "msg": message, "type": "value_error"}])

@@ -6,12 +6,12 @@ from typing import Annotated
 
 import networkx as nx
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query
 
 from hydra_db.analysis.disconnectivity import disconnectivity_tree
 
 from .. import queries
-from ..deps import RunDep, SessionDep, SettingsDep, potential_for
+from ..deps import ReadDep, RunId, SettingsDep, load_run
 from ..schemas import DisconnectivityOut, Error, NetworkOut, RunOut, StatusOut, SurfaceOut, TreeNode
 from .common import READ_RESPONSES
 
@@ -21,33 +21,34 @@ MaxMinima = Annotated[int | None, Query(ge=1, le=100_000, description="draw at m
 
 
 @router.get("/runs", response_model=list[RunOut])
-def list_runs(session: SessionDep) -> list[RunOut]:
+def list_runs(read: ReadDep) -> list[RunOut]:
     """Every run in the database: system, HSM parameters, method, state."""
-    return queries.list_runs(session)
+    return read(queries.list_runs)
 
 
 @router.get("/runs/{run}", response_model=RunOut)
-def get_run(run: RunDep) -> RunOut:
-    return queries.run_out(run)
+def get_run(read: ReadDep, run: RunId) -> RunOut:
+    return read(lambda s: queries.run_out(load_run(s, run)))
 
 
 @router.get("/runs/{run}/status", response_model=StatusOut)
-def run_status(run: RunDep, session: SessionDep, settings: SettingsDep) -> StatusOut:
+def run_status(read: ReadDep, run: RunId, settings: SettingsDep) -> StatusOut:
     """Counts of minima by state, saddles, edges, tasks; live workers; recent throughput; string outcomes."""
-    return queries.status(session, run, window_min=settings.status_window_min, worker_stale_s=settings.worker_stale_s)
+    return read(lambda s: queries.status(s, load_run(s, run), window_min=settings.status_window_min,
+                                         worker_stale_s=settings.worker_stale_s))
 
 
 @router.get("/runs/{run}/network", response_model=NetworkOut)
-def run_network(run: RunDep, session: SessionDep, settings: SettingsDep, max_minima: MaxMinima = None) -> NetworkOut:
+def run_network(read: ReadDep, run: RunId, settings: SettingsDep, max_minima: MaxMinima = None) -> NetworkOut:
     """The lowest minima and the saddles joining them, as the dashboard draws them."""
-    return queries.network(session, run, max_minima or settings.network_max_minima)
+    return read(lambda s: queries.network(s, load_run(s, run), max_minima or settings.network_max_minima))
 
 
 @router.get("/runs/{run}/disconnectivity", response_model=DisconnectivityOut)
-def run_disconnectivity(run: RunDep, session: SessionDep, settings: SettingsDep, max_minima: MaxMinima = None,
+def run_disconnectivity(read: ReadDep, run: RunId, settings: SettingsDep, max_minima: MaxMinima = None,
                         levels: Annotated[int, Query(ge=2, le=200, description="number of energy levels")] = 20) -> DisconnectivityOut:
     """Disconnectivity tree (hydra_db.analysis.disconnectivity) of the lowest minima, laid out for drawing."""
-    net = queries.network(session, run, max_minima or settings.network_max_minima)
+    net = read(lambda s: queries.network(s, load_run(s, run), max_minima or settings.network_max_minima))
     if not net.minima:
         return DisconnectivityOut(levels=[], n_minima=0, total_minima=net.total_minima, truncated=False, nodes=[])
     graph = nx.Graph()
@@ -65,13 +66,17 @@ def run_disconnectivity(run: RunDep, session: SessionDep, settings: SettingsDep,
 
 @router.get("/runs/{run}/surface", response_model=SurfaceOut,
             responses={404: {"model": Error, "description": "no such run, or its system is not a 2-D surface"}})
-def run_surface(request: Request, run: RunDep, session: SessionDep, settings: SettingsDep,
+def run_surface(read: ReadDep, run: RunId, settings: SettingsDep,
                 n: Annotated[int, Query(ge=8, le=200, description="grid points per axis")] = 60) -> SurfaceOut:
     """Energy on a grid around the found minima and saddles, for systems with two coordinates."""
-    if queries.run_ndof(run) != 2:
-        raise HTTPException(status_code=404, detail=f"run {run.id} ({run.system_name}) is not a 2-D surface; it has no energy grid")
-    potential = potential_for(request, run)
-    net = queries.network(session, run, settings.network_max_minima)
+    def fetch(s):
+        row = load_run(s, run)
+        if queries.run_ndof(row) != 2:
+            raise HTTPException(status_code=404, detail=f"run {row.id} ({row.system_name}) is not a 2-D surface; it has no energy grid")
+        return row, queries.network(s, row, settings.network_max_minima)
+
+    row, net = read(fetch)
+    potential = read.potential(row)
     pts = np.array([m.xy for m in net.minima] + [s.xy for s in net.saddles if s.xy] or [[0.0, 0.0]], dtype=float)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     pad = 0.15 * np.maximum(hi - lo, 0.5) + 0.2
