@@ -34,6 +34,8 @@ from .progress import Progress
 LOG_FLOOR = 1e-16
 # A tol needs at least this many points of one kind: 4 points give 6 pairwise distances.
 MIN_POINTS_PAIRWISE = 4
+# Above this many pairs the JSON keeps the histogram (the data behind the figure) but not every distance.
+MAX_RAW_PAIRS_JSON = 20_000
 
 
 def condensed(n: int, pair: Callable[[int, int], float], progress: Progress | None = None) -> np.ndarray:
@@ -202,7 +204,9 @@ class PairwiseSet:
         return {
             "kind": self.kind, "n_points": self.n_points, "n_pairs": int(self.distances.size),
             "skipped": self.skipped,
-            "log10_distances": log10_distances(self.distances).tolist(),
+            "log10_distances": (log10_distances(self.distances).tolist() if self.distances.size <= MAX_RAW_PAIRS_JSON
+                                else None),
+            "log10_min": float(log10_distances(self.distances).min()) if self.distances.size else None,
             "histogram": {"log10_bin_edges": self.bin_edges.tolist(), "counts": self.counts.tolist()},
             "suggestion": None if self.suggestion is None else self.suggestion.to_dict(),
         }

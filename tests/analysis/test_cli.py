@@ -33,7 +33,7 @@ def test_analyze_pairwise_from_the_store(paper2d_db, tmp_path, capsys):
     n = len(run.minima)
     assert sets["minima"]["n_pairs"] == n * (n - 1) // 2 == sum(sets["minima"]["histogram"]["counts"])
     # the stored minima are distinct under the run's tol, so the suggestion must keep them apart
-    assert data["suggested"]["tol_min"] < 10 ** min(sets["minima"]["log10_distances"])
+    assert data["suggested"]["tol_min"] < 10 ** min(sets["minima"]["log10_distances"]) == 10 ** sets["minima"]["log10_min"]
     assert data["suggested"]["tol"] == min(data["suggested"]["tol_min"], data["suggested"]["tol_sad"])
     assert "suggested" in capsys.readouterr().out
 

@@ -110,19 +110,18 @@ def test_basin_radius_of_the_exact_flow_is_the_nearest_saddle_distance(system):
 
 
 def test_basin_radius_with_the_engine_descent_is_bounded_by_the_nearest_saddle(system):
-    # The engine's fast descent may cross a ridge early (a large first Euler step), which only lowers the
-    # return fraction; it can never make a basin look larger than the flow's, so the knee stays below the
-    # nearest saddle (plus one grid step).
+    # The engine's fast descent must land where the flow does: everything inside the inscribed disk returns
+    # (an early version took one large Euler step across the ridge from 0.7 out), and the knee is bounded by
+    # the basin's saddles as for the exact flow.
     nearest = nearest_saddles(BASIN_MINIMA)
     deltas = BASIN_DELTAS
     h = deltas[1] - deltas[0]
     a = basin_radius_analysis(system.potential, BASIN_MINIMA, deltas, 24, HSMParams(**PAPER2D_PARAMS), seed=3,
                               processes=1)
-    print("engine knees", a.knees, "nearest saddles", nearest)
-    for knee, r_far in zip(a.knees, farthest_saddles(BASIN_MINIMA)):
-        assert knee <= r_far + h
-    assert a.dist_ext <= max(nearest) + h
-    assert np.all(a.fraction[:, deltas < 0.3] == 1.0)  # small perturbations all return
+    for row, r in zip(a.fraction, nearest):
+        assert np.all(row[deltas < r] == 1.0)
+    for knee, r, r_far in zip(a.knees, nearest, farthest_saddles(BASIN_MINIMA)):
+        assert r - h <= knee <= r_far + h
     assert a.n_failed.sum() == 0
 
 
