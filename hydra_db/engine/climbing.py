@@ -142,6 +142,10 @@ class ClimbingString:
         return int(self.counters[2])
 
 
+def _no_nan(values: np.ndarray) -> np.ndarray:
+    return np.where(np.isnan(values), np.inf, values)
+
+
 _CODE_STATUS = {
     loops.CODE_RUNAWAY: (Status.RUNAWAY, "the string produced NaN/inf or passed the energy cap"),
     loops.CODE_COLLAPSED: (Status.COLLAPSED, "the string shrank to zero length"),
@@ -176,18 +180,20 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
     timings["climb_s"] = time.perf_counter() - t0
     steps_climb = string.steps
 
-    def result(status, message, linked=False, link_distance=float("nan"), ver=None, mode=None, link_calls=0):
+    def result(status, message, linked=False, link_distance=float("inf"), ver=None, mode=None, link_calls=0):
+        # a runaway hands back the last finite string; energies that overflowed there are +inf, never NaN
         path = string.X.copy()
         path[-1] = saddle
-        if params.mep_images != path.shape[0] and np.all(np.isfinite(path)):
+        if params.mep_images != path.shape[0]:
             path = resample_path(potential, path, params.mep_images)
-        finite = np.all(np.isfinite(path))
-        path_e = potential.energy_batch(path) if finite else np.full(path.shape[0], np.nan)
-        energy, g = potential.energy_gradient(saddle) if np.all(np.isfinite(saddle)) else (float("nan"), saddle)
+        path_e = _no_nan(potential.energy_batch(path))
+        energy, g = potential.energy_gradient(saddle)
+        energy = float(_no_nan(np.array([energy]))[0])
+        gmax = float(_no_nan(np.array([free_grad_max(potential, g)]))[0])
         timings["total_s"] = time.perf_counter() - t0
         return ClimbResult(
             status=status, message=message, seed=-1 if seed_int is None else seed_int, method=params.method,
-            saddle=saddle, energy=float(energy), grad_max=free_grad_max(potential, g) if finite else float("nan"),
+            saddle=saddle, energy=energy, grad_max=gmax,
             path=path, path_energies=path_e,
             unstable_mode=np.zeros(potential.ndof) if mode is None else mode,
             n_cuts=string.n_cuts, steps=string.steps + refine_iter, grad_calls=string.grad_calls + refine_calls + link_calls,
@@ -200,9 +206,6 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
 
     if code in _CODE_STATUS:
         status, message = _CODE_STATUS[code]
-        if code == loops.CODE_RUNAWAY:
-            saddle = np.where(np.isfinite(saddle), saddle, 0.0)
-            string.X[:] = np.where(np.isfinite(string.X), string.X, 0.0)
         return result(status, f"{message} (after {string.steps} steps)")
     if check is None:  # paper: verify and link-check the string's stopping point
         t1 = time.perf_counter()

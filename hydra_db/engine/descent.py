@@ -136,9 +136,9 @@ def descend(potential, x0, params) -> MinimizeResult:
     t0 = time.perf_counter()
     x, converged, steps, calls, _, code = _descend_point(potential, x, params)
     energy, g = potential.energy_gradient(x)
-    if code == loops.CODE_RUNAWAY or not np.all(np.isfinite(x)):
-        return MinimizeResult(Status.RUNAWAY, "descent produced non-finite coordinates or energy", x, float(energy),
-                              float("nan"), steps, calls, time.perf_counter() - t0)
+    if code == loops.CODE_RUNAWAY or not np.isfinite(energy):
+        return MinimizeResult(Status.RUNAWAY, "the descent met non-finite energies (last finite point kept)", x,
+                              float("inf"), float("inf"), steps, calls, time.perf_counter() - t0)
     ver = verify(potential, x, 0)
     status, message = _minimum_status(potential, x, energy, ver, converged, "descent")
     return MinimizeResult(status, message, potential.wrap(x), float(energy), free_grad_max(potential, g), steps,
@@ -198,10 +198,11 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         calls += c
         traj = np.concatenate([saddle[None, :], traj])
     wall = time.perf_counter() - t0
-    if code == loops.CODE_RUNAWAY or not np.all(np.isfinite(x_end)):
-        nan = np.full((0, potential.ndof), np.nan)
-        return DescentResult(Status.RUNAWAY, "descent produced non-finite coordinates or energy", x_end, float("nan"),
-                             float("nan"), nan, np.empty(0), steps, calls, wall, -1, -1, np.empty(0))
+    if code == loops.CODE_RUNAWAY:
+        path = resample_path(potential, traj, params.mep_images)
+        return DescentResult(Status.RUNAWAY, "the descent met non-finite energies (last finite point kept)", x_end,
+                             float("inf"), float("inf"), path, np.full(path.shape[0], np.inf), steps, calls, wall, -1, -1,
+                             np.empty(0))
     energy, g = potential.energy_gradient(x_end)
     ver = verify(potential, x_end, 0)
     status, message = _minimum_status(potential, x_end, energy, ver, converged, "descent from the saddle")

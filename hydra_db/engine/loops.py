@@ -72,6 +72,7 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
         counters[0] += 1
         _evaluate(fn, args, X, E, G, counters)
         if not all_finite(X, E) or E[m - 1] > e_limit:
+            X[:, :] = X0  # hand back the last finite string
             return CODE_RUNAWAY
         if length < min_length:
             return CODE_COLLAPSED
@@ -165,6 +166,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
         counters[0] += 1
         _evaluate(fn, args, X, E, G, counters)
         if not all_finite(X, E) or E[m - 1] > e_limit:
+            X[:, :] = X0  # hand back the last finite string
             return CODE_RUNAWAY
         if length < min_length:
             return CODE_COLLAPSED
@@ -201,6 +203,7 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
         counters[0] += 1
         _evaluate(fn, args, X, E, G, counters)
         if not all_finite(X, E):
+            X[:, :] = X0
             return CODE_RUNAWAY
         if max(max_move(X, X0, period), grad_scale * row_abs_max(G, m - 1)) < tol_diff:
             return CODE_CONVERGED

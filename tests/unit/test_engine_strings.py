@@ -1,0 +1,130 @@
+"""String kernels: equal-arclength re-interpolation (minimum image, linear and spline), the cut rule, tangents,
+step-by-step iteration, seeds."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from hydra_db.engine import ClimbingString, climb, extension_end, hydra_step, initial_string, string_seed
+from hydra_db.engine.strings import (
+    INTERP_LINEAR,
+    INTERP_SPLINE,
+    climbing_tangent,
+    first_cut,
+    reinterpolate,
+)
+from hydra_db.params import HSMParams
+from hydra_db.potentials.analytic import Paper2D
+from hydra_db.systems import get_system
+
+
+def _segments(X, period):
+    d = np.diff(X, axis=0)
+    d = np.where(period > 0, d - period * np.floor(d / np.where(period > 0, period, 1) + 0.5), d)
+    return np.linalg.norm(d, axis=1)
+
+
+def test_linear_reinterpolation_equalises_arclength_and_keeps_ends():
+    rng = np.random.default_rng(0)
+    X = np.cumsum(rng.random((7, 4)) * rng.random((7, 1)), axis=0)
+    out = np.empty((11, 4))
+    period = np.zeros(4)
+    total = reinterpolate(X, 7, 11, period, INTERP_LINEAR, out)
+    assert total == pytest.approx(_segments(X, period).sum())
+    assert np.array_equal(out[0], X[0])
+    assert np.allclose(out[-1], X[-1])
+    # images lie on the polyline and (for a straight-ish random walk) the chord lengths are nearly equal
+    seg = _segments(out, period)
+    assert seg.sum() <= total + 1e-12
+
+
+def test_reinterpolation_of_a_straight_line_is_exactly_uniform_for_both_strategies():
+    t = np.array([0.0, 0.1, 0.15, 0.5, 1.0])
+    X = np.outer(t, [1.0, -2.0, 0.5])
+    for interp in (INTERP_LINEAR, INTERP_SPLINE):
+        out = np.empty((6, 3))
+        reinterpolate(X, 5, 6, np.zeros(3), interp, out)
+        assert np.allclose(out, np.outer(np.linspace(0, 1, 6), [1.0, -2.0, 0.5]), atol=1e-12)
+
+
+def test_spline_is_the_natural_cubic_spline_in_chord_arclength():
+    from scipy.interpolate import CubicSpline
+
+    theta = np.linspace(0, np.pi / 2, 5)
+    X = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    knots = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
+    out = np.empty((9, 2))
+    reinterpolate(X, 5, 9, np.zeros(2), INTERP_SPLINE, out)
+    assert np.allclose(out, CubicSpline(knots, X, bc_type="natural")(np.linspace(0, knots[-1], 9)), atol=1e-13)
+    lin = np.empty((9, 2))
+    reinterpolate(X, 5, 9, np.zeros(2), INTERP_LINEAR, lin)
+    # away from the natural end conditions the spline follows the circle far better than the polyline
+    inner = slice(2, 7)
+    assert (np.max(np.abs(np.linalg.norm(out[inner], axis=1) - 1))
+            < 0.2 * np.max(np.abs(np.linalg.norm(lin[inner], axis=1) - 1)))
+
+
+def test_reinterpolation_uses_the_minimum_image_across_the_boundary():
+    # one particle in a unit box crossing x = 1: wrapped positions 0.98, 0.99, 0.00, 0.01
+    X = np.array([[0.98, 0.5], [0.99, 0.5], [0.00, 0.5], [0.01, 0.5]])
+    period = np.ones(2)
+    out = np.empty((4, 2))
+    total = reinterpolate(X, 4, 4, period, INTERP_LINEAR, out)
+    assert total == pytest.approx(0.03)  # not ~1.0 as with the wrapped difference
+    assert np.allclose(_segments(out, period), 0.01)
+    tau = np.empty(2)
+    assert climbing_tangent(X, 4, period, tau) == pytest.approx(0.01)
+    assert np.allclose(tau, [1.0, 0.0])
+
+
+def test_cut_rule_is_the_authors():
+    # the first fall after image k >= 2: keep images 0..k; a fall right after image 0 or 1 is ignored
+    assert first_cut(np.array([0.0, 1.0, 2.0, 3.0, 2.5, 4.0]), 6) == 3
+    assert first_cut(np.array([0.0, -1.0, 2.0, 3.0, 4.0]), 5) == -1
+    assert first_cut(np.array([0.0, 1.0, 0.5, 3.0, 4.0]), 5) == -1
+    assert first_cut(np.array([0.0, 1.0, 2.0, 1.0, 0.0]), 5) == 2
+    assert first_cut(np.arange(5.0), 5) == -1
+
+
+def test_irun_steps_match_a_single_run():
+    pot = Paper2D()
+    params = HSMParams(method="paper", extend="random", dist_ext=0.3)
+    x_min = np.array([-0.41491159597233657, 0.8241812189504935])
+    rng = np.random.default_rng(3)
+    X = initial_string(pot, x_min, extension_end(pot, x_min, params, rng), params.n_images)
+    a = ClimbingString(pot, X, params, params.dt * params.paper_grad_scale, np.inf)
+    b = ClimbingString(pot, X, params, params.dt * params.paper_grad_scale, np.inf)
+    steps = list(itertools.islice(a.irun(), 40))
+    assert [s for s, _ in steps] == list(range(1, 41))
+    b.run(40)
+    assert np.array_equal(a.X, b.X) and a.grad_calls == b.grad_calls
+
+
+def test_extensions():
+    system = get_system("paper24")
+    pot = system.potential
+    params = HSMParams()
+    for extend in ("particle", "random"):
+        end = extension_end(pot, system.start, params.replace(extend=extend), np.random.default_rng(5))
+        d = pot.displacement(end, system.start)
+        assert np.linalg.norm(d) == pytest.approx(params.dist_ext)
+        assert np.all(d[~pot.free_mask] == 0)  # the pinned particle never moves
+        moved = np.flatnonzero(np.any(d.reshape(-1, 2) != 0, axis=1))
+        assert (len(moved) == 1) if extend == "particle" else (len(moved) > 1)
+
+
+def test_seeds_are_deterministic_and_independent_of_processes():
+    assert string_seed(1, 0) == string_seed(1, 0) != string_seed(1, 1)
+    pot = Paper2D()
+    params = HSMParams(extend="random", dist_ext=0.3, n_strings=4)
+    x_min = np.array([-0.41491159597233657, 0.8241812189504935])
+    serial = hydra_step(pot, x_min, params, seed=11, processes=1)
+    pooled = hydra_step(pot, x_min, params, seed=11, processes=2)
+    assert [r.seed for r in serial.strings] == [r.seed for r in pooled.strings]
+    assert [r.saddle for r in serial.strings] == [r.saddle for r in pooled.strings]
+    assert np.allclose([s["energy"] for s in serial.saddles], [s["energy"] for s in pooled.saddles], atol=1e-12)
+    c = climb(pot, x_min, params, serial.strings[0].seed)
+    assert c.status == serial.strings[0].status and c.seed == serial.strings[0].seed

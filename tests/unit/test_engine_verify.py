@@ -1,0 +1,143 @@
+"""Index verification with rattler zero modes, NaN-free results, unjammed packings, invalid input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hydra_db.engine import Status, climb, descend, descend_from_saddle, hydra_step, verify
+from hydra_db.errors import HydraInputError
+from hydra_db.params import HSMParams
+from hydra_db.potentials.analytic import MullerBrown, Paper2D
+from hydra_db.potentials.softdisks import SoftDisks
+from hydra_db.systems import get_system
+
+FAST = HSMParams()
+
+
+@pytest.fixture(scope="module")
+def paper24_min():
+    system = get_system("paper24")
+    res = descend(system.potential, system.start, FAST)
+    assert res.status == Status.CONVERGED
+    return system.potential, res.x
+
+
+def _void(pot, x, radius):
+    """A point of the unit periodic box at least R_i + radius from every disk centre (brute-force grid)."""
+    centres = x.reshape(-1, 2)
+    g = (np.arange(200) + 0.5) / 200
+    pts = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    d = pts[:, None, :] - centres[None, :, :]
+    d -= np.floor(d + 0.5)
+    clear = np.all(np.linalg.norm(d, axis=-1) > pot.radii[None, :] + radius, axis=1)
+    assert clear.any()
+    return pts[np.flatnonzero(clear)[0]]
+
+
+@pytest.fixture(scope="module")
+def with_rattler(paper24_min):
+    """paper24's minimum plus a small disk placed in a void: a rattler, whose 2 DOF are exact zero modes."""
+    pot, x = paper24_min
+    r = 0.01
+    radii = np.append(pot.radii, r)
+    big = SoftDisks(radii, pot.box, pinned=[0])
+    return big, np.append(x, _void(pot, x, r))
+
+
+def test_rattler_zero_modes_are_counted_not_signed(with_rattler):
+    pot, x = with_rattler
+    assert pot.rattler_mask(x)[-1]
+    v = verify(pot, x, 0)
+    assert v.ok, v.message
+    assert v.n_negative == 0
+    assert v.n_rattler_dof == 2
+    assert v.n_zero == 2  # exactly the rattler's two DOF
+    assert v.n_positive == pot.nfree - 2
+    assert not verify(pot, x, 1).ok
+
+
+def test_rattler_at_a_saddle_keeps_index_one(paper24_min, with_rattler):
+    pot24, x24 = paper24_min
+    c = climb(pot24, x24, FAST, 3)
+    assert c.status == Status.CONVERGED
+    big, _ = with_rattler
+    # a void of the saddle configuration: a rattler with no contact at all (one with 1-2 compressed contacts
+    # would contribute a genuine negative tangential mode)
+    saddle = np.append(c.saddle, _void(pot24, pot24.wrap(c.saddle), big.radii[-1]))
+    assert big.rattler_mask(saddle)[-1] and not np.any(big.contact_pairs(saddle) == big.n_particles - 1)
+    v = verify(big, saddle, 1)
+    assert v.ok and v.n_negative == 1 and v.n_zero == 2, v.message
+
+
+def test_descend_reports_unjammed_packing():
+    system = get_system("disks", n=16, phi=0.3, seed=1)
+    res = descend(system.potential, system.start, FAST)
+    assert res.status == Status.UNJAMMED, res.message
+    assert "unjammed" in res.message
+    assert res.energy < 1e-14 and res.verification.n_zero > 0
+    assert not res.success
+
+
+def _walk(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from _walk(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _walk(v)
+    else:
+        yield value
+
+
+def _assert_no_nan(result):
+    d = result.to_dict()
+    json.dumps(d)  # JSON-able
+    for v in _walk(d):
+        assert not (isinstance(v, float) and math.isnan(v))
+    for name in ("saddle", "path", "path_energies", "minimum", "x", "unstable_mode"):
+        arr = getattr(result, name, None)
+        if arr is not None:
+            assert not np.any(np.isnan(arr)), name
+
+
+def test_results_have_no_nan_success_and_failure():
+    mb = MullerBrown()
+    params = HSMParams(extend="random", dist_ext=0.1, dt=2e-5)
+    x_min = descend(mb, (-0.558, 1.442), params).x
+    statuses = set()
+    for seed in range(6):  # some MB strings run away to infinity, others reach S1
+        for method in ("fast", "paper"):
+            c = climb(mb, x_min, params.replace(method=method, n_step_max=20_000), seed)
+            statuses.add(c.status)
+            _assert_no_nan(c)
+    assert Status.RUNAWAY in statuses and Status.CONVERGED in statuses
+    ok = climb(mb, x_min, params, 0)
+    _assert_no_nan(descend_from_saddle(mb, ok.saddle, x_min, params))
+    _assert_no_nan(hydra_step(mb, x_min, params.replace(n_strings=3), seed=0, processes=1))
+
+
+def test_invalid_inputs_raise_naming_the_parameter():
+    pot = Paper2D()
+    x = np.array([-0.4149, 0.8242])
+    with pytest.raises(HydraInputError, match="n_images"):
+        HSMParams(n_images=2)
+    with pytest.raises(HydraInputError, match="dt"):
+        HSMParams(dt=0.0)
+    with pytest.raises(HydraInputError, match="nu"):
+        HSMParams(nu=1.0)
+    with pytest.raises(HydraInputError, match="x_min"):
+        climb(pot, [0.0, 0.0, 0.0], FAST, 0)
+    with pytest.raises(HydraInputError, match="x_min"):
+        climb(pot, [np.nan, 0.0], FAST, 0)
+    with pytest.raises(HydraInputError, match="x0"):
+        descend(pot, [np.inf, 0.0], FAST)
+    with pytest.raises(HydraInputError, match="seed"):
+        climb(pot, x, FAST, -1)
+    with pytest.raises(HydraInputError, match="saddle"):
+        descend_from_saddle(pot, [1.0], x, FAST)
+    with pytest.raises(HydraInputError, match="processes"):
+        hydra_step(pot, x, FAST, 0, processes=0)
