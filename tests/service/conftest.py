@@ -1,8 +1,10 @@
 """Fixtures of the service tests: one database filled by a real exploration, built once per session.
 
-Run 1 explores paper2d to the end (every minimum the strings reach); run 2 explores two minima of the paper's
-24-disk system (paper24) with 6 strings each. Both go through the store and the queue worker exactly as
-``hydra-db explore`` does: descend to the first minimum, create the run, open it, let a worker drain the queue.
+Run 1 is ``hydra_db.explore.explore`` of paper2d to the end (every minimum its strings reach, one spawned
+worker), exactly what ``hydra-db explore`` does. ``explore`` keeps one run per database, but the service
+serves any number, so run 2 (two minima of the paper's 24-disk system, 6 strings each) is added through the
+same library steps ``explore`` takes: its first minimum (``explore.first_minimum``), ``store.runs.create_run``,
+and a queue worker (``worker.run_worker``) draining the tasks.
 """
 
 from __future__ import annotations
@@ -15,34 +17,41 @@ import pytest
 from hydra_db.params import HSMParams
 
 # paper2d: Table 1 except dist_ext; its basins are ~0.6 across, 0.3 keeps the first strings inside them.
-PAPER2D = dict(system="paper2d", params=dict(n_strings=12, dist_ext=0.3), max_minima=None, seed=0)
+PAPER2D_PARAMS = HSMParams(n_strings=12, dist_ext=0.3)
 # paper24: Table 1 (dist_ext 0.16) with 6 strings from each of 2 minima: a few minima, seconds of work.
-PAPER24 = dict(system="paper24", params=dict(n_strings=6), max_minima=2, seed=1)
+PAPER24_PARAMS = HSMParams(n_strings=6)
 
 
-def explore_into(url: str, system: str, params: dict, max_minima: int | None, seed: int) -> int:
-    from hydra_db.engine import descend
+def explore_paper2d(url: str) -> int:
+    from hydra_db.explore import explore
+    from hydra_db.systems import get_system
+
+    result = explore(url, get_system("paper2d"), PAPER2D_PARAMS, workers=1, seed=0, poll_s=0.05)
+    assert result.finished, result
+    return result.run_id
+
+
+def add_paper24_run(url: str, max_minima: int = 2, seed: int = 1) -> int:
+    from hydra_db.explore import first_minimum
     from hydra_db.store.db import open_db
-    from hydra_db.store.dedup import StateRecord, energy_window
+    from hydra_db.store.dedup import energy_window
     from hydra_db.store.queue import open_next_minimum
     from hydra_db.store.runs import create_run
     from hydra_db.systems import get_system
     from hydra_db.worker import run_worker
 
-    sysobj = get_system(system)
-    p = HSMParams(**params)
-    first = descend(sysobj.potential, sysobj.start, p)
-    assert first.success, first.message
-    rec = StateRecord(first.x, first.energy, n_negative=first.n_negative, n_zero=first.n_zero, grad_max=first.grad_max)
-    window = energy_window(sysobj.potential, first.x, first.energy, p.tol)
-    db = open_db(url, create=True)
+    system, p = get_system("paper24"), PAPER24_PARAMS
+    first = first_minimum(system, p)
+    window = energy_window(system.potential, first.coords, first.energy, p.tol)
+    db = open_db(url)
     try:
-        run_id = db.write(lambda s: create_run(s, system=sysobj, params=p, seed=seed, first=rec, energy_window_min=window,
+        run_id = db.write(lambda s: create_run(s, system=system, params=p, seed=seed, first=first, energy_window_min=window,
                                                energy_window_sad=window, max_minima=max_minima))
         db.write(open_next_minimum, run_id)
     finally:
         db.dispose()
-    run_worker(url, run_id, poll_s=0.01, idle_timeout_s=30)
+    summary = run_worker(url, run_id, poll_s=0.01, idle_timeout_s=30)
+    assert summary.stopped_by == "finished", summary
     return run_id
 
 
@@ -51,7 +60,7 @@ def explored(tmp_path_factory):
     """(url, path, {"paper2d": run id, "paper24": run id}) of the shared, read-only test database."""
     path = tmp_path_factory.mktemp("service_db") / "explored.db"
     url = f"sqlite:///{path}"
-    runs = {cfg["system"]: explore_into(url, **cfg) for cfg in (PAPER2D, PAPER24)}
+    runs = {"paper2d": explore_paper2d(url), "paper24": add_paper24_run(url)}
     return url, path, runs
 
 
