@@ -132,7 +132,7 @@ def table(result: dict) -> str:
                      r["median"] if c["cells_possible"] else None,
                      f"{r['min']:.2f}-{r['max']:.2f}" if c["cells_possible"] and r["min"] is not None else "-",
                      c["max_energy_rel_diff"]])
-    head = ["N", "all pairs ns/grad", "cells ns/grad", "cells/all (median)", "cells/all (min-max)", "max rel |dE|"]
+    head = ["N", "all pairs ns/grad", "cells ns/grad", "cells/all (median)", "cells/all (min-max)", "max rel dE"]
     exps = result["scaling_exponent"]
     return (markdown_table(head, rows) + f"\n\nScaling exponent (N >= {FIT_MIN_N}): all pairs "
             f"{exps['all_pairs']:.2f}, cells {exps['cells']:.2f}." if exps["cells"] is not None and exps["all_pairs"] is not None

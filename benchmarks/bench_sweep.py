@@ -246,8 +246,8 @@ def _plot(result: dict, out_dir=None) -> None:
 
 
 def table(result: dict) -> str:
-    head = ["setting", "n", "verified", "linked", "dup", "s/saddle", "grad calls/saddle", "|g|inf (med)",
-            "dist to polished (med)", "|dE| (med)"]
+    head = ["setting", "n", "verified", "linked", "dup", "s/saddle", "grad calls/saddle", "max abs grad (med)",
+            "dist to polished (med)", "abs dE (med)"]
     rows = [[s["label"] + (f" (n_step_max {s['params']['n_step_max']})" if "n_step_max" in s["changes"] else ""),
              s["n_strings"], f"{s['fraction_verified']:.2f}", f"{s['fraction_linked']:.2f}",
              fmt(s["duplicate_rate"], 2), s["s_per_saddle"], s["grad_calls_per_saddle"], s["grad_max"]["median"],
