@@ -4,16 +4,26 @@ Two states of one run and kind are duplicates when ``identity.state_distance`` (
 rattlers excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles).
 
 **Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy)``; nothing scans a
-table. The half-width ``w`` follows from a Taylor bound: if ``a`` is a critical point refined to
-``|grad V| <= g`` and ``|b - a| <= tol``, then ``|V(b) - V(a)| <= g tol + 1/2 lambda_max tol^2``. We take
+table. Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
+the energy difference is *third* order in their distance: writing ``E(b) - E(a)`` as the integral of
+``grad V . d`` along ``d = b - a`` and applying the trapezoid rule (whose end values are ``<= g |d|``),
 
-    w = 2 * Lambda * tol^2 + 1e-4 * tol + 1e-9 * max(1, |E_0|)
+    |E(b) - E(a)| <= g |d| + M3 |d|^3 / 12,          M3 = max over unit u of |V'''[u, u, u]|,
 
-with ``Lambda`` the Gershgorin bound (max absolute row sum, an upper bound on |lambda|) of the Hessian at the
-run's first minimum. The factor 2 is four times the 1/2 of the bound: room for states stiffer than the
-first minimum. ``1e-4 tol`` covers gradients up to 1e-4 (``fast`` refines to 1e-10; ``paper`` stops at the
-step tolerance, about ``tol_diff/dt = 1e-5``), and the last term is float rounding of the energies. The
-window is fixed per run (stored on ``runs``) because the PostgreSQL locks below depend on it. The contact
+which is far tighter than the ``g tol + 1/2 lambda_max tol^2`` bound for an arbitrary point within ``tol``
+(that one is 0.013 on paper24, so every stored minimum would be a candidate). We take
+
+    w = 1e-4 * tol + 10 * M3 * tol^3 / 12 + 1e-9 * max(1, |E_0|)
+
+with ``M3`` estimated at the run's first minimum as the largest spectral norm of the finite-difference
+Hessian derivative ``(H(x + h u) - H(x - h u)) / 2h`` over 8 seeded random directions ``u`` (``h = tol/10``).
+``1e-4`` bounds the gradient of stored states (``fast`` refines to 1e-10; ``paper`` stops near
+``tol_diff / (dt * paper_grad_scale) = 2e-5``), the factor 10 leaves room for states stiffer than the first
+minimum, and the last term is float rounding. On paper24 this gives w = 3.8e-4 (M3 about 450); on paper2d
+1.3e-5. Caveat: for harmonic contacts V''' is singular where a contact opens, so two *distinct* minima within
+``tol`` that differ by a contact change could fall outside the window and both be kept; two copies of the
+*same* critical point differ in energy by about ``g^2 / lambda_min`` and are always found.
+The window is fixed per run (stored on ``runs``) because the PostgreSQL locks below depend on it. The contact
 hash is stored and indexed for queries but is *not* used to pick candidates: it is constant on surfaces
 without contacts (so it would match everything) and flips when a marginal contact breaks.
 
@@ -59,10 +69,29 @@ def gershgorin_bound(hessian: np.ndarray) -> float:
     return float(np.max(np.sum(np.abs(h), axis=1))) if h.size else 0.0
 
 
+def third_derivative_bound(potential, x: np.ndarray, h: float, n_directions: int = 8, seed: int = 0) -> float:
+    """Estimate of M3 = max |V'''[u, u, u]| over unit u: the largest spectral norm of the central difference
+    (H(x + h u) - H(x - h u)) / 2h over ``n_directions`` seeded random free-DOF directions."""
+    x = np.asarray(x, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    best = 0.0
+    for _ in range(n_directions):
+        u = np.zeros(potential.ndof)
+        u[potential.free_index] = rng.normal(size=potential.nfree)
+        u /= np.linalg.norm(u)
+        dh = (potential.hessian(x + h * u) - potential.hessian(x - h * u)) / (2.0 * h)
+        best = max(best, float(np.linalg.norm(dh, 2)))
+    return best
+
+
+GRADIENT_BOUND = 1e-4  # |grad V| of any stored state (see the module docstring)
+M3_SAFETY = 10.0
+
+
 def energy_window(potential, x_ref: np.ndarray, energy_ref: float, tol: float) -> float:
-    """Half-width of the dedup energy window for states within ``tol`` (see the module docstring)."""
-    lam = gershgorin_bound(potential.hessian(np.asarray(x_ref, dtype=np.float64)))
-    return 2.0 * lam * tol * tol + 1e-4 * tol + 1e-9 * max(1.0, abs(float(energy_ref)))
+    """Half-width of the dedup energy window for critical points within ``tol`` (module docstring)."""
+    m3 = third_derivative_bound(potential, x_ref, tol / 10.0)
+    return GRADIENT_BOUND * tol + M3_SAFETY * m3 * tol**3 / 12.0 + 1e-9 * max(1.0, abs(float(energy_ref)))
 
 
 def content_key(coords: np.ndarray) -> int:
@@ -93,9 +122,8 @@ def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, de
 def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
                    window: float, tol: float) -> int | None:
     """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
-    from the indexed energy range only."""
-    from ..identity import state_distance  # imported here so the schema is usable without numerics
-
+    from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
+    image, rattlers of either state excluded), computed for all candidates at once."""
     rows = session.execute(
         select(model.id, model.coords, model.rattlers).where(
             model.run_id == run_id, model.energy >= energy - window, model.energy <= energy + window
@@ -103,15 +131,17 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
     ).all()
     if not rows:
         return None
+    n, dim = potential.n_particles, potential.dim
+    stored = np.frombuffer(b"".join(r[1] for r in rows), dtype="<f8").reshape(len(rows), potential.ndof)
+    d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(rows), n, dim)
+    sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
     mine = np.asarray(potential.rattler_mask(coords), dtype=bool)
-    best_id, best_d = None, math.inf
-    for row_id, blob, rattlers in rows:
-        # rattlers of either state are excluded (identity.py's convention)
-        exclude = mine | unpack_mask(rattlers, potential.n_particles)
-        d = state_distance(potential, coords, from_bytes(blob), exclude=exclude)
-        if d <= tol and d < best_d:
-            best_id, best_d = row_id, d
-    return best_id
+    theirs = [unpack_mask(r[2], n) for r in rows]
+    if mine.any() or any(t.any() for t in theirs):
+        sq = np.where(mine[None, :] | np.array(theirs), 0.0, sq)
+    dist = np.sqrt(sq.sum(axis=1))
+    k = int(np.argmin(dist))
+    return int(rows[k][0]) if dist[k] <= tol else None
 
 
 def pack_mask(mask: np.ndarray) -> bytes:

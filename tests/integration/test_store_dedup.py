@@ -11,7 +11,15 @@ import pytest
 from sqlalchemy import event, select, text
 
 from hydra_db.store import open_db
-from hydra_db.store.dedup import StateRecord, content_key, energy_window, gershgorin_bound, insert_unique_minimum, insert_unique_saddle
+from hydra_db.store.dedup import (
+    StateRecord,
+    content_key,
+    energy_window,
+    gershgorin_bound,
+    insert_unique_minimum,
+    insert_unique_saddle,
+    third_derivative_bound,
+)
 from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
 from hydra_db.store.queue import claim_task, heartbeat, reap_expired, run_finished, task_counts
 from hydra_db.store.read import iter_graph, page_edges, page_minima, run_status
@@ -27,20 +35,75 @@ def _run(run_id, window=1e-3):
     return SimpleNamespace(id=run_id, energy_window_min=window, energy_window_sad=window)
 
 
-def test_energy_window_follows_the_taylor_bound():
+def test_energy_window_formula_and_cubic_bound():
+    """w = 1e-4 tol + 10 M3 tol^3 / 12 + 1e-9 max(1, |E0|); on paper2d the trapezoid remainder
+    |E(x) - E(a) - 1/2 grad E(x).(x - a)| for x within tol of the minimum a stays below the cubic term."""
     system = get_system("paper2d")
-    pot, x = system.potential, system.start
-    e0 = pot.energy(x)
-    w = energy_window(pot, x, e0, TOL)
-    lam = float(np.max(np.abs(np.linalg.eigvalsh(pot.hessian(x)))))
-    assert gershgorin_bound(pot.hessian(x)) >= lam - 1e-12
-    # every point within TOL of the (critical) start differs in energy by less than the window
+    pot, a = system.potential, system.start
+    e0 = pot.energy(a)
+    w = energy_window(pot, a, e0, TOL)
+    m3 = third_derivative_bound(pot, a, TOL / 10)
+    # paper2d: the third derivative is diagonal, entries -pi^3 cos(pi x) and pi^3 sin(pi y): M3 <= pi^3
+    assert 0.2 * np.pi**3 < m3 <= np.pi**3 + 1e-6
+    assert w == pytest.approx(1e-4 * TOL + 10 * m3 * TOL**3 / 12 + 1e-9 * max(1.0, abs(e0)))
     rng = np.random.default_rng(0)
-    for _ in range(200):
-        d = rng.normal(size=2)
-        y = x + TOL * rng.uniform() * d / np.linalg.norm(d)
-        assert abs(pot.energy(y) - e0) <= w
-    assert w <= 2 * lam * TOL**2 + 1e-4 * TOL + 1e-9 * max(1, abs(e0)) + 1e-15
+    cubic = 10 * m3 * TOL**3 / 12
+    for _ in range(500):
+        u = rng.normal(size=2)
+        d = TOL * rng.uniform() * u / np.linalg.norm(u)
+        remainder = pot.energy(a + d) - e0 - 0.5 * pot.gradient(a + d) @ d
+        assert abs(remainder) <= cubic
+    assert gershgorin_bound(pot.hessian(a)) >= np.max(np.abs(np.linalg.eigvalsh(pot.hessian(a)))) - 1e-12
+
+
+def test_copies_of_one_minimum_fall_inside_the_window():
+    """Descents from 12 perturbed starts reach the same minimum: within tol and within the window."""
+    from hydra_db.engine import descend
+    from hydra_db.params import HSMParams
+
+    system = get_system("paper24")
+    pot, params = system.potential, HSMParams()
+    ref = descend(pot, system.start, params)
+    w = energy_window(pot, ref.x, ref.energy, params.tol_min)
+    assert w < 1e-3  # tight enough that lookups touch few rows (the 1/2 lambda_max tol^2 bound is 0.013)
+    rng = np.random.default_rng(3)
+    same = 0
+    for _ in range(12):
+        r = descend(pot, ref.x + 1e-3 * rng.normal(size=pot.ndof) * pot.free_mask, params)
+        if np.linalg.norm(pot.displacement(r.x, ref.x)) <= params.tol_min:
+            same += 1
+            assert abs(r.energy - ref.energy) <= w
+    assert same >= 6
+
+
+def test_batched_distance_equals_identity_state_distance(sqlite_url):
+    """find_duplicate's vectorized distance is identity.state_distance (minimum image, rattlers excluded)."""
+    from hydra_db.identity import state_distance
+    from hydra_db.store.dedup import find_duplicate, pack_mask
+
+    system = get_system("disks", n=16, phi=0.9, seed=1)  # a random packing: half its disks are rattlers
+    pot = system.potential
+    db = open_db(sqlite_url, create=True)
+    run_id = make_run(db, n_minima=0)
+    rng = np.random.default_rng(5)
+    x = np.array(system.start, dtype=float)
+    assert 0 < np.count_nonzero(pot.rattler_mask(x)) < pot.n_particles
+    for trial in range(30):
+        y = x + rng.normal(scale=0.004, size=x.size) + rng.integers(-1, 2, size=x.size)  # periodic images
+        mask = rng.uniform(size=pot.n_particles) < 0.2
+        expected = state_distance(pot, x, y, exclude=mask | np.asarray(pot.rattler_mask(x), dtype=bool))
+        assert 1e-3 < expected < 0.1
+
+        def store(s):
+            s.query(Minimum).delete()
+            s.add(Minimum(run_id=run_id, energy=0.0, coords=np.asarray(y).tobytes(), n_particles=pot.n_particles,
+                          dim=pot.dim, content_key=0, contact_hash="", rattlers=pack_mask(mask), depth=0))
+
+        db.write(store)
+        for tol in (expected * 0.999, expected * 1.001):
+            hit = db.read(find_duplicate, Minimum, run_id, pot, x, 0.0, 1e-3, tol)
+            assert (hit is not None) == (tol >= expected)
+    db.dispose()
 
 
 def test_duplicates_within_tol_and_energy_window(db_url):
@@ -76,17 +139,22 @@ def test_duplicate_lowers_depth(sqlite_url):
 
 
 def test_periodic_images_are_duplicates(sqlite_url):
-    system = get_system("disks", n=8, phi=0.5, seed=1)
+    system = get_system("paper24")  # periodic unit box; its start has no rattlers
     pot = system.potential
     db = open_db(sqlite_url, create=True)
     run = _run(make_run(db, n_minima=0))
     x = np.array(system.start, dtype=float)
+    assert not pot.rattler_mask(x).any()
     y = x.copy()
-    y[0] += 1.0  # particle 0 one box length away (unit box): the same configuration
-    y[3] -= 1.0
+    y[2] += 1.0  # particle 1 one box length away (unit box): the same configuration
+    y[7] -= 1.0
+    z = x.copy()
+    z[2] += 0.05  # particle 1 moved by 5 tol: another state
     a, _ = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=0.5), depth=0, tol=TOL)
     b, new = db.write(insert_unique_minimum, run, pot, StateRecord(coords=y, energy=0.5), depth=0, tol=TOL)
     assert b == a and not new
+    c, new_c = db.write(insert_unique_minimum, run, pot, StateRecord(coords=z, energy=0.5), depth=0, tol=TOL)
+    assert new_c and c != a
     stored = db.read(lambda s: np.frombuffer(s.get(Minimum, a).coords))
     np.testing.assert_allclose(stored, pot.wrap(x))
     assert content_key(pot.wrap(x)) == content_key(pot.wrap(y))
