@@ -89,9 +89,10 @@ def draw_efficiency(data: dict, ax) -> None:
     ax.plot(g, np.asarray(data["efficiency"], dtype=float)[g - 1], "o", color="k")
     ns = data.get("n_strings_half_efficiency")
     if ns is not None:
-        ax.axvline(ns, color="red", ls="--", label=f"expectation at half max: K = {ns:.1f}")
+        ax.axvline(ns, color="red", ls="--", label=f"expectation at 50%: K = {ns:.1f}")
     ax.set_xlabel("strings sent per minimum K")
     ax.set_ylabel("efficiency (distinct saddles / K)")
+    ax.axhline(0.5, color="red", lw=0.6, ls=":")
     ax.set_ylim(0, 1.05)
     ax.set_title(f"string efficiency, mean over {len(data['minima'])} minima")
     ax.legend(fontsize=8)

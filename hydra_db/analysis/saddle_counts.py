@@ -14,9 +14,10 @@ E[n_unique(K)] = sum_s [1 - C(N - n_s, K) / C(N, K)] with n_s the number of the 
 It estimates the same quantity with less noise: one early repeat in the sequential count can move the
 crossing below by several strings when there are few minima.
 
-The suggested ``n_strings`` is the K at which that expected efficiency, averaged over minima, falls to half
-its maximum (the paper: "choosing an efficiency of 50% (half the maximum) would dictate n_s = 20"); the
-sequential crossing is reported beside it. The mean barrier "levels off" (Fig. 8) at the smallest K after
+The suggested ``n_strings`` is the K at which that expected efficiency, averaged over minima, falls to 50%,
+half of its ideal maximum 1 (every string finds a new saddle): the paper's "choosing an efficiency of 50%
+(half the maximum) would dictate n_s = 20". Beside it we report the sequential crossing, and the crossing
+of half the *observed* maximum (which is below 1 when some strings fail, so that crossing comes later). The mean barrier "levels off" (Fig. 8) at the smallest K after
 which it stays within 10% of its value at the largest K.
 """
 
@@ -94,26 +95,28 @@ def barrier_curve(attempts: MinimumAttempts) -> np.ndarray:
     return out
 
 
-def suggest_n_strings(K: np.ndarray, efficiency: np.ndarray) -> tuple[float | None, str]:
-    """Smallest K (linearly interpolated) where ``efficiency`` falls to half its maximum."""
+def suggest_n_strings(K: np.ndarray, efficiency: np.ndarray, level: float | None = 0.5) -> tuple[float | None, str]:
+    """Smallest K (linearly interpolated) after the curve's maximum where ``efficiency`` falls to ``level``
+    (None: half the curve's maximum)."""
     K = np.asarray(K, dtype=np.float64)
     eff = np.asarray(efficiency, dtype=np.float64)
     ok = np.isfinite(eff)
     K, eff = K[ok], eff[ok]
     if eff.size == 0 or eff.max() <= 0:
         return None, "no string found a saddle, so the efficiency is zero everywhere"
-    half = 0.5 * eff.max()
+    half = 0.5 * eff.max() if level is None else float(level)
+    what = "half its maximum" if level is None else f"{half:.0%}"
     i_max = int(np.argmax(eff))
     below = np.flatnonzero(eff[i_max:] <= half)
     if below.size == 0:
-        return None, (f"the efficiency stays above half its maximum ({half:.2f}) up to K={K[-1]:.0f}; "
+        return None, (f"the efficiency stays above {what} ({half:.2f}) up to K={K[-1]:.0f}; "
                       "send more strings per minimum")
     j = i_max + int(below[0])
     if j == i_max:
-        return float(K[j]), "efficiency at half its maximum"
+        return float(K[j]), f"the efficiency is at most {what} ({half:.2f}) from K={K[j]:.0f}"
     k0, k1, e0, e1 = K[j - 1], K[j], eff[j - 1], eff[j]
     k_half = k0 + (e0 - half) / (e0 - e1) * (k1 - k0) if e0 != e1 else k1
-    return float(k_half), f"efficiency falls to half its maximum ({half:.2f}) at K={k_half:.1f}"
+    return float(k_half), f"efficiency falls to {what} ({half:.2f}) at K={k_half:.1f}"
 
 
 def plateau_strings(K: np.ndarray, curve: np.ndarray, rel_tol: float = 0.1) -> float | None:
@@ -139,11 +142,12 @@ class SaddleCountAnalysis:
     efficiency_expected: np.ndarray  # (K_max,) same with the rarefaction expectation
     barrier: np.ndarray  # (n_minima, K_max) mean barrier of the distinct saddles found in the first K
     mean_barrier: np.ndarray  # (K_max,) nanmean over minima
-    suggested_n_strings: float | None  # half-maximum crossing of efficiency_expected
+    suggested_n_strings: float | None  # 50% crossing of efficiency_expected
     message: str
     barrier_plateau: float | None
     success_fraction: float  # fraction of all strings that reached a saddle
-    sequential_n_strings: float | None = None  # half-maximum crossing of the sequential efficiency
+    sequential_n_strings: float | None = None  # 50% crossing of the sequential efficiency
+    half_observed_n_strings: float | None = None  # crossing of half the observed maximum of efficiency_expected
 
     def suggested(self) -> dict:
         return {} if self.suggested_n_strings is None else {"n_strings": int(np.ceil(self.suggested_n_strings))}
@@ -164,6 +168,7 @@ class SaddleCountAnalysis:
             "success_fraction": self.success_fraction,
             "n_strings_half_efficiency": self.suggested_n_strings,
             "n_strings_half_efficiency_sequential": self.sequential_n_strings,
+            "n_strings_half_observed_maximum": self.half_observed_n_strings,
             "barrier_plateau_strings": self.barrier_plateau,
             "message": self.message,
             "suggested": self.suggested(),
@@ -198,9 +203,11 @@ def analyze_saddle_counts(attempts: Sequence[MinimumAttempts], grid: Sequence[in
             mean_barrier = np.nanmean(barrier, axis=0)
     suggestion, message = suggest_n_strings(K, efficiency_expected)
     sequential, _ = suggest_n_strings(K, efficiency)
+    half_observed, _ = suggest_n_strings(K, efficiency_expected, level=None)
     n_success = sum(k is not None for a in usable for k in a.keys[:k_max])
     return SaddleCountAnalysis(
         grid=g, minima=[a.minimum for a in usable], n_unique=uniq[:, g - 1], K_all=K, efficiency=efficiency,
         efficiency_expected=efficiency_expected, barrier=barrier, mean_barrier=mean_barrier,
         suggested_n_strings=suggestion, message=message, barrier_plateau=plateau_strings(K, mean_barrier),
-        success_fraction=n_success / (k_max * len(usable)), sequential_n_strings=sequential)
+        success_fraction=n_success / (k_max * len(usable)), sequential_n_strings=sequential,
+        half_observed_n_strings=half_observed)

@@ -66,7 +66,7 @@ def _progress(args) -> bool:
 class Source:
     """The minima (and their potential, parameters, stored run) an analysis starts from."""
 
-    def __init__(self, args, default_n_minima: int, need_attempts: bool = False, need_saddles: bool = False) -> None:
+    def __init__(self, args, default_n_minima: int, need_attempts: bool = False) -> None:
         self.run = None
         self.saddles: list = []
         if _from_scratch(args):
@@ -114,7 +114,7 @@ def cmd_pairwise(args) -> int:
     from ..analysis.experiments import choose, pairwise_experiment
     from ..analysis.report import write_pairwise
 
-    src = Source(args, default_n_minima=4, need_saddles=True)
+    src = Source(args, default_n_minima=4)
     minima, saddles = src.minima, src.saddles
     if _from_scratch(args):
         # every converged string's saddle, degenerate copies included (the experiment's "possibly degenerate" set)

@@ -172,6 +172,14 @@ def test_half_maximum_interpolates_between_grid_points():
     assert k == pytest.approx(2.5)
 
 
+def test_fifty_percent_is_half_the_ideal_maximum_not_the_observed_one():
+    # 20% of strings fail, so the observed maximum is 0.8: the paper's 50% is crossed at K=2.5, half the
+    # observed maximum (0.4) only at K=3.
+    K, eff = [1, 2, 3, 4], [0.8, 0.6, 0.4, 0.3]
+    assert suggest_n_strings(K, eff)[0] == pytest.approx(2.5)
+    assert suggest_n_strings(K, eff, level=None)[0] == pytest.approx(3.0)
+
+
 def test_efficiency_that_never_halves_gives_no_suggestion():
     k, msg = suggest_n_strings([1, 2, 3], [1.0, 0.9, 0.8])
     assert k is None and "more strings" in msg
