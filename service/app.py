@@ -25,6 +25,7 @@ from hydra_db.errors import HydraInputError
 from .deps import PotentialCache, open_database
 from .routes import actions, graph, minima, paths, runs, saddles
 from .settings import ServiceSettings
+from .status_cache import StatusCache
 
 log = logging.getLogger("hydra_db.service")
 
@@ -42,6 +43,7 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
         try:
             yield
         finally:
+            app.state.status.close()
             if database is None:
                 db.dispose()
 
@@ -54,6 +56,7 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     app.state.settings = settings
     app.state.db = db
     app.state.potentials = PotentialCache()
+    app.state.status = StatusCache(db, settings)
 
     _install_error_handlers(app)
 

@@ -23,7 +23,7 @@ from . import schemas
 from .routes.common import encode_cursor, utc
 
 # Recent-activity figures read at most this many newest rows per table; above it the rates are lower bounds.
-RECENT_ROWS_CAP = 20_000
+RECENT_ROWS_CAP = 5_000
 ID_CHUNK = 500  # ids per IN (...) list
 SADDLE_OUTCOMES = ("new_saddle", "duplicate")
 
@@ -52,13 +52,23 @@ def list_runs(session: Session) -> list[schemas.RunOut]:
 
 
 # -- status ------------------------------------------------------------------------------------------
-def _recent_times(session: Session, model, run_id: int, since_utc: dt.datetime) -> tuple[list[dt.datetime], bool]:
-    """created_at of the newest rows of ``model`` (by id, newest first) back to ``since_utc``; at most
-    RECENT_ROWS_CAP rows are read, and the flag says the cap was hit inside the window."""
-    rows = session.execute(select(model.created_at).where(model.run_id == run_id)
-                           .order_by(model.id.desc()).limit(RECENT_ROWS_CAP)).scalars().all()
-    recent = [t for t in map(utc, rows) if t >= since_utc]
-    return recent, len(rows) == RECENT_ROWS_CAP and len(recent) == len(rows)
+def _minute_expr(session: Session, column):
+    """created_at truncated to the minute as 'YYYY-MM-DD HH:MM' (UTC) on either backend."""
+    if session.get_bind().dialect.name == "sqlite":
+        return func.substr(column, 1, 16)  # SQLite stores CURRENT_TIMESTAMP as 'YYYY-MM-DD HH:MM:SS'
+    return func.to_char(func.date_trunc("minute", func.timezone("UTC", column)), "YYYY-MM-DD HH24:MI")
+
+
+def _per_minute(session: Session, model, run_id: int, since_utc: dt.datetime) -> tuple[dict[str, int], bool]:
+    """Rows of ``model`` created per minute since ``since_utc``, counted in SQL over the newest
+    RECENT_ROWS_CAP rows by id (an index walk, not a table scan); the flag says the cap was reached."""
+    recent = (select(model.created_at.label("t")).where(model.run_id == run_id).order_by(model.id.desc())
+              .limit(RECENT_ROWS_CAP).subquery())
+    since = since_utc.replace(tzinfo=None) if session.get_bind().dialect.name == "sqlite" else since_utc
+    minute = _minute_expr(session, recent.c.t)
+    rows = session.execute(select(minute, func.count()).where(recent.c.t >= since).group_by(minute)).all()
+    counts = {str(m): int(n) for m, n in rows}
+    return counts, sum(counts.values()) >= RECENT_ROWS_CAP
 
 
 def status(session: Session, run: Run, *, window_min: int, worker_stale_s: float) -> schemas.StatusOut:
@@ -114,19 +124,15 @@ def status(session: Session, run: Run, *, window_min: int, worker_stale_s: float
 
 def throughput(session: Session, run_id: int, now_utc: dt.datetime, window_min: int) -> schemas.Throughput:
     start = (now_utc - dt.timedelta(minutes=window_min - 1)).replace(second=0, microsecond=0)
-    series = {}
-    capped = False
+    minutes = [start + dt.timedelta(minutes=k) for k in range(window_min)]
+    keys = [m.strftime("%Y-%m-%d %H:%M") for m in minutes]
+    series, capped = {}, False
     for name, model in (("minima", Minimum), ("saddles", Saddle), ("strings", StringAttempt)):
-        times, hit_cap = _recent_times(session, model, run_id, start)
+        counts, hit_cap = _per_minute(session, model, run_id, start)
         capped |= hit_cap
-        counts = [0] * window_min
-        for t in times:
-            k = int((t - start).total_seconds() // 60)
-            if 0 <= k < window_min:
-                counts[k] += 1
-        series[name] = counts
-    bins = [schemas.ThroughputBin(minute=start + dt.timedelta(minutes=k), minima=series["minima"][k],
-                                  saddles=series["saddles"][k], strings=series["strings"][k]) for k in range(window_min)]
+        series[name] = [counts.get(k, 0) for k in keys]
+    bins = [schemas.ThroughputBin(minute=m, minima=series["minima"][k], saddles=series["saddles"][k],
+                                  strings=series["strings"][k]) for k, m in enumerate(minutes)]
     # rates over the completed minutes plus the running one, weighted by the time actually covered
     covered = max(1e-9, (now_utc - start).total_seconds() / 60)
     return schemas.Throughput(window_min=window_min, minutes=bins, capped=capped,

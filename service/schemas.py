@@ -108,7 +108,9 @@ class StatusOut(Model):
     workers_alive: int
     throughput: Throughput
     strings: StringStats
-    generated_at: dt.datetime
+    generated_at: dt.datetime = Field(description="database clock when the counts were read")
+    age_s: float = Field(0.0, description="seconds since the counts were read (the service refreshes them in the background)")
+    compute_ms: float = Field(0.0, description="how long reading the counts took")
 
 
 class MinimumSummary(Model):

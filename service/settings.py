@@ -31,6 +31,8 @@ class ServiceSettings:
     ``status_window_min``: the throughput histogram in ``/status`` covers this many recent minutes.
     ``network_max_minima``: the dashboard's network view draws at most this many minima (the lowest in energy).
     ``page_size``: rows per short read transaction when streaming the graph.
+    ``status_refresh_s``: ``/status`` serves counts a background thread re-reads this often (or slower when
+    reading them takes long, see ``service.status_cache``); 0 reads them on every request.
     ``worker_stale_s``: a running worker whose last heartbeat is older than this is reported as not alive.
     """
 
@@ -41,6 +43,7 @@ class ServiceSettings:
     status_window_min: int = 15
     network_max_minima: int = 2000
     page_size: int = 2000
+    status_refresh_s: float = 1.0
     worker_stale_s: float = 120.0  # the workers' default lease; an idle worker heartbeats less often
     title: str = "hydra-db"
 
@@ -57,6 +60,9 @@ class ServiceSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
                 raise HydraInputError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+        if isinstance(self.status_refresh_s, bool) or not isinstance(self.status_refresh_s, (int, float)) \
+                or not 0 <= self.status_refresh_s <= 3600:
+            raise HydraInputError(f"status_refresh_s must be a number in [0, 3600], got {self.status_refresh_s!r}")
         if isinstance(self.worker_stale_s, bool) or not isinstance(self.worker_stale_s, (int, float)) \
                 or not 0 < self.worker_stale_s <= 86400:
             raise HydraInputError(f"worker_stale_s must be a number in (0, 86400], got {self.worker_stale_s!r}")

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import networkx as nx
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Request
 
 from hydra_db.analysis.disconnectivity import disconnectivity_tree
 
@@ -32,10 +32,10 @@ def get_run(read: ReadDep, run: RunId) -> RunOut:
 
 
 @router.get("/runs/{run}/status", response_model=StatusOut)
-def run_status(read: ReadDep, run: RunId, settings: SettingsDep) -> StatusOut:
-    """Counts of minima by state, saddles, edges, tasks; live workers; recent throughput; string outcomes."""
-    return read(lambda s: queries.status(s, load_run(s, run), window_min=settings.status_window_min,
-                                         worker_stale_s=settings.worker_stale_s))
+def run_status(request: Request, run: RunId) -> StatusOut:
+    """Counts of minima by state, saddles, edges, tasks; live workers; recent throughput; string outcomes.
+    Served from a snapshot the service refreshes in the background (`age_s` says how old)."""
+    return request.app.state.status.get(run)
 
 
 @router.get("/runs/{run}/network", response_model=NetworkOut)

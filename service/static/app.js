@@ -135,7 +135,7 @@ async function refreshStatus() {
   try {
     const s = await api("runs/" + ui.runId + "/status");
     renderStatus(s);
-    $("live").textContent = "updated " + new Date().toLocaleTimeString();
+    $("live").textContent = "updated " + new Date().toLocaleTimeString() + " (counts " + s.age_s.toFixed(1) + " s old)";
     $("live").className = "live ok";
     showError(null);
   } catch (err) {

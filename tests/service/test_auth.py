@@ -43,7 +43,7 @@ def new_minimum(url: str, run_id: int) -> int | None:
 
 @pytest.fixture
 def token_client(db_copy):
-    with TestClient(create_app(ServiceSettings(db_url=db_copy, token=TOKEN))) as c:
+    with TestClient(create_app(ServiceSettings(db_url=db_copy, token=TOKEN, status_refresh_s=0))) as c:
         yield c, db_copy
 
 

@@ -28,7 +28,7 @@ def a_minimum(run_id: int, key: int) -> Minimum:
 def test_status_answers_while_a_writer_holds_the_lock(db_copy, runs):
     rid = runs["paper2d"]
     db = open_db(db_copy)
-    with TestClient(create_app(ServiceSettings(db_url=db_copy, busy_timeout_ms=5000))) as client:
+    with TestClient(create_app(ServiceSettings(db_url=db_copy, busy_timeout_ms=5000, status_refresh_s=0))) as client:
         before = client.get(f"/runs/{rid}/status").json()["minima"]["total"]
         with db.write_session() as s:  # BEGIN IMMEDIATE: the write lock is held until the block ends
             s.add(a_minimum(rid, 1))
@@ -41,6 +41,26 @@ def test_status_answers_while_a_writer_holds_the_lock(db_copy, runs):
             assert waited < 2.0  # WAL readers do not wait for the writer (busy_timeout would be 5 s)
         assert client.get(f"/runs/{rid}/status").json()["minima"]["total"] == before + 1
     db.dispose()
+
+
+def test_status_snapshot_is_refreshed_in_the_background(db_copy, runs):
+    rid = runs["paper2d"]
+    app = create_app(ServiceSettings(db_url=db_copy, status_refresh_s=0.2))
+    db = open_db(db_copy)
+    try:
+        with TestClient(app) as client:
+            first = client.get(f"/runs/{rid}/status").json()
+            assert first["age_s"] < 1.0 and first["compute_ms"] > 0
+            db.write(lambda s: s.add(a_minimum(rid, 4)))
+            deadline = time.time() + 10
+            while client.get(f"/runs/{rid}/status").json()["minima"]["total"] != first["minima"]["total"] + 1:
+                assert time.time() < deadline, "the snapshot was never refreshed"
+                time.sleep(0.05)
+            assert client.get(f"/runs/{rid}/status").json()["age_s"] < 2.0
+            assert client.get("/runs/999/status").status_code == 404
+        assert not app.state.status._thread.is_alive()  # stopped with the app
+    finally:
+        db.dispose()
 
 
 def test_many_concurrent_requests_on_a_small_pool_all_finish(db_copy, runs):
