@@ -42,6 +42,7 @@ HANDOFF_RADIUS = 0.25
 FAST_INTEGRATOR = "rkl"  # "rkl" (Runge-Kutta-Legendre, stiffness-stabilised) or "euler"
 MOVE_CAP = 0.5  # RKL: no image moves more than MOVE_CAP * (dist_ext / (n_images - 1)) in one step
 H_CAP = 1.0  # RKL: largest time step (in units of the flow's time, i.e. of grad V)  # the refined saddle must lie within this fraction of dist_ext of the climbing image
+RUNAWAY_LENGTH = 50.0  # both methods: a string longer than this many dist_ext is a runaway
 REFINE_MAX_ITER = 30  # a hand-off that has not converged after this many P-RFO steps started too far away
 
 
@@ -104,20 +105,22 @@ class ClimbingString:
         self.fn, self.args = kernel_of(potential)
         self.interp = INTERP_CODES[params.interp]
         self.min_length = 1e-12 * max(1.0, params.dist_ext)
+        # a string this long climbs towards infinity (the paper's basins are ~dist_ext across)
+        self.max_length = RUNAWAY_LENGTH * params.dist_ext
 
     def run(self, n_step_max: int, handoff_gtol: float = 0.0, tol_diff: float | None = None) -> int:
         """Advance until a stopping rule fires; returns a loops.CODE_* value."""
         loop = loops.compiled("climb", self.args)
         return loop(self.fn, self.args, self.X, self.E, self.G, self.period, self.h, float(self.params.nu),
                     float(self.params.tol_diff if tol_diff is None else tol_diff), int(n_step_max), self.interp,
-                    float(handoff_gtol), self.energy_cap, self.min_length, self.counters)
+                    float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters)
 
     def run_rkl(self, n_step_max: int, lam_max: float, move_cap: float, h_cap: float, handoff_gtol: float = 0.0) -> int:
         """Like :meth:`run` with the RKL1 integrator (see loops.climb_rkl_loop)."""
         loop = loops.compiled("climb_rkl", self.args)
         return loop(self.fn, self.args, self.X, self.E, self.G, self.period, float(lam_max), float(move_cap),
                     float(h_cap), float(self.params.nu), float(self.params.tol_diff), int(n_step_max), self.interp,
-                    float(handoff_gtol), self.energy_cap, self.min_length, self.counters)
+                    float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters)
 
     def irun(self, n_step_max: int | None = None):
         """Generator: one step per iteration (ASE ``irun`` style); yields (step, code or None)."""
@@ -147,7 +150,8 @@ def _no_nan(values: np.ndarray) -> np.ndarray:
 
 
 _CODE_STATUS = {
-    loops.CODE_RUNAWAY: (Status.RUNAWAY, "the string produced NaN/inf or passed the energy cap"),
+    loops.CODE_RUNAWAY: (Status.RUNAWAY, "the string produced NaN/inf, passed the energy cap, or grew longer than "
+                                         f"{RUNAWAY_LENGTH:g} dist_ext"),
     loops.CODE_COLLAPSED: (Status.COLLAPSED, "the string shrank to zero length"),
     loops.CODE_MAX_STEPS: (Status.NOT_CONVERGED, "n_step_max reached before the string stopped moving"),
 }
@@ -176,7 +180,8 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
         if not (np.isfinite(lam_max) and lam_max > 0):
             lam_max = 1.0 / paper_h
         string = ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap)
-        code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params, lam_max)
+        code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params, lam_max,
+                                                                     timings)
     timings["climb_s"] = time.perf_counter() - t0
     steps_climb = string.steps
 
@@ -211,6 +216,7 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
         t1 = time.perf_counter()
         check = check_saddle(potential, saddle, x_min, params)
         timings["link_s"] = time.perf_counter() - t1
+        timings["integrate_s"] = t1 - t0
     return result(check.status, check.message, linked=check.linked, link_distance=check.distance, ver=check.ver,
                   mode=check.mode, link_calls=check.grad_calls)
 
@@ -235,7 +241,7 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     mode = ver.lowest_mode.copy()
     if float(mode @ potential.displacement(saddle, x_min)) < 0.0:
         mode = -mode
-    back = descend_along(potential, saddle, -mode, params)
+    back = descend_along(potential, saddle, -mode, params, lam_max=ver.eigenvalues[-1])
     if back.status != Status.CONVERGED:
         return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin did not reach a minimum: {back.message}",
                            ver, mode, grad_calls=back.grad_calls)
@@ -247,7 +253,7 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
                        back.grad_calls)
 
 
-def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max):
+def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     HANDOFF_RADIUS * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
     resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
@@ -255,13 +261,18 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max):
     iters = calls = 0
     radius = HANDOFF_RADIUS * params.dist_ext
     failure = None
+    for key in ("integrate_s", "refine_s", "link_s"):
+        timings[key] = 0.0
     for attempt in range(HANDOFF_ATTEMPTS + 1):
         final = attempt == HANDOFF_ATTEMPTS
+        t0 = time.perf_counter()
         if FAST_INTEGRATOR == "rkl":
             code = string.run_rkl(params.n_step_max, lam_max, MOVE_CAP * params.dist_ext / (params.n_images - 1),
                                   H_CAP, handoff_gtol=0.0 if final else gtol)
         else:
             code = string.run(params.n_step_max, handoff_gtol=0.0 if final else gtol)
+        t1 = time.perf_counter()
+        timings["integrate_s"] += t1 - t0
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
@@ -270,11 +281,14 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max):
                             max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER)
         iters += ref.iterations
         calls += ref.grad_calls
+        t2 = time.perf_counter()
+        timings["refine_s"] += t2 - t1
         if ref.converged:
             check = check_saddle(potential, ref.x, x_min, params)
-            calls += check.grad_calls
+            timings["link_s"] += time.perf_counter() - t2
             if check.status == Status.CONVERGED:
-                return loops.CODE_CONVERGED, ref.x, iters, calls, check
+                return loops.CODE_CONVERGED, ref.x, iters, calls, check  # the caller counts check.grad_calls
+            calls += check.grad_calls
             failure = (ref.x, check)
         elif failure is None or failure[1].status == Status.LEFT_BASIN:
             status = Status.LEFT_BASIN if "max_distance" in ref.message else Status.NOT_CONVERGED

@@ -93,15 +93,16 @@ def _minimum_status(potential, x, energy, ver, converged: bool, what: str):
     return Status.CONVERGED, f"minimum, {ver.message}"
 
 
-def _descend_point(potential, x, params, record_ds=0.0):
-    """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory)."""
+def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
+    """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory, code).
+    ``lam_max``: the largest Hessian eigenvalue near x if the caller knows it (else computed here)."""
     n_step_max = params.n_step_max * max(1, params.n_images)
     if params.method == "paper":
         h = params.dt * params.paper_grad_scale
         code, steps, calls, traj = _flow(potential, x, h, params.tol_diff / params.paper_grad_scale, 0.0,
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
-    lam_max = max(stiffness(potential, x)[1], 1.0)
+    lam_max = max(stiffness(potential, x)[1] if lam_max is None else float(lam_max), 1.0)
     gtol = HANDOFF_REL * lam_max
     move_cap = FLOW_MOVE_CAP * params.dist_ext / (params.n_images - 1)
     steps = calls = 0
@@ -157,7 +158,8 @@ def oriented_mode(potential, saddle, origin, mode=None) -> np.ndarray:
     return mode
 
 
-def descend_along(potential, saddle, direction, params, step_off: float | None = None) -> DescentResult:
+def descend_along(potential, saddle, direction, params, step_off: float | None = None,
+                  lam_max: float | None = None) -> DescentResult:
     """Step off the saddle by ``step_off`` along the unit vector ``direction``, descend to the minimum, and keep the
     path as ``mep_images`` images (saddle first, minimum last) equally spaced in arclength."""
     t0 = time.perf_counter()
@@ -194,7 +196,8 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         calls += 30
         x_end = x_start.copy()
         record_ds = params.dist_ext / 200.0
-        x_end, converged, steps, c, traj, code = _descend_point(potential, x_end, params, record_ds=record_ds)
+        x_end, converged, steps, c, traj, code = _descend_point(potential, x_end, params, record_ds=record_ds,
+                                                                lam_max=lam_max)
         calls += c
         traj = np.concatenate([saddle[None, :], traj])
     wall = time.perf_counter() - t0

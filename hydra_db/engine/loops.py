@@ -45,14 +45,51 @@ def _evaluate(fn, args, X, E, G, counters):
     counters[1] += X.shape[0]
 
 
+CODE_CONTINUE = -1
+
+
+@numba.njit(cache=True)
+def _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
+                 handoff_gtol, counters):
+    """The part of a climbing step after the move (shared by both integrators): re-interpolation to equal
+    arclength, evaluation, the runaway/collapse tests, the monotonicity cut (a cut string is re-interpolated
+    and re-evaluated, and the stopping tests are skipped that step), the tol_diff and hand-off tests.
+    Returns a CODE_* value, or CODE_CONTINUE."""
+    m = X.shape[0]
+    length = reinterpolate(X, m, m, period, interp, Xn)
+    X[:, :] = Xn
+    counters[0] += 1
+    _evaluate(fn, args, X, E, G, counters)
+    if not all_finite(X, E) or E[m - 1] > e_limit:
+        X[:, :] = X0  # hand back the last finite string
+        return CODE_RUNAWAY
+    if length < min_length:
+        return CODE_COLLAPSED
+    if length > max_length:
+        return CODE_RUNAWAY
+    k = first_cut(E, m)
+    if k >= 0:
+        counters[2] += 1
+        reinterpolate(X, k + 1, m, period, interp, Xn)
+        X[:, :] = Xn
+        _evaluate(fn, args, X, E, G, counters)
+        return CODE_CONTINUE
+    if max_move(X, X0, period) < tol_diff:
+        return CODE_CONVERGED
+    if handoff_gtol > 0.0 and row_abs_max(G, m - 1) < handoff_gtol:
+        return CODE_HANDOFF
+    return CODE_CONTINUE
+
+
 def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, handoff_gtol, energy_cap,
-               min_length, counters):
+               min_length, max_length, counters):
     """Evolve the climbing string in place until a stopping rule fires; E, G must hold the values at X.
 
     One step (the authors' order): tangent at the climbing image, explicit Euler (interior images descend,
     the climbing image follows Eq. 1), re-interpolation to equal arclength, evaluation, monotonicity cut (a cut
     string is re-interpolated, re-evaluated, and the stopping test is skipped that step), stopping test
-    (max |move| <= tol_diff over images and coordinates, re-interpolation included).
+    (max |move| <= tol_diff over images and coordinates, re-interpolation included). A string longer than
+    ``max_length`` is a runaway (climbing towards infinity: no saddle ahead).
 
     ``handoff_gtol > 0`` adds the fast method's hand-off: stop with CODE_HANDOFF when the climbing image's
     max |grad V| falls below it (the Python side then refines the saddle).
@@ -67,31 +104,15 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
         climbing_tangent(X, m, period, tau)
         X0[:, :] = X
         euler_climb_step(X, G, m, h, nu, tau)
-        length = reinterpolate(X, m, m, period, interp, Xn)
-        X[:, :] = Xn
-        counters[0] += 1
-        _evaluate(fn, args, X, E, G, counters)
-        if not all_finite(X, E) or E[m - 1] > e_limit:
-            X[:, :] = X0  # hand back the last finite string
-            return CODE_RUNAWAY
-        if length < min_length:
-            return CODE_COLLAPSED
-        k = first_cut(E, m)
-        if k >= 0:
-            counters[2] += 1
-            reinterpolate(X, k + 1, m, period, interp, Xn)
-            X[:, :] = Xn
-            _evaluate(fn, args, X, E, G, counters)
-            continue
-        if max_move(X, X0, period) < tol_diff:
-            return CODE_CONVERGED
-        if handoff_gtol > 0.0 and row_abs_max(G, m - 1) < handoff_gtol:
-            return CODE_HANDOFF
+        code = _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
+                            handoff_gtol, counters)
+        if code != CODE_CONTINUE:
+            return code
     return CODE_MAX_STEPS
 
 
 def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_diff, n_step_max, interp,
-                   handoff_gtol, energy_cap, min_length, counters):
+                   handoff_gtol, energy_cap, min_length, max_length, counters):
     """The fast method's climb: the same climbing-string flow as :func:`climb_loop`, integrated by the first-order
     Runge-Kutta-Legendre scheme RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102 (2012); J. Comput. Phys. 257, 594
     (2014)) instead of explicit Euler.
@@ -161,26 +182,10 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             if lam > 1e300:
                 return CODE_RUNAWAY
             continue
-        length = reinterpolate(X, m, m, period, interp, Xn)
-        X[:, :] = Xn
-        counters[0] += 1
-        _evaluate(fn, args, X, E, G, counters)
-        if not all_finite(X, E) or E[m - 1] > e_limit:
-            X[:, :] = X0  # hand back the last finite string
-            return CODE_RUNAWAY
-        if length < min_length:
-            return CODE_COLLAPSED
-        k = first_cut(E, m)
-        if k >= 0:
-            counters[2] += 1
-            reinterpolate(X, k + 1, m, period, interp, Xn)
-            X[:, :] = Xn
-            _evaluate(fn, args, X, E, G, counters)
-            continue
-        if max_move(X, X0, period) < tol_diff:
-            return CODE_CONVERGED
-        if handoff_gtol > 0.0 and row_abs_max(G, m - 1) < handoff_gtol:
-            return CODE_HANDOFF
+        code = _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
+                            handoff_gtol, counters)
+        if code != CODE_CONTINUE:
+            return code
     return CODE_MAX_STEPS
 
 
@@ -324,9 +329,9 @@ _IV = types.int64[::1]
 
 def _signature(name, kt, at):
     if name == "climb":
-        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _IV)
+        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV)
     if name == "climb_rkl":
-        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _IV)
+        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV)
     if name == "descent_string":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _IV)
     if name == "flow":

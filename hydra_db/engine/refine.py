@@ -140,15 +140,21 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50) 
     x = np.array(x0, dtype=np.float64)
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
+    lam = V = None
+    previous_gmax = np.inf
     for it in range(max_iter):
         if not np.isfinite(gmax):
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        lam, V = eigh(potential.hessian(x))
-        thr = zero_threshold(lam)
-        if np.any(lam < -thr):
-            return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
+        # keep the Hessian of the last step while Newton converges fast (gradient down 30x): near the
+        # minimum a slightly stale Hessian still contracts, and it saves an eigendecomposition per step
+        if lam is None or gmax > previous_gmax / 30.0:
+            lam, V = eigh(potential.hessian(x))
+            thr = zero_threshold(lam)
+            if np.any(lam < -thr):
+                return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
+        previous_gmax = gmax
         F = V.T @ gf
         pos = lam > thr
         step = V[:, pos] @ (-F[pos] / lam[pos])

@@ -52,7 +52,9 @@ def _jsonable(value: Any) -> Any:
 
 class _ResultMixin:
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        d = {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        d["success"] = self.success
+        return d
 
     @property
     def success(self) -> bool:
@@ -81,7 +83,7 @@ class Verification(_ResultMixin):
     grad_max: float
     zero_tol: float
     eigenvalues: np.ndarray  # all free-DOF eigenvalues, ascending
-    lowest_mode: np.ndarray | None = None  # unit eigenvector (full ndof, zero on pinned DOF) of the lowest eigenvalue
+    lowest_mode: np.ndarray | None = None  # unit eigenvector (ndof, 0 on pinned DOF) of the lowest eigenvalue; None for index 0
 
     @property
     def ok(self) -> bool:

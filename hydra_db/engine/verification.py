@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .linalg import eigh
+from .linalg import eigh, eigvalsh
 from .results import Status, Verification
 
 # |lambda| <= ZERO_REL * max(1, max |lambda|) counts as a zero mode: rounding in an analytic Hessian is
@@ -48,12 +48,16 @@ def verify(potential, x, expected_index: int, grad_tol: float | None = None) -> 
     if not (np.all(np.isfinite(H)) and np.isfinite(energy) and np.isfinite(gmax)):
         return Verification(Status.RUNAWAY, "non-finite energy, gradient or Hessian", expected_index, -1, -1, -1, 0,
                             gmax, float("nan"), np.full(potential.nfree, np.nan))
-    lam, vec = eigh(H)
+    mode = None
+    if expected_index == 0:  # a minimum needs no eigenvectors (eigvalsh is ~2x cheaper)
+        lam = eigvalsh(H)
+    else:
+        lam, vec = eigh(H)
+        mode = np.zeros(potential.ndof)
+        if lam.size:
+            mode[potential.free_index] = vec[:, 0]
     n_neg, n_zero, n_pos, tol = classify(lam)
     n_rat = rattler_dof(potential, x)
-    mode = np.zeros(potential.ndof)
-    if lam.size:
-        mode[potential.free_index] = vec[:, 0]
     problems = []
     if n_neg != expected_index:
         problems.append(f"{n_neg} negative Hessian eigenvalues, expected {expected_index}")
