@@ -45,21 +45,37 @@ def _evaluate(fn, args, X, E, G, counters):
     counters[1] += X.shape[0]
 
 
+@numba.njit(cache=True)
+def _evaluate_moving(fn, args, X, E, G, counters):
+    # images 1.. only: image 0 is fixed, its E and G never change (leading-axis slices stay C-contiguous)
+    fn(X[1:], E[1:], G[1:], args)
+    counters[1] += X.shape[0] - 1
+
+
 CODE_CONTINUE = -1
 
 
 @numba.njit(cache=True)
+def _evaluate_images(fn, args, X, E, G, all_images, counters):
+    if all_images:
+        _evaluate(fn, args, X, E, G, counters)
+    else:
+        _evaluate_moving(fn, args, X, E, G, counters)
+
+
+@numba.njit(cache=True)
 def _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
-                 handoff_gtol, counters):
+                 handoff_gtol, all_images, counters):
     """The part of a climbing step after the move (shared by both integrators): re-interpolation to equal
     arclength, evaluation, the runaway/collapse tests, the monotonicity cut (a cut string is re-interpolated
     and re-evaluated, and the stopping tests are skipped that step), the tol_diff and hand-off tests.
+    ``all_images``: evaluate image 0 too (the authors' code does; the fast method skips it).
     Returns a CODE_* value, or CODE_CONTINUE."""
     m = X.shape[0]
     length = reinterpolate(X, m, m, period, interp, Xn)
     X[:, :] = Xn
     counters[0] += 1
-    _evaluate(fn, args, X, E, G, counters)
+    _evaluate_images(fn, args, X, E, G, all_images, counters)
     if not all_finite(X, E) or E[m - 1] > e_limit:
         X[:, :] = X0  # hand back the last finite string
         return CODE_RUNAWAY
@@ -72,7 +88,7 @@ def _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length,
         counters[2] += 1
         reinterpolate(X, k + 1, m, period, interp, Xn)
         X[:, :] = Xn
-        _evaluate(fn, args, X, E, G, counters)
+        _evaluate_images(fn, args, X, E, G, all_images, counters)
         return CODE_CONTINUE
     if max_move(X, X0, period) < tol_diff:
         return CODE_CONVERGED
@@ -105,7 +121,7 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
         X0[:, :] = X
         euler_climb_step(X, G, m, h, nu, tau)
         code = _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
-                            handoff_gtol, counters)
+                            handoff_gtol, True, counters)
         if code != CODE_CONTINUE:
             return code
     return CODE_MAX_STEPS
@@ -162,8 +178,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
                 Yp[i, q] = X[i, q] + w1 * h * F[i, q]
         Yp[0, :] = X[0]
         for j in range(2, s + 1):
-            fn(Yp, Es, Gs, args)
-            counters[1] += m
+            _evaluate_moving(fn, args, Yp, Es, Gs, counters)
             string_force(Yp, Gs, m, nu, period, tau, F)
             mu = (2.0 * j - 1.0) / j
             nuj = (1.0 - j) / j
@@ -183,7 +198,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
                 return CODE_RUNAWAY
             continue
         code = _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
-                            handoff_gtol, counters)
+                            handoff_gtol, False, counters)
         if code != CODE_CONTINUE:
             return code
     return CODE_MAX_STEPS

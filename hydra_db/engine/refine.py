@@ -82,12 +82,18 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     follow = follow / nrm if nrm > 0 else None
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
+    lam = V = None
+    previous_gmax = np.inf
     for it in range(max_iter):
         if not np.isfinite(gmax):
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        lam, V = eigh(potential.hessian(x))
+        # as in refine_minimum: while the gradient drops 30x per step (the quadratic regime) the last Hessian is
+        # good enough, and an eigendecomposition is saved
+        if lam is None or gmax > previous_gmax / 30.0:
+            lam, V = eigh(potential.hessian(x))
+        previous_gmax = gmax
         F = V.T @ gf
         if follow is None:
             k = 0
