@@ -104,7 +104,7 @@ def build_synthetic_db(url: str, n_minima: int, seed: int = 0, n_images: int = 1
     return run_id
 
 
-def _writer(url: str, run_id: int, worker: int, stop_at: float, counter) -> None:
+def _writer(url: str, run_id: int, worker: int, stop_at: float, counter, pause_s: float) -> None:
     """A stand-in worker: commits one new minimum with its saddle, edges, paths, attempt and tasks at a time."""
     from sqlalchemy import func, select
 
@@ -141,7 +141,7 @@ def _writer(url: str, run_id: int, worker: int, stop_at: float, counter) -> None
         n += 1
         with counter.get_lock():
             counter.value += 1
-        time.sleep(0.002)
+        time.sleep(pause_s)
     db.dispose()
 
 
@@ -171,20 +171,30 @@ def _reset_hwm(pid: int) -> bool:
         return False
 
 
-def _latencies(client, path: str, n: int) -> list[float]:
-    times = []
+def _latencies(client, path: str, n: int, pause_s: float = 0.01) -> tuple[list[float], list[dict]]:
+    """Wall time of ``n`` sequential GETs (a dashboard-like client with a short think time) and the bodies."""
+    times, bodies = [], []
     for _ in range(n):
         t0 = time.perf_counter()
         r = client.get(path)
         times.append((time.perf_counter() - t0) * 1000)
         r.raise_for_status()
-    return times
+        bodies.append(r.json())
+        time.sleep(pause_s)
+    return times, bodies
 
 
-def _summary(ms: list[float]) -> dict[str, float]:
+def _summary(measured: tuple[list[float], list[dict]]) -> dict[str, float]:
+    ms, bodies = measured
     a = np.asarray(ms)
-    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
-            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+    out = {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
+           "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+    if bodies and "age_s" in bodies[0]:
+        ages = np.array([b["age_s"] for b in bodies])
+        cost = np.array([b["compute_ms"] for b in bodies])
+        out.update(snapshot_age_p50_s=float(np.median(ages)), snapshot_age_max_s=float(ages.max()),
+                   count_compute_ms_median=float(np.median(cost)), count_compute_ms_max=float(cost.max()))
+    return out
 
 
 def main(argv=None) -> int:
@@ -196,15 +206,19 @@ def main(argv=None) -> int:
     ap.add_argument("--writers", type=int, default=2)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "service.json"))
     ap.add_argument("--workdir", default=None, help="where the database goes (default: a temporary directory)")
+    ap.add_argument("--reuse", action="store_true", help="use the database already in --workdir")
     args = ap.parse_args(argv)
 
     workdir = args.workdir or tempfile.mkdtemp(prefix="bench_service_")
     url = f"sqlite:///{os.path.join(workdir, 'bench.db')}"
     t0 = time.time()
-    run_id = build_synthetic_db(url, args.minima)
-    build_s = time.time() - t0
+    if args.reuse and os.path.exists(os.path.join(workdir, "bench.db")):
+        run_id, build_s = 1, None
+    else:
+        run_id = build_synthetic_db(url, args.minima)
+        build_s = time.time() - t0
     db_bytes = os.path.getsize(os.path.join(workdir, "bench.db"))
-    print(f"built {args.minima} minima in {build_s:.1f} s ({db_bytes / 1e6:.0f} MB)", flush=True)
+    print(f"database: {args.minima} minima, {db_bytes / 1e6:.0f} MB (build {build_s} s)", flush=True)
 
     port = _free_port()
     server = subprocess.Popen([sys.executable, "-m", "hydra_db", "serve", "--db", url, "--port", str(port), "--log-level", "warning"],
@@ -225,26 +239,32 @@ def main(argv=None) -> int:
             idle = _summary(_latencies(client, status_path, args.requests))
             print("idle /status", idle, flush=True)
 
-            counter = mp.Value("i", 0)
-            stop_at = time.time() + 3600
             ctx = mp.get_context("spawn")
-            writers = [ctx.Process(target=_writer, args=(url, run_id, w, stop_at, counter)) for w in range(args.writers)]
-            for w in writers:
-                w.start()
-            time.sleep(2.0)  # let them start committing
-            c0, t_load = counter.value, time.time()
-            loaded = _summary(_latencies(client, status_path, args.requests))
-            commits = counter.value - c0
-            load_s = time.time() - t_load
-            for w in writers:
-                w.terminate()
-            for w in writers:
-                w.join()
-            loaded["writer_commits_per_s"] = commits / load_s
-            print("/status while writing", loaded, flush=True)
+            # flat out: each writer commits as fast as SQLite lets it (a stress far above real workers, whose
+            # commits are seconds apart); paced: a commit every 100 ms per writer
+            for label, pause_s in (("status_under_write_flat_out", 0.002), ("status_under_write_paced_100ms", 0.1)):
+                counter = ctx.Value("i", 0)
+                stop_at = time.time() + 3600
+                writers = [ctx.Process(target=_writer, args=(url, run_id, w, stop_at, counter, pause_s))
+                           for w in range(args.writers)]
+                for w in writers:
+                    w.start()
+                time.sleep(3.0)  # let them start committing
+                c0, t_load = counter.value, time.time()
+                loaded = _summary(_latencies(client, status_path, args.requests))
+                commits = counter.value - c0
+                load_s = time.time() - t_load
+                for w in writers:
+                    w.terminate()
+                for w in writers:
+                    w.join()
+                loaded["writers"] = args.writers
+                loaded["writer_commits_per_s"] = commits / load_s
+                print(label, loaded, flush=True)
+                result[label] = loaded
             result["status_idle"] = idle
-            result["status_under_write"] = loaded
             result["status_p99_target_ms"] = 20.0
+            result["load_average_1min_at_end"] = os.getloadavg()[0]
 
             exports = {}
             for fmt in ("json", "graphml"):

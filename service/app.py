@@ -80,7 +80,8 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(HydraInputError)
     async def _input_error(request: Request, exc: HydraInputError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": str(exc)})
+        # the library's own validation (systems, HSM parameters): same shape as FastAPI's 422
+        return JSONResponse(status_code=422, content={"detail": [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]})
 
     @app.exception_handler(OperationalError)
     async def _db_busy(request: Request, exc: OperationalError) -> JSONResponse:

@@ -262,11 +262,14 @@ class RouteOut(Model):
 
 # -- requests of the state-changing endpoints --------------------------------------------------------
 class RunCreate(Model):
-    system: str = Field(description="named system (paper24, paper2d, muller-brown, disks)", min_length=1, max_length=64)
-    system_options: dict[str, Any] = Field(default_factory=dict, description="options of get_system (n, phi, ...)")
-    parameters: dict[str, Any] = Field(default_factory=dict, description="HSM parameters overriding Table 1")
+    system: Literal["paper24", "paper2d", "muller-brown", "disks"] = Field(description="named system (hydra_db.systems.get_system)")
+    system_options: dict[str, Any] = Field(default_factory=dict, description="options of get_system, e.g. for disks: n, phi, size_ratio, alpha, boundary, seed")
+    parameters: dict[str, Any] = Field(default_factory=dict, description="HSM parameters overriding Table 1 (HSMParams fields)")
     seed: int = Field(0, ge=0, le=2**62)
-    max_minima: Optional[int] = Field(None, ge=1, le=10**9)
+    order: Literal["bfs", "energy"] = "bfs"
+    max_minima: Optional[int] = Field(None, ge=1, le=10**9, description="stop after opening this many minima")
+    max_energy: Optional[float] = Field(None, allow_inf_nan=False, description="explore only minima at or below this energy")
+    max_depth: Optional[int] = Field(None, ge=0, le=10**6)
 
 
 class ActionResult(Model):

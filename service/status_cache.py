@@ -48,6 +48,18 @@ class StatusCache:
         self._thread: threading.Thread | None = None
 
     # -- requests --------------------------------------------------------------------------------
+    def peek(self, run_id: int) -> StatusOut | None:
+        """The snapshot if one exists, without touching the database (safe on the event loop)."""
+        if self._settings.status_refresh_s <= 0:
+            return None
+        with self._lock:
+            entry = self._entries.get(run_id)
+            if entry is None:
+                return None
+            entry.requested_at = time.monotonic()
+        return entry.snapshot.model_copy(update={"age_s": max(0.0, time.monotonic() - entry.computed_at),
+                                                 "compute_ms": entry.compute_s * 1000})
+
     def get(self, run_id: int) -> StatusOut:
         now = time.monotonic()
         if self._settings.status_refresh_s <= 0:

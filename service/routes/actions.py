@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 
+from hydra_db.params import HSMParams
 from hydra_db.store import queue as store_queue
 from hydra_db.store import runs as store_runs
+from hydra_db.store.dedup import energy_window
 from hydra_db.store.models import Minimum, Run
 
+from .. import queries
 from ..deps import RunId, require_token
-from ..schemas import ActionResult, Error
+from ..schemas import ActionResult, Error, RunCreate, RunOut
 from .common import ObjectId
 
 router = APIRouter(
@@ -21,8 +24,33 @@ router = APIRouter(
     responses={401: {"model": Error, "description": "no bearer token"}, 403: {"model": Error, "description": "wrong token"},
                404: {"model": Error, "description": "no such run or minimum"},
                409: {"model": Error, "description": "the run is done / the minimum is already explored"},
+               422: {"description": "invalid system, options or HSM parameters (the message names them)"},
                503: {"model": Error, "description": "the database is busy; retry"}},
 )
+
+
+@router.post("/runs", response_model=RunOut, status_code=201)
+def create_run(request: Request, body: RunCreate) -> RunOut:
+    """Create a run: descend the system's start to its first minimum and queue that minimum's strings.
+    Workers (`hydra-db worker --db URL --run ID`, or `hydra-db explore`) then do the work."""
+    from hydra_db.explore import first_minimum
+    from hydra_db.systems import get_system
+
+    system = get_system(body.system, **body.system_options)
+    params = HSMParams.from_dict(body.parameters)
+    first = first_minimum(system, params)  # numerical work before any transaction
+    w_min = energy_window(system.potential, first.coords, first.energy, params.tol_min)
+    w_sad = energy_window(system.potential, first.coords, first.energy, params.tol_sad)
+
+    def create(session):
+        store_runs.lock_run_creation(session)
+        run_id = store_runs.create_run(session, system=system, params=params, seed=body.seed, first=first,
+                                       energy_window_min=w_min, energy_window_sad=w_sad, order=body.order,
+                                       max_minima=body.max_minima, max_energy=body.max_energy, max_depth=body.max_depth)
+        store_queue.open_next_minimum(session, run_id)
+        return queries.run_out(session.get(Run, run_id))
+
+    return request.app.state.db.write(create)
 
 
 def _load_run(session, run_id: int) -> Run:

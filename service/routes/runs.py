@@ -6,7 +6,8 @@ from typing import Annotated
 
 import networkx as nx
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
 
 from hydra_db.analysis.disconnectivity import disconnectivity_tree
 
@@ -32,10 +33,13 @@ def get_run(read: ReadDep, run: RunId) -> RunOut:
 
 
 @router.get("/runs/{run}/status", response_model=StatusOut)
-def run_status(request: Request, run: RunId) -> StatusOut:
+async def run_status(request: Request, run: RunId) -> Response:
     """Counts of minima by state, saddles, edges, tasks; live workers; recent throughput; string outcomes.
     Served from a snapshot the service refreshes in the background (`age_s` says how old)."""
-    return request.app.state.status.get(run)
+    cache = request.app.state.status
+    # the common case is a dictionary lookup: answer on the event loop, no thread hop, no re-validation
+    snapshot = cache.peek(run) or await run_in_threadpool(cache.get, run)
+    return Response(content=snapshot.model_dump_json(), media_type="application/json")
 
 
 @router.get("/runs/{run}/network", response_model=NetworkOut)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
@@ -15,7 +16,8 @@ from hydra_db.store.models import Minimum, Run, Task
 from service import ServiceSettings, create_app
 
 TOKEN = "s3cret-token-for-tests"
-ACTIONS = ["/runs/{rid}/pause", "/runs/{rid}/resume", "/runs/{rid}/minima/{mid}/enqueue"]
+ACTIONS = ["/runs/{rid}/pause", "/runs/{rid}/resume", "/runs/{rid}/minima/{mid}/enqueue", "/runs"]
+NEW_RUN = {"system": "muller-brown", "parameters": {"n_strings": 4}, "seed": 3, "max_minima": 2}
 
 
 def snapshot(url: str) -> str:
@@ -69,7 +71,7 @@ def test_missing_or_wrong_token_changes_nothing(token_client, runs, headers, sta
     mid = new_minimum(url, rid)
     before = snapshot(url)
     for path in ACTIONS:
-        r = client.post(path.format(rid=rid, mid=mid), headers=headers)
+        r = client.post(path.format(rid=rid, mid=mid), headers=headers, json=NEW_RUN if path == "/runs" else None)
         assert r.status_code == status, (path, r.text)
     assert snapshot(url) == before
 
@@ -110,6 +112,44 @@ def test_pause_resume_and_enqueue_with_the_token(token_client, runs):
     assert again.status_code == 409 and "already exploring" in again.json()["detail"]
     assert client.post(f"/runs/{rid}/minima/999999/enqueue", headers=auth).status_code == 404
     assert client.post("/runs/999/pause", headers=auth).status_code == 404
+
+
+def test_create_run_seeds_its_first_minimum_and_queues_its_strings(token_client):
+    from hydra_db.params import HSMParams
+    from hydra_db.systems import get_system
+
+    client, url = token_client
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    n_before = len(client.get("/runs").json())
+    r = client.post("/runs", headers=auth, json=NEW_RUN)
+    assert r.status_code == 201, r.text
+    run = r.json()
+    assert run["system"] == "muller-brown" and run["parameters"]["n_strings"] == 4 and run["max_minima"] == 2
+    assert len(client.get("/runs").json()) == n_before + 1
+    status = client.get(f"/runs/{run['id']}/status").json()
+    assert status["minima"] == {"total": 1, "unexplored": 0, "in_progress": 1, "explored": 0}
+    assert status["tasks"]["todo"] == 4
+    first = client.get(f"/runs/{run['id']}/minima").json()["items"][0]
+    # Mueller-Brown's minimum nearest its start: the descent lands on a stationary point of the surface
+    potential = get_system("muller-brown").potential
+    detail = client.get(f"/runs/{run['id']}/minima/{first['id']}").json()
+    assert np.max(np.abs(potential.gradient(np.array(detail["coords"])))) < 1e-6
+    assert HSMParams.from_dict(run["parameters"]).n_strings == 4
+
+
+@pytest.mark.parametrize("body,where", [
+    ({"system": "mystery"}, "system"),
+    ({"system": "disks", "system_options": {"colour": "red"}}, "colour"),
+    ({"system": "paper2d", "parameters": {"nu": 0.5}}, "nu"),
+    ({"system": "paper2d", "max_energy": "nan"}, "max_energy"),
+])
+def test_create_run_rejects_bad_input_naming_it(token_client, body, where):
+    client, url = token_client
+    before = snapshot(url)
+    r = client.post("/runs", headers={"Authorization": f"Bearer {TOKEN}"}, json=body)
+    assert r.status_code == 422
+    assert where in r.text
+    assert snapshot(url) == before
 
 
 def test_writable_service_documents_its_actions_and_the_bearer_scheme(token_client):
