@@ -62,6 +62,15 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _release_dead_workers(db: Database, run_id: int, host: str) -> None:
+    """Release the leases of this host's dead workers (a read first, so a healthy run takes no write lock);
+    on SQLite also checkpoint the WAL here, off the workers' commit path."""
+    if db.read(expire_dead_local_workers, run_id, host, _pid_alive, dry_run=True):
+        db.write(expire_dead_local_workers, run_id, host, _pid_alive)
+    if db.is_sqlite:
+        db.checkpoint()
+
+
 def first_minimum(system, params: HSMParams) -> StateRecord:
     """Descend the system's start configuration to the run's first minimum."""
     from .engine import descend
@@ -152,16 +161,18 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
     try:
         rid = prepare_run(db, system, params, run_id=run_id, seed=seed, order=order, max_minima=max_minima,
                           max_energy=max_energy, max_depth=max_depth, max_attempts=max_attempts)
-        db.write(expire_dead_local_workers, rid, host, _pid_alive)
+        _release_dead_workers(db, rid, host)
         procs = [ctx.Process(target=_worker_main, args=(db_url, rid, lease_s, executor_factory, out), daemon=False)
                  for _ in range(workers)]
         for p in procs:
             p.start()
-        last_draw = 0.0
+        last_draw = last_check = 0.0
         while any(p.is_alive() for p in procs):
             _drain(out, summaries)
             time.sleep(poll_s)
-            db.write(expire_dead_local_workers, rid, host, _pid_alive)
+            if time.perf_counter() - last_check > 2.0:
+                last_check = time.perf_counter()
+                _release_dead_workers(db, rid, host)
             if progress and time.perf_counter() - last_draw > 1.0:
                 last_draw = time.perf_counter()
                 print(_progress_line(run_status(db, rid), last_draw - t0), end="", file=sys.stderr, flush=True)

@@ -36,8 +36,7 @@ from .errors import HydraInputError
 from .params import HSMParams
 from .store.arrays import from_bytes
 from .store.db import Database, open_db
-from .store.dedup import StateRecord
-from .store.models import Minimum, Saddle
+from .store.dedup import StateRecord, prepare_state
 from .store.queue import (
     ClaimedTask,
     LeaseLost,
@@ -49,8 +48,9 @@ from .store.queue import (
     run_finished,
     worker_heartbeat,
 )
-from .store.results import ClimbRecord, DescentRecord, complete_climb, complete_descend
+from .store.results import ClimbRecord, DescentRecord, RunInfo, complete_climb, complete_descend, path_columns
 from .store.runs import select_run
+from .store.statements import stmts
 
 DEFAULT_LEASE_S = 120.0
 
@@ -74,6 +74,7 @@ class TaskInput:
     x_min: np.ndarray | None = None  # climb: the minimum; descend: the origin minimum
     saddle: np.ndarray | None = None
     unstable_mode: np.ndarray | None = None
+    minimum_energy: float | None = None
 
 
 class Executor(Protocol):
@@ -128,42 +129,68 @@ class WorkerSummary:
     new_saddles: int = 0
     busy_s: float = 0.0  # time in executor calls
     db_s: float = 0.0  # time in claim/read/commit transactions
+    claim_s: float = 0.0  # of which claiming (with the task's inputs)
+    commit_s: float = 0.0  # of which committing results
     stopped_by: str = ""
     events: list = field(default_factory=list)
 
 
 class _Heartbeat(threading.Thread):
-    """Extends the lease every ``interval`` s; sets ``lost`` when the fenced update touches no row."""
+    """One thread per worker: every ``interval`` s it extends the lease of the current task (fenced by its
+    token) and stamps the worker row. A beat that touches no task row marks that task's lease lost."""
 
-    def __init__(self, db: Database, task: ClaimedTask, lease_s: float, interval: float, worker_id: str) -> None:
-        super().__init__(daemon=True, name=f"heartbeat-{task.id}")
-        self.db, self.task, self.lease_s, self.interval, self.worker_id = db, task, lease_s, interval, worker_id
-        self.lost = threading.Event()
+    def __init__(self, db: Database, lease_s: float, interval: float, worker_id: str) -> None:
+        super().__init__(daemon=True, name="hydra-heartbeat")
+        self.db, self.lease_s, self.interval, self.worker_id = db, lease_s, interval, worker_id
+        self._lock = threading.Lock()
+        self._task: ClaimedTask | None = None
+        self._lost: set[int] = set()
         self._stop_event = threading.Event()
+
+    def watch(self, task: ClaimedTask | None) -> None:
+        with self._lock:
+            self._task = task
+            self._lost.clear()
+
+    def lost(self, task: ClaimedTask) -> bool:
+        with self._lock:
+            return task.id in self._lost
 
     def run(self) -> None:
         while not self._stop_event.wait(self.interval):
+            with self._lock:
+                task = self._task
             try:
-                if not self.db.write(heartbeat, self.task, self.lease_s):
-                    self.lost.set()
-                    return
-                self.db.write(worker_heartbeat, self.worker_id)
+                ok = self.db.write(_beat, task, self.worker_id, self.lease_s)
             except Exception:  # a transient DB failure: try again next beat; the fence protects the commit
                 continue
+            if task is not None and not ok:
+                with self._lock:
+                    if self._task is task:
+                        self._lost.add(task.id)
 
     def stop(self) -> None:
         self._stop_event.set()
         self.join(timeout=30)
 
 
-def _load_input(session, task: ClaimedTask) -> TaskInput:
+def _beat(session, task: ClaimedTask | None, worker_id: str, lease_s: float) -> bool:
+    worker_heartbeat(session, worker_id)
+    return True if task is None else heartbeat(session, task, lease_s)
+
+
+def _claim_and_load(session, run_id: int, worker_id: str, lease_s: float) -> TaskInput | None:
+    """Claim the next task and read its inputs in the same (short) transaction."""
+    task = claim_task(session, run_id, worker_id, lease_s)
+    if task is None:
+        return None
     inp = TaskInput(task=task)
-    m = session.get(Minimum, task.minimum_id)
-    inp.x_min = from_bytes(m.coords)
+    sql, conn = stmts(session), session.connection()
+    x_min, inp.minimum_energy = conn.execute(sql.minimum_input, {"id": task.minimum_id}).one()
+    inp.x_min = from_bytes(x_min)
     if task.kind == "descend":
-        s = session.get(Saddle, task.saddle_id)
-        inp.saddle = from_bytes(s.coords)
-        inp.unstable_mode = from_bytes(s.unstable_mode)
+        coords, mode = conn.execute(sql.saddle_input, {"id": task.saddle_id}).one()
+        inp.saddle, inp.unstable_mode = from_bytes(coords), from_bytes(mode)
     return inp
 
 
@@ -214,7 +241,10 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         worker_id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         db.write(register_worker, worker_id, run.id, socket.gethostname(), os.getpid())
         summary = WorkerSummary(worker_id=worker_id, run_id=run.id)
+        info = RunInfo.of(run)
         interval = heartbeat_s if heartbeat_s is not None else max(0.05, lease_s / 4.0)
+        beat = _Heartbeat(db, lease_s, interval, worker_id)
+        beat.start()
         idle_since = None
         with _Signals() as signals:
             try:
@@ -229,9 +259,10 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                         summary.stopped_by = "max_tasks"
                         break
                     t0 = time.perf_counter()
-                    task = db.write(claim_task, run.id, worker_id, lease_s)
+                    inp = db.write(_claim_and_load, run.id, worker_id, lease_s)
+                    summary.claim_s += time.perf_counter() - t0
                     summary.db_s += time.perf_counter() - t0
-                    if task is None:
+                    if inp is None:
                         if exit_when_done and db.read(run_finished, run.id):
                             summary.stopped_by = "finished"
                             break
@@ -242,11 +273,17 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                         time.sleep(poll_s)
                         continue
                     idle_since = None
-                    _work_one(db, executor, potential, params, task, lease_s, interval, worker_id, summary)
+                    beat.watch(inp.task)
+                    try:
+                        _work_one(db, executor, potential, params, info, inp, beat, worker_id, summary)
+                    finally:
+                        beat.watch(None)
             except WorkerInterrupted:
                 summary.stopped_by = "signal"
+            finally:
+                beat.stop()
         try:
-            db.write(worker_heartbeat, worker_id, state="stopped")
+            db.write(worker_heartbeat, worker_id, state="stopped", done_delta=summary.done)
         except Exception:
             pass
         return summary
@@ -254,46 +291,46 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         db.dispose()
 
 
-def _work_one(db: Database, executor: Executor, potential, params: HSMParams, task: ClaimedTask, lease_s: float,
-              interval: float, worker_id: str, summary: WorkerSummary) -> None:
-    t0 = time.perf_counter()
-    beat = _Heartbeat(db, task, lease_s, interval, worker_id)
-    beat.start()
+def _work_one(db: Database, executor: Executor, potential, params: HSMParams, info: RunInfo, inp: TaskInput,
+              beat: _Heartbeat, worker_id: str, summary: WorkerSummary) -> None:
+    task = inp.task
+    t1 = time.perf_counter()
     try:
-        inp = db.read(_load_input, task)
-        summary.db_s += time.perf_counter() - t0
-        t1 = time.perf_counter()
         try:
             record = executor.climb(inp) if task.kind == "climb" else executor.descend(inp)
+            # the numerical part of storing (wrapping, rattlers, contact hash, bytes) stays outside the lock
+            state = record.saddle if task.kind == "climb" else record.minimum
+            if state is not None:
+                state = prepare_state(potential, state)
+            path = path_columns(potential, record.path_images, record.path_energies, reverse=task.kind == "descend")
         finally:
             summary.busy_s += time.perf_counter() - t1
     except WorkerInterrupted:
-        beat.stop()
         if db.write(release_task, task):
             summary.released += 1
         raise
     except Exception:
-        beat.stop()
         summary.failed_attempts += 1
         db.write(fail_task, task, traceback.format_exc())
         return
-    beat.stop()
-    if beat.lost.is_set():
+    if beat.lost(task):
         summary.abandoned += 1
         summary.events.append(("lease_lost_heartbeat", task.id))
         return
     t2 = time.perf_counter()
     try:
         if task.kind == "climb":
-            outcome, _ = db.write(complete_climb, potential, task, record, worker_id=worker_id, tol_sad=params.tol_sad)
+            record.saddle = state
+            outcome, _ = db.write(complete_climb, potential, task, record, worker_id=worker_id, tol_sad=params.tol_sad,
+                                  run=info, minimum_energy=inp.minimum_energy, path=path)
             summary.climbs += 1
             summary.new_saddles += outcome == "new_saddle"
         else:
-            _, is_new = db.write(complete_descend, potential, task, record, tol_min=params.tol_min)
+            record.minimum = state
+            _, is_new = db.write(complete_descend, potential, task, record, tol_min=params.tol_min, run=info, path=path)
             summary.descents += 1
             summary.new_minima += bool(is_new)
         summary.done += 1
-        db.write(worker_heartbeat, worker_id, done_delta=1)
     except LeaseLost:
         summary.abandoned += 1
         summary.events.append(("lease_lost_commit", task.id))
@@ -302,4 +339,5 @@ def _work_one(db: Database, executor: Executor, potential, params: HSMParams, ta
         summary.failed_attempts += 1
         db.write(fail_task, task, traceback.format_exc())
     finally:
+        summary.commit_s += time.perf_counter() - t2
         summary.db_s += time.perf_counter() - t2

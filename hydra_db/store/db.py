@@ -116,6 +116,9 @@ def _sqlite_events(engine: Engine, immediate: bool) -> None:
         if immediate:
             cur.execute("PRAGMA journal_mode = WAL")
             cur.execute("PRAGMA synchronous = NORMAL")
+            # Checkpoints (which fsync) mostly run from `explore`'s monitor, off the workers' commit path;
+            # a worker checkpoints only once the WAL passes ~40 MB.
+            cur.execute("PRAGMA wal_autocheckpoint = 10000")
         cur.close()
 
     @event.listens_for(engine, "begin")
@@ -257,6 +260,18 @@ class Database:
         """One write transaction without retries (for tests and one-off maintenance)."""
         with Session(self.writer, expire_on_commit=False) as session, session.begin():
             yield session
+
+    def checkpoint(self) -> None:
+        """SQLite: a PASSIVE WAL checkpoint outside any transaction (never waits for writers; best effort)."""
+        if not self.is_sqlite:
+            return
+        raw = self.writer.raw_connection()
+        try:
+            raw.driver_connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        except sqlite3.Error:
+            pass  # busy or locked: the next one (or sqlite's autocheckpoint) will do it
+        finally:
+            raw.close()
 
     def now_sql(self):
         """SQL expression for the database clock in float epoch seconds."""

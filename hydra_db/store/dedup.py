@@ -41,11 +41,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import select, text
+from sqlalchemy import text
 from sqlalchemy.orm import Session
 
-from .arrays import from_bytes, to_bytes
+from .arrays import to_bytes
 from .models import Minimum, Saddle
+from .statements import stmts
 
 CONTENT_KEY_GRID = 1e-6  # coordinate rounding of the content key (far above refinement noise, far below tol)
 
@@ -120,22 +121,19 @@ def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, de
 
 
 def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
-                   window: float, tol: float) -> int | None:
+                   window: float, tol: float, rattlers: np.ndarray | None = None) -> int | None:
     """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
     from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
     image, rattlers of either state excluded), computed for all candidates at once."""
-    rows = session.execute(
-        select(model.id, model.coords, model.rattlers).where(
-            model.run_id == run_id, model.energy >= energy - window, model.energy <= energy + window
-        )
-    ).all()
+    rows = session.connection().execute(stmts(session).candidates[model.__tablename__],
+                                        {"run_id": run_id, "lo": energy - window, "hi": energy + window}).all()
     if not rows:
         return None
     n, dim = potential.n_particles, potential.dim
     stored = np.frombuffer(b"".join(r[1] for r in rows), dtype="<f8").reshape(len(rows), potential.ndof)
     d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(rows), n, dim)
     sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
-    mine = np.asarray(potential.rattler_mask(coords), dtype=bool)
+    mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
     theirs = [unpack_mask(r[2], n) for r in rows]
     if mine.any() or any(t.any() for t in theirs):
         sq = np.where(mine[None, :] | np.array(theirs), 0.0, sq)
@@ -154,63 +152,71 @@ def unpack_mask(blob: bytes | None, n: int) -> np.ndarray:
     return np.frombuffer(blob, dtype=np.uint8).astype(bool)
 
 
-def _identity_fields(potential, coords: np.ndarray) -> dict:
+@dataclass
+class PreparedState:
+    """A StateRecord with everything the database needs computed up front (wrapped coordinates, rattler
+    mask, contact hash, content key, byte columns), so the write transaction holds its lock only for SQL."""
+
+    coords: np.ndarray
+    energy: float
+    rattlers: np.ndarray
+    columns: dict
+
+
+def prepare_state(potential, rec: StateRecord | PreparedState) -> PreparedState:
+    if isinstance(rec, PreparedState):
+        return rec
     from ..identity import contact_hash
 
-    mask = np.asarray(potential.rattler_mask(coords), dtype=bool)
-    return {
-        "contact_hash": contact_hash(potential, coords),
-        "n_rattlers": int(np.count_nonzero(mask)),
-        "rattlers": pack_mask(mask),
-    }
-
-
-def _common_fields(potential, rec: StateRecord) -> dict:
     coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
-    fields = {
+    mask = np.asarray(potential.rattler_mask(coords), dtype=bool)
+    columns = {
         "energy": float(rec.energy),
         "coords": to_bytes(coords),
         "n_particles": potential.n_particles,
         "dim": potential.dim,
         "eigenvalues": None if rec.eigenvalues is None else to_bytes(rec.eigenvalues),
-        "n_negative": rec.n_negative,
-        "n_zero": rec.n_zero,
+        "n_negative": None if rec.n_negative is None else int(rec.n_negative),
+        "n_zero": None if rec.n_zero is None else int(rec.n_zero),
         "grad_max": None if rec.grad_max is None else float(rec.grad_max),
+        "contact_hash": contact_hash(potential, coords),
+        "n_rattlers": int(np.count_nonzero(mask)),
+        "rattlers": pack_mask(mask),
+        "content_key": content_key(coords),
+        "unstable_mode": None if rec.unstable_mode is None else to_bytes(rec.unstable_mode),
     }
-    fields.update(_identity_fields(potential, coords))
-    return fields
+    return PreparedState(coords=coords, energy=float(rec.energy), rattlers=mask, columns=columns)
 
 
-def insert_unique_minimum(session: Session, run, potential, rec: StateRecord, *, depth: int,
+def insert_unique_minimum(session: Session, run, potential, rec: StateRecord | PreparedState, *, depth: int,
                           found_by_saddle_id: int | None = None, tol: float) -> tuple[int, bool]:
     """Dedup-insert a minimum inside the caller's write transaction: ``(id, is_new)``. A duplicate reached
-    along a shorter path gets its depth lowered."""
-    coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
-    lock_energy_bins(session, run.id, "minimum", rec.energy, run.energy_window_min)
-    dup = find_duplicate(session, Minimum, run.id, potential, coords, rec.energy, run.energy_window_min, tol)
+    along a shorter path gets its depth lowered. ``run`` needs ``id`` and ``energy_window_min``."""
+    st = prepare_state(potential, rec)
+    lock_energy_bins(session, run.id, "minimum", st.energy, run.energy_window_min)
+    dup = find_duplicate(session, Minimum, run.id, potential, st.coords, st.energy, run.energy_window_min, tol,
+                         rattlers=st.rattlers)
+    sql = stmts(session)
     if dup is not None:
-        existing = session.get(Minimum, dup)
-        if existing.depth > depth:
-            existing.depth = depth
+        session.connection().execute(sql.lower_depth, {"b_id": dup, "b_depth": depth})
         return dup, False
-    row = Minimum(run_id=run.id, depth=depth, explore_state="new", climbs_left=0, content_key=content_key(coords),
-                  found_by_saddle_id=found_by_saddle_id, **_common_fields(potential, rec))
-    session.add(row)
-    session.flush()
-    return row.id, True
+    values = {k: v for k, v in st.columns.items() if k != "unstable_mode"}
+    values.update(run_id=run.id, depth=depth, explore_state="new", climbs_left=0, opened_seq=None,
+                  found_by_saddle_id=found_by_saddle_id)
+    return session.connection().execute(sql.insert_state["minima"], values).scalar_one(), True
 
 
-def insert_unique_saddle(session: Session, run, potential, rec: StateRecord, *, found_from_minimum_id: int | None,
-                         tol: float) -> tuple[int, bool]:
-    """Dedup-insert a saddle inside the caller's write transaction: ``(id, is_new)``."""
-    coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
-    lock_energy_bins(session, run.id, "saddle", rec.energy, run.energy_window_sad)
-    dup = find_duplicate(session, Saddle, run.id, potential, coords, rec.energy, run.energy_window_sad, tol)
+def insert_unique_saddle(session: Session, run, potential, rec: StateRecord | PreparedState, *,
+                         found_from_minimum_id: int | None, tol: float) -> tuple[int, bool]:
+    """Dedup-insert a saddle inside the caller's write transaction: ``(id, is_new)``. ``run`` needs ``id``
+    and ``energy_window_sad``."""
+    st = prepare_state(potential, rec)
+    lock_energy_bins(session, run.id, "saddle", st.energy, run.energy_window_sad)
+    dup = find_duplicate(session, Saddle, run.id, potential, st.coords, st.energy, run.energy_window_sad, tol,
+                         rattlers=st.rattlers)
     if dup is not None:
         return dup, False
-    row = Saddle(run_id=run.id, found_from_minimum_id=found_from_minimum_id, descent_state="pending",
-                 unstable_mode=None if rec.unstable_mode is None else to_bytes(rec.unstable_mode),
-                 **_common_fields(potential, rec))
-    session.add(row)
-    session.flush()
-    return row.id, True
+    values = {k: v for k, v in st.columns.items() if k != "content_key"}
+    values.update(run_id=run.id, found_from_minimum_id=found_from_minimum_id, descent_state="pending",
+                  descent_minimum_id=None)
+    return session.connection().execute(stmts(session).insert_state["saddles"], values).scalar_one(), True

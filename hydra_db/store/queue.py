@@ -21,12 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import Float, case, exists, func, literal_column, select, update
+from sqlalchemy import case, exists, func, select, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.orm import Session
 
-from .models import Minimum, Run, StringAttempt, Saddle, Task, Worker
+from .models import Minimum, Run, Saddle, StringAttempt, Task, Worker
+from .statements import db_now_column, stmts
 
 PRIORITY_DESCEND = 0  # descents first: they are short and produce the minima that feed the queue
 PRIORITY_CLIMB = 1
@@ -51,9 +52,7 @@ class ClaimedTask:
 
 def now_expr(session: Session):
     """The database clock as a SQL expression (float epoch seconds)."""
-    if session.get_bind().dialect.name == "sqlite":
-        return literal_column("((julianday('now') - 2440587.5) * 86400.0)", Float)
-    return literal_column("extract(epoch from clock_timestamp())::float8", Float)
+    return db_now_column(session.get_bind().dialect.name)
 
 
 def _is_pg(session: Session) -> bool:
@@ -68,6 +67,11 @@ def insert_ignore(session: Session, model, values: dict, conflict: list[str]) ->
     return row is not None
 
 
+def _run_sql(session: Session, stmt, params: dict):
+    """Execute a prebuilt statement (statements.py) on the session's connection."""
+    return session.connection().execute(stmt, params)
+
+
 def task_seed(run_seed: int, minimum_content_key: int, string_index: int) -> int:
     """Seed of one string: SeedSequence([run seed, the minimum's content key, string index]).
 
@@ -78,21 +82,23 @@ def task_seed(run_seed: int, minimum_content_key: int, string_index: int) -> int
 
 
 # -- enqueue -------------------------------------------------------------------------------------
+def _task_row(run, kind: str, key: str, minimum_id, saddle_id, string_index, seed: int, priority: int) -> dict:
+    return dict(run_id=run.id, kind=kind, task_key=key, minimum_id=minimum_id, saddle_id=saddle_id,
+                string_index=string_index, seed=seed, state="todo", priority=priority, attempts=0,
+                max_attempts=run.max_attempts, lease_token=0, lease_expires_at=None, worker_id=None,
+                last_error=None, finished_at=None)
+
+
 def enqueue_climbs(session: Session, run: Run, minimum: Minimum, n_strings: int) -> None:
     for i in range(n_strings):
-        insert_ignore(session, Task, dict(
-            run_id=run.id, kind="climb", task_key=f"climb:{minimum.id}:{i}", minimum_id=minimum.id, string_index=i,
-            seed=task_seed(run.seed, minimum.content_key, i), state="todo", priority=PRIORITY_CLIMB,
-            attempts=0, max_attempts=run.max_attempts, lease_token=0,
-        ), ["run_id", "task_key"])
+        _run_sql(session, stmts(session).insert_task, _task_row(
+            run, "climb", f"climb:{minimum.id}:{i}", minimum.id, None, i, task_seed(run.seed, minimum.content_key, i),
+            PRIORITY_CLIMB))
 
 
-def enqueue_descend(session: Session, run: Run, saddle_id: int, origin_minimum_id: int) -> None:
-    insert_ignore(session, Task, dict(
-        run_id=run.id, kind="descend", task_key=f"descend:{saddle_id}", minimum_id=origin_minimum_id,
-        saddle_id=saddle_id, seed=0, state="todo", priority=PRIORITY_DESCEND, attempts=0,
-        max_attempts=run.max_attempts, lease_token=0,
-    ), ["run_id", "task_key"])
+def enqueue_descend(session: Session, run, saddle_id: int, origin_minimum_id: int) -> None:
+    _run_sql(session, stmts(session).insert_task, _task_row(
+        run, "descend", f"descend:{saddle_id}", origin_minimum_id, saddle_id, None, 0, PRIORITY_DESCEND))
 
 
 # -- opening minima ------------------------------------------------------------------------------
@@ -138,29 +144,17 @@ def open_next_minimum(session: Session, run_id: int) -> int | None:
 
 # -- claim ---------------------------------------------------------------------------------------
 def _claim_todo(session: Session, run_id: int, worker_id: str, lease_s: float) -> ClaimedTask | None:
-    sub = (select(Task.id).where(Task.run_id == run_id, Task.state == "todo")
-           .order_by(Task.priority, Task.id).limit(1))
-    if _is_pg(session):
-        sub = sub.with_for_update(skip_locked=True)
-    stmt = (
-        update(Task)
-        .where(Task.id == sub.scalar_subquery())
-        .values(state="running", attempts=Task.attempts + 1, lease_token=Task.lease_token + 1,
-                lease_expires_at=now_expr(session) + lease_s, worker_id=worker_id)
-        .returning(Task.id, Task.run_id, Task.kind, Task.lease_token, Task.minimum_id, Task.saddle_id,
-                   Task.string_index, Task.seed, Task.attempts)
-        .execution_options(synchronize_session=False)
-    )
-    row = session.execute(stmt).first()
+    # UPDATE tasks SET state='running', lease_token+1, lease_expires_at=<db now>+L ... WHERE id = (SELECT id
+    # ... state='todo' ORDER BY priority, id LIMIT 1 [FOR UPDATE SKIP LOCKED]) RETURNING ...
+    row = _run_sql(session, stmts(session).claim,
+                   {"b_run_id": run_id, "worker_id": worker_id, "lease_s": float(lease_s)}).first()
     return None if row is None else ClaimedTask(*row)
 
 
 def reap_expired(session: Session, run_id: int) -> int:
     """Put running tasks whose lease expired back to todo (or failed after max_attempts); returns how many."""
     now = now_expr(session)
-    expired = session.execute(
-        select(Task.id).where(Task.run_id == run_id, Task.state == "running", Task.lease_expires_at < now)
-    ).scalars().all()
+    expired = _run_sql(session, stmts(session).expired, {"run_id": run_id}).scalars().all()
     for task_id in expired:
         row = session.execute(
             update(Task)
@@ -200,32 +194,22 @@ def _fenced(task: ClaimedTask):
 
 def heartbeat(session: Session, task: ClaimedTask, lease_s: float) -> bool:
     """Extend the lease; False when the lease is no longer ours."""
-    result = session.execute(
-        update(Task).where(*_fenced(task)).values(lease_expires_at=now_expr(session) + lease_s)
-        .execution_options(synchronize_session=False)
-    )
+    result = _run_sql(session, stmts(session).heartbeat,
+                      {"task_id": task.id, "token": task.lease_token, "lease_s": float(lease_s)})
     return result.rowcount == 1
 
 
 def fence_done(session: Session, task: ClaimedTask) -> None:
     """Mark the task done; raises LeaseLost (rolling back the caller's transaction) unless exactly one row
     matched id, state='running' and our lease token."""
-    result = session.execute(
-        update(Task).where(*_fenced(task)).values(state="done", finished_at=now_expr(session), lease_expires_at=None)
-        .execution_options(synchronize_session=False)
-    )
+    result = _run_sql(session, stmts(session).fence_done, {"task_id": task.id, "token": task.lease_token})
     if result.rowcount != 1:
         raise LeaseLost(f"task {task.id}: lease token {task.lease_token} no longer holds; result abandoned")
 
 
 def mark_minimum_climb_finished(session: Session, minimum_id: int) -> None:
     """One of the minimum's climb tasks is finished (done or failed); the last one makes it explored."""
-    session.execute(
-        update(Minimum).where(Minimum.id == minimum_id)
-        .values(climbs_left=Minimum.climbs_left - 1,
-                explore_state=case((Minimum.climbs_left <= 1, "explored"), else_=Minimum.explore_state))
-        .execution_options(synchronize_session=False)
-    )
+    _run_sql(session, stmts(session).climb_finished, {"minimum_id": minimum_id})
 
 
 def _on_task_failed(session: Session, task: Task) -> None:
@@ -275,19 +259,23 @@ def register_worker(session: Session, worker_id: str, run_id: int | None, host: 
 
 
 def worker_heartbeat(session: Session, worker_id: str, *, done_delta: int = 0, state: str | None = None) -> None:
-    values = {"last_heartbeat": now_expr(session), "tasks_done": Worker.tasks_done + done_delta}
-    if state is not None:
-        values["state"] = state
-    session.execute(update(Worker).where(Worker.id == worker_id).values(**values)
+    if state is None:
+        _run_sql(session, stmts(session).worker_beat, {"worker_id": worker_id, "done_delta": int(done_delta)})
+        return
+    session.execute(update(Worker).where(Worker.id == worker_id)
+                    .values(last_heartbeat=now_expr(session), tasks_done=Worker.tasks_done + done_delta, state=state)
                     .execution_options(synchronize_session=False))
 
 
-def expire_dead_local_workers(session: Session, run_id: int, host: str, is_alive) -> int:
+def expire_dead_local_workers(session: Session, run_id: int, host: str, is_alive, dry_run: bool = False) -> int:
     """Workers of this host whose process is gone: expire their leases now (the next claim reaps them)
-    instead of waiting out the lease. ``is_alive(pid) -> bool``. Returns the number of dead workers."""
+    instead of waiting out the lease. ``is_alive(pid) -> bool``. Returns the number of dead workers
+    (``dry_run``: only count them)."""
     rows = session.execute(select(Worker.id, Worker.pid).where(Worker.run_id == run_id, Worker.state == "running",
                                                                Worker.host == host)).all()
     dead = [wid for wid, pid in rows if not is_alive(pid)]
+    if dry_run:
+        return len(dead)
     for wid in dead:
         session.execute(update(Task).where(Task.worker_id == wid, Task.state == "running")
                         .values(lease_expires_at=now_expr(session) - 1.0).execution_options(synchronize_session=False))

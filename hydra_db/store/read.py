@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from ..errors import HydraInputError
 from .arrays import from_bytes
-from .models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Task, Worker
+from .models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Worker
 from .queue import task_counts
 
 EXPORT_FORMATS = ("json", "graphml", "gexf", "csv")
