@@ -6,15 +6,18 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
 
 ``fast`` follows the same climbing flow from the same initial string, with three changes (ENGINE-NOTES):
 
-1. the Euler step is set by the stiffness, ``FAST_STEP / lambda_max`` with lambda_max from the analytic Hessian
-   at the two ends of the initial string (the paper's effective step is ~15x below the stability limit);
-   the step stays below 1/lambda_max so stiff components relax without oscillating, and an oscillating energy
-   profile cannot trigger spurious monotonicity cuts;
-2. once the climbing image's max |grad V| is below a hand-off threshold, a P-RFO refinement with mode
-   following (trust radius) takes it to ``refine_tol``; the hand-off is guarded: the refined point must have
-   Hessian index 1 and lie within ``HANDOFF_RADIUS * dist_ext`` of the climbing image, else the climb resumes
-   with a 10x tighter hand-off threshold;
-3. the descents (link check and the next minimum) are compiled flows finished by Newton steps.
+1. the flow is integrated by RKL1, a stiffness-stabilised explicit Runge-Kutta scheme (loops.climb_rkl_loop):
+   the time step is set by accuracy (no image moves more than MOVE_CAP * dist_ext / (n_images - 1) per step)
+   and the number of stages by stability at lambda_max (analytic Hessian at the two ends of the initial
+   string), instead of the paper's step ~15x below the explicit stability limit; re-interpolation, the
+   monotonicity cut and the stopping tests follow every step as in ``paper``;
+2. once the climbing image's max |grad V| is below the hand-off threshold (HANDOFF_REL * lambda_max * dist_ext,
+   ~1e-2 on paper24), a P-RFO refinement with mode following and a trust radius takes it to ``refine_tol``.
+   The hand-off is guarded: the refined point must stay within HANDOFF_RADIUS * dist_ext of the climbing image,
+   have Hessian index 1 and be linked to x_min; otherwise the climb resumes with a 10x tighter threshold;
+3. the descents (link check, next minimum) are compiled RKL flows finished by Newton steps (descent.py).
+
+``FAST_INTEGRATOR = "euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
 """
 
 from __future__ import annotations
@@ -35,8 +38,10 @@ from .strings import INTERP_CODES
 from .verification import free_grad_max, verify
 
 # fast-method settings (measured on paper24, see benchmarks/bench_engine.py)
-FAST_STEP = 1.0  # Euler step in units of 1/lambda_max (non-oscillatory limit; stability limit is 2)
-HANDOFF_GTOL = 1e-2  # first hand-off when the climbing image's max |grad V| <= HANDOFF_GTOL * lambda_max**0 scale
+FAST_STEP = 1.0  # Euler variant: step in units of 1/lambda_max (non-oscillatory limit; stability limit is 2)
+# first hand-off when the climbing image's max |grad V| <= HANDOFF_REL * lambda_max * dist_ext (a gradient scale
+# of the basin: 1.04e-2 on paper24, where lambda_max = 261 and dist_ext = 0.16)
+HANDOFF_REL = 2.5e-4
 HANDOFF_ATTEMPTS = 4  # each failed hand-off tightens the threshold 10x
 HANDOFF_RADIUS = 0.25
 FAST_INTEGRATOR = "rkl"  # "rkl" (Runge-Kutta-Legendre, stiffness-stabilised) or "euler"
@@ -257,7 +262,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     HANDOFF_RADIUS * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
     resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
-    gtol = HANDOFF_GTOL
+    gtol = HANDOFF_REL * lam_max * params.dist_ext
     iters = calls = 0
     radius = HANDOFF_RADIUS * params.dist_ext
     failure = None

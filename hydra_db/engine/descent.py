@@ -3,9 +3,9 @@
 
 ``paper`` follows the authors' code: explicit Euler on ``paper_grad_scale * grad V`` with ``dt`` (a string
 with the saddle fixed for the descent from a saddle), stopped by ``tol_diff``. ``fast`` follows the same
-steepest-descent flow compiled end to end with a step set by the stiffness (1.5 / lambda_max of the analytic
-Hessian, halved whenever the energy would rise), until the gradient is small enough that the basin is
-decided, then Newton steps on the Hessian to ``refine_tol``.
+steepest-descent flow compiled end to end with RKL1 (stages set by lambda_max of the analytic Hessian, time
+step by a move cap; a step that would raise the energy is retried with lambda_max doubled) until the gradient
+is small enough that the basin is decided, then Newton steps on the Hessian to ``refine_tol``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0,
     return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
 
 
-def _minimum_status(potential, x, energy, ver, converged: bool, what: str):
+def _minimum_status(energy, ver, converged: bool, what: str):
     if ver.status == Status.RUNAWAY:
         return Status.RUNAWAY, ver.message
     if energy <= UNJAMMED_ENERGY and ver.n_zero > 0:
@@ -141,7 +141,7 @@ def descend(potential, x0, params) -> MinimizeResult:
         return MinimizeResult(Status.RUNAWAY, "the descent met non-finite energies (last finite point kept)", x,
                               float("inf"), float("inf"), steps, calls, time.perf_counter() - t0)
     ver = verify(potential, x, 0)
-    status, message = _minimum_status(potential, x, energy, ver, converged, "descent")
+    status, message = _minimum_status(energy, ver, converged, "descent")
     return MinimizeResult(status, message, potential.wrap(x), float(energy), free_grad_max(potential, g), steps,
                           calls, time.perf_counter() - t0, ver)
 
@@ -208,7 +208,7 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
                              np.empty(0))
     energy, g = potential.energy_gradient(x_end)
     ver = verify(potential, x_end, 0)
-    status, message = _minimum_status(potential, x_end, energy, ver, converged, "descent from the saddle")
+    status, message = _minimum_status(energy, ver, converged, "descent from the saddle")
     path = resample_path(potential, traj, params.mep_images)
     path[-1] = x_end
     path_e = potential.energy_batch(path)

@@ -61,10 +61,6 @@ class _ResultMixin:
         return self.status == Status.CONVERGED
 
 
-def _empty2() -> np.ndarray:
-    return np.empty((0, 0))
-
-
 @dataclass(frozen=True)
 class Verification(_ResultMixin):
     """Index of a stationary point from the free-DOF Hessian.
@@ -108,8 +104,6 @@ class MinimizeResult(_ResultMixin):
     grad_calls: int
     wall_s: float
     verification: Verification | None = None
-    path: np.ndarray = field(default_factory=_empty2)  # (k, ndof) images along the descent (may be empty)
-    path_energies: np.ndarray = field(default_factory=lambda: np.empty(0))
 
     @property
     def n_negative(self) -> int:
@@ -148,7 +142,9 @@ class ClimbResult(_ResultMixin):
     message: str
     seed: int
     method: str
-    saddle: np.ndarray  # full positions (NaN-free; the last climbing image when the climb failed)
+    # full positions, pinned included, continuous with ``path`` (periodic coordinates may be unwrapped: use
+    # potential.wrap to store them); the last climbing image when the climb failed (never NaN)
+    saddle: np.ndarray
     energy: float
     grad_max: float
     path: np.ndarray  # (n_images, ndof), x_min first, saddle last
