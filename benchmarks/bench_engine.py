@@ -14,8 +14,10 @@ Writes benchmarks/results/engine.json.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -52,6 +54,8 @@ def per_saddle(records):
         "wall_s_per_saddle": sum(r["wall_s"] for r in records) / n,
         "cpu_s_per_saddle": sum(r["cpu_s"] for r in records) / n,
         "grad_calls_per_saddle": sum(r["grad_calls"] for r in records) / n,
+        # the link check is this project's addition (the authors' code has none): its share, to subtract
+        "link_wall_s_per_saddle": sum(r["link_s"] or 0.0 for r in records) / n,
     }
 
 
@@ -88,9 +92,14 @@ print(t1 - t0, t2 - t1, t3 - t2, t4 - t3)
 """
 
 
-def first_call_times(method):
-    proc = subprocess.run([sys.executable, "-c", FIRST_CALL.format(method=method)], capture_output=True, text=True,
-                          timeout=600)
+def first_call_times(method, cold=False):
+    """Times in a fresh process; ``cold``: with an empty numba cache directory, so every kernel compiles."""
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory() as cache:
+        if cold:
+            env["NUMBA_CACHE_DIR"] = cache
+        proc = subprocess.run([sys.executable, "-c", FIRST_CALL.format(method=method)], capture_output=True,
+                              text=True, timeout=900, env=env)
     if proc.returncode != 0:
         return {"error": proc.stderr[-500:]}
     imp, desc, first, second = (float(v) for v in proc.stdout.split())
@@ -153,6 +162,15 @@ def main(argv=None) -> int:
                            [per_saddle(rep["fast"]).get(f"{unit}_s_per_saddle") for rep in repeats])
         for unit in ("wall", "cpu")
     }
+
+    def without_link(rep, name):
+        s = per_saddle(rep[name])
+        return s["wall_s_per_saddle"] - s["link_wall_s_per_saddle"] if s.get("n_linked") else None
+
+    # the authors' workflow (climb + descent, no link check) for paper against the full fast method
+    ratios["wall_paper_without_link_check"] = ratio_spread([without_link(rep, "paper") for rep in repeats],
+                                                           [per_saddle(rep["fast"]).get("wall_s_per_saddle")
+                                                            for rep in repeats])
     result = {
         "system": "paper24", "n_strings": args.n_strings, "repeats": args.repeats, "seeds": seeds,
         "params": {name: p.to_dict() for name, p in methods.items()},
@@ -162,6 +180,7 @@ def main(argv=None) -> int:
                       "tolerance": SAME_SADDLE},
         "kernel_us_per_image": kernel_us_per_image(pot, x_min),
         "first_call_in_new_process": {name: first_call_times(name) for name in methods},
+        "first_call_in_new_process_cold_numba_cache": first_call_times("fast", cold=True),
         "strings_repeat0": [{"seed": r[0], "paper_status": r[1], "fast_status": r[2], "saddle_distance": r[3],
                              "paper_grad_max": r[4], "fast_grad_max": r[5], "paper_wall_s": r[6], "fast_wall_s": r[7]}
                             for r in rows],
@@ -174,7 +193,8 @@ def main(argv=None) -> int:
         [[name, s["wall_s_per_saddle"]["median"], s["cpu_s_per_saddle"]["median"],
           s["grad_calls_per_saddle"]["median"], s["grad_max_at_saddle"]["median"]] for name, s in summary.items()]))
     print(f"\nspeed-up paper/fast per verified linked saddle: wall {ratios['wall']['median']:.1f}x, "
-          f"cpu {ratios['cpu']['median']:.1f}x; agreement {agree}/{compared}")
+          f"cpu {ratios['cpu']['median']:.1f}x (paper without its link check: wall "
+          f"{ratios['wall_paper_without_link_check']['median']:.1f}x); agreement {agree}/{compared}")
     print(f"wrote {path}")
     return 0
 
