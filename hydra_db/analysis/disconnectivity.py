@@ -174,7 +174,7 @@ def disconnectivity_tree(graph: nx.Graph, levels: int | Iterable[float] = 20) ->
                 nodes[nid]["parent"] = member_of[li][m]
                 break
 
-    # x: leaves in depth-first order from the top (children by their lowest minimum, lowest on the left);
+    # x: leaves in depth-first order from the top (each node's lowest child in the middle of its children);
     # a basin sits at the mean x of its leaves, so a basin that does not change between levels is vertical.
     children: dict = {}
     for n in nodes:
@@ -187,11 +187,21 @@ def disconnectivity_tree(graph: nx.Graph, levels: int | Iterable[float] = 20) ->
 
     leaf_x: dict = {}
 
+    def centred(ids: list) -> list:
+        # lowest child in the middle, the next ones alternating right and left (pele's "center_gmin")
+        out: list = []
+        for i, c in enumerate(sorted(ids, key=lowest)):
+            if i % 2:
+                out.append(c)
+            else:
+                out.insert(0, c)
+        return out
+
     def visit(nid: int) -> None:
         if nodes[nid]["leaf"]:
             leaf_x[nodes[nid]["minima"][0]] = float(len(leaf_x))
             return
-        for c in sorted(children.get(nid, []), key=lowest):
+        for c in centred(children.get(nid, [])):
             visit(c)
 
     for r in sorted(roots, key=lowest):
