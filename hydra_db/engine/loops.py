@@ -25,6 +25,7 @@ from .strings import (
     first_cut,
     max_move,
     reinterpolate,
+    rkl_plan,
     row_abs_max,
     string_force,
 )
@@ -161,13 +162,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             a = row_abs_max(F, i)
             if a > fmax:
                 fmax = a
-        h = h_cap
-        if fmax > 0.0 and move_cap / fmax < h:
-            h = move_cap / fmax
-        s = 1
-        while s * s + s < 1.25 * h * lam:
-            s += 1
-        w1 = 2.0 / (s * s + s)
+        h, s, w1 = rkl_plan(fmax, h_cap, move_cap, lam)
         X0[:, :] = X
         E0[:] = E
         G0[:, :] = G
@@ -276,12 +271,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
             break
         hs = h
         if lam > 0.0:
-            if gmax > 0.0 and move_cap / gmax < hs:
-                hs = move_cap / gmax
-            st = 1
-            while st * st + st < 1.25 * hs * lam:
-                st += 1
-            w1 = 2.0 / (st * st + st)
+            hs, st, w1 = rkl_plan(gmax, h, move_cap, lam)
             for q in range(ndof):
                 Ypp[0, q] = X[0, q]
                 Yp[0, q] = X[0, q] - w1 * hs * G[0, q]

@@ -65,6 +65,24 @@ def _lowest_rfo_shift(lam, F):
     return min(0.5 * (lo + hi), 0.0)
 
 
+class _LazyEigen:
+    """Eigendecomposition of the free-DOF Hessian for an iteration that converges quadratically: while the
+    gradient falls at least 30x per step the last decomposition is reused (a slightly stale Hessian still
+    contracts there) and an eigendecomposition is saved."""
+
+    def __init__(self, potential) -> None:
+        self.potential = potential
+        self.lam = self.V = None
+        self.previous_gmax = np.inf
+
+    def at(self, x, gmax: float):
+        fresh = self.lam is None or gmax > self.previous_gmax / 30.0
+        if fresh:
+            self.lam, self.V = eigh(self.potential.hessian(x))
+        self.previous_gmax = gmax
+        return self.lam, self.V, fresh
+
+
 def _free_state(potential, x):
     energy, g = potential.energy_gradient(x)
     gf = g[potential.free_index]
@@ -82,18 +100,13 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     follow = follow / nrm if nrm > 0 else None
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
-    lam = V = None
-    previous_gmax = np.inf
+    hessian = _LazyEigen(potential)
     for it in range(max_iter):
         if not np.isfinite(gmax):
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        # as in refine_minimum: while the gradient drops 30x per step (the quadratic regime) the last Hessian is
-        # good enough, and an eigendecomposition is saved
-        if lam is None or gmax > previous_gmax / 30.0:
-            lam, V = eigh(potential.hessian(x))
-        previous_gmax = gmax
+        lam, V, _ = hessian.at(x, gmax)
         F = V.T @ gf
         if follow is None:
             k = 0
@@ -146,21 +159,16 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50) 
     x = np.array(x0, dtype=np.float64)
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
-    lam = V = None
-    previous_gmax = np.inf
+    hessian = _LazyEigen(potential)
     for it in range(max_iter):
         if not np.isfinite(gmax):
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        # keep the Hessian of the last step while Newton converges fast (gradient down 30x): near the
-        # minimum a slightly stale Hessian still contracts, and it saves an eigendecomposition per step
-        if lam is None or gmax > previous_gmax / 30.0:
-            lam, V = eigh(potential.hessian(x))
-            thr = zero_threshold(lam)
-            if np.any(lam < -thr):
-                return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
-        previous_gmax = gmax
+        lam, V, fresh = hessian.at(x, gmax)
+        thr = zero_threshold(lam)
+        if fresh and np.any(lam < -thr):
+            return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
         F = V.T @ gf
         pos = lam > thr
         step = V[:, pos] @ (-F[pos] / lam[pos])

@@ -253,3 +253,17 @@ def string_force(X, G, m, nu, period, tau, F):
         gt += G[m - 1, q] * tau[q]
     for q in range(ndof):
         F[m - 1, q] = -G[m - 1, q] + nu * gt * tau[q]
+
+
+@numba.njit(cache=True)
+def rkl_plan(fmax, h_cap, move_cap, lam):
+    """Time step and stages of one RKL1 step: h = min(h_cap, move_cap / fmax); the fewest stages s with
+    s^2 + s >= 1.25 h lam (RKL1 is stable for h lam <= s^2 + s; the 1.25 keeps the stiffest mode damped).
+    Returns (h, s, w1 = 2 / (s^2 + s))."""
+    h = h_cap
+    if fmax > 0.0 and move_cap / fmax < h:
+        h = move_cap / fmax
+    s = 1
+    while s * s + s < 1.25 * h * lam:
+        s += 1
+    return h, s, 2.0 / (s * s + s)
