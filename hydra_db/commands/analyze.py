@@ -20,6 +20,8 @@ from .common import add_db_arg, add_hsm_args, add_system_args, params_from_args,
 
 DEFAULT_DELTAS = "0.02:0.40:20"
 DEFAULT_GRID = "20,40,60,80,100"
+# Stored minima analysed by basin-radius (and by saddles when it must climb fresh strings) without --n-minima.
+DB_SAMPLE_MINIMA = 20
 
 
 def parse_grid(text: str, name: str, integer: bool = False) -> np.ndarray:
@@ -54,8 +56,9 @@ def _common(p: argparse.ArgumentParser, default_out: str = "analysis") -> None:
     p.add_argument("--out", default=default_out, metavar="DIR", help=f"output directory (default {default_out})")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
     p.add_argument("--processes", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--n-minima", type=int, default=None, help="minima to analyse (a seeded sample of the stored ones; "
-                                                               "from scratch: how many to find)")
+    p.add_argument("--n-minima", type=int, default=None,
+                   help=f"minima to analyse: a seeded sample of the stored ones (basin-radius and fresh saddle climbs "
+                        f"default to {DB_SAMPLE_MINIMA}); from scratch: how many to find")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -66,7 +69,10 @@ def _progress(args) -> bool:
 class Source:
     """The minima (and their potential, parameters, stored run) an analysis starts from."""
 
-    def __init__(self, args, default_n_minima: int, need_attempts: bool = False) -> None:
+    def __init__(self, args, default_n_minima: int, need_attempts: bool = False,
+                 db_sample: int | None = None) -> None:
+        """``default_n_minima``: minima found from scratch; ``db_sample``: default seeded sample of a stored
+        run's minima (None: all of them) when ``--n-minima`` is not given."""
         self.run = None
         self.saddles: list = []
         if _from_scratch(args):
@@ -89,7 +95,7 @@ class Source:
             self.run = run
             self.system = run.system
             self.params = params_from_args(args, base=run.params)
-            pick = choose(len(run.minima), args.n_minima, args.seed)
+            pick = choose(len(run.minima), db_sample if args.n_minima is None else args.n_minima, args.seed)
             self.minima = [run.minima[i].coords for i in pick]
             self.ids = [run.minima[i].id for i in pick]
             self.saddles = [s.coords for s in run.saddles]
@@ -145,7 +151,7 @@ def cmd_basin(args) -> int:
     from ..analysis.report import write_basin
 
     deltas = parse_grid(args.deltas, "--deltas")
-    src = Source(args, default_n_minima=6)
+    src = Source(args, default_n_minima=6, db_sample=DB_SAMPLE_MINIMA)
     if not src.minima:
         raise HydraInputError("the basin-radius analysis needs at least 1 minimum; the run holds none")
     data = basin_experiment(src.potential, src.minima, deltas, args.n_directions, src.params, args.seed,
@@ -188,7 +194,7 @@ def cmd_saddles(args) -> int:
     from ..analysis.report import write_saddles
 
     grid = parse_grid(args.grid, "--grid", integer=True)
-    src = Source(args, default_n_minima=4, need_attempts=True)
+    src = Source(args, default_n_minima=4, need_attempts=True, db_sample=DB_SAMPLE_MINIMA)
     attempts, how = saddle_attempts(args, src, grid)
     data = saddles_experiment(attempts, grid, f"{src.label}; {how}")
     _report(args, data, write_saddles(data, args.out))
