@@ -129,3 +129,39 @@ def test_too_few_minima_says_how_many_are_needed(tmp_path, capsys):
     assert len(run.minima) <= 3 and len(run.saddles) <= 2
     assert run_cli("analyze", "pairwise", "--db", url, "--out", tmp_path) == 2
     assert "needs at least 4 minima or 4 saddles" in capsys.readouterr().err
+
+
+def test_analyze_saddles_climbs_fresh_strings_when_the_run_has_too_few(paper2d_db, tmp_path, capsys):
+    # the stored run sent 12 strings per minimum; a grid up to 16 needs fresh climbs from the stored minima
+    assert run_cli("analyze", "saddles", "--db", paper2d_db, "--grid", "8,16", "--processes", "1", "--out", tmp_path,
+                   "--no-progress") == 0
+    data = read(tmp_path / "saddles.json")
+    assert "16 fresh strings" in data["source"] and "climbing 16 fresh strings" in capsys.readouterr().err
+    assert len(data["minima"]) == len(load_run(paper2d_db).minima)
+    # a paper2d basin is a rectangle with at most 4 saddles on its boundary
+    assert np.all(np.array(data["n_unique"]) <= 4) and np.all(np.diff(data["n_unique"], axis=1) >= 0)
+
+
+def test_analyze_from_scratch_on_paper2d(tmp_path):
+    out = tmp_path / "scratch"
+    assert run_cli("analyze", "pairwise", "--system", "paper2d", "--dist-ext", "0.3", "--n-minima", "3", "--strings",
+                   "8", "--processes", "1", "--out", out, "--no-progress") == 0
+    data = read(out / "pairwise.json")
+    sad = next(s for s in data["sets"] if s["kind"] == "saddles")
+    # every converged string's saddle is kept, so copies of a saddle form the lower population
+    assert sad["n_points"] > 4 and sad["suggestion"]["gap"] is not None
+    gap = sad["suggestion"]["gap"]
+    assert gap["lower"] < -6 and gap["upper"] > -1
+    assert run_cli("analyze", "saddles", "--system", "paper2d", "--dist-ext", "0.3", "--n-minima", "2", "--grid",
+                   "4,8", "--processes", "1", "--out", out, "--no-progress") == 0
+    assert "8 fresh strings from each of 2 minima" in read(out / "saddles.json")["source"]
+
+
+def test_plot_path_by_saddle_id(paper2d_db, tmp_path):
+    run = load_run(paper2d_db, states=False)
+    sid = run.saddles[0].id
+    assert run_cli("plot", "path", sid, "--saddle", "--db", paper2d_db, "--out", tmp_path) == 0
+    data = read(tmp_path / "path.json")
+    assert data["saddle_id"] == sid and len(data["path_ids"]) == 2  # both halves: minimum -> saddle -> minimum
+    assert data["energy"][data["saddle_index"]] == pytest.approx(run.saddles[0].energy, abs=1e-9)
+    assert run_cli("plot", "path", 10**6, "--saddle", "--db", paper2d_db, "--out", tmp_path) == 2
