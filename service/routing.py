@@ -3,46 +3,54 @@
 Among all chains minimum - saddle - minimum - ... joining ``source`` and ``target`` the minimax route is one
 whose highest saddle is lowest: the path the two minima take through the disconnectivity graph, and the
 lowest-barrier way over the landscape. Every path of a minimum spanning tree (edge weight = saddle energy) is
-minimax (a cut argument), so Kruskal's algorithm is run only until the two minima join, and the route is the
-tree path between them.
+minimax (a cut argument), so Kruskal's algorithm is run, reading saddles lowest first, only until the two
+minima join; the route is the tree path between them.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
+from typing import Iterator
 
 import networkx as nx
 from fastapi import HTTPException
-from sqlalchemy import select
+from sqlalchemy import select, tuple_
 
 from hydra_db.store.models import Edge, Minimum, Saddle
 
 from .schemas import RouteOut, RouteStep
 
-PAGE = 5000
+PAGE = 2000  # saddles per read transaction
+CHUNK = 500  # ids per IN (...) list
 
 
-def load_links(db, run_id: int) -> list[tuple[float, int, int, int, float, float]]:
-    """(saddle energy, saddle id, minimum a, minimum b, E_a, E_b) for every saddle joining two distinct
-    minima; edges read in keyset pages, one short read transaction each."""
-    ends: dict[int, list[tuple[int, float, float]]] = defaultdict(list)
-    after = 0
+def links_by_energy(db, run_id: int) -> Iterator[tuple[float, int, int, int, float, float]]:
+    """(saddle energy, saddle id, minimum a, minimum b, E_a, E_b) for saddles joining two distinct minima,
+    lowest saddle first: saddles keyset-paged on (energy, id), one short read transaction per page, so a
+    route between minima joined low on the landscape reads only the saddles below its barrier."""
+    after = None
     while True:
-        stmt = (select(Edge.id, Edge.saddle_id, Edge.minimum_id, Edge.barrier, Saddle.energy)
-                .join(Saddle, Saddle.id == Edge.saddle_id)
-                .where(Edge.run_id == run_id, Edge.id > after).order_by(Edge.id).limit(PAGE))
-        rows = db.read(lambda s: s.execute(stmt).all())
-        for r in rows:
-            ends[r.saddle_id].append((r.minimum_id, r.energy, r.energy - r.barrier))
-        if len(rows) < PAGE:
-            break
-        after = rows[-1].id
-    links = []
-    for sid, e in ends.items():
-        if len(e) >= 2 and e[0][0] != e[1][0]:
-            links.append((e[0][1], sid, e[0][0], e[1][0], e[0][2], e[1][2]))
-    links.sort()
-    return links
+        def page(session, after=after):
+            stmt = select(Saddle.id, Saddle.energy).where(Saddle.run_id == run_id)
+            if after is not None:
+                stmt = stmt.where(tuple_(Saddle.energy, Saddle.id) > tuple_(*after))
+            saddles = session.execute(stmt.order_by(Saddle.energy, Saddle.id).limit(PAGE)).all()
+            ends: dict[int, list[tuple[int, float]]] = defaultdict(list)
+            ids = [r.id for r in saddles]
+            for i in range(0, len(ids), CHUNK):
+                for sid, mid, barrier in session.execute(select(Edge.saddle_id, Edge.minimum_id, Edge.barrier)
+                                                         .where(Edge.saddle_id.in_(ids[i:i + CHUNK])).order_by(Edge.id)):
+                    ends[sid].append((mid, barrier))
+            return saddles, ends
+
+        saddles, ends = db.read(page)
+        for sid, energy in saddles:
+            e = ends.get(sid, [])
+            if len(e) >= 2 and e[0][0] != e[1][0]:
+                yield energy, sid, e[0][0], e[1][0], energy - e[0][1], energy - e[1][1]
+        if len(saddles) < PAGE:
+            return
+        after = (saddles[-1].energy, saddles[-1].id)
 
 
 def minimax_route(db, run_id: int, source: int, target: int) -> RouteOut:
@@ -56,7 +64,7 @@ def minimax_route(db, run_id: int, source: int, target: int) -> RouteOut:
     union = nx.utils.UnionFind()
     forest = nx.Graph()
     energy: dict[int, float] = {}
-    for e_s, sid, a, b, e_a, e_b in load_links(db, run_id):
+    for e_s, sid, a, b, e_a, e_b in links_by_energy(db, run_id):
         energy[a], energy[b] = e_a, e_b
         if union[a] == union[b]:
             continue

@@ -63,9 +63,29 @@ def run_disconnectivity(read: ReadDep, run: RunId, settings: SettingsDep, max_mi
         graph.add_edges_from((("s", s.id), ("m", mid)) for mid in s.minima)
     tree = disconnectivity_tree(graph, levels=levels)
     nodes = [TreeNode(id=n["id"], parent=n["parent"], level=n["level"], energy=n["energy"], x=n["x"],
-                      minimum_id=n["minima"][0][1] if n["leaf"] else None, size=len(n["minima"])) for n in tree.nodes]
+                      minimum_id=n["minima"][0][1] if n["leaf"] else None, size=len(n["minima"]))
+             for n in drop_pass_through(tree.nodes)]
     return DisconnectivityOut(levels=tree.levels.tolist(), n_minima=tree.n_minima, total_minima=net.total_minima,
                               truncated=net.truncated, nodes=nodes)
+
+
+def drop_pass_through(nodes: list[dict]) -> list[dict]:
+    """The tree without basins that have exactly one child (and a parent): such a basin holds the same
+    minima as its child, so it sits at the same x and the child's line up through it is the same vertical
+    line. The picture is unchanged; the node count drops from ~levels x minima to ~2 x minima."""
+    children: dict[int, int] = {}
+    for n in nodes:
+        if n["parent"] is not None:
+            children[n["parent"]] = children.get(n["parent"], 0) + 1
+    by_id = {n["id"]: n for n in nodes}
+    skip = {n["id"] for n in nodes if not n["leaf"] and n["parent"] is not None and children.get(n["id"], 0) == 1}
+
+    def kept_parent(pid):
+        while pid is not None and pid in skip:
+            pid = by_id[pid]["parent"]
+        return pid
+
+    return [{**n, "parent": kept_parent(n["parent"])} for n in nodes if n["id"] not in skip]
 
 
 @router.get("/runs/{run}/surface", response_model=SurfaceOut,

@@ -7,7 +7,7 @@ const NETWORK_EVERY_MS = 10000;    // network + disconnectivity graph, only when
 
 const ui = {
   runId: null, run: null, layout: null, network: null, positions: new Map(),
-  selected: null, lastCounts: "", statusTimer: null, networkTimer: null, surface: null,
+  selected: null, lastCounts: "", drawnCounts: "", statusTimer: null, networkTimer: null, surface: null,
 };
 
 // ---------------------------------------------------------------- helpers
@@ -114,7 +114,7 @@ function is2d(run) { return run && run.ndof === 2; }
 function isDisks(run) { return run && run.system_spec && run.system_spec.kind === "soft_disks" && (run.system_spec.box || []).length === 2; }
 
 function selectRun(run) {
-  ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.surface = null;
+  ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null;
   $("run-info").textContent = run.system + " · " + run.method + " · " + run.ndof + " DOF";
   const buttons = document.querySelectorAll("#layout-choice button");
   for (const b of buttons) {
@@ -127,7 +127,8 @@ function selectRun(run) {
   clearInterval(ui.statusTimer); clearInterval(ui.networkTimer);
   refreshStatus().then(refreshNetwork);
   ui.statusTimer = setInterval(refreshStatus, STATUS_EVERY_MS);
-  ui.networkTimer = setInterval(refreshNetwork, NETWORK_EVERY_MS);
+  // redraw the network only when the counts moved since it was drawn, and at most every NETWORK_EVERY_MS
+  ui.networkTimer = setInterval(() => { if (ui.lastCounts !== ui.drawnCounts) refreshNetwork(); }, NETWORK_EVERY_MS);
 }
 
 async function refreshStatus() {
@@ -169,9 +170,7 @@ function renderStatus(s) {
   renderThroughput(s.throughput);
   renderOutcomes(st);
   renderWorkers(s.workers);
-  const counts = [m.total, m.explored, s.saddles].join("/");
-  if (counts !== ui.lastCounts && ui.network !== null) { ui.lastCounts = counts; refreshNetwork(); }
-  ui.lastCounts = counts;
+  ui.lastCounts = [m.total, m.explored, s.saddles].join("/");
 }
 
 function renderThroughput(tp) {
@@ -213,12 +212,13 @@ function renderWorkers(workers) {
 async function refreshNetwork() {
   if (ui.runId === null) return;
   const runId = ui.runId;
+  const counts = ui.lastCounts;
   try {
     const net = await api("runs/" + runId + "/network");
+    ui.drawnCounts = counts;
     if (runId !== ui.runId) return;
     ui.network = net;
-    if (is2d(ui.run) && ui.surface === null) {
-      ui.surface = false;
+    if (is2d(ui.run)) {  // re-fetched with the network: the grid follows the region explored so far
       try { ui.surface = await api("runs/" + runId + "/surface"); } catch (e) { ui.surface = false; }
     }
     drawNetwork();

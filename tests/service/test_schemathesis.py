@@ -31,7 +31,7 @@ def token_schema(explored, tmp_path_factory):
     return schemathesis.openapi.from_asgi("/openapi.json", create_app(ServiceSettings(db_url=f"sqlite:///{target}", token=TOKEN)))
 
 
-def run_all(schema, check, include_tag=None) -> int:
+def run_all(schema, check, include_tag=None, headers=None, skip=()) -> int:
     """Every operation of ``schema`` under hypothesis. (schemathesis' lazy fixture loader fails on pytest 9,
     so the operations are iterated here with schemathesis' own strategies.)"""
     from hypothesis import given
@@ -41,11 +41,13 @@ def run_all(schema, check, include_tag=None) -> int:
         operation = result.ok()
         if include_tag is not None and include_tag not in (operation.tags or []):
             continue
+        if (operation.method.upper(), operation.path) in skip:
+            continue
 
         @given(case=operation.as_strategy())
         @SETTINGS
         def one(case):
-            check(case, case.call_and_validate())
+            check(case, case.call_and_validate(headers=headers))
 
         one()
         n += 1
@@ -63,4 +65,15 @@ def test_actions_without_a_token_are_refused_and_documented(token_schema):
     def check(case, response):
         assert response.status_code in (401, 403, 422), (case.path, response.status_code)
 
-    assert run_all(token_schema, check, include_tag="actions") == 3
+    assert run_all(token_schema, check, include_tag="actions") == 4
+
+
+def test_actions_with_the_token_conform_to_their_schema(token_schema):
+    """Pause / resume / enqueue with the right token on a private copy (creating runs is left out: random
+    systems would mean random numerical work)."""
+    def check(case, response):
+        assert response.status_code < 500
+
+    n = run_all(token_schema, check, include_tag="actions", headers={"Authorization": f"Bearer {TOKEN}"},
+                skip={("POST", "/runs")})
+    assert n == 3
