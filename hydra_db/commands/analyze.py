@@ -44,6 +44,21 @@ def parse_grid(text: str, name: str, integer: bool = False) -> np.ndarray:
     return g
 
 
+def at_least(low: int):
+    """argparse type: an integer >= low (argparse names the flag in its error message)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
 def _from_scratch(args) -> bool:
     return bool(getattr(args, "system", None) or getattr(args, "system_file", None))
 
@@ -54,9 +69,9 @@ def _common(p: argparse.ArgumentParser, default_out: str = "analysis") -> None:
     add_system_args(p, default=None)
     add_hsm_args(p)
     p.add_argument("--out", default=default_out, metavar="DIR", help=f"output directory (default {default_out})")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
-    p.add_argument("--processes", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--n-minima", type=int, default=None,
+    p.add_argument("--seed", type=at_least(0), default=0, help="seed of every random draw (default 0)")
+    p.add_argument("--processes", type=at_least(1), default=None, help="worker processes (default: all cores)")
+    p.add_argument("--n-minima", type=at_least(1), default=None,
                    help=f"minima to analyse: a seeded sample of the stored ones (basin-radius and fresh saddle climbs "
                         f"default to {DB_SAMPLE_MINIMA}); from scratch: how many to find")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -229,14 +244,14 @@ def register(subparsers) -> None:
     pw.add_argument("--noise-fraction", type=float, default=0.0,
                     help="fraction of distances allowed inside the gap (default 0: an empty gap)")
     pw.add_argument("--min-gap", type=float, default=0.5, help="narrowest gap in decades (default 0.5)")
-    pw.add_argument("--max-points", type=int, default=2000, help="seeded sample of at most this many points per kind")
-    pw.add_argument("--strings", type=int, default=None, help="from scratch: strings per minimum (default n_strings)")
+    pw.add_argument("--max-points", type=at_least(2), default=2000, help="seeded sample of at most this many points per kind")
+    pw.add_argument("--strings", type=at_least(1), default=None, help="from scratch: strings per minimum (default n_strings)")
     pw.set_defaults(func=cmd_pairwise)
 
     br = sub.add_parser("basin-radius", help="fraction of perturbed minima that descend back; suggests dist_ext")
     _common(br)
     br.add_argument("--deltas", default=DEFAULT_DELTAS, help=f"perturbation grid 'start:stop:count' or list (default {DEFAULT_DELTAS})")
-    br.add_argument("--n-directions", type=int, default=20, help="random directions per minimum (default 20)")
+    br.add_argument("--n-directions", type=at_least(1), default=20, help="random directions per minimum (default 20)")
     br.set_defaults(func=cmd_basin)
 
     sd = sub.add_parser("saddles", help="distinct saddles against strings sent; suggests n_strings")
@@ -251,12 +266,12 @@ def register(subparsers) -> None:
     add_system_args(t, default="paper24")
     add_hsm_args(t)
     t.add_argument("--out", default="tune", metavar="DIR", help="output directory (default tune)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--processes", type=int, default=None, help="worker processes (default: all cores)")
-    t.add_argument("--n-minima", type=int, default=4, help="minima found by the short run and analysed (default 4)")
+    t.add_argument("--seed", type=at_least(0), default=0)
+    t.add_argument("--processes", type=at_least(1), default=None, help="worker processes (default: all cores)")
+    t.add_argument("--n-minima", type=at_least(2), default=4, help="minima found by the short run and analysed (default 4)")
     t.add_argument("--grid", default="10,20,30,40", help="numbers of strings K for the saddle counts (default 10,20,30,40)")
     t.add_argument("--deltas", default=DEFAULT_DELTAS, help=f"basin-radius grid (default {DEFAULT_DELTAS})")
-    t.add_argument("--n-directions", type=int, default=16, help="basin-radius directions per minimum (default 16)")
-    t.add_argument("--rounds", type=int, default=1, help="repeat with the suggested parameters this many times (default 1)")
+    t.add_argument("--n-directions", type=at_least(1), default=16, help="basin-radius directions per minimum (default 16)")
+    t.add_argument("--rounds", type=at_least(1), default=1, help="repeat with the suggested parameters this many times (default 1)")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=cmd_tune)

@@ -6,6 +6,7 @@ import argparse
 import os
 
 from ..errors import HydraInputError
+from .analyze import at_least
 from .common import add_db_arg
 
 
@@ -43,8 +44,6 @@ def cmd_disconnectivity(args) -> int:
     from ..analysis.figures import new_figure
 
     run, graph = _graph(args)
-    if args.levels < 1:
-        raise HydraInputError(f"--levels must be an integer >= 1, got {args.levels}")
     tree = disconnectivity_tree(graph, args.levels)
     fig, axes = new_figure(size=(7.0, 5.0))
     draw_disconnectivity(tree, axes[0, 0], label_minima=tree.n_minima <= 40)
@@ -94,12 +93,12 @@ def register(subparsers) -> None:
 
     d = sub.add_parser("disconnectivity", help="disconnectivity graph of the run's minima and saddles")
     _common(d, "disconnectivity")
-    d.add_argument("--levels", type=int, default=20, help="number of energy levels (default 20)")
+    d.add_argument("--levels", type=at_least(1), default=20, help="number of energy levels (default 20)")
     d.set_defaults(func=cmd_disconnectivity)
 
     n = sub.add_parser("network", help="minima joined by saddles (spring layout)")
     _common(n, "network")
-    n.add_argument("--seed", type=int, default=0, help="seed of the layout (default 0)")
+    n.add_argument("--seed", type=at_least(0), default=0, help="seed of the layout (default 0)")
     n.set_defaults(func=cmd_network)
 
     pa = sub.add_parser("path", help="MEP energy against normalised arclength")

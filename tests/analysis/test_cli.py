@@ -165,3 +165,16 @@ def test_plot_path_by_saddle_id(paper2d_db, tmp_path):
     assert data["saddle_id"] == sid and len(data["path_ids"]) == 2  # both halves: minimum -> saddle -> minimum
     assert data["energy"][data["saddle_index"]] == pytest.approx(run.saddles[0].energy, abs=1e-9)
     assert run_cli("plot", "path", 10**6, "--saddle", "--db", paper2d_db, "--out", tmp_path) == 2
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["analyze", "basin-radius", "--seed", "-1"], "--seed: must be an integer >= 0"),
+    (["analyze", "basin-radius", "--n-directions", "0"], "--n-directions: must be an integer >= 1"),
+    (["analyze", "pairwise", "--max-points", "1"], "--max-points: must be an integer >= 2"),
+    (["tune", "--n-minima", "1"], "--n-minima: must be an integer >= 2"),
+    (["plot", "disconnectivity", "--levels", "0"], "--levels: must be an integer >= 1"),
+])
+def test_bad_counts_are_refused_by_the_parser(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        run_cli(*argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
