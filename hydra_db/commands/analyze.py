@@ -238,7 +238,10 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="analysis", metavar="ANALYSIS")
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
-    pw = sub.add_parser("pairwise", help="histogram of log10 pairwise distances of minima and saddles; suggests tol")
+    pw = sub.add_parser("pairwise", help="histogram of log10 pairwise distances of minima and saddles; suggests tol",
+                        description="Fig. 4: stored minima and saddles (--db), or from scratch (--system) the distinct "
+                                    "minima of a short run and the saddle of every converged string, copies included. "
+                                    "`hydra-db tune` also adds copies of the minima (basin-radius descents).")
     _common(pw)
     pw.add_argument("--bin-width", type=float, default=0.1, help="histogram bin width in decades (default 0.1)")
     pw.add_argument("--noise-fraction", type=float, default=0.0,

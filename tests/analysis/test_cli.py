@@ -97,6 +97,13 @@ def test_tune_writes_a_parameter_file_explore_accepts(tmp_path, capsys):
     assert t["suggested"]["n_strings"] == p.n_strings == read(out / "saddles.json")["suggested"]["n_strings"]
     assert p.tol <= read(out / "pairwise.json")["suggested"]["tol"]  # rounded down to one significant digit
     assert "explore --params" in capsys.readouterr().out
+    # and explore runs with it
+    url = f"sqlite:///{tmp_path / 'tuned.db'}"
+    assert run_cli("explore", "--db", url, "--system", "paper2d", "--params", out / "params.json", "--max-minima", "1",
+                   "--workers", "1", "--quiet") == 0
+    stored = load_run(url, states=False, attempts=True)
+    assert stored.params.dist_ext == p.dist_ext and stored.params.n_strings == p.n_strings
+    assert len(stored.attempts[stored.minima[0].id]) == p.n_strings
 
 
 # ------------------------------------------------------------------ bad input
