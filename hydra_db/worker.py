@@ -179,9 +179,9 @@ def _beat(session, task: ClaimedTask | None, worker_id: str, lease_s: float) -> 
     return True if task is None else heartbeat(session, task, lease_s)
 
 
-def _claim_and_load(session, run_id: int, worker_id: str, lease_s: float) -> TaskInput | None:
+def _claim_and_load(session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> TaskInput | None:
     """Claim the next task and read its inputs in the same (short) transaction."""
-    task = claim_task(session, run_id, worker_id, lease_s)
+    task = claim_task(session, run_id, worker_id, lease_s, reap=reap)
     if task is None:
         return None
     inp = TaskInput(task=task)
@@ -245,7 +245,9 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         interval = heartbeat_s if heartbeat_s is not None else max(0.05, lease_s / 4.0)
         beat = _Heartbeat(db, lease_s, interval, worker_id)
         beat.start()
-        idle_since = None
+        idle_since, idle_polls = None, 0
+        # re-queue expired leases every few seconds (a local timer for scheduling only; leases use the DB clock)
+        last_reap, reap_every = -1e9, min(5.0, lease_s / 4.0)
         with _Signals() as signals:
             try:
                 while True:
@@ -259,7 +261,10 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                         summary.stopped_by = "max_tasks"
                         break
                     t0 = time.perf_counter()
-                    inp = db.write(_claim_and_load, run.id, worker_id, lease_s)
+                    reap = t0 - last_reap > reap_every
+                    inp = db.write(_claim_and_load, run.id, worker_id, lease_s, reap)
+                    if reap:
+                        last_reap = t0
                     summary.claim_s += time.perf_counter() - t0
                     summary.db_s += time.perf_counter() - t0
                     if inp is None:
@@ -270,9 +275,11 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                         if idle_timeout_s is not None and time.monotonic() - idle_since > idle_timeout_s:
                             summary.stopped_by = "idle"
                             break
-                        time.sleep(poll_s)
+                        # back off from 20 ms to poll_s: new work (a descent's minimum) usually comes soon
+                        time.sleep(min(poll_s, 0.02 * 2**idle_polls))
+                        idle_polls += 1
                         continue
-                    idle_since = None
+                    idle_since, idle_polls = None, 0
                     beat.watch(inp.task)
                     try:
                         _work_one(db, executor, potential, params, info, inp, beat, worker_id, summary)

@@ -126,8 +126,25 @@ def _sqlite_events(engine: Engine, immediate: bool) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
+def _postgres_events(engine: Engine) -> None:
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record):
+        # Commits return before their WAL record is flushed (the flush follows within wal_writer_delay).
+        # A *server* crash can then forget the last fraction of a second of commits, never half of one:
+        # a forgotten completion leaves its task leased, the lease expires and the task is redone. That
+        # at-least-once-with-fencing behaviour is what the queue already guarantees, and it removes one
+        # fsync per claim and per completion (about 10 ms each on this machine's disk).
+        cur = dbapi_conn.cursor()
+        cur.execute("SET synchronous_commit TO OFF")
+        cur.close()
+        dbapi_conn.commit()
+
+
 def is_retryable(exc: BaseException) -> bool:
-    """Serialization failure / deadlock (PostgreSQL) or a lock wait that ran out (SQLite)."""
+    """Serialization failure / deadlock (PostgreSQL), a dropped connection, or a lock wait that ran out
+    (SQLite)."""
+    if getattr(exc, "connection_invalidated", False):
+        return True
     orig = getattr(exc, "orig", exc)
     if getattr(orig, "sqlstate", None) in ("40001", "40P01"):
         return True
@@ -174,8 +191,11 @@ class Database:
             else:
                 self.path = None
                 args = {"connect_timeout": 10}
-                self.writer = create_engine(self.url, connect_args=args, pool_size=pool_size, pool_pre_ping=True)
+                # no pre-ping (one more round trip per transaction): a connection the server dropped fails its
+                # transaction, SQLAlchemy invalidates it and Database.write retries on a fresh one
+                self.writer = create_engine(self.url, connect_args=args, pool_size=pool_size, pool_recycle=600)
                 self.reader = self.writer
+                _postgres_events(self.writer)
         except NoSuchModuleError as exc:
             raise HydraInputError(f"--db: no driver for {_mask(self.url)} ({exc}); for PostgreSQL install psycopg") from None
         self._check_schema(create=create)

@@ -134,9 +134,10 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
     d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(rows), n, dim)
     sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
     mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
-    theirs = [unpack_mask(r[2], n) for r in rows]
-    if mine.any() or any(t.any() for t in theirs):
-        sq = np.where(mine[None, :] | np.array(theirs), 0.0, sq)
+    none = bytes(n)
+    theirs = np.frombuffer(b"".join(r[2] or none for r in rows), dtype=np.uint8).reshape(len(rows), n)
+    if mine.any() or theirs.any():
+        sq = np.where(mine[None, :] | theirs.astype(bool), 0.0, sq)
     dist = np.sqrt(sq.sum(axis=1))
     k = int(np.argmin(dist))
     return int(rows[k][0]) if dist[k] <= tol else None

@@ -171,12 +171,20 @@ def reap_expired(session: Session, run_id: int) -> int:
     return len(expired)
 
 
-def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float) -> ClaimedTask | None:
-    """Claim the next task of the run (opening the next minimum if the queue is empty), or None."""
-    reap_expired(session, run_id)
+def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:
+    """Claim the next task of the run (opening the next minimum if the queue is empty), or None.
+
+    ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
+    seconds, not on every claim); with an empty todo list expired leases are always reaped first."""
+    if reap:
+        reap_expired(session, run_id)
     task = _claim_todo(session, run_id, worker_id, lease_s)
     if task is not None:
         return task
+    if not reap and reap_expired(session, run_id):
+        task = _claim_todo(session, run_id, worker_id, lease_s)
+        if task is not None:
+            return task
     _lock_run(session, run_id)
     # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
     task = _claim_todo(session, run_id, worker_id, lease_s)

@@ -1,0 +1,255 @@
+"""Store benchmarks: database overhead of exploring workers, dedup lookups in a large table, 1 vs 2 workers.
+
+    /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres]
+
+1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
+   minima opened. Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
+   state's columns) and database transactions (``db_s`` = claim with inputs + commit of results); the overhead
+   is ``db_s / (busy_s + db_s)``. Start-up (spawn, imports, numba cache loading) and idle polling are in
+   neither.
+2. **Dedup lookup** (target <= 2 ms): 10^5 minima in one run, coordinates of paper24 shape (48 floats,
+   uniform in the unit box), energies drawn from a normal distribution with the mean and spread of the
+   paper24 minima the overhead run found (the density of minima per energy sets how many rows the window
+   returns); the energy window is that run's. Timed: ``dedup.find_duplicate`` inside a read transaction for
+   probes that hit (a stored minimum displaced by 1e-3) and probes that miss, with the candidate count.
+3. **Scaling** (target >= 1.8x): tasks per second of 1 and 2 workers on paper24, alternating runs (1, 2, 1,
+   2) into fresh SQLite files; throughput = tasks done / span between the first and last task completion
+   (database clock), so process start-up is not counted. On a 2-core machine shared with other jobs the
+   ratio is bounded by the free cores.
+
+Results go to ``<out>/store.json`` (default benchmarks/results/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from .common import log, spread, write_json
+
+PG_URL = os.environ.get("HYDRA_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+def _pg_schema_url():
+    """A fresh schema on the test server (url, cleanup) or (None, None) when no server answers."""
+    import sqlalchemy as sa
+
+    try:
+        admin = sa.create_engine(PG_URL, connect_args={"connect_timeout": 3}, poolclass=sa.pool.NullPool)
+        schema = f"bench_{uuid.uuid4().hex[:10]}"
+        with admin.begin() as conn:
+            conn.exec_driver_sql(f'CREATE SCHEMA "{schema}"')
+    except Exception as exc:  # no server: the PostgreSQL rows are left out
+        log(f"PostgreSQL not reachable ({str(exc).splitlines()[0]}); skipping its rows")
+        return None, None
+
+    def cleanup():
+        with admin.begin() as conn:
+            conn.exec_driver_sql(f'DROP SCHEMA "{schema}" CASCADE')
+        admin.dispose()
+
+    sep = "&" if "?" in PG_URL else "?"
+    return f"{PG_URL}{sep}options=-csearch_path%3D{schema}", cleanup
+
+
+def _explore(url: str, workers: int, max_minima: int):
+    from hydra_db.explore import explore
+    from hydra_db.params import HSMParams
+    from hydra_db.systems import get_system
+
+    return explore(url, get_system("paper24"), HSMParams(method="fast"), workers=workers, max_minima=max_minima)
+
+
+def overhead(url: str, max_minima: int) -> dict:
+    r = _explore(url, 1, max_minima)
+    busy = sum(s.busy_s for s in r.summaries)
+    db_s = sum(s.db_s for s in r.summaries)
+    done = sum(s.done for s in r.summaries)
+    return {
+        "backend": url.split(":")[0], "max_minima": max_minima, "tasks": done, "busy_s": busy, "db_s": db_s,
+        "claim_ms_per_task": 1e3 * sum(s.claim_s for s in r.summaries) / done,
+        "commit_ms_per_task": 1e3 * sum(s.commit_s for s in r.summaries) / done,
+        "engine_ms_per_task": 1e3 * busy / done, "overhead_fraction": db_s / (busy + db_s),
+        "minima": r.n_minima, "saddles": r.n_saddles, "wall_s": r.wall_s,
+    }
+
+
+def _energies_and_window(url: str):
+    from sqlalchemy import select
+
+    from hydra_db.store import open_db
+    from hydra_db.store.models import Minimum, Run
+
+    db = open_db(url, write=False)
+    e = np.array(db.read(lambda s: s.execute(select(Minimum.energy)).scalars().all()))
+    w = db.read(lambda s: s.execute(select(Run.energy_window_min)).scalar())
+    db.dispose()
+    return e, float(w)
+
+
+def dedup_lookup(url: str, energies: np.ndarray, window: float, n_stored: int, n_probes: int) -> dict:
+    from sqlalchemy import insert
+
+    from hydra_db.store import open_db
+    from hydra_db.store.arrays import to_bytes
+    from hydra_db.store.dedup import find_duplicate
+    from hydra_db.store.models import Minimum, Run
+    from hydra_db.systems import get_system
+
+    pot = get_system("paper24").potential
+    db = open_db(url, create=True)
+    run_id = db.write(lambda s: s.execute(insert(Run).values(
+        system_name="bench", system_spec={}, params={}, method="fast", seed=0, code_version="bench", state="done",
+        explore_order="bfs", energy_window_min=window, energy_window_sad=window, n_opened=0, max_attempts=3,
+    ).returning(Run.id)).scalar_one())
+    rng = np.random.default_rng(0)
+    mu, sigma = float(energies.mean()), float(energies.std())
+    coords = rng.uniform(size=(n_stored, pot.ndof))
+    e = rng.normal(mu, sigma, size=n_stored)
+    t0 = time.perf_counter()
+    batch = 5000
+    for start in range(0, n_stored, batch):
+        rows = [dict(run_id=run_id, energy=float(e[i]), coords=to_bytes(coords[i]), n_particles=pot.n_particles,
+                     dim=pot.dim, content_key=i, contact_hash="x", n_rattlers=0, rattlers=bytes(pot.n_particles),
+                     depth=1, explore_state="new", climbs_left=0) for i in range(start, min(n_stored, start + batch))]
+        db.write(lambda s: s.execute(insert(Minimum), rows))
+    fill_s = time.perf_counter() - t0
+    hits, misses, cands = [], [], []
+    for k in range(n_probes):
+        i = int(rng.integers(n_stored))
+        if k % 2 == 0:  # a stored minimum, slightly displaced: must be found
+            x = coords[i] + 1e-3 / np.sqrt(pot.ndof) * rng.normal(size=pot.ndof)
+            energy = float(e[i])
+        else:  # a new state at a typical energy
+            x = rng.uniform(size=pot.ndof)
+            energy = float(rng.normal(mu, sigma))
+        t = time.perf_counter()
+        found = db.read(find_duplicate, Minimum, run_id, pot, x, energy, window, 0.01,
+                        rattlers=np.zeros(pot.n_particles, dtype=bool))
+        dt = time.perf_counter() - t
+        if k % 2 == 0:
+            assert found is not None, "a displaced stored minimum was not found"
+            hits.append(dt)
+        else:
+            misses.append(dt)
+        lo, hi = energy - window, energy + window
+        cands.append(int(np.count_nonzero((e >= lo) & (e <= hi))))
+    db.dispose()
+    return {"backend": url.split(":")[0], "stored": n_stored, "window": window, "energy_mean": mu,
+            "energy_std": sigma, "fill_s": fill_s, "hit_ms": spread([1e3 * t for t in hits]),
+            "miss_ms": spread([1e3 * t for t in misses]), "candidates": spread(cands)}
+
+
+def _throughput(url: str) -> float:
+    from sqlalchemy import func, select
+
+    from hydra_db.store import open_db
+    from hydra_db.store.models import Task
+
+    db = open_db(url, write=False)
+    n, lo, hi = db.read(lambda s: s.execute(select(func.count(), func.min(Task.finished_at), func.max(Task.finished_at))
+                                            .where(Task.state == "done")).one())
+    db.dispose()
+    return (n - 1) / (hi - lo) if n and hi > lo else float("nan")
+
+
+def scaling(directory: str, max_minima: int, pairs: int) -> dict:
+    rows = []
+    for p in range(pairs):
+        for k in (1, 2):
+            url = f"sqlite:///{Path(directory) / f'scale_{p}_{k}.db'}"
+            r = _explore(url, k, max_minima)
+            rows.append({"workers": k, "tasks": sum(s.done for s in r.summaries), "wall_s": r.wall_s,
+                         "tasks_per_s": _throughput(url)})
+            log(f"scaling: {k} worker(s): {rows[-1]['tasks_per_s']:.1f} tasks/s")
+    one = [r["tasks_per_s"] for r in rows if r["workers"] == 1]
+    two = [r["tasks_per_s"] for r in rows if r["workers"] == 2]
+    return {"runs": rows, "speedup": spread([b / a for a, b in zip(one, two)]), "cpu_count": os.cpu_count()}
+
+
+def _warm_numba_cache() -> None:
+    """One climb and one descent in this process, so the spawned workers load compiled kernels from numba's
+    cache instead of each compiling them while being timed."""
+    from hydra_db.engine import climb, descend, descend_from_saddle
+    from hydra_db.params import HSMParams
+    from hydra_db.systems import get_system
+
+    s, p = get_system("paper24"), HSMParams()
+    m = descend(s.potential, s.start, p)
+    for seed in range(3):
+        c = climb(s.potential, m.x, p, seed)
+        if c.success:
+            descend_from_saddle(s.potential, c.saddle, m.x, p, c.unstable_mode)
+
+
+def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
+    result: dict = {"targets": {"overhead_fraction": 0.05, "dedup_ms": 2.0, "speedup_2_workers": 1.8}}
+    _warm_numba_cache()
+    result["load_average_before"] = os.getloadavg()
+    max_minima = 3 if quick else 8
+    with tempfile.TemporaryDirectory() as tmp:
+        urls = [f"sqlite:///{Path(tmp) / 'overhead.db'}"]
+        cleanups = []
+        if postgres:
+            pg, cleanup = _pg_schema_url()
+            if pg:
+                urls.append(pg)
+                cleanups.append(cleanup)
+        try:
+            result["overhead"] = []
+            for url in urls:
+                result["overhead"].append(overhead(url, max_minima))
+                log(f"overhead {result['overhead'][-1]['backend']}: {100 * result['overhead'][-1]['overhead_fraction']:.1f} %")
+            energies, window = _energies_and_window(urls[0])
+            result["dedup"] = []
+            n_stored = 20_000 if quick else 100_000
+            for i, url in enumerate(urls):
+                dedup_url = f"sqlite:///{Path(tmp) / 'dedup.db'}" if i == 0 else url
+                result["dedup"].append(dedup_lookup(dedup_url, energies, window, n_stored, 100 if quick else 400))
+                d = result["dedup"][-1]
+                log(f"dedup {d['backend']}: hit {d['hit_ms']['median']:.2f} ms, miss {d['miss_ms']['median']:.2f} ms, "
+                    f"{d['candidates']['median']:.0f} candidates")
+        finally:
+            for c in cleanups:
+                c()
+        result["scaling"] = scaling(tmp, 3 if quick else 5, 1 if quick else 2)
+    result["load_average_after"] = os.getloadavg()
+    path = write_json(result, "store.json", out_dir)
+    log(f"wrote {path}")
+    return result
+
+
+def table(result: dict) -> str:
+    lines = ["| measurement | backend | value | target |", "|---|---|---|---|"]
+    for o in result.get("overhead", []):
+        lines.append(f"| DB overhead of worker time ({o['tasks']} tasks, engine {o['engine_ms_per_task']:.1f} ms/task) "
+                     f"| {o['backend']} | {100 * o['overhead_fraction']:.1f} % | <= 5 % |")
+    for d in result.get("dedup", []):
+        lines.append(f"| dedup lookup, {d['stored']} minima, median {d['candidates']['median']:.0f} candidates "
+                     f"| {d['backend']} | hit {d['hit_ms']['median']:.2f} ms, miss {d['miss_ms']['median']:.2f} ms | <= 2 ms |")
+    sc = result.get("scaling")
+    if sc:
+        lines.append(f"| 2 vs 1 workers throughput ({sc['cpu_count']} cores) | sqlite | {sc['speedup']['median']:.2f}x | >= 1.8x |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smaller runs (3 minima, 2e4 stored, one scaling pair)")
+    parser.add_argument("--out", default=None, help="output directory (default benchmarks/results)")
+    parser.add_argument("--no-postgres", action="store_true", help="SQLite only")
+    args = parser.parse_args(argv)
+    result = run(quick=args.quick, out_dir=args.out, postgres=not args.no_postgres)
+    print(table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
