@@ -101,7 +101,7 @@ class ClimbingString:
     def __init__(self, potential, X, params, h: float, energy_cap: float) -> None:
         self.potential = potential
         self.params = params
-        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        self.X = np.array(X, dtype=np.float64, order="C", copy=True)  # evolved in place: never alias the caller
         self.E, self.G = potential.energy_gradient_batch(self.X)
         self.h = float(h)
         self.energy_cap = float(energy_cap)
@@ -137,6 +137,35 @@ class ClimbingString:
             if done:
                 return
 
+    def step_python(self) -> str:
+        """One ``paper`` step in plain numpy through the potential protocol (readable reference of
+        loops.climb_loop, same order of operations; tests check the compiled loop against it).
+        Returns "cut", "converged", "runaway" or "step"."""
+        pot, p = self.potential, self.params
+        X, m = self.X, self.X.shape[0]
+        tau = pot.displacement(X[-1], X[-2])
+        tau /= np.linalg.norm(tau)
+        X0 = X.copy()
+        G = self.G
+        X[1:-1] -= self.h * G[1:-1]
+        X[-1] += self.h * (-G[-1] + p.nu * float(G[-1] @ tau) * tau)
+        self.X = X = _resample_numpy(pot, X, m)
+        self.counters[0] += 1
+        self.E, self.G = pot.energy_gradient_batch(X)
+        self.counters[1] += m
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(self.E))):
+            return "runaway"
+        falls = [k for k in range(2, m - 1) if self.E[k + 1] < self.E[k]]
+        if falls:
+            self.counters[2] += 1
+            self.X = _resample_numpy(pot, X[: falls[0] + 1], m)
+            self.E, self.G = pot.energy_gradient_batch(self.X)
+            self.counters[1] += m
+            return "cut"
+        if np.max(np.abs(pot.displacement(self.X, X0))) < p.tol_diff:
+            return "converged"
+        return "step"
+
     @property
     def steps(self) -> int:
         return int(self.counters[0])
@@ -148,6 +177,15 @@ class ClimbingString:
     @property
     def n_cuts(self) -> int:
         return int(self.counters[2])
+
+
+def _resample_numpy(potential, X, m):
+    """Linear re-interpolation of the polyline X to m images equally spaced in minimum-image arclength (numpy)."""
+    d = potential.displacement(X[1:], X[:-1])
+    U = np.concatenate([X[:1], X[:1] + np.cumsum(d, axis=0)])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(d, axis=1))])
+    target = np.linspace(0.0, s[-1], m)
+    return np.stack([np.interp(target, s, U[:, q]) for q in range(X.shape[1])], axis=1)
 
 
 def _no_nan(values: np.ndarray) -> np.ndarray:

@@ -128,3 +128,29 @@ def test_seeds_are_deterministic_and_independent_of_processes():
     assert np.allclose([s["energy"] for s in serial.saddles], [s["energy"] for s in pooled.saddles], atol=1e-12)
     c = climb(pot, x_min, params, serial.strings[0].seed)
     assert c.status == serial.strings[0].status and c.seed == serial.strings[0].seed
+
+
+def test_compiled_paper_step_matches_the_numpy_reference_on_periodic_paper24():
+    system = get_system("paper24")
+    pot = system.potential
+    params = HSMParams(method="paper", extend="random")
+    # translate the packing rigidly (a symmetry) so that particle 5 sits just below x = 1, then pick an
+    # extension that carries it across: wrapped images then jump by a box length in that coordinate, and only
+    # minimum-image differences give the right tangents and arclengths
+    x_min = system.start.copy()
+    x_min[0::2] += 0.9995 - x_min[10]
+    x_min = pot.wrap(x_min)
+    for seed in range(50):
+        end = extension_end(pot, x_min, params, np.random.default_rng(seed))
+        if end[10] > 1.0:
+            break
+    X = pot.wrap(initial_string(pot, x_min, end, params.n_images))
+    assert np.max(np.abs(np.diff(X, axis=0))) > 0.5
+    h = params.dt * params.paper_grad_scale
+    compiled = ClimbingString(pot, X, params, h, np.inf)
+    reference = ClimbingString(pot, X, params, h, np.inf)
+    events = [reference.step_python() for _ in range(700)]
+    compiled.run(700)
+    assert set(events) == {"step", "cut"}  # this string is cut (twice) within 700 steps
+    assert np.allclose(pot.displacement(compiled.X, reference.X), 0.0, atol=1e-12)
+    assert compiled.grad_calls == reference.grad_calls and compiled.n_cuts == reference.n_cuts
