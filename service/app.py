@@ -22,7 +22,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from hydra_db import __version__
 from hydra_db.errors import HydraInputError
 
-from .deps import PotentialCache, open_database
+from .deps import PotentialCache, TTLCache, open_database
 from .routes import actions, graph, minima, paths, runs, saddles
 from .settings import ServiceSettings
 from .status_cache import StatusCache
@@ -57,6 +57,7 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     app.state.db = db
     app.state.potentials = PotentialCache()
     app.state.status = StatusCache(db, settings)
+    app.state.views = TTLCache(settings.view_cache_s)
 
     _install_error_handlers(app)
 

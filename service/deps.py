@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hmac
 import threading
+import time
 from collections import OrderedDict
 from typing import Annotated, Any, Callable, TypeVar
 
@@ -68,6 +69,33 @@ class PotentialCache:
         return system.potential
 
 
+class TTLCache:
+    """Results of the heavier dashboard views (network, disconnectivity) for ``ttl_s`` seconds: any number of
+    open dashboards cost one computation per view and interval. Thread-safe, at most ``size`` entries."""
+
+    def __init__(self, ttl_s: float, size: int = 64) -> None:
+        self.ttl_s = ttl_s
+        self._size = size
+        self._items: OrderedDict[Any, tuple[float, Any]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get_or_compute(self, key, compute: Callable[[], T]) -> T:
+        if self.ttl_s <= 0:
+            return compute()
+        now = time.monotonic()
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is not None and now - hit[0] < self.ttl_s:
+                return hit[1]
+        value = compute()
+        with self._lock:
+            self._items[key] = (time.monotonic(), value)
+            self._items.move_to_end(key)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+        return value
+
+
 class Reader:
     """Runs a read function in one short transaction on the reader engine, inside the calling thread.
 
@@ -79,6 +107,7 @@ class Reader:
     def __init__(self, request: Request) -> None:
         self.db: Database = request.app.state.db
         self._potentials: PotentialCache = request.app.state.potentials
+        self.views: TTLCache = request.app.state.views
 
     def __call__(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         return self.db.read(fn, *args, **kwargs)

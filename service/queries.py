@@ -8,11 +8,12 @@ only. Nothing scans a table in Python, and nothing holds a snapshot longer than 
 from __future__ import annotations
 
 import datetime as dt
+import heapq
 from collections import defaultdict
 from typing import Iterable, Sequence
 
 import numpy as np
-from sqlalchemy import func, select, tuple_
+from sqlalchemy import bindparam, func, select, tuple_
 from sqlalchemy.orm import Session
 
 from hydra_db.store.arrays import from_bytes
@@ -302,15 +303,53 @@ def _xy(blob: bytes, two_d: bool):
     return (float(c[0]), float(c[1]))
 
 
-def network(session: Session, run: Run, max_minima: int) -> schemas.NetworkOut:
-    """The lowest ``max_minima`` minima and the saddles among them (both ends inside)."""
+def lowest_basin_ids(session: Session, run_id: int, lowest_id: int, n: int) -> list[int]:
+    """Up to ``n`` minima grown from ``lowest_id`` over the lowest saddles first (Prim's order): the
+    minima the disconnectivity graph joins to the global minimum at the lowest energies. One indexed
+    query per added minimum."""
+    e1, e2 = Edge.__table__.alias("e1"), Edge.__table__.alias("e2")
+    step = (select(e2.c.minimum_id, Saddle.energy, Saddle.id)
+            .select_from(e1.join(Saddle, Saddle.id == e1.c.saddle_id).join(e2, e2.c.saddle_id == e1.c.saddle_id))
+            .where(e1.c.minimum_id == bindparam("m"), e2.c.minimum_id != bindparam("m")))
+    chosen, order, heap = {lowest_id}, [lowest_id], []
+
+    def expand(mid: int) -> None:
+        for other, energy, sid in session.execute(step, {"m": mid}):
+            if other not in chosen:
+                heapq.heappush(heap, (energy, sid, other))
+
+    expand(lowest_id)
+    while heap and len(order) < n:
+        _, _, mid = heapq.heappop(heap)
+        if mid in chosen:
+            continue
+        chosen.add(mid)
+        order.append(mid)
+        expand(mid)
+    return order
+
+
+def network(session: Session, run: Run, max_minima: int, select_by: str = "basin") -> schemas.NetworkOut:
+    """At most ``max_minima`` minima and the saddles among them (both ends inside). When the run holds more:
+    ``basin`` takes the minima joined to the lowest one over the lowest saddles (then the lowest of the
+    rest, if that basin is smaller), ``lowest`` the lowest in energy."""
     rid = run.id
     two_d = run_ndof(run) == 2
     total = session.execute(select(func.count()).select_from(Minimum).where(Minimum.run_id == rid)).scalar_one()
     n_saddles = session.execute(select(func.count()).select_from(Saddle).where(Saddle.run_id == rid)).scalar_one()
     cols = [Minimum.id, Minimum.energy, Minimum.explore_state] + ([Minimum.coords] if two_d else [])
-    rows = session.execute(select(*cols).where(Minimum.run_id == rid).order_by(Minimum.energy, Minimum.id)
-                           .limit(max_minima)).all()
+    by_energy = select(*cols).where(Minimum.run_id == rid).order_by(Minimum.energy, Minimum.id)
+    if total > max_minima and select_by == "basin":
+        lowest = session.execute(by_energy.limit(1)).first()
+        ids = lowest_basin_ids(session, rid, lowest.id, max_minima)
+        rows = [r for part in chunks(ids) for r in session.execute(select(*cols).where(Minimum.id.in_(part)))]
+        if len(rows) < max_minima:
+            taken = set(ids)
+            extra = session.execute(by_energy.limit(max_minima + len(ids))).all()
+            rows += [r for r in extra if r.id not in taken][:max_minima - len(rows)]
+        rows.sort(key=lambda r: (r.energy, r.id))
+    else:
+        rows = session.execute(by_energy.limit(max_minima)).all()
     minima = [schemas.NetworkMinimum(id=r.id, energy=r.energy, state=r.explore_state,
                                      xy=_xy(r.coords, two_d) if two_d else None) for r in rows]
     included = {m.id for m in minima}

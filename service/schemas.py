@@ -233,6 +233,7 @@ class DisconnectivityOut(Model):
     n_minima: int
     total_minima: int
     truncated: bool
+    left_out: int = Field(description="drawn minima not joined to the lowest one by stored saddles (component=lowest)")
     nodes: list[TreeNode]
 
 

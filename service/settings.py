@@ -33,6 +33,7 @@ class ServiceSettings:
     ``page_size``: rows per short read transaction when streaming the graph.
     ``status_refresh_s``: ``/status`` serves counts a background thread re-reads this often (or slower when
     reading them takes long, see ``service.status_cache``); 0 reads them on every request.
+    ``view_cache_s``: the network and disconnectivity views are recomputed at most this often (0: always).
     ``worker_stale_s``: a running worker whose last heartbeat is older than this is reported as not alive.
     """
 
@@ -44,6 +45,7 @@ class ServiceSettings:
     network_max_minima: int = 2000
     page_size: int = 2000
     status_refresh_s: float = 1.0
+    view_cache_s: float = 5.0
     worker_stale_s: float = 120.0  # the workers' default lease; an idle worker heartbeats less often
     title: str = "hydra-db"
 
@@ -63,6 +65,9 @@ class ServiceSettings:
         if isinstance(self.status_refresh_s, bool) or not isinstance(self.status_refresh_s, (int, float)) \
                 or not 0 <= self.status_refresh_s <= 3600:
             raise HydraInputError(f"status_refresh_s must be a number in [0, 3600], got {self.status_refresh_s!r}")
+        if isinstance(self.view_cache_s, bool) or not isinstance(self.view_cache_s, (int, float)) \
+                or not 0 <= self.view_cache_s <= 3600:
+            raise HydraInputError(f"view_cache_s must be a number in [0, 3600], got {self.view_cache_s!r}")
         if isinstance(self.worker_stale_s, bool) or not isinstance(self.worker_stale_s, (int, float)) \
                 or not 0 < self.worker_stale_s <= 86400:
             raise HydraInputError(f"worker_stale_s must be a number in (0, 86400], got {self.worker_stale_s!r}")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import networkx as nx
 import numpy as np
@@ -18,7 +18,9 @@ from .common import READ_RESPONSES
 
 router = APIRouter(tags=["runs"], responses=READ_RESPONSES)
 
-MaxMinima = Annotated[int | None, Query(ge=1, le=100_000, description="draw at most this many minima (the lowest); default: the service setting")]
+MaxMinima = Annotated[int | None, Query(ge=1, le=100_000, description="draw at most this many minima; default: the service setting")]
+SelectBy = Annotated[Literal["basin", "lowest"], Query(
+    description="when the run holds more minima: basin = grown from the lowest minimum over the lowest saddles; lowest = lowest in energy")]
 
 
 @router.get("/runs", response_model=list[RunOut])
@@ -43,30 +45,48 @@ async def run_status(request: Request, run: RunId) -> Response:
 
 
 @router.get("/runs/{run}/network", response_model=NetworkOut)
-def run_network(read: ReadDep, run: RunId, settings: SettingsDep, max_minima: MaxMinima = None) -> NetworkOut:
-    """The lowest minima and the saddles joining them, as the dashboard draws them."""
-    return read(lambda s: queries.network(s, load_run(s, run), max_minima or settings.network_max_minima))
+def run_network(read: ReadDep, run: RunId, settings: SettingsDep, max_minima: MaxMinima = None,
+                select: SelectBy = "basin") -> NetworkOut:
+    """Minima and the saddles joining them, as the dashboard draws them."""
+    return _network(read, run, max_minima or settings.network_max_minima, select)
+
+
+def _network(read, run: int, n: int, select: str) -> NetworkOut:
+    return read.views.get_or_compute(("network", run, n, select),
+                                     lambda: read(lambda s: queries.network(s, load_run(s, run), n, select)))
 
 
 @router.get("/runs/{run}/disconnectivity", response_model=DisconnectivityOut)
-def run_disconnectivity(read: ReadDep, run: RunId, settings: SettingsDep, max_minima: MaxMinima = None,
-                        levels: Annotated[int, Query(ge=2, le=200, description="number of energy levels")] = 20) -> DisconnectivityOut:
+def run_disconnectivity(read: ReadDep, run: RunId, settings: SettingsDep, max_minima: MaxMinima = None, select: SelectBy = "basin",
+                        levels: Annotated[int, Query(ge=2, le=200, description="number of energy levels")] = 20,
+                        component: Annotated[Literal["lowest", "all"], Query(description="lowest: only the minima joined to the lowest one; all: every drawn minimum")] = "lowest") -> DisconnectivityOut:
     """Disconnectivity tree (hydra_db.analysis.disconnectivity) of the lowest minima, laid out for drawing."""
-    net = read(lambda s: queries.network(s, load_run(s, run), max_minima or settings.network_max_minima))
+    n = max_minima or settings.network_max_minima
+    return read.views.get_or_compute(("disconnectivity", run, n, select, levels, component),
+                                     lambda: _disconnectivity(read, run, n, select, levels, component))
+
+
+def _disconnectivity(read, run: int, n: int, select: str, levels: int, component: str) -> DisconnectivityOut:
+    net = _network(read, run, n, select)
     if not net.minima:
-        return DisconnectivityOut(levels=[], n_minima=0, total_minima=net.total_minima, truncated=False, nodes=[])
+        return DisconnectivityOut(levels=[], n_minima=0, total_minima=net.total_minima, truncated=False, left_out=0, nodes=[])
     graph = nx.Graph()
     for m in net.minima:
         graph.add_node(("m", m.id), kind="minimum", energy=m.energy, minimum_id=m.id)
     for s in net.saddles:
         graph.add_node(("s", s.id), kind="saddle", energy=s.energy)
         graph.add_edges_from((("s", s.id), ("m", mid)) for mid in s.minima)
+    if component == "lowest":  # as pele draws it: the minima joined to the lowest one by stored saddles
+        lowest = min(net.minima, key=lambda m: m.energy)
+        keep = nx.node_connected_component(graph, ("m", lowest.id))
+        graph = graph.subgraph(keep).copy()
+    left_out = len(net.minima) - sum(1 for _, d in graph.nodes(data=True) if d["kind"] == "minimum")
     tree = disconnectivity_tree(graph, levels=levels)
     nodes = [TreeNode(id=n["id"], parent=n["parent"], level=n["level"], energy=n["energy"], x=n["x"],
                       minimum_id=n["minima"][0][1] if n["leaf"] else None, size=len(n["minima"]))
              for n in drop_pass_through(tree.nodes)]
     return DisconnectivityOut(levels=tree.levels.tolist(), n_minima=tree.n_minima, total_minima=net.total_minima,
-                              truncated=net.truncated, nodes=nodes)
+                              truncated=net.truncated, left_out=left_out, nodes=nodes)
 
 
 def drop_pass_through(nodes: list[dict]) -> list[dict]:
@@ -97,9 +117,10 @@ def run_surface(read: ReadDep, run: RunId, settings: SettingsDep,
         row = load_run(s, run)
         if queries.run_ndof(row) != 2:
             raise HTTPException(status_code=404, detail=f"run {row.id} ({row.system_name}) is not a 2-D surface; it has no energy grid")
-        return row, queries.network(s, row, settings.network_max_minima)
+        return row
 
-    row, net = read(fetch)
+    row = read(fetch)
+    net = _network(read, run, settings.network_max_minima, "basin")
     potential = read.potential(row)
     pts = np.array([m.xy for m in net.minima] + [s.xy for s in net.saddles if s.xy] or [[0.0, 0.0]], dtype=float)
     lo, hi = pts.min(axis=0), pts.max(axis=0)

@@ -535,21 +535,27 @@ function drawDisconnectivity(dg) {
   const W = svg.clientWidth || 800, H = svg.clientHeight || 360, box = {l: 60, r: W - 12, t: 12, b: H - 16};
   svg.setAttribute("viewBox", "0 0 " + W + " " + H);
   if (!dg.nodes.length) { $("dg-info").textContent = "no minima yet"; return; }
-  $("dg-info").textContent = dg.n_minima + " minima, " + dg.levels.length + " levels" + (dg.truncated ? " (the lowest " + dg.n_minima + " of " + dg.total_minima + ")" : "");
+  $("dg-info").textContent = dg.n_minima + " minima, " + dg.levels.length + " levels" +
+    (dg.truncated ? " · from the lowest " + (dg.n_minima + dg.left_out) + " of " + dg.total_minima : "") +
+    (dg.left_out ? " · " + dg.left_out + " not joined to the lowest minimum left out" : "");
   const nodes = new Map(dg.nodes.map(n => [n.id, n]));
   const xs = dg.nodes.map(n => n.x), es = dg.nodes.map(n => n.energy);
   const x0 = Math.min(...xs), x1 = Math.max(...xs), elo = Math.min(...es), ehi = Math.max(...es), pad = 0.03 * ((ehi - elo) || 1);
   const x = linearScale(x0 - 0.5, x1 + 0.5, box.l, box.r), y = linearScale(elo - pad, ehi + pad, box.b, box.t);
   drawAxes(svg, {ticks: () => []}, y, box, "", "energy");
   const g = el("g", {}, svg);
+  const leaves = dg.n_minima, width = leaves > 300 ? 0.5 : 1, dot = Math.max(1, Math.min(3, 400 / leaves));
   for (const n of dg.nodes) {
-    if (n.parent === null) continue;
+    if (n.parent === null) {  // a root: its line runs up to the top of the graph
+      el("line", {x1: x(n.x), y1: y(n.energy), x2: x(n.x), y2: box.t, stroke: "#1d2430", "stroke-width": width}, g);
+      continue;
+    }
     const p = nodes.get(n.parent);
-    el("line", {x1: x(n.x), y1: y(n.energy), x2: x(p.x), y2: y(p.energy), stroke: "#1d2430", "stroke-width": 1}, g);
+    el("line", {x1: x(n.x), y1: y(n.energy), x2: x(p.x), y2: y(p.energy), stroke: "#1d2430", "stroke-width": width}, g);
   }
   for (const n of dg.nodes) {
     if (n.minimum_id === null) continue;
-    const c = el("circle", {cx: x(n.x), cy: y(n.energy), r: 3, fill: "#21918c", "data-minimum": n.minimum_id, style: "cursor:pointer"}, g);
+    const c = el("circle", {cx: x(n.x), cy: y(n.energy), r: dot, fill: "#21918c", "data-minimum": n.minimum_id, style: "cursor:pointer"}, g);
     c.onclick = () => selectMinimum(n.minimum_id);
     el("title", {}, c).textContent = "minimum " + n.minimum_id + "  E = " + fmt(n.energy);
   }

@@ -33,7 +33,7 @@ CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/b
 CHROMEDRIVER_CANDIDATES = ("/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver")
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--disable-quic", "--no-first-run",
-                  "--disable-dev-shm-usage", "--window-size=1400,1500")
+                  "--disable-dev-shm-usage", "--window-size=1400,1400")
 
 
 def find_chromium() -> tuple[str | None, str | None]:

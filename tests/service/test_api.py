@@ -252,10 +252,40 @@ def test_network_and_disconnectivity_cover_every_minimum(client, runs, store_db)
         leaves = [n for n in dg["nodes"] if n["level"] == -1]
         assert sorted(n["minimum_id"] for n in leaves) == sorted(m["id"] for m in net["minima"])
         assert all(n["energy"] == pytest.approx(next(m["energy"] for m in net["minima"] if m["id"] == n["minimum_id"])) for n in leaves)
-    truncated = client.get(f"/runs/{runs['paper24']}/network", params={"max_minima": 2}).json()
+    for component in ("lowest", "all"):
+        dg = client.get(f"/runs/{runs['paper24']}/disconnectivity", params={"max_minima": 3, "component": component}).json()
+        assert dg["truncated"] and dg["n_minima"] + dg["left_out"] == 3
+        assert dg["left_out"] == 0 if component == "all" else dg["left_out"] >= 0
+    truncated = client.get(f"/runs/{runs['paper24']}/network", params={"max_minima": 2, "select": "lowest"}).json()
     assert truncated["truncated"] and len(truncated["minima"]) == 2
     kept = {m["id"] for m in truncated["minima"]}
     assert all(set(s["minima"]) <= kept for s in truncated["saddles"])
+
+
+def test_basin_selection_grows_from_the_lowest_minimum_over_the_lowest_saddles(client, runs, store_db):
+    """Prim's order from the global minimum adds minima by increasing minimax saddle energy to it, which the
+    analysis module's merge_energies computes independently."""
+    from hydra_db.analysis.disconnectivity import merge_energies
+
+    rid = runs["paper24"]
+    g = nx.Graph()
+    minima = all_rows(store_db, Minimum, rid)
+    for m in minima:
+        g.add_node(("m", m.id), kind="minimum", energy=m.energy)
+    for sdl in all_rows(store_db, Saddle, rid):
+        g.add_node(("s", sdl.id), kind="saddle", energy=sdl.energy)
+    for e in all_rows(store_db, Edge, rid):
+        g.add_edge(("m", e.minimum_id), ("s", e.saddle_id))
+    lowest = min(minima, key=lambda m: m.energy).id
+    merged = merge_energies(g)
+    barrier = {m.id: merged.get(frozenset((("m", lowest), ("m", m.id))), math.inf) for m in minima if m.id != lowest}
+    for k in (2, 4):
+        net = client.get(f"/runs/{rid}/network", params={"max_minima": k}).json()
+        chosen = {m["id"] for m in net["minima"]}
+        assert len(chosen) == k and lowest in chosen
+        inside = max(barrier[i] for i in chosen - {lowest})
+        outside = min(barrier[i] for i in set(barrier) - chosen)
+        assert inside <= outside
 
 
 def test_surface_grid_is_the_potential(client, runs):
