@@ -219,7 +219,7 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
         refine_calls = 0
         check = None
     else:
-        lam_max = max(stiffness(potential, x_min)[1], stiffness(potential, x_end)[1])
+        lam_max = max(stiffness(potential, x_min), stiffness(potential, x_end))
         if not (np.isfinite(lam_max) and lam_max > 0):
             lam_max = 1.0 / paper_h
         string = ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap)

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import HydraInputError
 from . import loops
 from .adapter import kernel_of, period_of
-from .linalg import eigvalsh
+from .linalg import spectral_radius
 from .refine import refine_minimum
 from .results import DescentResult, MinimizeResult, Status
 from .strings import INTERP_CODES, INTERP_LINEAR, reinterpolate
@@ -53,10 +53,9 @@ def check_positions(potential, x, name: str = "x") -> np.ndarray:
     return arr
 
 
-def stiffness(potential, x) -> tuple[float, float]:
-    """(lambda_min, lambda_max) of the free-DOF Hessian at x."""
-    lam = eigvalsh(potential.hessian(x))
-    return float(lam[0]), float(lam[-1])
+def stiffness(potential, x) -> float:
+    """max |lambda| of the free-DOF Hessian at x (power iteration): what limits an explicit step."""
+    return spectral_radius(potential.hessian(x))
 
 
 def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
@@ -102,7 +101,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
         code, steps, calls, traj = _flow(potential, x, h, params.tol_diff / params.paper_grad_scale, 0.0,
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
-    lam_max = max(stiffness(potential, x)[1] if lam_max is None else float(lam_max), 1.0)
+    lam_max = max(stiffness(potential, x) if lam_max is None else float(lam_max), 1.0)
     gtol = HANDOFF_REL * lam_max
     move_cap = FLOW_MOVE_CAP * params.dist_ext / (params.n_images - 1)
     steps = calls = 0

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .linalg import eigh
+from .linalg import eigh, newton_step
 from .verification import zero_threshold
 
 
@@ -66,7 +66,7 @@ def _lowest_rfo_shift(lam, F):
 
 
 class _LazyEigen:
-    """Eigendecomposition of the free-DOF Hessian for an iteration that converges quadratically: while the
+    """Eigendecomposition of the free-DOF Hessian for a P-RFO iteration that converges quadratically: while the
     gradient falls at least 30x per step the last decomposition is reused (a slightly stale Hessian still
     contracts there) and an eigendecomposition is saved."""
 
@@ -159,19 +159,23 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50) 
     x = np.array(x0, dtype=np.float64)
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
-    hessian = _LazyEigen(potential)
     for it in range(max_iter):
         if not np.isfinite(gmax):
             return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
         if gmax <= tol:
             return Refinement(True, x, energy, gmax, it, calls, "converged")
-        lam, V, fresh = hessian.at(x, gmax)
-        thr = zero_threshold(lam)
-        if fresh and np.any(lam < -thr):
-            return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
-        F = V.T @ gf
-        pos = lam > thr
-        step = V[:, pos] @ (-F[pos] / lam[pos])
+        H = potential.hessian(x)
+        # Cholesky (rattler rows, all zero, left out) is ~20x cheaper than an eigendecomposition; only when
+        # it fails (a negative or a zero mode outside the rattlers) is the spectrum looked at
+        step, positive_definite = newton_step(H, gf)
+        if not positive_definite:
+            lam, V = eigh(H)
+            thr = zero_threshold(lam)
+            if np.any(lam < -thr):
+                return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
+            F = V.T @ gf
+            pos = lam > thr
+            step = V[:, pos] @ (-F[pos] / lam[pos])
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length
