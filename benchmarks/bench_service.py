@@ -266,16 +266,17 @@ def main(argv=None) -> int:
             result["status_p99_target_ms"] = 20.0
             result["load_average_1min_at_end"] = os.getloadavg()[0]
 
-            # what the dashboard asks for besides /status, at this size (sequential, idle database)
+            # what the dashboard asks for besides /status, at this size (sequential, idle database). The network
+            # and disconnectivity views are cached for 5 s: `first_ms` is the computation, `median_ms` mostly hits.
             others = {}
-            for name, path in (("network_2000_lowest", f"/runs/{run_id}/network"),
-                               ("disconnectivity_2000_lowest", f"/runs/{run_id}/disconnectivity"),
+            for name, path in (("network_2000_basin", f"/runs/{run_id}/network"),
+                               ("disconnectivity_2000_basin", f"/runs/{run_id}/disconnectivity"),
                                ("minima_page_100_by_energy", f"/runs/{run_id}/minima?limit=100&emin=0.5"),
                                ("minimum_detail", f"/runs/{run_id}/minima/{args.minima // 2}"),
                                ("path_mep", f"/runs/{run_id}/paths/1000"),
                                ("route_minimax", f"/runs/{run_id}/route?source=1&target={args.minima}")):
-                ms, _ = _latencies(client, path, 10 if "route" in name or "network" in name or "disconn" in name else 50)
-                others[name] = {"median_ms": float(np.median(ms)), "max_ms": float(np.max(ms))}
+                ms, _ = _latencies(client, path, 10 if "route" in name else 30)
+                others[name] = {"first_ms": float(ms[0]), "median_ms": float(np.median(ms)), "max_ms": float(np.max(ms))}
                 print(name, others[name], flush=True)
             result["other_endpoints"] = others
 

@@ -353,7 +353,7 @@ function drawNetwork() {
     el("title", {}, c).textContent = "minimum " + m.id + "  E = " + fmt(m.energy) + "  (" + m.state + ")";
   }
   const shown = minima.length + " minima, " + links.length + " saddles drawn";
-  $("network-info").textContent = net.truncated ? shown + " (the lowest of " + net.total_minima + ")" : shown;
+  $("network-info").textContent = net.truncated ? shown + " (of " + net.total_minima + ": the basin grown from the lowest minimum over the lowest saddles)" : shown;
   $("network-legend").innerHTML = 'E <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> ' +
     fmt(emin) + " … " + fmt(emax) + ' <span class="spacer"></span> dashed ring: not yet explored';
 }

@@ -13,46 +13,7 @@ import shutil
 import sqlite3
 
 import pytest
-
-from hydra_db.params import HSMParams
-
-# paper2d: Table 1 except dist_ext; its basins are ~0.6 across, 0.3 keeps the first strings inside them.
-PAPER2D_PARAMS = HSMParams(n_strings=12, dist_ext=0.3)
-# paper24: Table 1 (dist_ext 0.16) with 6 strings from each of 2 minima: a few minima, seconds of work.
-PAPER24_PARAMS = HSMParams(n_strings=6)
-
-
-def explore_paper2d(url: str) -> int:
-    from hydra_db.explore import explore
-    from hydra_db.systems import get_system
-
-    result = explore(url, get_system("paper2d"), PAPER2D_PARAMS, workers=1, seed=0, poll_s=0.05)
-    assert result.finished, result
-    return result.run_id
-
-
-def add_paper24_run(url: str, max_minima: int = 2, seed: int = 1) -> int:
-    from hydra_db.explore import first_minimum
-    from hydra_db.store.db import open_db
-    from hydra_db.store.dedup import energy_window
-    from hydra_db.store.queue import open_next_minimum
-    from hydra_db.store.runs import create_run
-    from hydra_db.systems import get_system
-    from hydra_db.worker import run_worker
-
-    system, p = get_system("paper24"), PAPER24_PARAMS
-    first = first_minimum(system, p)
-    window = energy_window(system.potential, first.coords, first.energy, p.tol)
-    db = open_db(url)
-    try:
-        run_id = db.write(lambda s: create_run(s, system=system, params=p, seed=seed, first=first, energy_window_min=window,
-                                               energy_window_sad=window, max_minima=max_minima))
-        db.write(open_next_minimum, run_id)
-    finally:
-        db.dispose()
-    summary = run_worker(url, run_id, poll_s=0.01, idle_timeout_s=30)
-    assert summary.stopped_by == "finished", summary
-    return run_id
+from svc_support import add_paper24_run, explore_paper2d
 
 
 @pytest.fixture(scope="session")

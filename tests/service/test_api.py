@@ -13,7 +13,7 @@ import pytest
 from hydra_db.store.arrays import from_bytes
 from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
 from hydra_db.systems import get_system
-from svc_support import all_rows, count
+from svc_support import all_rows, count, stored_graph
 
 
 def test_health_reports_database_and_mode(client):
@@ -202,15 +202,8 @@ def test_route_is_the_minimax_path(client, runs, store_db):
     from hydra_db.analysis.disconnectivity import merge_energies
 
     rid = runs["paper24"]
-    g = nx.Graph()
     minima = all_rows(store_db, Minimum, rid)
-    for m in minima:
-        g.add_node(("m", m.id), kind="minimum", energy=m.energy)
-    for s in all_rows(store_db, Saddle, rid):
-        g.add_node(("s", s.id), kind="saddle", energy=s.energy)
-    for e in all_rows(store_db, Edge, rid):
-        g.add_edge(("m", e.minimum_id), ("s", e.saddle_id))
-    merged = merge_energies(g)  # the analysis module's own union-find: the minimax saddle energy per pair
+    merged = merge_energies(stored_graph(store_db, rid))  # the analysis module's own union-find: the minimax saddle energy per pair
     checked = 0
     for a in minima:
         for b in minima:
@@ -268,16 +261,9 @@ def test_basin_selection_grows_from_the_lowest_minimum_over_the_lowest_saddles(c
     from hydra_db.analysis.disconnectivity import merge_energies
 
     rid = runs["paper24"]
-    g = nx.Graph()
     minima = all_rows(store_db, Minimum, rid)
-    for m in minima:
-        g.add_node(("m", m.id), kind="minimum", energy=m.energy)
-    for sdl in all_rows(store_db, Saddle, rid):
-        g.add_node(("s", sdl.id), kind="saddle", energy=sdl.energy)
-    for e in all_rows(store_db, Edge, rid):
-        g.add_edge(("m", e.minimum_id), ("s", e.saddle_id))
     lowest = min(minima, key=lambda m: m.energy).id
-    merged = merge_energies(g)
+    merged = merge_energies(stored_graph(store_db, rid))
     barrier = {m.id: merged.get(frozenset((("m", lowest), ("m", m.id))), math.inf) for m in minima if m.id != lowest}
     for k in (2, 4):
         net = client.get(f"/runs/{rid}/network", params={"max_minima": k}).json()
