@@ -175,7 +175,10 @@ def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, re
     """Claim the next task of the run (opening the next minimum if the queue is empty), or None.
 
     ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
-    seconds, not on every claim); with an empty todo list expired leases are always reaped first."""
+    seconds, not on every claim); with an empty todo list expired leases are always reaped first.
+    A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing."""
+    if session.execute(select(Run.state).where(Run.id == run_id)).scalar() == "paused":
+        return None
     if reap:
         reap_expired(session, run_id)
     task = _claim_todo(session, run_id, worker_id, lease_s)
