@@ -14,7 +14,6 @@ from importlib import resources
 
 import anyio.to_thread
 from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DBAPIError, OperationalError
@@ -23,11 +22,12 @@ from hydra_db import __version__
 from hydra_db.errors import HydraInputError
 
 from .deps import PotentialCache, TTLCache, open_database
-from .routes import actions, graph, minima, paths, runs, saddles
+from .routes import actions, graph, health, minima, paths, runs, saddles
 from .settings import ServiceSettings
 from .status_cache import StatusCache
 
 log = logging.getLogger("hydra_db.service")
+
 
 def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     """Build the service. ``database``: an open ``hydra_db.store.db.Database`` to use instead of opening
@@ -38,7 +38,8 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        # Sync endpoints run on anyio's thread pool; make it exactly as large as the read pool.
+        # Sync endpoints run on anyio's thread pool; make it exactly as large as the read pool (the status
+        # refresher's one extra connection comes out of the pool's overflow).
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         try:
             yield
@@ -60,8 +61,6 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     app.state.views = TTLCache(settings.view_cache_s)
 
     _install_error_handlers(app)
-
-    from .routes import health
 
     for module in (health, runs, minima, saddles, paths, graph):
         app.include_router(module.router)
@@ -103,5 +102,3 @@ def _install_error_handlers(app: FastAPI) -> None:
         ref = uuid.uuid4().hex[:12]
         log.error("unhandled error %s on %s %s", ref, request.method, request.url.path, exc_info=exc)
         return JSONResponse(status_code=500, content={"detail": f"internal error (logged as {ref})"})
-
-    _ = RequestValidationError  # FastAPI's own 422 (detail lists loc = the parameter, msg) is kept as is

@@ -10,7 +10,6 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from hydra_db.store.arrays import from_bytes
 from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
 from hydra_db.systems import get_system
 from svc_support import all_rows, count, stored_graph

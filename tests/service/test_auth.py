@@ -114,6 +114,25 @@ def test_pause_resume_and_enqueue_with_the_token(token_client, runs):
     assert client.post("/runs/999/pause", headers=auth).status_code == 404
 
 
+def test_a_paused_run_hands_out_no_tasks(token_client, runs):
+    from hydra_db.store.queue import claim_task
+
+    client, url = token_client
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    rid = runs["paper24"]
+    mid = new_minimum(url, rid)
+    assert client.post(f"/runs/{rid}/minima/{mid}/enqueue", headers=auth).status_code == 200
+    assert client.post(f"/runs/{rid}/pause", headers=auth).status_code == 200
+    db = open_db(url)
+    try:
+        assert db.write(claim_task, rid, "test-worker", 30.0) is None  # todo tasks exist, but the run is paused
+        assert client.post(f"/runs/{rid}/resume", headers=auth).status_code == 200
+        task = db.write(claim_task, rid, "test-worker", 30.0)
+        assert task is not None and task.minimum_id == mid
+    finally:
+        db.dispose()
+
+
 def test_create_run_seeds_its_first_minimum_and_queues_its_strings(token_client):
     from hydra_db.params import HSMParams
     from hydra_db.systems import get_system
