@@ -14,7 +14,8 @@ from importlib import resources
 
 import anyio.to_thread
 from fastapi import FastAPI, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.exc import DBAPIError, OperationalError
 
@@ -53,6 +54,8 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
         version=__version__,
         summary="Minima, saddles and minimum-energy paths of a Hydra String Method exploration",
         lifespan=lifespan,
+        docs_url=None,  # served below from vendored files: nothing is fetched from a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.db = db
@@ -73,6 +76,13 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     @app.get("/", include_in_schema=False)
     def dashboard() -> FileResponse:
         return FileResponse(str(static_dir / "index.html"), media_type="text/html")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="openapi.json", title=f"{settings.title} API",
+                                   swagger_js_url="static/swagger-ui/swagger-ui-bundle.js",
+                                   swagger_css_url="static/swagger-ui/swagger-ui.css",
+                                   swagger_favicon_url="static/swagger-ui/favicon-32x32.png")
 
     return app
 

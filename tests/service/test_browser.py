@@ -36,6 +36,12 @@ def dashboard(app):
         yield base, driver
 
 
+def resources_outside(driver, base):
+    """URLs the page fetched from anywhere but the service itself (a CDN, say)."""
+    urls = driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
+    return [u for u in urls if not u.startswith(base) and not u.startswith("data:")]
+
+
 def click(driver, element):
     # SVG elements: dispatch the click the way a user's click arrives (a WebDriver click needs a visible box)
     driver.execute_script("arguments[0].dispatchEvent(new MouseEvent('click', {bubbles: true}))", element)
@@ -76,6 +82,7 @@ def test_dashboard_draws_the_network_and_a_disk_configuration(dashboard, runs, s
     d.save_screenshot(str(shot))
     assert shot.stat().st_size > 10_000
     assert severe_logs(d) == []
+    assert resources_outside(d, base) == []
 
 
 def test_clicking_an_edge_draws_the_mep_profile(dashboard, runs, tmp_path):
@@ -128,3 +135,15 @@ def test_counts_refresh_while_the_run_grows(dashboard, runs, db_copy):
         wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, "#network [data-minimum]")) == before + 1, timeout=20,
                  what="the new minimum to be drawn")
         assert severe_logs(d) == []
+
+
+def test_api_docs_page_works_offline(dashboard):
+    from selenium.webdriver.common.by import By
+
+    base, d = dashboard
+    d.get(f"{base}/docs")
+    ops = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, ".opblock-summary-path"), what="Swagger UI operations")
+    paths = {o.text.replace("\u200b", "") for o in ops}
+    assert "/runs/{run}/status" in paths and "/runs/{run}/graph" in paths
+    assert resources_outside(d, base) == []
+    assert severe_logs(d) == []
