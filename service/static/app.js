@@ -7,7 +7,7 @@ const NETWORK_EVERY_MS = 10000;    // network + disconnectivity graph, only when
 
 const ui = {
   runId: null, run: null, layout: null, network: null, positions: new Map(),
-  selected: null, lastCounts: "", drawnCounts: "", statusTimer: null, networkTimer: null, surface: null,
+  selected: null, lastCounts: "", drawnCounts: "", writable: false, statusTimer: null, networkTimer: null, surface: null,
 };
 
 // ---------------------------------------------------------------- helpers
@@ -34,6 +34,29 @@ function ago(iso) {
   if (s < 5400) return Math.round(s / 60) + " min ago";
   return Math.round(s / 3600) + " h ago";
 }
+async function post(path) {
+  const token = $("token").value || sessionStorage.getItem("hydra-token") || "";
+  const response = await fetch(path, {method: "POST", headers: {"Accept": "application/json", "Authorization": "Bearer " + token}});
+  const body = await response.json().catch(() => ({}));
+  if (!response.ok) throw new Error(path + ": " + response.status + " " + (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)));
+  if ($("token").value) sessionStorage.setItem("hydra-token", $("token").value);  // this tab only
+  return body;
+}
+
+// The state-changing endpoints exist only when the service was started with a token.
+async function setupActions() {
+  const health = await api("health");
+  if (!health.writable) return;
+  $("actions").hidden = false;
+  $("token").value = sessionStorage.getItem("hydra-token") || "";
+  const act = what => async () => {
+    try { await post("runs/" + ui.runId + "/" + what); showError(null); await refreshStatus(); } catch (err) { showError(err); }
+  };
+  $("pause-run").onclick = act("pause");
+  $("resume-run").onclick = act("resume");
+  ui.writable = true;
+}
+
 async function api(path) {
   const response = await fetch(path, {headers: {"Accept": "application/json"}});
   if (!response.ok) {
@@ -395,6 +418,14 @@ async function selectMinimum(id) {
     box.insertAdjacentHTML("beforeend", '<dl class="kv"><dt>energy</dt><dd>' + fmt(m.energy, 10) + "</dd><dt>state</dt><dd>" + esc(m.state) +
       "</dd><dt>lowest Hessian eigenvalues</dt><dd>" + (m.eigenvalues.length ? m.eigenvalues.slice(0, 4).map(v => fmt(v, 4)).join(", ") : "–") +
       "</dd><dt>contacts / rattlers</dt><dd>" + m.contacts.length + " / " + m.rattlers.length + "</dd></dl>");
+    if (ui.writable && m.state === "new") {
+      const b = document.createElement("button");
+      b.type = "button"; b.id = "enqueue"; b.textContent = "explore this minimum next";
+      b.onclick = async () => {
+        try { await post("runs/" + ui.runId + "/minima/" + m.id + "/enqueue"); showError(null); selectMinimum(m.id); refreshStatus(); } catch (err) { showError(err); }
+      };
+      box.appendChild(b);
+    }
     const svg = el("svg", {id: "config"}, box);
     drawConfiguration(svg, m.coords, m.contacts, m.rattlers);
     neighbourTable(box, m);
@@ -564,3 +595,4 @@ function drawDisconnectivity(dg) {
 // ---------------------------------------------------------------- start
 window.addEventListener("resize", () => { if (ui.network) drawNetwork(); });
 loadRuns().catch(showError);
+setupActions().catch(showError);

@@ -147,3 +147,40 @@ def test_api_docs_page_works_offline(dashboard):
     assert "/runs/{run}/status" in paths and "/runs/{run}/graph" in paths
     assert resources_outside(d, base) == []
     assert severe_logs(d) == []
+
+
+def test_actions_with_the_token_from_the_dashboard(dashboard, runs, db_copy):
+    from selenium.webdriver.common.by import By
+
+    from service import ServiceSettings, create_app
+
+    _, d = dashboard
+    rid = runs["paper24"]
+    token = "dashboard-token-123"
+    with serve_in_thread(create_app(ServiceSettings(db_url=db_copy, token=token, status_refresh_s=0))) as base:
+        d.get(f"{base}/?run={rid}")
+        wait_for(lambda: d.find_element(By.ID, "actions").is_displayed(), what="the action buttons")
+        d.find_element(By.ID, "token").send_keys(token)
+        d.find_element(By.ID, "pause-run").click()
+        wait_for(lambda: d.find_element(By.ID, "run-state").text.lower() == "paused", what="the paused badge")
+        assert d.execute_script(f"return fetch('runs/{rid}').then(r => r.json())")["state"] == "paused"
+        d.find_element(By.ID, "resume-run").click()
+        wait_for(lambda: d.find_element(By.ID, "run-state").text.lower() == "running", what="the running badge")
+        # an unexplored minimum: explore it next from its detail panel
+        nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network circle.node.new"), what="an unexplored minimum")
+        mid = int(nodes[0].get_attribute("data-minimum"))
+        click(d, nodes[0])
+        wait_for(lambda: d.find_elements(By.ID, "enqueue"), what="the enqueue button")[0].click()
+        wait_for(lambda: d.execute_script(f"return fetch('runs/{rid}/minima/{mid}').then(r => r.json())")["state"] == "exploring",
+                 what="the minimum to be exploring")
+        assert severe_logs(d) == []
+
+
+def test_read_only_dashboard_shows_no_actions(dashboard, runs):
+    from selenium.webdriver.common.by import By
+
+    base, d = dashboard
+    d.get(f"{base}/?run={runs['paper2d']}")
+    wait_for(lambda: d.find_element(By.ID, "c-minima").text.isdigit(), what="counts")
+    time.sleep(0.5)
+    assert not d.find_element(By.ID, "actions").is_displayed()
