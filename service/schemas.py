@@ -224,6 +224,7 @@ class TreeNode(Model):
     level: int = Field(description="index into `levels`; -1 for a leaf (a minimum)")
     energy: float
     x: float
+    bend: Optional[float] = Field(description="the line from this node runs straight up to this energy, then to the parent")
     minimum_id: Optional[int] = Field(description="for a leaf, its minimum")
     size: int = Field(description="minima in this basin")
 

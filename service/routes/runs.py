@@ -82,7 +82,7 @@ def _disconnectivity(read, run: int, n: int, select: str, levels: int, component
         graph = graph.subgraph(keep).copy()
     left_out = len(net.minima) - sum(1 for _, d in graph.nodes(data=True) if d["kind"] == "minimum")
     tree = disconnectivity_tree(graph, levels=levels)
-    nodes = [TreeNode(id=n["id"], parent=n["parent"], level=n["level"], energy=n["energy"], x=n["x"],
+    nodes = [TreeNode(id=n["id"], parent=n["parent"], level=n["level"], energy=n["energy"], x=n["x"], bend=n["bend"],
                       minimum_id=n["minima"][0][1] if n["leaf"] else None, size=len(n["minima"]))
              for n in drop_pass_through(tree.nodes)]
     return DisconnectivityOut(levels=tree.levels.tolist(), n_minima=tree.n_minima, total_minima=net.total_minima,
@@ -90,22 +90,27 @@ def _disconnectivity(read, run: int, n: int, select: str, levels: int, component
 
 
 def drop_pass_through(nodes: list[dict]) -> list[dict]:
-    """The tree without basins that have exactly one child (and a parent): such a basin holds the same
-    minima as its child, so it sits at the same x and the child's line up through it is the same vertical
-    line. The picture is unchanged; the node count drops from ~levels x minima to ~2 x minima."""
+    """The tree without basins that have exactly one child (and a parent). Such a basin holds the same
+    minima as its child, so it sits at the same x: the child's line runs straight up through it. Each kept
+    node records in ``bend`` the energy of the highest basin dropped above it, where its vertical line turns
+    towards its parent, so the picture is the one drawn from the full tree with ~2 nodes per minimum instead
+    of one per minimum and level."""
     children: dict[int, int] = {}
     for n in nodes:
         if n["parent"] is not None:
             children[n["parent"]] = children.get(n["parent"], 0) + 1
     by_id = {n["id"]: n for n in nodes}
     skip = {n["id"] for n in nodes if not n["leaf"] and n["parent"] is not None and children.get(n["id"], 0) == 1}
-
-    def kept_parent(pid):
+    out = []
+    for n in nodes:
+        if n["id"] in skip:
+            continue
+        pid, bend = n["parent"], None
         while pid is not None and pid in skip:
+            bend = by_id[pid]["energy"]
             pid = by_id[pid]["parent"]
-        return pid
-
-    return [{**n, "parent": kept_parent(n["parent"])} for n in nodes if n["id"] not in skip]
+        out.append({**n, "parent": pid, "bend": bend})
+    return out
 
 
 @router.get("/runs/{run}/surface", response_model=SurfaceOut,

@@ -137,7 +137,7 @@ function is2d(run) { return run && run.ndof === 2; }
 function isDisks(run) { return run && run.system_spec && run.system_spec.kind === "soft_disks" && (run.system_spec.box || []).length === 2; }
 
 function selectRun(run) {
-  ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null;
+  ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null; ui.view = null;
   $("run-info").textContent = run.system + " · " + run.method + " · " + run.ndof + " DOF";
   const buttons = document.querySelectorAll("#layout-choice button");
   for (const b of buttons) {
@@ -319,7 +319,8 @@ function drawNetwork() {
   if (!net) return;
   for (const b of document.querySelectorAll("#layout-choice button")) b.classList.toggle("on", b.dataset.layout === ui.layout);
   const W = svg.clientWidth || 800, H = svg.clientHeight || 520, pad = 24;
-  svg.setAttribute("viewBox", "0 0 " + W + " " + H);
+  const v = ui.view && ui.view.layout === ui.layout ? ui.view : (ui.view = {layout: ui.layout, x: 0, y: 0, w: W, h: H});
+  svg.setAttribute("viewBox", [v.x, v.y, v.w, v.h].join(" "));
   const minima = net.minima, byId = new Map(minima.map(m => [m.id, m]));
   const energies = minima.map(m => m.energy);
   const emin = Math.min(...energies), emax = Math.max(...energies);
@@ -378,7 +379,7 @@ function drawNetwork() {
   const shown = minima.length + " minima, " + links.length + " saddles drawn";
   $("network-info").textContent = net.truncated ? shown + " (of " + net.total_minima + ": the basin grown from the lowest minimum over the lowest saddles)" : shown;
   $("network-legend").innerHTML = 'E <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> ' +
-    fmt(emin) + " … " + fmt(emax) + ' <span class="spacer"></span> dashed ring: not yet explored';
+    fmt(emin) + " … " + fmt(emax) + ' <span class="spacer"></span> dashed ring: not explored yet · wheel: zoom · drag: pan · double-click: reset';
 }
 
 // Colours by rank (histogram equalisation): a surface whose corners climb steeply still shows its valleys.
@@ -401,6 +402,33 @@ function drawSurface(svg, surface, sx, sy) {
     const x0 = sx(surface.x[i] - dxh), x1 = sx(surface.x[i] + dxh), y0 = sy(surface.y[j] + dyh), y1 = sy(surface.y[j] - dyh);
     el("rect", {x: x0, y: y0, width: x1 - x0 + 0.5, height: y1 - y0 + 0.5, fill: colour(rank[j][i])}, g);
   }
+}
+
+// Wheel zooms about the pointer, drag pans, double-click resets: all by moving the SVG viewBox.
+function enableZoom(svg) {
+  const point = ev => {
+    const r = svg.getBoundingClientRect(), v = ui.view;
+    return [v.x + (ev.clientX - r.left) / r.width * v.w, v.y + (ev.clientY - r.top) / r.height * v.h];
+  };
+  const apply = () => svg.setAttribute("viewBox", [ui.view.x, ui.view.y, ui.view.w, ui.view.h].join(" "));
+  svg.addEventListener("wheel", ev => {
+    if (!ui.view) return;
+    ev.preventDefault();
+    const [px, py] = point(ev), f = ev.deltaY > 0 ? 1.2 : 1 / 1.2, v = ui.view;
+    v.x = px - (px - v.x) * f; v.y = py - (py - v.y) * f; v.w *= f; v.h *= f;
+    apply();
+  }, {passive: false});
+  let drag = null;
+  svg.addEventListener("mousedown", ev => { if (ui.view) drag = {x: ev.clientX, y: ev.clientY, vx: ui.view.x, vy: ui.view.y}; });
+  window.addEventListener("mousemove", ev => {
+    if (!drag) return;
+    const r = svg.getBoundingClientRect();
+    ui.view.x = drag.vx - (ev.clientX - drag.x) / r.width * ui.view.w;
+    ui.view.y = drag.vy - (ev.clientY - drag.y) / r.height * ui.view.h;
+    apply();
+  });
+  window.addEventListener("mouseup", () => { drag = null; });
+  svg.addEventListener("dblclick", () => { ui.view = null; drawNetwork(); });
 }
 
 // ---------------------------------------------------------------- details
@@ -581,8 +609,9 @@ function drawDisconnectivity(dg) {
       el("line", {x1: x(n.x), y1: y(n.energy), x2: x(n.x), y2: box.t, stroke: "#1d2430", "stroke-width": width}, g);
       continue;
     }
-    const p = nodes.get(n.parent);
-    el("line", {x1: x(n.x), y1: y(n.energy), x2: x(p.x), y2: y(p.energy), stroke: "#1d2430", "stroke-width": width}, g);
+    const p = nodes.get(n.parent), up = n.bend === null ? n.energy : n.bend;
+    el("path", {d: "M" + x(n.x) + "," + y(n.energy) + "L" + x(n.x) + "," + y(up) + "L" + x(p.x) + "," + y(p.energy),
+                fill: "none", stroke: "#1d2430", "stroke-width": width}, g);
   }
   for (const n of dg.nodes) {
     if (n.minimum_id === null) continue;
@@ -593,6 +622,7 @@ function drawDisconnectivity(dg) {
 }
 
 // ---------------------------------------------------------------- start
-window.addEventListener("resize", () => { if (ui.network) drawNetwork(); });
+window.addEventListener("resize", () => { ui.view = null; if (ui.network) drawNetwork(); });
+enableZoom($("network"));
 loadRuns().catch(showError);
 setupActions().catch(showError);

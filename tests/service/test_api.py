@@ -324,3 +324,24 @@ def test_openapi_documents_the_read_endpoints(client):
         assert p in spec["paths"], p
     assert not any("pause" in p for p in spec["paths"])  # read-only service: no state-changing routes
     assert client.get("/docs").status_code == 200
+
+
+def test_dropped_basins_lie_on_the_vertical_line_they_are_drawn_as(store_db, runs):
+    """drop_pass_through keeps the picture: every dropped basin sits at its child's x, below the bend."""
+    from hydra_db.analysis.disconnectivity import disconnectivity_tree
+    from service.routes.runs import drop_pass_through
+
+    for rid in runs.values():
+        full = disconnectivity_tree(stored_graph(store_db, rid), levels=20).nodes
+        kept = {n["id"]: n for n in drop_pass_through(full)}
+        by_id = {n["id"]: n for n in full}
+        assert len(kept) < len(full)
+        for n in kept.values():
+            pid, chain = by_id[n["id"]]["parent"], []
+            while pid is not None and pid not in kept:
+                chain.append(by_id[pid])
+                pid = by_id[pid]["parent"]
+            assert n["parent"] == pid
+            assert all(c["x"] == pytest.approx(n["x"]) for c in chain)
+            assert n["bend"] == (chain[-1]["energy"] if chain else None)
+        assert sum(1 for n in kept.values() if n["leaf"]) == sum(1 for n in full if n["leaf"])
