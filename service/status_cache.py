@@ -75,6 +75,11 @@ class StatusCache:
         return entry.snapshot.model_copy(update={"age_s": max(0.0, time.monotonic() - entry.computed_at),
                                                  "compute_ms": entry.compute_s * 1000})
 
+    def invalidate(self, run_id: int) -> None:
+        """Forget the snapshot (after this service changed the run): the next request reads afresh."""
+        with self._lock:
+            self._entries.pop(run_id, None)
+
     def _compute(self, run_id: int) -> tuple[StatusOut, float]:
         t0 = time.perf_counter()
         s = self._settings

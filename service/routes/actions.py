@@ -70,7 +70,9 @@ def _set_state(request: Request, run_id: int, state: str, allowed_from: tuple[st
         store_runs.update_stop_rules(session, run.id, state=state)
         return ActionResult(run_id=run.id, state=state, detail=f"run {run.id} is now {state}")
 
-    return request.app.state.db.write(change)
+    result = request.app.state.db.write(change)
+    request.app.state.status.invalidate(run_id)
+    return result
 
 
 @router.post("/runs/{run}/pause", response_model=ActionResult)
@@ -107,4 +109,6 @@ def enqueue_minimum(request: Request, run: RunId, minimum: ObjectId) -> ActionRe
         store_queue.enqueue_climbs(session, r, m, n_strings)
         return ActionResult(run_id=r.id, state=r.state, detail=f"minimum {m.id}: {n_strings} climb tasks enqueued")
 
-    return request.app.state.db.write(enqueue)
+    result = request.app.state.db.write(enqueue)
+    request.app.state.status.invalidate(run)
+    return result

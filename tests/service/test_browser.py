@@ -157,7 +157,7 @@ def test_actions_with_the_token_from_the_dashboard(dashboard, runs, db_copy):
     _, d = dashboard
     rid = runs["paper24"]
     token = "dashboard-token-123"
-    with serve_in_thread(create_app(ServiceSettings(db_url=db_copy, token=token, status_refresh_s=0))) as base:
+    with serve_in_thread(create_app(ServiceSettings(db_url=db_copy, token=token))) as base:  # status cache on
         d.get(f"{base}/?run={rid}")
         wait_for(lambda: d.find_element(By.ID, "actions").is_displayed(), what="the action buttons")
         d.find_element(By.ID, "token").send_keys(token)
