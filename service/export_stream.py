@@ -38,8 +38,7 @@ KNOWN_TYPES: dict[tuple[str, str], type] = {
     ("edge", "db_id"): int, ("edge", "barrier"): float,
     **{("edge", k): str for k in ("path", "path_energies", "half")},
 }
-GRAPHML_TYPES = {bool: "boolean", int: "long", float: "double", str: "string"}
-GEXF_TYPES = {bool: "boolean", int: "long", float: "double", str: "string"}
+XML_TYPES = {bool: "boolean", int: "long", float: "double", str: "string"}  # networkx's names, in both formats
 
 
 def flat(attrs: dict[str, Any]) -> dict[str, Any]:
@@ -132,7 +131,7 @@ def _graphml_pieces(db, run_id: int, page: int) -> Iterator[str]:
     for scope, name, typ in declared:
         kid = f"d{len(keys)}"
         keys[(scope, name)] = kid
-        yield f'  <key id="{kid}" for="{scope}" attr.name={quoteattr(name)} attr.type="{GRAPHML_TYPES[typ]}" />\n'
+        yield f'  <key id="{kid}" for="{scope}" attr.name={quoteattr(name)} attr.type="{XML_TYPES[typ]}" />\n'
     yield '  <graph edgedefault="directed">\n'
     for k, v in header.items():
         yield f'    <data key="{keys[("graph", k)]}">{escape(_xml_value(v))}</data>\n'
@@ -179,7 +178,7 @@ def _gexf_pieces(db, run_id: int, page: int) -> Iterator[str]:
                 continue
             aid = str(len(ids))
             ids[(scope, name)] = aid
-            yield f'      <attribute id="{aid}" title={quoteattr(name)} type="{GEXF_TYPES[typ]}" />\n'
+            yield f'      <attribute id="{aid}" title={quoteattr(name)} type="{XML_TYPES[typ]}" />\n'
         yield "    </attributes>\n"
     undeclared = _Undeclared()
 
