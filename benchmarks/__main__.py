@@ -114,7 +114,7 @@ def headline(name: str, entry: dict) -> str:
             c = r["cell_list"]["cases"][-1]
             return (f"cells save {100 * c['time_saved_fraction']:.0f}% at N={c['n']}; freeze images: "
                     f"{'yes' if r['freeze_converged_images']['available'] else 'not in engine'}; known-saddle stop: "
-                    f"{'yes' if r['early_stop_known_saddle']['available'] else 'not in engine'}")
+                    f"{fmt(100 * r['early_stop_known_saddle']['wall_saved_fraction'])}% of climb time saved")
     except (KeyError, StopIteration, TypeError, ZeroDivisionError):
         pass
     return entry.get("message", "")[:160] if entry.get("status") != "ok" else f"see {name}.json"

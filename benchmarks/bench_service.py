@@ -235,6 +235,7 @@ def main(argv=None) -> int:
                 except httpx.TransportError:
                     time.sleep(0.1)
             status_path = f"/runs/{run_id}/status"
+            result["minima_at_start"] = client.get(status_path).json()["minima"]["total"]
             _latencies(client, status_path, 20)  # warm up: pool, page cache
             idle = _summary(_latencies(client, status_path, args.requests))
             print("idle /status", idle, flush=True)
@@ -266,20 +267,6 @@ def main(argv=None) -> int:
             result["status_p99_target_ms"] = 20.0
             result["load_average_1min_at_end"] = os.getloadavg()[0]
 
-            # what the dashboard asks for besides /status, at this size (sequential, idle database). The network
-            # and disconnectivity views are cached for 5 s: `first_ms` is the computation, `median_ms` mostly hits.
-            others = {}
-            for name, path in (("network_2000_basin", f"/runs/{run_id}/network"),
-                               ("disconnectivity_2000_basin", f"/runs/{run_id}/disconnectivity"),
-                               ("minima_page_100_by_energy", f"/runs/{run_id}/minima?limit=100&emin=0.5"),
-                               ("minimum_detail", f"/runs/{run_id}/minima/{args.minima // 2}"),
-                               ("path_mep", f"/runs/{run_id}/paths/1000"),
-                               ("route_minimax", f"/runs/{run_id}/route?source=1&target={args.minima}")):
-                ms, _ = _latencies(client, path, 10 if "route" in name else 30)
-                others[name] = {"first_ms": float(ms[0]), "median_ms": float(np.median(ms)), "max_ms": float(np.max(ms))}
-                print(name, others[name], flush=True)
-            result["other_endpoints"] = others
-
             exports = {}
             for fmt in ("json", "graphml"):
                 before = _rss_kb(server.pid)
@@ -298,6 +285,21 @@ def main(argv=None) -> int:
                                 "hwm_reset": reset}
                 print(f"graph {fmt}", exports[fmt], flush=True)
             result["graph_export"] = exports
+
+            # what the dashboard asks for besides /status, at this size (sequential, idle database). The network
+            # and disconnectivity views are cached for 5 s: `first_ms` is the computation, `median_ms` mostly hits.
+            others = {}
+            for name, path in (("network_2000_basin", f"/runs/{run_id}/network"),
+                               ("disconnectivity_2000_basin", f"/runs/{run_id}/disconnectivity"),
+                               ("minima_page_100_by_energy", f"/runs/{run_id}/minima?limit=100&emin=0.5"),
+                               ("minimum_detail", f"/runs/{run_id}/minima/{args.minima // 2}"),
+                               ("path_mep", f"/runs/{run_id}/paths/1000"),
+                               ("route_minimax", f"/runs/{run_id}/route?source=1&target={args.minima}")):
+                ms, _ = _latencies(client, path, 10 if "route" in name else 30)
+                others[name] = {"first_ms": float(ms[0]), "median_ms": float(np.median(ms)), "max_ms": float(np.max(ms))}
+                print(name, others[name], flush=True)
+            result["other_endpoints"] = others
+
     finally:
         server.terminate()
         server.wait(timeout=20)

@@ -12,7 +12,9 @@ Only what the code actually does is measured; a skip the engine does not impleme
    Opportunity: a paper-method climb on paper24 stepped one step at a time (``ClimbingString.irun``), counting
    interior images whose move in a step is below tol_diff: the share of gradient evaluations freezing could skip
    (an upper bound: frozen images would still move through re-interpolation).
-3. ``early_stop_known_saddle`` -- whether ``climb`` takes a ``known_saddles`` hook (checked from its signature).
+3. ``early_stop_known_saddle`` -- the strings of one paper24 minimum in order, without and with the saddles found
+   so far as ``climb(..., known_saddles=...)`` (what the worker passes): gradient calls and time saved, and that
+   every string is assigned the same unique saddle.
 4. ``hessian_only_when_verifying`` -- Hessian calls and their share of wall time per climb, both methods, counted
    by a proxy potential (every other call passes through).
 5. ``rattlers_excluded`` -- on a jammed packing with a rattler: moving the rattler inside its cage leaves the
@@ -24,7 +26,6 @@ Only what the code actually does is measured; a skip the engine does not impleme
 from __future__ import annotations
 
 import argparse
-import inspect
 import time
 
 import numpy as np
@@ -115,15 +116,49 @@ def freeze_converged_images(quick: bool) -> dict:
                             "skippable_fraction_upper_bound": still / total if total else None}}
 
 
-def early_stop_known_saddle() -> dict:
-    from hydra_db.engine import climb
+def early_stop_known_saddle(quick: bool) -> dict:
+    """The strings of one minimum in order, as the workers run them: once without known saddles (every string
+    climbs, refines and link-checks), once with the saddles found so far passed as ``known_saddles``. Both
+    passes must assign every string to the same unique saddle."""
+    from hydra_db.engine import Status, climb, string_seed
+    from hydra_db.engine.climbing import state_gap
+    from hydra_db.params import HSMParams
 
-    names = set(inspect.signature(climb).parameters)
-    hook = sorted(n for n in names if "known" in n)
-    if hook:
-        return {"available": True, "hook": hook, "note": "hook present; measurement not written yet"}
-    return {"available": False, "reason": f"climb{inspect.signature(climb)} takes no known-saddles hook",
-            "checked_parameters": sorted(names)}
+    bench = prepared("paper24")
+    p, params = bench.system.potential, HSMParams(method="fast")
+    n = 8 if quick else 24
+
+    def unique_index(found: list, x) -> int:
+        for k, (y, _) in enumerate(found):
+            if state_gap(p, x, y) <= params.tol_sad:
+                return k
+        return -1
+
+    passes = {}
+    for mode in ("without", "with"):
+        found, assigned, calls, wall, early = [], [], 0, 0.0, 0
+        for i in range(n):
+            r = climb(p, bench.x_min, params, string_seed(0, i), known_saddles=found if mode == "with" else None)
+            calls += r.grad_calls
+            wall += r.wall_s
+            if r.status == Status.KNOWN_SADDLE:
+                early += 1
+                assigned.append(r.known_saddle)
+            elif r.success:
+                k = unique_index(found, r.saddle)
+                if k < 0:
+                    found.append((r.saddle, r.energy))
+                    k = len(found) - 1
+                assigned.append(k)
+            else:
+                assigned.append(None)
+        passes[mode] = {"grad_calls": calls, "wall_s": wall, "stopped_early": early, "unique_saddles": len(found),
+                        "assignment": assigned, "energies": [e for _, e in found]}
+    a, b = passes["without"], passes["with"]
+    same = a["unique_saddles"] == b["unique_saddles"] and a["assignment"] == b["assignment"]
+    return {"available": True, "system": "paper24", "strings": n, "passes": passes,
+            "grad_calls_saved_fraction": 1.0 - b["grad_calls"] / a["grad_calls"],
+            "wall_saved_fraction": 1.0 - b["wall_s"] / a["wall_s"], "same_saddles": same}
 
 
 def hessian_calls(quick: bool) -> dict:
@@ -215,7 +250,7 @@ def mep_images() -> dict:
 def run(quick: bool = False, out_dir=None) -> dict:
     result = {"benchmark": "skips", "quick": quick}
     for name, fn in (("cell_list", lambda: cell_list(quick)), ("freeze_converged_images", lambda: freeze_converged_images(quick)),
-                     ("early_stop_known_saddle", early_stop_known_saddle), ("hessian_only_when_verifying", lambda: hessian_calls(quick)),
+                     ("early_stop_known_saddle", lambda: early_stop_known_saddle(quick)), ("hessian_only_when_verifying", lambda: hessian_calls(quick)),
                      ("rattlers_excluded", rattlers_excluded), ("mep_images", mep_images)):
         log(f"[skips] {name}")
         result[name] = fn()
@@ -240,7 +275,10 @@ def table(result: dict) -> str:
     rows.append(["freeze converged images", "no", f"up to {fmt(100 * (o['skippable_fraction_upper_bound'] or 0))}% of "
                  f"interior image-steps (paper24, paper, {o['steps']} steps)", f["reason"]])
     e = result["early_stop_known_saddle"]
-    rows.append(["early stop into a known saddle", "yes" if e["available"] else "no", "-", e.get("reason", e.get("note"))])
+    rows.append(["early stop into a known saddle", "yes",
+                 f"{e['passes']['with']['stopped_early']}/{e['strings']} strings stopped early (paper24): "
+                 f"{fmt(100 * e['grad_calls_saved_fraction'])}% of gradient calls, {fmt(100 * e['wall_saved_fraction'])}% of time",
+                 f"same saddle for every string: {e['same_saddles']}"])
     h = result["hessian_only_when_verifying"]["methods"]
     rows.append(["Hessian only when verifying", "paper: yes; fast: no",
                  f"Hessians per climb: paper {fmt(h['paper']['hessian_calls_median'])}, fast {fmt(h['fast']['hessian_calls_median'])}",

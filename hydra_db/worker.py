@@ -75,6 +75,8 @@ class TaskInput:
     saddle: np.ndarray | None = None
     unstable_mode: np.ndarray | None = None
     minimum_energy: float | None = None
+    # climb: the stored saddles linked to x_min, as (saddle id, coords, energy)
+    known_saddles: list = field(default_factory=list)
 
 
 class Executor(Protocol):
@@ -91,11 +93,15 @@ class EngineExecutor:
         self.params = params
 
     def climb(self, inp: TaskInput) -> ClimbRecord:
-        from .engine import climb
+        from .engine import Status, climb
 
-        r = climb(self.potential, inp.x_min, self.params, int(inp.task.seed))
+        known = inp.known_saddles
+        r = climb(self.potential, inp.x_min, self.params, int(inp.task.seed),
+                  known_saddles=[(coords, energy) for _, coords, energy in known])
         rec = ClimbRecord(outcome=_CLIMB_OUTCOMES.get(r.status, "not_converged"), status=r.status, message=r.message,
                           n_cuts=r.n_cuts, steps=r.steps, grad_calls=r.grad_calls, wall_s=r.wall_s)
+        if r.status == Status.KNOWN_SADDLE:
+            rec.outcome, rec.known_saddle_id = "duplicate", int(known[r.known_saddle][0])
         if r.success:
             rec.saddle = StateRecord(coords=r.saddle, energy=r.energy, eigenvalues=r.eigenvalues,
                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max,
@@ -191,6 +197,9 @@ def _claim_and_load(session, run_id: int, worker_id: str, lease_s: float, reap: 
     if task.kind == "descend":
         coords, mode = conn.execute(sql.saddle_input, {"id": task.saddle_id}).one()
         inp.saddle, inp.unstable_mode = from_bytes(coords), from_bytes(mode)
+    else:
+        inp.known_saddles = [(sid, from_bytes(coords), float(energy))
+                             for sid, coords, energy in conn.execute(sql.known_saddles, {"id": task.minimum_id})]
     return inp
 
 

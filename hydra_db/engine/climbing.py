@@ -31,7 +31,7 @@ from ..errors import HydraInputError
 from ..identity import rattler_mask, state_distance
 from . import loops
 from .adapter import kernel_of, period_of
-from .descent import check_positions, descend_along, resample_path, stiffness
+from .descent import UNJAMMED_ENERGY, check_positions, descend_along, resample_path, stiffness
 from .refine import refine_saddle
 from .results import ClimbResult, Status
 from .strings import INTERP_CODES
@@ -200,12 +200,21 @@ _CODE_STATUS = {
 }
 
 
-def climb(potential, x_min, params, seed) -> ClimbResult:
-    """One string from the minimum ``x_min``: see the module docstring. A failure is a status, not an exception."""
+def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
+    """One string from the minimum ``x_min``: see the module docstring. A failure is a status, not an exception.
+
+    ``known_saddles``: optional ``[(coords, energy), ...]`` of verified saddles already linked to ``x_min``. A
+    ``fast`` climb that is clearly heading into one of them (see :func:`match_known_saddle`) stops before the
+    refinement or before the link check, with status ``known_saddle`` and ``known_saddle`` = its index: the work
+    that would only rediscover a stored saddle is skipped. ``paper`` ignores it (the authors' algorithm)."""
     params.validate()
     x_min = check_positions(potential, x_min, "x_min")
+    known = _known_saddles(potential, known_saddles)
     rng, seed_int = as_rng(seed)
     t0 = time.perf_counter()
+    flat = _unjammed_start(potential, x_min)
+    if flat:
+        return _start_refused(potential, x_min, params, seed_int, Status.UNJAMMED, flat, time.perf_counter() - t0)
     timings = {}
     x_end = extension_end(potential, x_min, params, rng)
     X = initial_string(potential, x_min, x_end, params.n_images)
@@ -224,11 +233,12 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
             lam_max = 1.0 / paper_h
         string = ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap)
         code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params, lam_max,
-                                                                     timings)
+                                                                     timings, known)
     timings["climb_s"] = time.perf_counter() - t0
     steps_climb = string.steps
 
-    def result(status, message, linked=False, link_distance=float("inf"), ver=None, mode=None, link_calls=0):
+    def result(status, message, linked=False, link_distance=float("inf"), ver=None, mode=None, link_calls=0,
+               known_index=-1):
         # a runaway hands back the last finite string; energies that overflowed there are +inf, never NaN
         path = string.X.copy()
         path[-1] = saddle
@@ -249,7 +259,7 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
             n_negative=-1 if ver is None else ver.n_negative, n_zero=-1 if ver is None else ver.n_zero,
             eigenvalues=np.empty(0) if ver is None else ver.eigenvalues[:6].copy(),
             linked=linked, link_distance=link_distance, refine_steps=refine_iter, climb_steps=steps_climb,
-            link_grad_calls=link_calls, timings=dict(timings),
+            link_grad_calls=link_calls, timings=dict(timings), known_saddle=known_index,
         )
 
     if code in _CODE_STATUS:
@@ -261,7 +271,30 @@ def climb(potential, x_min, params, seed) -> ClimbResult:
         timings["link_s"] = time.perf_counter() - t1
         timings["integrate_s"] = t1 - t0
     return result(check.status, check.message, linked=check.linked, link_distance=check.distance, ver=check.ver,
-                  mode=check.mode, link_calls=check.grad_calls)
+                  mode=check.mode, link_calls=check.grad_calls, known_index=check.known)
+
+
+def _unjammed_start(potential, x_min) -> str:
+    """Soft disks with (numerically) no overlap at the start: a flat zero-energy region, no basin to climb out
+    of (the string would wander for n_step_max steps). '' otherwise."""
+    if getattr(potential, "kind", "") != "soft_disks":
+        return ""
+    energy = float(potential.energy(x_min))
+    if energy <= UNJAMMED_ENERGY * potential.n_particles * float(getattr(potential, "epsilon", 1.0)):
+        return (f"the start has energy {energy:.3g} (no overlapping pairs to speak of): unjammed packing, no basin "
+                "and no saddle to climb to")
+    return ""
+
+
+def _start_refused(potential, x_min, params, seed_int, status, message, wall_s) -> ClimbResult:
+    m = params.mep_images
+    energy = float(potential.energy(x_min))
+    return ClimbResult(
+        status=status, message=message, seed=-1 if seed_int is None else seed_int, method=params.method,
+        saddle=x_min.copy(), energy=energy, grad_max=float(free_grad_max(potential, potential.gradient(x_min))),
+        path=np.repeat(x_min[None, :], m, axis=0), path_energies=np.full(m, energy),
+        unstable_mode=np.zeros(potential.ndof), n_cuts=0, steps=0, grad_calls=1, wall_s=wall_s,
+        n_negative=-1, n_zero=-1, eigenvalues=np.empty(0), linked=False, link_distance=float("inf"))
 
 
 @dataclass(frozen=True)
@@ -273,6 +306,46 @@ class SaddleCheck:
     linked: bool = False
     distance: float = float("nan")
     grad_calls: int = 0
+    known: int = -1  # status known_saddle: index into the known saddles
+
+
+def _known_saddles(potential, known_saddles) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """The caller's known saddles as checked (coords, energy, rattler mask); an error names the bad entry."""
+    out = []
+    for i, item in enumerate(known_saddles or ()):
+        try:
+            coords, energy = item
+            energy = float(energy)
+        except (TypeError, ValueError):
+            raise HydraInputError(f"known_saddles[{i}] must be a (coords, energy) pair, got {item!r:.80}") from None
+        if not np.isfinite(energy):
+            raise HydraInputError(f"known_saddles[{i}]: energy must be finite, got {energy!r}")
+        coords = check_positions(potential, coords, f"known_saddles[{i}]")
+        out.append((coords, energy, rattler_mask(potential, coords)))
+    return out
+
+
+def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> int:
+    """Index of the known saddle that the climbing point ``x`` is heading into, or -1.
+
+    A match needs both: the state distance (minimum image, rattlers excluded: what uniqueness uses) is at most
+    ``tol_sad``, and the energy is what a point that close to that stationary point must have. At a saddle s the
+    gradient vanishes, so E(x) - E(s) = (x-s)^T H (x-s) / 2 + O(|x-s|^3), bounded by lam_max d^2 with a factor 2
+    for the cubic term. The callers check only points whose force has already fallen (the hand-off threshold,
+    or a converged refinement), so a string merely passing near a known saddle does not stop."""
+    if not known:
+        return -1
+    e = float(potential.energy(x))
+    rattlers = rattler_mask(potential, x)
+    for i, (coords, energy, known_rattlers) in enumerate(known):
+        d = float(state_distance(potential, x, coords, exclude=rattlers | known_rattlers))
+        if d <= tol_sad and abs(e - energy) <= lam_max * d * d + 1e-12 * max(1.0, abs(energy)):
+            return i
+    return -1
+
+
+def _known_check(index: int, where: str) -> SaddleCheck:
+    return SaddleCheck(Status.KNOWN_SADDLE, f"stopped {where}: heading into known saddle {index}", known=index)
 
 
 def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
@@ -296,7 +369,7 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
                        back.grad_calls)
 
 
-def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings):
+def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings, known=()):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     HANDOFF_RADIUS * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
     resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
@@ -319,6 +392,9 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
+        hit = match_known_saddle(potential, start, known, params.tol_sad, lam_max)
+        if hit >= 0:
+            return loops.CODE_CONVERGED, start, iters, calls, _known_check(hit, "at the hand-off")
         tau = potential.displacement(string.X[-1], string.X[-2])
         ref = refine_saddle(potential, start, tau, params.refine_tol, trust=0.05 * params.dist_ext,
                             max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER)
@@ -327,6 +403,9 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         t2 = time.perf_counter()
         timings["refine_s"] += t2 - t1
         if ref.converged:
+            hit = match_known_saddle(potential, ref.x, known, params.tol_sad, lam_max)
+            if hit >= 0:
+                return loops.CODE_CONVERGED, ref.x, iters, calls, _known_check(hit, "after the refinement")
             check = check_saddle(potential, ref.x, x_min, params)
             timings["link_s"] += time.perf_counter() - t2
             if check.status == Status.CONVERGED:

@@ -15,6 +15,8 @@ import time
 import numpy as np
 
 from ..errors import HydraInputError
+from ..potentials.softdisks import SoftDisks
+from ..potentials.softdisks import check_positions as check_configuration
 from . import loops
 from .adapter import kernel_of, period_of
 from .linalg import spectral_radius
@@ -23,9 +25,12 @@ from .results import DescentResult, MinimizeResult, Status
 from .strings import INTERP_CODES, INTERP_LINEAR, reinterpolate
 from .verification import free_grad_max, verify
 
-# A configuration with energy below this and zero Hessian modes is an unjammed packing (flat zero-energy
-# region): there is no isolated minimum to converge to.
+# Soft repulsive disks have V >= 0 and flat zero-energy regions below jamming. A descent that ends with the
+# energy per particle (in units of epsilon) below UNJAMMED_ENERGY and any zero Hessian mode, or below
+# NEAR_UNJAMMED_ENERGY and any non-positive mode, is in such a region (or creeping into one: contacts
+# with overlaps ~1e-6 whose tension terms give tiny negative curvature): there is no isolated minimum.
 UNJAMMED_ENERGY = 1e-14
+NEAR_UNJAMMED_ENERGY = 1e-10
 # Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * max(1, lambda_max).
 HANDOFF_REL = 1e-5
 # ... and once it is at most PEAK_FRAC of the largest gradient met on the way (a descent from next to a saddle
@@ -50,6 +55,11 @@ def check_positions(potential, x, name: str = "x") -> np.ndarray:
     arr = arr.reshape(potential.ndof)
     if not np.all(np.isfinite(arr)):
         raise HydraInputError(f"{name} has NaN or infinite coordinates")
+    if isinstance(potential, SoftDisks):
+        try:  # coincident centres (no force direction), centres outside walls
+            check_configuration(potential, arr)
+        except HydraInputError as exc:
+            raise HydraInputError(f"{name}: {exc}") from None
     return arr
 
 
@@ -79,12 +89,24 @@ def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0,
     return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
 
 
-def _minimum_status(energy, ver, converged: bool, what: str):
+def unjammed_reason(potential, energy: float, ver) -> str:
+    """Why a descent's end point is an unjammed (flat, zero-energy) soft-disk packing; '' when it is not."""
+    if getattr(potential, "kind", "") != "soft_disks":
+        return ""
+    scale = potential.n_particles * float(getattr(potential, "epsilon", 1.0))
+    flat = ver.n_zero + ver.n_negative
+    if (energy <= UNJAMMED_ENERGY * scale and ver.n_zero > 0) or (energy <= NEAR_UNJAMMED_ENERGY * scale and flat > 0):
+        return (f"energy {energy:.3g} (~0 for {potential.n_particles} particles) with {ver.n_zero} zero and "
+                f"{ver.n_negative} tiny negative Hessian modes: unjammed packing, no isolated minimum")
+    return ""
+
+
+def _minimum_status(potential, energy, ver, converged: bool, what: str):
     if ver.status == Status.RUNAWAY:
         return Status.RUNAWAY, ver.message
-    if energy <= UNJAMMED_ENERGY and ver.n_zero > 0:
-        return Status.UNJAMMED, (f"energy {energy:.3g} <= {UNJAMMED_ENERGY:g} with {ver.n_zero} zero Hessian modes: "
-                                 "unjammed packing, no isolated minimum")
+    reason = unjammed_reason(potential, energy, ver)
+    if reason:
+        return Status.UNJAMMED, reason
     if ver.n_negative > 0:
         return Status.NOT_MINIMUM, f"{what} stopped at a point with {ver.n_negative} negative Hessian modes"
     if not converged:
@@ -140,7 +162,7 @@ def descend(potential, x0, params) -> MinimizeResult:
         return MinimizeResult(Status.RUNAWAY, "the descent met non-finite energies (last finite point kept)", x,
                               float("inf"), float("inf"), steps, calls, time.perf_counter() - t0)
     ver = verify(potential, x, 0)
-    status, message = _minimum_status(energy, ver, converged, "descent")
+    status, message = _minimum_status(potential, energy, ver, converged, "descent")
     return MinimizeResult(status, message, potential.wrap(x), float(energy), free_grad_max(potential, g), steps,
                           calls, time.perf_counter() - t0, ver)
 
@@ -207,7 +229,7 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
                              np.empty(0))
     energy, g = potential.energy_gradient(x_end)
     ver = verify(potential, x_end, 0)
-    status, message = _minimum_status(energy, ver, converged, "descent from the saddle")
+    status, message = _minimum_status(potential, energy, ver, converged, "descent from the saddle")
     path = resample_path(potential, traj, params.mep_images)
     path[-1] = x_end
     path_e = potential.energy_batch(path)

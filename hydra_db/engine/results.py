@@ -27,8 +27,11 @@ class Status:
     COLLAPSED = "collapsed"  # the string shrank to (almost) zero length
     NOT_LINKED = "not_linked"  # descending from the saddle towards the origin does not return to x_min
     UNJAMMED = "unjammed"  # zero energy with zero modes: a flat region, no isolated minimum
+    # the climb was stopped early: it was heading into a saddle the caller already knows (``known_saddles``)
+    KNOWN_SADDLE = "known_saddle"
 
-    ALL = (CONVERGED, NOT_CONVERGED, INDEX_NOT_ONE, NOT_MINIMUM, RUNAWAY, LEFT_BASIN, COLLAPSED, NOT_LINKED, UNJAMMED)
+    ALL = (CONVERGED, NOT_CONVERGED, INDEX_NOT_ONE, NOT_MINIMUM, RUNAWAY, LEFT_BASIN, COLLAPSED, NOT_LINKED, UNJAMMED,
+           KNOWN_SADDLE)
 
 
 def _jsonable(value: Any) -> Any:
@@ -163,6 +166,8 @@ class ClimbResult(_ResultMixin):
     climb_steps: int = 0
     link_grad_calls: int = 0
     timings: dict = field(default_factory=dict)
+    # status known_saddle: the index into ``known_saddles`` of the saddle the string was heading into
+    known_saddle: int = -1
 
 
 @dataclass(frozen=True)

@@ -39,9 +39,11 @@ class RunInfo:
 @dataclass
 class ClimbRecord:
     """One string's result. ``saddle`` is set only for a converged, index-1 verified, linked saddle;
+    ``known_saddle_id`` when the climb stopped early, heading into that stored saddle (a duplicate);
     otherwise ``outcome`` says why not (one of models.ATTEMPT_OUTCOMES)."""
 
     outcome: str
+    known_saddle_id: int | None = None
     status: str = ""
     message: str = ""
     saddle: StateRecord | PreparedState | None = None
@@ -119,6 +121,8 @@ def complete_climb(session: Session, potential, task: ClaimedTask, rec: ClimbRec
         _link(session, run.id, task.minimum_id, saddle_id, saddle_energy - minimum_energy, "climb", path)
         if is_new:
             enqueue_descend(session, run, saddle_id, task.minimum_id)
+    elif rec.known_saddle_id is not None:  # its edge to this minimum is stored already
+        outcome, saddle_id = "duplicate", int(rec.known_saddle_id)
     session.connection().execute(stmts(session).insert_attempt, dict(
         run_id=run.id, minimum_id=task.minimum_id, string_index=task.string_index, seed=task.seed, outcome=outcome,
         saddle_id=saddle_id, status=str(rec.status)[:64], message=str(rec.message)[:2000], n_cuts=int(rec.n_cuts),

@@ -64,6 +64,10 @@ def build(dialect: str) -> SimpleNamespace:
                                  explore_state=case((M.c.climbs_left <= 1, "explored"), else_=M.c.explore_state)))
     ns.minimum_input = select(M.c.coords, M.c.energy).where(M.c.id == bindparam("id"))
     ns.saddle_input = select(S.c.coords, S.c.unstable_mode).where(S.c.id == bindparam("id"))
+    # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it that heads
+    # into one of them stops early (engine.climb's known_saddles); ix_edges_minimum serves it
+    ns.known_saddles = (select(S.c.id, S.c.coords, S.c.energy).join(E, E.c.saddle_id == S.c.id)
+                        .where(E.c.minimum_id == bindparam("id")).order_by(S.c.id))
     ns.minimum_energy = select(M.c.energy).where(M.c.id == bindparam("id"))
     ns.minimum_depth = select(M.c.depth).where(M.c.id == bindparam("id"))
     ns.saddle_energy = select(S.c.energy).where(S.c.id == bindparam("id"))

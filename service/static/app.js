@@ -322,6 +322,7 @@ function drawNetwork() {
   const v = ui.view && ui.view.layout === ui.layout ? ui.view : (ui.view = {layout: ui.layout, x: 0, y: 0, w: W, h: H});
   svg.setAttribute("viewBox", [v.x, v.y, v.w, v.h].join(" "));
   const minima = net.minima, byId = new Map(minima.map(m => [m.id, m]));
+  if (!minima.length) { $("network-info").textContent = "no minima yet"; return; }
   const energies = minima.map(m => m.energy);
   const emin = Math.min(...energies), emax = Math.max(...energies);
   const t = e => (emax > emin ? (e - emin) / (emax - emin) : 0.5);

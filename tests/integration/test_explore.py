@@ -116,6 +116,27 @@ def test_full_exploration_finds_exactly_the_analytic_points(full_run):
     db.dispose()
 
 
+def test_climbs_heading_into_a_stored_saddle_stop_early_as_duplicates(full_run):
+    """24 strings per minimum and only 2 saddles per basin: most strings rediscover a saddle that an earlier
+    string stored, and the worker hands those to the engine (known_saddles), which stops them early."""
+    from hydra_db.store.models import Edge
+
+    url, result = full_run
+    db = open_db(url, write=False)
+    rows = db.read(lambda q: q.execute(select(StringAttempt.minimum_id, StringAttempt.status, StringAttempt.outcome,
+                                              StringAttempt.saddle_id, StringAttempt.grad_calls)
+                                       .where(StringAttempt.run_id == result.run_id)).all())
+    edges = set(db.read(lambda q: q.execute(select(Edge.minimum_id, Edge.saddle_id)).all()))
+    db.dispose()
+    early = [r for r in rows if r.status == "known_saddle"]
+    full = [r for r in rows if r.outcome == "new_saddle"]
+    assert early, "no climb stopped early although most strings are duplicates"
+    for r in early:
+        assert r.outcome == "duplicate" and (r.minimum_id, r.saddle_id) in edges
+    # stopping early is cheaper than the climbs that found the saddles
+    assert np.median([r.grad_calls for r in early]) < np.median([r.grad_calls for r in full])
+
+
 def test_json_export_round_trips_through_networkx(full_run, tmp_path):
     from hydra_db.store.read import export_graph
 

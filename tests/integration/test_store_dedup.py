@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import math
 import re
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from sqlalchemy import event, select, text
+from sqlalchemy import event, select
 
 from hydra_db.store import open_db
 from hydra_db.store.dedup import (
@@ -20,7 +19,7 @@ from hydra_db.store.dedup import (
     insert_unique_saddle,
     third_derivative_bound,
 )
-from hydra_db.store.models import Edge, Minimum, Path, Saddle, StringAttempt, Task
+from hydra_db.store.models import Minimum
 from hydra_db.store.queue import claim_task, heartbeat, reap_expired, run_finished, task_counts
 from hydra_db.store.read import iter_graph, page_edges, page_minima, run_status
 from hydra_db.store.results import ClimbRecord, DescentRecord, complete_climb, complete_descend

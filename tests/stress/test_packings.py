@@ -68,7 +68,8 @@ def test_descent_reports_minimum_or_unjammed(n, phi):
         assert m.status == Status.UNJAMMED, "phi = 0.80 is below jamming (finite-size jamming only at small N)"
     if m.status == Status.UNJAMMED:
         assert "unjammed" in m.message
-        assert m.energy <= 1e-14 and m.n_zero > 0
+        # energy ~0 (per particle <= 1e-10 epsilon) and a Hessian that is not positive definite: a flat region
+        assert m.energy <= 1e-10 * n and m.n_zero + m.n_negative > 0
     else:
         assert m.verification.ok and m.n_negative == 0
         assert m.grad_max <= 1e-9
