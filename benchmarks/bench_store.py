@@ -12,10 +12,10 @@
    paper24 minima the overhead run found (the density of minima per energy sets how many rows the window
    returns); the energy window is that run's. Timed: ``dedup.find_duplicate`` inside a read transaction for
    probes that hit (a stored minimum displaced by 1e-3) and probes that miss, with the candidate count.
-3. **Scaling** (target >= 1.8x): tasks per second of 1 and 2 workers on paper24, alternating runs (1, 2, 1,
-   2) into fresh SQLite files; throughput = tasks done / span between the first and last task completion
-   (database clock), so process start-up is not counted. On a 2-core machine shared with other jobs the
-   ratio is bounded by the free cores.
+3. **Scaling** (target >= 1.8x): ``bench_workers.measure``: tasks per second of 1 and 2 workers on paper24,
+   alternating runs into fresh SQLite files; throughput = tasks done / span between the first and last task
+   completion (database clock), so process start-up is not counted. On a 2-core machine shared with other
+   jobs the ratio is bounded by the free cores (bench_workers also measures that ceiling).
 
 Results go to ``<out>/store.json`` (default benchmarks/results/).
 """
@@ -147,31 +147,13 @@ def dedup_lookup(url: str, energies: np.ndarray, window: float, n_stored: int, n
             "miss_ms": spread([1e3 * t for t in misses]), "candidates": spread(cands)}
 
 
-def _throughput(url: str) -> float:
-    from sqlalchemy import func, select
+def scaling(quick: bool) -> dict:
+    """1 vs 2 workers: the measurement lives in bench_workers (one place); its span rate is the headline."""
+    from .bench_workers import measure
 
-    from hydra_db.store import open_db
-    from hydra_db.store.models import Task
-
-    db = open_db(url, write=False)
-    n, lo, hi = db.read(lambda s: s.execute(select(func.count(), func.min(Task.finished_at), func.max(Task.finished_at))
-                                            .where(Task.state == "done")).one())
-    db.dispose()
-    return (n - 1) / (hi - lo) if n and hi > lo else float("nan")
-
-
-def scaling(directory: str, max_minima: int, pairs: int) -> dict:
-    rows = []
-    for p in range(pairs):
-        for k in (1, 2):
-            url = f"sqlite:///{Path(directory) / f'scale_{p}_{k}.db'}"
-            r = _explore(url, k, max_minima)
-            rows.append({"workers": k, "tasks": sum(s.done for s in r.summaries), "wall_s": r.wall_s,
-                         "tasks_per_s": _throughput(url)})
-            log(f"scaling: {k} worker(s): {rows[-1]['tasks_per_s']:.1f} tasks/s")
-    one = [r["tasks_per_s"] for r in rows if r["workers"] == 1]
-    two = [r["tasks_per_s"] for r in rows if r["workers"] == 2]
-    return {"runs": rows, "speedup": spread([b / a for a, b in zip(one, two)]), "cpu_count": os.cpu_count()}
+    rows, ratios = measure(quick)
+    return {"runs": rows, "speedup": ratios["tasks_per_s_span"], "speedup_steady": ratios["tasks_per_s_steady"],
+            "cpu_count": os.cpu_count()}
 
 
 def _warm_numba_cache() -> None:
@@ -219,7 +201,7 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
         finally:
             for c in cleanups:
                 c()
-        result["scaling"] = scaling(tmp, 3 if quick else 5, 1 if quick else 2)
+        result["scaling"] = scaling(quick)
     result["load_average_after"] = os.getloadavg()
     path = write_json(result, "store.json", out_dir)
     log(f"wrote {path}")

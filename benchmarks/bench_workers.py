@@ -55,6 +55,59 @@ def projection(t_task: float, t_db: float, ks=(1, 2, 4, 8, 16), cores: int | Non
     return out
 
 
+def steady_throughput(url: str) -> dict:
+    """Tasks per second from the tasks' completion times (database clock). ``span``: all tasks over the first
+    to the last completion (start-up excluded). ``steady``: only while every worker was working, i.e. between
+    the latest first completion and the earliest last completion of any worker (the ramp-up of a late worker
+    and the drain at the end excluded)."""
+    from sqlalchemy import select
+
+    from hydra_db.store import open_db
+    from hydra_db.store.models import Task
+
+    db = open_db(url, write=False)
+    rows = db.read(lambda s: s.execute(select(Task.worker_id, Task.finished_at).where(Task.state == "done")).all())
+    db.dispose()
+    times = sorted(t for _, t in rows)
+    by_worker: dict = {}
+    for w, t in rows:
+        by_worker.setdefault(w, []).append(t)
+    lo, hi = max(min(v) for v in by_worker.values()), min(max(v) for v in by_worker.values())
+    inside = sum(1 for t in times if lo < t <= hi)
+    return {"span": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else float("nan"),
+            "steady": inside / (hi - lo) if hi > lo and inside else float("nan"),
+            "tasks_per_worker": sorted(len(v) for v in by_worker.values())}
+
+
+def _cpu_batch(n_strings: int) -> float:
+    """Seconds for n_strings fast climbs on paper24 in this process (no database): the CPU-only unit of work."""
+    import time
+
+    from hydra_db.engine import climb, descend, string_seed
+    from hydra_db.params import HSMParams
+    from hydra_db.systems import get_system
+
+    system, params = get_system("paper24"), HSMParams(method="fast")
+    x = descend(system.potential, system.start, params).x
+    t0 = time.perf_counter()
+    for i in range(n_strings):
+        climb(system.potential, x, params, string_seed(0, i))
+    return time.perf_counter() - t0
+
+
+def cpu_ceiling(n_strings: int) -> float:
+    """The machine's own 2-process ceiling, measured now: work rate of two processes climbing at once over one
+    process alone (no database, no queue). Worker scaling is bounded by it on a shared machine."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        pool.map(_cpu_batch, [2, 2])  # warm: imports, numba cache
+        one = pool.apply(_cpu_batch, (n_strings,))
+        two = pool.map(_cpu_batch, [n_strings, n_strings])
+    return 2.0 * one / max(two)
+
+
 def _explore_once(workers: int, max_minima: int, directory: str, tag: str) -> dict:
     from hydra_db.explore import explore
     from hydra_db.params import HSMParams
@@ -65,7 +118,10 @@ def _explore_once(workers: int, max_minima: int, directory: str, tag: str) -> di
     done = sum(s.done for s in r.summaries)
     busy = sum(s.busy_s for s in r.summaries)
     db = sum(s.db_s for s in r.summaries)
+    rates = steady_throughput(url)
     return {"workers": workers, "finished": r.finished, "wall_s": r.wall_s, "tasks_done": done, "minima": r.n_minima,
+            "tasks_per_s_span": rates["span"], "tasks_per_s_steady": rates["steady"],
+            "tasks_per_worker": rates["tasks_per_worker"],
             "saddles": r.n_saddles, "busy_s": busy, "db_s": db, "tasks_per_s": done / r.wall_s if r.wall_s > 0 else None,
             "busy_s_per_task": busy / done if done else None, "db_s_per_task": db / done if done else None,
             "failed_attempts": sum(s.failed_attempts for s in r.summaries),
@@ -74,15 +130,27 @@ def _explore_once(workers: int, max_minima: int, directory: str, tag: str) -> di
             "overhead_s": r.wall_s - (busy + db) / workers}
 
 
-def run(quick: bool = False, out_dir=None) -> dict:
-    repeats = 1 if quick else 2
-    max_minima = 2 if quick else 5
+def measure(quick: bool) -> tuple[list[dict], dict]:
+    """Alternating 1- and 2-worker explorations of paper24 (runs, 2/1 ratios of the span and steady rates)."""
+    repeats = 1 if quick else 3
+    max_minima = 3 if quick else 12
     rows = []
     with tempfile.TemporaryDirectory(prefix="hydra-bench-workers-") as d:
         for rep in range(repeats):
             for k in (1, 2):
                 log(f"[workers] repeat {rep}, {k} worker(s)")
-                rows.append({"repeat": rep, **_explore_once(k, max_minima, d, f"r{rep}w{k}")})
+                rows.append({"repeat": rep, "max_minima": max_minima, **_explore_once(k, max_minima, d, f"r{rep}w{k}")})
+    one = [r for r in rows if r["workers"] == 1]
+    two = [r for r in rows if r["workers"] == 2]
+    ratios = {key: ratio_spread([r[key] for r in two], [r[key] for r in one])
+              for key in ("tasks_per_s_span", "tasks_per_s_steady", "tasks_per_s")}
+    return rows, ratios
+
+
+def run(quick: bool = False, out_dir=None) -> dict:
+    ceiling = [cpu_ceiling(6 if quick else 24) for _ in range(1 if quick else 3)]
+    rows, ratios = measure(quick)
+    max_minima = rows[0]["max_minima"]
     one = [r for r in rows if r["workers"] == 1]
     two = [r for r in rows if r["workers"] == 2]
     t_task = float(np.median([r["busy_s_per_task"] for r in one]))
@@ -91,7 +159,12 @@ def run(quick: bool = False, out_dir=None) -> dict:
     result = {
         "benchmark": "workers", "quick": quick, "system": "paper24", "method": "fast", "max_minima": max_minima,
         "runs": rows,
-        "speedup_2_over_1": ratio_spread([r["tasks_per_s"] for r in two], [r["tasks_per_s"] for r in one]),
+        "cpu_ceiling_2_over_1": spread(ceiling),
+        # span rate (first to last task completion) is the headline; steady excludes ramp-up and drain; the
+        # plain wall-clock rate includes spawning and imports
+        "speedup_2_over_1": ratios["tasks_per_s_span"],
+        "speedup_2_over_1_steady": ratios["tasks_per_s_steady"],
+        "speedup_2_over_1_wall": ratios["tasks_per_s"],
         "busy_per_task_2_over_1": ratio_spread([r["busy_s_per_task"] for r in two], [r["busy_s_per_task"] for r in one]),
         "db_per_task_2_over_1": ratio_spread([r["db_s_per_task"] for r in two], [r["db_s_per_task"] for r in one]),
         "model": {"t_task_s": t_task, "t_db_s": t_db, "cores": cores,
@@ -106,13 +179,18 @@ def run(quick: bool = False, out_dir=None) -> dict:
 def table(result: dict) -> str:
     from .common import fmt
 
-    head = ["workers", "repeat", "wall s", "tasks", "tasks/s", "busy s/task", "db s/task", "start-up/idle s"]
-    rows = [[r["workers"], r["repeat"], r["wall_s"], r["tasks_done"], r["tasks_per_s"], r["busy_s_per_task"],
-             r["db_s_per_task"], r["overhead_s"]] for r in result["runs"]]
-    s = result["speedup_2_over_1"]
+    head = ["workers", "repeat", "wall s", "tasks", "tasks/s (span)", "tasks/s (steady)", "tasks/s (wall)",
+            "busy s/task", "db s/task", "start-up/idle s"]
+    rows = [[r["workers"], r["repeat"], r["wall_s"], r["tasks_done"], r["tasks_per_s_span"], r["tasks_per_s_steady"],
+             r["tasks_per_s"], r["busy_s_per_task"], r["db_s_per_task"], r["overhead_s"]] for r in result["runs"]]
+    s, st, c = result["speedup_2_over_1"], result["speedup_2_over_1_steady"], result["cpu_ceiling_2_over_1"]
     text = markdown_table(head, rows)
-    text += (f"\n\nMeasured 2 / 1 workers throughput: median {fmt(s['median'])} (min-max {fmt(s['min'])}-{fmt(s['max'])}); "
-             f"busy s per task 2/1: {fmt(result['busy_per_task_2_over_1']['median'])} (CPU shared with other load).")
+    text += (f"\n\nMeasured 2 / 1 workers throughput (first to last completion): median {fmt(s['median'])} "
+             f"(min-max {fmt(s['min'])}-{fmt(s['max'])}); while both work: median {fmt(st['median'])}; "
+             f"wall clock incl. start-up: {fmt(result['speedup_2_over_1_wall']['median'])}. "
+             f"The machine's own ceiling (two processes climbing, no database): median {fmt(c['median'])} "
+             f"(min-max {fmt(c['min'])}-{fmt(c['max'])}). Busy s per task 2/1: "
+             f"{fmt(result['busy_per_task_2_over_1']['median'])}.")
     m = result["model"]
     text += f"\n\nModel (t_task = {fmt(m['t_task_s'])} s, t_db = {fmt(m['t_db_s'])} s per task):\n\n"
     text += markdown_table(["workers", "tasks/s (k cores)", "speedup", "DB contention", f"tasks/s ({m['cores']} cores)"],

@@ -49,6 +49,11 @@ MOVE_CAP = 0.5  # RKL: no image moves more than MOVE_CAP * (dist_ext / (n_images
 H_CAP = 1.0  # RKL: largest time step (in units of the flow's time, i.e. of grad V)  # the refined saddle must lie within this fraction of dist_ext of the climbing image
 RUNAWAY_LENGTH = 50.0  # both methods: a string longer than this many dist_ext is a runaway
 REFINE_MAX_ITER = 30  # a hand-off that has not converged after this many P-RFO steps started too far away
+# fast: a climb has at most this many integrator steps (or n_step_max if smaller). Every converged fast climb
+# measured took <= 1633 steps (440 climbs of a paper24 exploration, disks 64/256, Hertzian walls); a string
+# still moving after 5000 is creeping along flat or marginal directions (rattlers touching, near-unjammed
+# contacts) and ran to n_step_max = 1e5 without converging, 6 s of a 10 s paper24 exploration (two workers).
+FAST_MAX_STEPS = 5000
 
 
 def as_rng(seed) -> tuple[np.random.Generator, int | None]:
@@ -264,6 +269,9 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
 
     if code in _CODE_STATUS:
         status, message = _CODE_STATUS[code]
+        if code == loops.CODE_MAX_STEPS and params.method == "fast" and FAST_MAX_STEPS < params.n_step_max:
+            message = (f"the fast climb's step budget ({FAST_MAX_STEPS} steps, below n_step_max) ran out before the "
+                       "string stopped moving: it creeps along flat or marginal directions")
         return result(status, f"{message} (after {string.steps} steps)")
     if check is None:  # paper: verify and link-check the string's stopping point
         t1 = time.perf_counter()
@@ -377,24 +385,22 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     iters = calls = 0
     radius = HANDOFF_RADIUS * params.dist_ext
     failure = None
+    budget = min(params.n_step_max, FAST_MAX_STEPS)
     for key in ("integrate_s", "refine_s", "link_s"):
         timings[key] = 0.0
     for attempt in range(HANDOFF_ATTEMPTS + 1):
         final = attempt == HANDOFF_ATTEMPTS
         t0 = time.perf_counter()
         if FAST_INTEGRATOR == "rkl":
-            code = string.run_rkl(params.n_step_max, lam_max, MOVE_CAP * params.dist_ext / (params.n_images - 1),
+            code = string.run_rkl(budget, lam_max, MOVE_CAP * params.dist_ext / (params.n_images - 1),
                                   H_CAP, handoff_gtol=0.0 if final else gtol)
         else:
-            code = string.run(params.n_step_max, handoff_gtol=0.0 if final else gtol)
+            code = string.run(budget, handoff_gtol=0.0 if final else gtol)
         t1 = time.perf_counter()
         timings["integrate_s"] += t1 - t0
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
-        hit = match_known_saddle(potential, start, known, params.tol_sad, lam_max)
-        if hit >= 0:
-            return loops.CODE_CONVERGED, start, iters, calls, _known_check(hit, "at the hand-off")
         tau = potential.displacement(string.X[-1], string.X[-2])
         ref = refine_saddle(potential, start, tau, params.refine_tol, trust=0.05 * params.dist_ext,
                             max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER)

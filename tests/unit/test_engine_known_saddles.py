@@ -31,7 +31,7 @@ def test_a_repeated_string_stops_as_the_known_saddle_and_saves_work(paper24_firs
     assert again.status == Status.KNOWN_SADDLE and not again.success
     assert again.known_saddle == 1
     assert np.linalg.norm(pot.displacement(again.saddle, full.saddle)) <= FAST.tol_sad
-    # it skipped at least the link check's descent (and the refinement when it stopped at the hand-off)
+    # it skipped the link check (its descent from the refined saddle)
     assert again.grad_calls < full.grad_calls - full.link_grad_calls + 1
     assert again.n_negative == -1  # not re-verified: the known saddle was
 
