@@ -1,6 +1,7 @@
 """Run every benchmark and write benchmarks/results/summary.json and SUMMARY.md.
 
     python -m benchmarks [--quick] [--only NAME ...] [--skip NAME ...] [--out DIR]
+    (--only re-runs those and keeps the other benchmarks' last results in SUMMARY.md)
     hydra-db bench [--quick] ...                    (the same, from a source checkout)
 
 Benchmarks, in order: kernels, sweep, skips, pele (in pele's own interpreter, see bench_pele), workers, and
@@ -120,6 +121,32 @@ def headline(name: str, entry: dict) -> str:
     return entry.get("message", "")[:160] if entry.get("status") != "ok" else f"see {name}.json"
 
 
+def earlier_entries(out_dir: Path, rerun: list[str]) -> dict[str, dict]:
+    """The benchmarks of the last summary in ``out_dir`` that this invocation does not re-run, rebuilt from their
+    JSON files, so that ``--only NAME`` refreshes one benchmark and keeps the others in SUMMARY.md."""
+    path = out_dir / "summary.json"
+    if not path.exists():
+        return {}
+    try:
+        old = json.loads(path.read_text()).get("benchmarks", {})
+    except json.JSONDecodeError:
+        return {}
+    out = {}
+    for name, e in old.items():
+        if name in rerun or name not in ALL:
+            continue
+        entry = {k: v for k, v in e.items() if k != "headline"}
+        result_path = out_dir / (f"{name}.json" if name in OWN else EXTERNAL[name]["json"])
+        if result_path.exists():
+            entry["result"] = json.loads(result_path.read_text())
+            if name in OWN:
+                entry["table"] = _own(name).table(entry["result"])
+        if name not in OWN and entry.get("stdout_tail"):
+            entry["table"] = "```\n" + entry["stdout_tail"].strip()[-3000:] + "\n```"
+        out[name] = entry
+    return out
+
+
 def write_summary(entries: dict, out_dir: Path, quick: bool, wall_s: float) -> None:
     machine = machine_info()
     summary = {"benchmark": "summary", "quick": quick, "wall_s": wall_s,
@@ -155,7 +182,7 @@ def main(argv=None) -> int:
     out_dir = Path(args.out) if args.out else RESULTS_DIR
     out_dir.mkdir(parents=True, exist_ok=True)
     names = [n for n in (args.only or ALL) if n not in args.skip]
-    entries: dict[str, dict] = {}
+    entries: dict[str, dict] = earlier_entries(out_dir, names) if args.only else {}
     t_all = time.perf_counter()
     for name in names:
         t0 = time.perf_counter()
@@ -166,6 +193,7 @@ def main(argv=None) -> int:
             entry = {"status": "failed", "message": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()[-3000:]}
         entry["wall_s"] = time.perf_counter() - t0
         entries[name] = entry
+        entries = {k: entries[k] for k in ALL if k in entries}
         log(f"[benchmarks] {name}: {entry['status']} ({entry['wall_s']:.0f} s)")
         write_summary(entries, out_dir, args.quick, time.perf_counter() - t_all)  # partial results survive a kill
     print((out_dir / "SUMMARY.md").read_text())

@@ -17,7 +17,7 @@ import argparse
 
 import numpy as np
 
-from .common import RESULTS_DIR, loglog_slope, log, markdown_table, side_by_side, write_json
+from .common import RESULTS_DIR, ROOT, loglog_slope, log, markdown_table, side_by_side, write_json
 
 SIZES = (24, 64, 256, 1024, 4096)
 QUICK_SIZES = (24, 256, 1024)
@@ -94,10 +94,70 @@ def run(quick: bool = False, out_dir=None, sizes=None, repeats: int | None = Non
         pts = [(c["n"], c["ns_per_gradient"][method]) for c in cases if c["n"] >= FIT_MIN_N
                and (method == "all_pairs" or c["cells_possible"])]
         fit[method] = loglog_slope([p[0] for p in pts], [p[1] for p in pts])
-    result = {"benchmark": "kernels", "quick": quick, "fit_min_n": FIT_MIN_N, "scaling_exponent": fit, "cases": cases}
+    log("[kernels] string memory")
+    # from the packing's start configuration (not a minimum): at N = 4096 that string runs away in its first
+    # step, so the allocation count is taken at 24 (all pairs) and 1024 (cells)
+    memory = [string_memory(n) for n in (24, 1024)]
+    result = {"benchmark": "kernels", "quick": quick, "fit_min_n": FIT_MIN_N, "scaling_exponent": fit, "cases": cases,
+              "string_memory": memory}
     write_json(result, "kernels.json", out_dir)
     _plot(result, out_dir)
     return result
+
+
+def _string_memory_child(n: int) -> dict:
+    """In a process started with NUMBA_NRT_STATS=1: a paper-method climbing string of disks(n) stepped twice by
+    the compiled loop (STEPS_A, then STEPS_B more); numba's runtime counts every allocation the loop makes, so
+    the difference per step is the inner loop's allocation rate. Also the string's own arrays and the RSS."""
+    import resource
+
+    from numba.core.runtime import rtsys
+
+    from hydra_db.engine import ClimbingString, extension_end, initial_string
+    from hydra_db.params import HSMParams
+
+    system = _system(n)
+    p = system.potential
+    params = HSMParams(method="paper", tol_diff=1e-300)  # never "stopped moving": every step is taken
+    x_end = extension_end(p, system.start, params, np.random.default_rng(0))
+    string = ClimbingString(p, initial_string(p, system.start, x_end, params.n_images), params,
+                            params.dt * params.paper_grad_scale, float("inf"))
+    string.run(2)  # compile / load from cache
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    s0, a0 = int(string.steps), rtsys.get_allocation_stats()
+    code_a = string.run(s0 + STEPS_A)
+    s1, a1 = int(string.steps), rtsys.get_allocation_stats()
+    code_b = string.run(s1 + STEPS_B)
+    s2, a2 = int(string.steps), rtsys.get_allocation_stats()
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    calls = [a1.alloc - a0.alloc, a2.alloc - a1.alloc]
+    taken = [s1 - s0, s2 - s1]
+    if taken[1] <= taken[0]:
+        raise RuntimeError(f"the string stopped early (steps {taken}, codes {code_a}, {code_b}): nothing measured")
+    return {"n": n, "images": params.n_images, "steps": taken,
+            "nrt_allocs_first_call": calls[0], "nrt_allocs_second_call": calls[1],
+            "allocs_per_step": (calls[1] - calls[0]) / (taken[1] - taken[0]),
+            "string_array_bytes": int(string.X.nbytes + string.G.nbytes + string.E.nbytes),
+            "peak_rss_growth_kb": int(rss1 - rss0), "peak_rss_mb": rss1 / 1024.0}
+
+
+STEPS_A, STEPS_B = 20, 220
+
+
+def string_memory(n: int = 4096) -> dict:
+    """Run _string_memory_child in a fresh interpreter with numba's allocation statistics switched on."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_NRT_STATS="1")
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.bench_kernels", "--memory-child", str(n)],
+                          capture_output=True, text=True, env=env, timeout=1800)
+    if proc.returncode != 0:
+        return {"n": n, "status": "failed", "message": proc.stderr[-2000:]}
+    return {"status": "ok", **json.loads(proc.stdout.strip().splitlines()[-1])}
 
 
 def _plot(result: dict, out_dir=None) -> None:
@@ -134,16 +194,36 @@ def table(result: dict) -> str:
                      c["max_energy_rel_diff"]])
     head = ["N", "all pairs ns/grad", "cells ns/grad", "cells/all (median)", "cells/all (min-max)", "max rel dE"]
     exps = result["scaling_exponent"]
-    return (markdown_table(head, rows) + f"\n\nScaling exponent (N >= {FIT_MIN_N}): all pairs "
-            f"{exps['all_pairs']:.2f}, cells {exps['cells']:.2f}." if exps["cells"] is not None and exps["all_pairs"] is not None
-            else markdown_table(head, rows))
+    text = markdown_table(head, rows)
+    if exps["cells"] is not None and exps["all_pairs"] is not None:
+        text += f"\n\nScaling exponent (N >= {FIT_MIN_N}): all pairs {exps['all_pairs']:.2f}, cells {exps['cells']:.2f}."
+    for m in result.get("string_memory") or []:
+        if m.get("status") != "ok":
+            continue
+        text += (f"\n\nString of N = {m['n']} disks ({m['images']} images, paper method, compiled loop): "
+                 f"{m['allocs_per_step']:.3g} allocations per step in the inner loop "
+                 f"({m['nrt_allocs_first_call']} and {m['nrt_allocs_second_call']} per call of {m['steps'][0]} and "
+                 f"{m['steps'][1]} steps), string arrays {m['string_array_bytes'] / 1e6:.2f} MB, "
+                 f"peak RSS growth while stepping {m['peak_rss_growth_kb'] / 1024:.2f} MB.")
+    big = next((c for c in result["cases"] if c["n"] == 4096), None)
+    if big:
+        text += (f"\n\nN = 4096: a 10-image string's X and G take {2 * 10 * 4096 * 2 * 8 / 1e6:.2f} MB "
+                 "(2 x images x ndof float64); the dense free-DOF Hessian the fast method refines with would take "
+                 f"{(2 * 4096) ** 2 * 8 / 1e6:.0f} MB.")
+    return text
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.memory_child is not None:
+        import json
+
+        print(json.dumps(_string_memory_child(args.memory_child)))
+        return 0
     print(table(run(quick=args.quick, out_dir=args.out)))
     return 0
 

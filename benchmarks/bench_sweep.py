@@ -17,8 +17,8 @@ Per setting:
 - fraction verified (index 1 at the stopping point), fraction linked, duplicate rate (successful strings that
   found a saddle within tol_sad of one already found in that setting), counts of every status.
 
-The paper method's share is bounded: few strings per setting, and n_step_max capped on the larger systems
-(the cap is part of the setting and shown in the table).
+The paper method's share is bounded by few strings per setting on the larger systems (Table 1 parameters:
+capping n_step_max would also cut the link check's descent short and leave every paper string unlinked).
 """
 
 from __future__ import annotations
@@ -69,11 +69,13 @@ def settings(quick: bool) -> list[Setting]:
     out += [
         Setting("disks64", "fast", {}, 4),
         Setting("disks64", "fast", {"refine_tol": 1e-6}, 4),
-        Setting("disks64", "paper", {"n_step_max": 50_000}, 2),
+        # Table 1's n_step_max: a smaller cap also cuts the paper link check's descent short (measured: every
+        # paper string "not linked" at 5e4 on disks64, linked to the fast method's saddle at 1e5)
+        Setting("disks64", "paper", {}, 2),
         Setting("hertz64_walls", "fast", {}, 4),
-        Setting("hertz64_walls", "paper", {"n_step_max": 50_000}, 2),
+        Setting("hertz64_walls", "paper", {}, 2),
         Setting("disks256", "fast", {}, 2),
-        Setting("disks256", "paper", {"n_step_max": 20_000}, 1),
+        Setting("disks256", "paper", {}, 1),
     ]
     return out
 
