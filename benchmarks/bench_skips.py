@@ -201,18 +201,22 @@ def rattlers_excluded() -> dict:
     if not mask.any():
         return {"available": True, "skipped": "this packing's minimum has no rattler"}
     i = int(np.flatnonzero(mask)[0])
-    # move the rattler inside its cage: the largest move (up to 0.5 radius) that keeps its energy at zero contacts
+    # move the rattler inside its cage: the largest move (up to 0.5 radius, over 16 seeded directions) that leaves
+    # the energy unchanged, i.e. the rattler overlaps nothing where it lands
     moved = m.x.copy()
     rng = np.random.default_rng(0)
-    direction = rng.standard_normal(p.dim)
-    direction /= np.linalg.norm(direction)
     step = 0.0
-    for trial in np.linspace(0.5, 0.01, 50) * p.radii[i]:
-        y = m.x.copy()
-        y[i * p.dim:(i + 1) * p.dim] += trial * direction
-        if abs(p.energy(y) - m.energy) <= 1e-14 and not p.contact_pairs(y)[(p.contact_pairs(y) == i).any(axis=1)].size:
-            moved, step = y, float(trial)
-            break
+    for _ in range(16):
+        direction = rng.standard_normal(p.dim)
+        direction /= np.linalg.norm(direction)
+        for trial in np.linspace(0.5, 0.01, 50) * p.radii[i]:
+            if trial <= step:
+                break
+            y = m.x.copy()
+            y[i * p.dim:(i + 1) * p.dim] += trial * direction
+            if abs(p.energy(y) - m.energy) <= 1e-14:
+                moved, step = y, float(trial)
+                break
     t0 = time.perf_counter()
     reps = 200
     for _ in range(reps):
@@ -224,7 +228,8 @@ def rattlers_excluded() -> dict:
             "distance_not_excluded": float(state_distance(p, m.x, moved)),
             "same_contact_hash": contact_hash(p, m.x) == contact_hash(p, moved),
             "energy_change": abs(p.energy(moved) - m.energy), "rattler_mask_us": mask_us,
-            "note": "with tol 0.01 the two copies are one state only when rattlers are excluded"}
+            # the cage decides whether the move alone exceeds tol; excluded, the copies are identical at any tol
+            "distinct_at_tol_without_exclusion": bool(state_distance(p, m.x, moved) > 0.01)}
 
 
 def mep_images() -> dict:

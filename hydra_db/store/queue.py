@@ -177,7 +177,7 @@ def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, re
     ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
     seconds, not on every claim); with an empty todo list expired leases are always reaped first.
     A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing."""
-    if session.execute(select(Run.state).where(Run.id == run_id)).scalar() == "paused":
+    if _run_sql(session, stmts(session).run_state, {"id": run_id}).scalar() == "paused":
         return None
     if reap:
         reap_expired(session, run_id)

@@ -16,7 +16,7 @@ from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.orm import Session
 
-from .models import Edge, Minimum, Path, Saddle, StringAttempt, Task, Worker
+from .models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Task, Worker
 
 T, M, S = Task.__table__, Minimum.__table__, Saddle.__table__
 E, P, A, W = Edge.__table__, Path.__table__, StringAttempt.__table__, Worker.__table__
@@ -62,6 +62,7 @@ def build(dialect: str) -> SimpleNamespace:
     ns.climb_finished = (update(M).where(M.c.id == bindparam("minimum_id"))
                          .values(climbs_left=M.c.climbs_left - 1,
                                  explore_state=case((M.c.climbs_left <= 1, "explored"), else_=M.c.explore_state)))
+    ns.run_state = select(Run.__table__.c.state).where(Run.__table__.c.id == bindparam("id"))
     ns.minimum_input = select(M.c.coords, M.c.energy).where(M.c.id == bindparam("id"))
     ns.saddle_input = select(S.c.coords, S.c.unstable_mode).where(S.c.id == bindparam("id"))
     # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it that heads
