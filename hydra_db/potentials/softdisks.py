@@ -230,7 +230,12 @@ class SoftDisks(Potential):
         if not self.periodic:
             return d
         side = self._sides(d.shape)
-        return d - side * np.floor(d / side + 0.5)
+        shift = d / side  # in place from here: dedup calls this on thousands of candidates at once
+        shift += 0.5
+        np.floor(shift, out=shift)
+        shift *= side
+        d -= shift
+        return d
 
     def wrap(self, x) -> np.ndarray:
         """Positions mapped into [0, L) per axis (periodic); a copy unchanged for walls."""

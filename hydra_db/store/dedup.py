@@ -3,8 +3,8 @@
 Two states of one run and kind are duplicates when ``identity.state_distance`` (per-particle minimum image,
 rattlers excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles).
 
-**Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy)``; nothing scans a
-table. Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
+**Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy)`` (on SQLite a
+covering index that also holds the coordinates, read through the raw DB-API cursor); nothing scans a table. Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
 the energy difference is *third* order in their distance: writing ``E(b) - E(a)`` as the integral of
 ``grad V . d`` along ``d = b - a`` and applying the trapezoid rule (whose end values are ``<= g |d|``),
 
@@ -125,17 +125,24 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
     """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
     from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
     image, rattlers of either state excluded), computed for all candidates at once."""
-    rows = session.connection().execute(stmts(session).candidates[model.__tablename__],
-                                        {"run_id": run_id, "lo": energy - window, "hi": energy + window}).all()
+    conn, sql, lo, hi = session.connection(), stmts(session), energy - window, energy + window
+    if conn.dialect.name == "sqlite":
+        cursor = conn.connection.dbapi_connection.cursor()  # the session's own connection and transaction
+        try:
+            rows = cursor.execute(sql.candidates_sqlite[model.__tablename__], (run_id, lo, hi)).fetchall()
+        finally:
+            cursor.close()
+    else:
+        rows = conn.execute(sql.candidates[model.__tablename__], {"run_id": run_id, "lo": lo, "hi": hi}).all()
     if not rows:
         return None
     n, dim = potential.n_particles, potential.dim
-    stored = np.frombuffer(b"".join(r[1] for r in rows), dtype="<f8").reshape(len(rows), potential.ndof)
+    stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
     d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(rows), n, dim)
     sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
     mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
     none = bytes(n)
-    theirs = np.frombuffer(b"".join(r[2] or none for r in rows), dtype=np.uint8).reshape(len(rows), n)
+    theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
     if mine.any() or theirs.any():
         sq = np.where(mine[None, :] | theirs.astype(bool), 0.0, sq)
     dist = np.sqrt(sq.sum(axis=1))

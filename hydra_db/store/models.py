@@ -129,7 +129,12 @@ class Minimum(Base):
     created_at: Mapped[dt.datetime] = _created_at()
 
     __table_args__ = (
-        Index("ix_minima_run_energy", "run_id", "energy"),
+        # the dedup candidates (energy window) on SQLite: a covering index, so the window is one sequential
+        # index range instead of a table lookup per candidate (2.2 -> 1.2 us per row measured at 10^5 minima),
+        # at the price of a second copy of the coordinates; PostgreSQL keeps a plain index (its index tuples
+        # are limited to ~2.7 kB, which the coordinates of ~170 disks already exceed)
+        Index("ix_minima_run_energy", "run_id", "energy").ddl_if(dialect="postgresql"),
+        Index("ix_minima_run_energy_cover", "run_id", "energy", "id", "coords", "rattlers").ddl_if(dialect="sqlite"),
         Index("ix_minima_open_bfs", "run_id", "explore_state", "depth", "id"),
         Index("ix_minima_open_energy", "run_id", "explore_state", "energy", "id"),
         Index("ix_minima_run_hash", "run_id", "contact_hash"),
@@ -159,7 +164,8 @@ class Saddle(Base):
     created_at: Mapped[dt.datetime] = _created_at()
 
     __table_args__ = (
-        Index("ix_saddles_run_energy", "run_id", "energy"),
+        Index("ix_saddles_run_energy", "run_id", "energy").ddl_if(dialect="postgresql"),  # see Minimum
+        Index("ix_saddles_run_energy_cover", "run_id", "energy", "id", "coords", "rattlers").ddl_if(dialect="sqlite"),
         Index("ix_saddles_run_hash", "run_id", "contact_hash"),
         Index("ix_saddles_run_id", "run_id", "id"),
     )

@@ -82,6 +82,10 @@ def build(dialect: str) -> SimpleNamespace:
         ns.candidates[table.name] = select(table.c.id, table.c.coords, table.c.rattlers).where(
             table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
         ns.insert_state[table.name] = insert(table).returning(table.c.id)
+    # the same candidate query as DB-API SQL for SQLite: read through the raw cursor it costs half the time per
+    # row of a SQLAlchemy result (thousands of rows per lookup at 10^5 stored states)
+    ns.candidates_sqlite = {t.name: f"SELECT id, coords, rattlers FROM {t.name} WHERE run_id = ? AND energy >= ? "
+                                    "AND energy <= ?" for t in (M, S)}
     ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"])
     ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"])
     ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"])
