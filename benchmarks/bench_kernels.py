@@ -130,6 +130,18 @@ def _string_memory_child(n: int) -> dict:
     code_b = string.run(s1 + STEPS_B)
     s2, a2 = int(string.steps), rtsys.get_allocation_stats()
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # the fast method's RKL1 loop, stepped the same way (lambda_max only sets its stage count here)
+    fast = ClimbingString(p, initial_string(p, system.start, x_end, params.n_images), params, 1e-3, float("inf"))
+    move_cap = 0.5 * params.dist_ext / (params.n_images - 1)
+    fast.run_rkl(2, 1e3, move_cap, 1.0)
+    f0, b0 = int(fast.steps), rtsys.get_allocation_stats()
+    fast.run_rkl(f0 + STEPS_A, 1e3, move_cap, 1.0)
+    f1, b1 = int(fast.steps), rtsys.get_allocation_stats()
+    fast.run_rkl(f1 + STEPS_B, 1e3, move_cap, 1.0)
+    f2, b2 = int(fast.steps), rtsys.get_allocation_stats()
+    rkl_taken = [f1 - f0, f2 - f1]
+    rkl_per_step = ((b2.alloc - b1.alloc) - (b1.alloc - b0.alloc)) / (rkl_taken[1] - rkl_taken[0]) \
+        if rkl_taken[1] > rkl_taken[0] else None
     calls = [a1.alloc - a0.alloc, a2.alloc - a1.alloc]
     taken = [s1 - s0, s2 - s1]
     if taken[1] <= taken[0]:
@@ -137,6 +149,7 @@ def _string_memory_child(n: int) -> dict:
     return {"n": n, "images": params.n_images, "steps": taken,
             "nrt_allocs_first_call": calls[0], "nrt_allocs_second_call": calls[1],
             "allocs_per_step": (calls[1] - calls[0]) / (taken[1] - taken[0]),
+            "rkl_steps": rkl_taken, "rkl_allocs_per_step": rkl_per_step,
             "string_array_bytes": int(string.X.nbytes + string.G.nbytes + string.E.nbytes),
             "peak_rss_growth_kb": int(rss1 - rss0), "peak_rss_mb": rss1 / 1024.0}
 
@@ -201,7 +214,8 @@ def table(result: dict) -> str:
         if m.get("status") != "ok":
             continue
         text += (f"\n\nString of N = {m['n']} disks ({m['images']} images, paper method, compiled loop): "
-                 f"{m['allocs_per_step']:.3g} allocations per step in the inner loop "
+                 f"{m['allocs_per_step']:.3g} allocations per step in the inner loop (fast method's RKL1 loop: "
+                 f"{'-' if m.get('rkl_allocs_per_step') is None else format(m['rkl_allocs_per_step'], '.3g')}) "
                  f"({m['nrt_allocs_first_call']} and {m['nrt_allocs_second_call']} per call of {m['steps'][0]} and "
                  f"{m['steps'][1]} steps), string arrays {m['string_array_bytes'] / 1e6:.2f} MB, "
                  f"peak RSS growth while stepping {m['peak_rss_growth_kb'] / 1024:.2f} MB.")

@@ -24,7 +24,8 @@ from .strings import (
     euler_climb_step,
     first_cut,
     max_move,
-    reinterpolate,
+    interp_workspace,
+    reinterpolate_into,
     rkl_plan,
     row_abs_max,
     string_force,
@@ -65,7 +66,7 @@ def _evaluate_images(fn, args, X, E, G, all_images, counters):
 
 
 @numba.njit(cache=True)
-def _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
+def _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
                  handoff_gtol, all_images, counters):
     """The part of a climbing step after the move (shared by both integrators): re-interpolation to equal
     arclength, evaluation, the runaway/collapse tests, the monotonicity cut (a cut string is re-interpolated
@@ -73,7 +74,7 @@ def _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length,
     ``all_images``: evaluate image 0 too (the authors' code does; the fast method skips it).
     Returns a CODE_* value, or CODE_CONTINUE."""
     m = X.shape[0]
-    length = reinterpolate(X, m, m, period, interp, Xn)
+    length = reinterpolate_into(X, m, m, period, interp, Xn, work)
     X[:, :] = Xn
     counters[0] += 1
     _evaluate_images(fn, args, X, E, G, all_images, counters)
@@ -87,11 +88,11 @@ def _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length,
     k = first_cut(E, m)
     if k >= 0:
         counters[2] += 1
-        reinterpolate(X, k + 1, m, period, interp, Xn)
+        reinterpolate_into(X, k + 1, m, period, interp, Xn, work)
         X[:, :] = Xn
         _evaluate_images(fn, args, X, E, G, all_images, counters)
         return CODE_CONTINUE
-    if max_move(X, X0, period) < tol_diff:
+    if max_move(X, X0, period, work[4]) < tol_diff:
         return CODE_CONVERGED
     if handoff_gtol > 0.0 and row_abs_max(G, m - 1) < handoff_gtol:
         return CODE_HANDOFF
@@ -116,12 +117,13 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
     tau = np.empty(ndof)
     X0 = np.empty_like(X)
     Xn = np.empty_like(X)
+    work = interp_workspace(X.shape[0], X.shape[1])  # once per call: no step allocates
     e_limit = E[0] + energy_cap
     while counters[0] < n_step_max:
         climbing_tangent(X, m, period, tau)
         X0[:, :] = X
         euler_climb_step(X, G, m, h, nu, tau)
-        code = _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
+        code = _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
                             handoff_gtol, True, counters)
         if code != CODE_CONTINUE:
             return code
@@ -148,6 +150,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     E0 = np.empty_like(E)
     G0 = np.empty_like(G)
     Xn = np.empty_like(X)
+    work = interp_workspace(X.shape[0], X.shape[1])  # once per call: no step allocates
     Yp = np.empty_like(X)
     Ypp = np.empty_like(X)
     F = np.empty_like(X)
@@ -183,7 +186,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
                     Ypp[i, q] = Yp[i, q]
                     Yp[i, q] = y
         X[:, :] = Yp
-        moved = max_move(X, X0, period)
+        moved = max_move(X, X0, period, work[4])
         if not moved <= 4.0 * h * fmax + 1e-300 or not all_finite(X, E):
             X[:, :] = X0
             E[:] = E0
@@ -192,7 +195,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             if lam > 1e300:
                 return CODE_RUNAWAY
             continue
-        code = _finish_step(fn, args, X, X0, Xn, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
+        code = _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
                             handoff_gtol, False, counters)
         if code != CODE_CONTINUE:
             return code
@@ -206,6 +209,7 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
     m = X.shape[0]
     X0 = np.empty_like(X)
     Xn = np.empty_like(X)
+    work = interp_workspace(X.shape[0], X.shape[1])  # once per call: no step allocates
     ndof = X.shape[1]
     _evaluate(fn, args, X, E, G, counters)
     while counters[0] < n_step_max:
@@ -213,14 +217,14 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
         for i in range(1, m):
             for q in range(ndof):
                 X[i, q] -= h * G[i, q]
-        reinterpolate(X, m, m, period, interp, Xn)
+        reinterpolate_into(X, m, m, period, interp, Xn, work)
         X[:, :] = Xn
         counters[0] += 1
         _evaluate(fn, args, X, E, G, counters)
         if not all_finite(X, E):
             X[:, :] = X0
             return CODE_RUNAWAY
-        if max(max_move(X, X0, period), grad_scale * row_abs_max(G, m - 1)) < tol_diff:
+        if max(max_move(X, X0, period, work[4]), grad_scale * row_abs_max(G, m - 1)) < tol_diff:
             return CODE_CONVERGED
     return CODE_MAX_STEPS
 

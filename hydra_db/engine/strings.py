@@ -40,10 +40,10 @@ def displacement(a, b, period, out):
 
 
 @numba.njit(cache=True)
-def unwrap_chain(X, k, period, U):
-    """U[0] = X[0], U[j+1] = U[j] + min_image(X[j+1] - X[j]) for the first k images: a continuous polyline."""
+def unwrap_chain(X, k, period, U, d):
+    """U[0] = X[0], U[j+1] = U[j] + min_image(X[j+1] - X[j]) for the first k images: a continuous polyline.
+    ``d`` (ndof) is scratch."""
     ndof = X.shape[1]
-    d = np.empty(ndof)
     for q in range(ndof):
         U[0, q] = X[0, q]
     for j in range(1, k):
@@ -97,10 +97,24 @@ def reinterpolate(X, k, m, period, interp, out):
     ``interp`` is INTERP_LINEAR (the paper's choice) or INTERP_SPLINE (natural cubic spline in arclength,
     coordinate by coordinate). Returns the total arclength; ``out`` (m, ndof) may not alias X.
     """
+    return reinterpolate_into(X, k, m, period, interp, out, interp_workspace(k, X.shape[1]))
+
+
+@numba.njit(cache=True)
+def interp_workspace(k, ndof):
+    """Scratch of :func:`reinterpolate_into` for strings of up to k images: the compiled loops allocate it once
+    per call instead of once per step."""
+    return (np.empty((k, ndof)), np.empty(k), np.empty(k, dtype=np.int64), np.empty(k), np.empty(ndof),
+            np.empty((ndof, k)), np.empty(k), np.empty(k), np.empty(k), np.empty(k))
+
+
+@numba.njit(cache=True)
+def reinterpolate_into(X, k, m, period, interp, out, work):
+    """:func:`reinterpolate` with its scratch arrays (``interp_workspace`` of at least k images) passed in."""
     ndof = X.shape[1]
-    U = np.empty((k, ndof))
-    unwrap_chain(X, k, period, U)
-    s = np.empty(k)
+    U_all, s, keep, sk_all, d, M_all, y_all, c_all, dd_all, Mq_all = work
+    U = U_all[:k]
+    unwrap_chain(X, k, period, U, d)
     _cumulative_arclength(U, k, s)
     total = s[k - 1]
     if not total > 0.0:
@@ -109,22 +123,18 @@ def reinterpolate(X, k, m, period, interp, out):
                 out[i, q] = U[0, q]
         return 0.0
     # drop repeated knots (zero-length segments) so the parametrisation is strictly increasing
-    keep = np.empty(k, dtype=np.int64)
     nk = 0
     for j in range(k):
         if j == 0 or s[j] > s[keep[nk - 1]]:
             keep[nk] = j
             nk += 1
-    sk = np.empty(nk)
+    sk = sk_all[:nk]
     for j in range(nk):
         sk[j] = s[keep[j]]
     use_spline = interp == INTERP_SPLINE and nk >= 3
+    M = M_all[:, :nk]
     if use_spline:
-        M = np.empty((ndof, nk))
-        y = np.empty(nk)
-        c = np.empty(nk)
-        dd = np.empty(nk)
-        Mq = np.empty(nk)
+        y, c, dd, Mq = y_all[:nk], c_all[:nk], dd_all[:nk], Mq_all[:nk]
         for q in range(ndof):
             for j in range(nk):
                 y[j] = U[keep[j], q]
@@ -201,10 +211,10 @@ def euler_climb_step(X, G, m, h, nu, tau):
 
 
 @numba.njit(cache=True)
-def max_move(X, X0, period):
-    """max over images and coordinates of |min_image(X - X0)| (the authors' stopping measure)."""
+def max_move(X, X0, period, d):
+    """max over images and coordinates of |min_image(X - X0)| (the authors' stopping measure); ``d`` (ndof) is
+    scratch."""
     ndof = X.shape[1]
-    d = np.empty(ndof)
     worst = 0.0
     for i in range(X.shape[0]):
         displacement(X[i], X0[i], period, d)

@@ -109,15 +109,15 @@ def _finish(x, g, radii, box, walls, alpha, epsilon, free_mask, e):
 
 
 @numba.njit(cache=True)
-def _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask):
+def _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, w):
     if box.shape[0] == 2:
-        _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, 2)
+        _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, 2, w)
     else:
-        _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, 3)
+        _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, 3, w)
 
 
 @numba.njit(cache=True, inline="always")
-def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, dim):
+def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, dim, w):
     """Fill E (m,) and G (m, ndof) by a double loop over all pairs.
 
     The pair body is repeated in _cells_body on purpose: running all pairs through the cell kernel (one
@@ -128,7 +128,6 @@ def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_m
     Lx, Ly = box[0], box[1]
     Lz = box[2] if three else 1.0
     hx, hy, hz = 0.5 * Lx, 0.5 * Ly, 0.5 * Lz
-    w = np.empty(X.shape[1])
     for k in range(X.shape[0]):
         g = G[k]
         g[:] = 0.0
@@ -226,23 +225,23 @@ def _neighbour_cell(c, off, dim, n_cells, strides, periodic):
 
 
 @numba.njit(cache=True)
-def _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets):
+def _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets,
+                           scratch):
     """Fill E and G with a linked-cell list rebuilt for each image. Cell side >= max sigma."""
     if box.shape[0] == 2:
-        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, 2)
+        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, 2, scratch)
     else:
-        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, 3)
+        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, 3, scratch)
 
 
 @numba.njit(cache=True, inline="always")
-def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, dim):
+def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, dim, scratch):
     n = radii.shape[0]
     three = dim == 3
     Lx, Ly = box[0], box[1]
     Lz = box[2] if three else 1.0
     hx, hy, hz = 0.5 * Lx, 0.5 * Ly, 0.5 * Lz
-    w = np.empty(X.shape[1])
-    strides, total, head, nxt, cell, c = _cell_workspace(n, dim, n_cells)
+    w, strides, total, head, nxt, cell, c = scratch
     for k in range(X.shape[0]):
         g = G[k]
         g[:] = 0.0
@@ -433,12 +432,26 @@ def _rattlers(n, dim, pairs, wall_particles):
     return rattler
 
 
+def kernel_scratch(n: int, dim: int, n_cells: np.ndarray) -> tuple:
+    """Work arrays of one potential's kernel, allocated once so that no kernel call allocates: the wrapped
+    image (ndof), then the cell list's strides, cell count, head per cell, next per particle, and two cell
+    coordinate vectors. Kernels run with the GIL held, so one potential never runs two kernels at once."""
+    strides = np.empty(dim, dtype=np.int64)
+    total = 1
+    for a in range(dim - 1, -1, -1):
+        strides[a] = total
+        total *= int(n_cells[a])
+    return (np.empty(n * dim), strides, np.int64(total), np.empty(total, dtype=np.int64), np.empty(n, dtype=np.int64),
+            np.empty(dim, dtype=np.int64), np.empty(dim, dtype=np.int64))
+
+
 @numba.njit(cache=True)
 def soft_disks_kernel(X, E, G, args):
     """The protocol's ``numba_kernel`` entry point: ``args`` is the tuple built by SoftDisks.numba_kernel,
-    (radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets)."""
-    radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets = args
+    (radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets, scratch)."""
+    radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets, scratch = args
     if use_cells:
-        _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets)
+        _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets,
+                               scratch)
     else:
-        _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask)
+        _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, scratch[0])

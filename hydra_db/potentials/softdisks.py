@@ -129,7 +129,8 @@ class SoftDisks(Potential):
         self._offsets = kernels.half_shell_offsets(dim)
         self.uses_cells = self._choose_cells(neighbor)
         self._kernel_args = (self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon,
-                             self.free_mask, self.uses_cells, self._n_cells, self._offsets)
+                             self.free_mask, self.uses_cells, self._n_cells, self._offsets,
+                             kernels.kernel_scratch(n, dim, self._n_cells if self.uses_cells else np.ones(dim, np.int64)))
 
     # -- validation ----------------------------------------------------------------------------
     @staticmethod
