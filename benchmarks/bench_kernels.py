@@ -105,13 +105,36 @@ def run(quick: bool = False, out_dir=None, sizes=None, repeats: int | None = Non
     return result
 
 
-def _string_memory_child(n: int) -> dict:
-    """In a process started with NUMBA_NRT_STATS=1: a paper-method climbing string of disks(n) stepped twice by
-    the compiled loop (STEPS_A, then STEPS_B more); numba's runtime counts every allocation the loop makes, so
-    the difference per step is the inner loop's allocation rate. Also the string's own arrays and the RSS."""
+def _allocations_of_two_calls(string, advance) -> tuple[list[int], list[int], list[int], int]:
+    """Steps taken, NRT allocations and return codes of two calls ``advance(string, total_steps)`` that take the
+    string STEPS_A, then STEPS_B steps further (after a warm-up call of 2 steps), and the peak-RSS growth (kB)
+    over those two calls."""
     import resource
 
     from numba.core.runtime import rtsys
+
+    advance(string, 2)  # compile / load from cache
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    steps, allocs, codes = [int(string.steps)], [rtsys.get_allocation_stats().alloc], []
+    for more in (STEPS_A, STEPS_B):
+        codes.append(advance(string, steps[-1] + more))
+        steps.append(int(string.steps))
+        allocs.append(rtsys.get_allocation_stats().alloc)
+    rss_growth = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
+    return [b - a for a, b in zip(steps, steps[1:])], [b - a for a, b in zip(allocs, allocs[1:])], codes, rss_growth
+
+
+def _per_step(taken: list[int], calls: list[int]) -> float | None:
+    """Allocations per step: the two calls differ only in their number of steps (None if they do not)."""
+    return (calls[1] - calls[0]) / (taken[1] - taken[0]) if taken[1] > taken[0] else None
+
+
+def _string_memory_child(n: int) -> dict:
+    """In a process started with NUMBA_NRT_STATS=1: a climbing string of disks(n) stepped twice (STEPS_A, then
+    STEPS_B more) by the paper method's compiled loop, then by the fast method's RKL1 loop; numba's runtime
+    counts every allocation the loops make, so the difference per step is the inner loop's allocation rate.
+    Also the string's own arrays and the RSS."""
+    import resource
 
     from hydra_db.engine import ClimbingString, extension_end, initial_string
     from hydra_db.params import HSMParams
@@ -120,38 +143,25 @@ def _string_memory_child(n: int) -> dict:
     p = system.potential
     params = HSMParams(method="paper", tol_diff=1e-300)  # never "stopped moving": every step is taken
     x_end = extension_end(p, system.start, params, np.random.default_rng(0))
-    string = ClimbingString(p, initial_string(p, system.start, x_end, params.n_images), params,
-                            params.dt * params.paper_grad_scale, float("inf"))
-    string.run(2)  # compile / load from cache
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    s0, a0 = int(string.steps), rtsys.get_allocation_stats()
-    code_a = string.run(s0 + STEPS_A)
-    s1, a1 = int(string.steps), rtsys.get_allocation_stats()
-    code_b = string.run(s1 + STEPS_B)
-    s2, a2 = int(string.steps), rtsys.get_allocation_stats()
+
+    def new_string(h: float):
+        return ClimbingString(p, initial_string(p, system.start, x_end, params.n_images), params, h, float("inf"))
+
+    string = new_string(params.dt * params.paper_grad_scale)
+    taken, calls, codes, rss_growth = _allocations_of_two_calls(string, lambda s, total: s.run(total))
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    # the fast method's RKL1 loop, stepped the same way (lambda_max only sets its stage count here)
-    fast = ClimbingString(p, initial_string(p, system.start, x_end, params.n_images), params, 1e-3, float("inf"))
-    move_cap = 0.5 * params.dist_ext / (params.n_images - 1)
-    fast.run_rkl(2, 1e3, move_cap, 1.0)
-    f0, b0 = int(fast.steps), rtsys.get_allocation_stats()
-    fast.run_rkl(f0 + STEPS_A, 1e3, move_cap, 1.0)
-    f1, b1 = int(fast.steps), rtsys.get_allocation_stats()
-    fast.run_rkl(f1 + STEPS_B, 1e3, move_cap, 1.0)
-    f2, b2 = int(fast.steps), rtsys.get_allocation_stats()
-    rkl_taken = [f1 - f0, f2 - f1]
-    rkl_per_step = ((b2.alloc - b1.alloc) - (b1.alloc - b0.alloc)) / (rkl_taken[1] - rkl_taken[0]) \
-        if rkl_taken[1] > rkl_taken[0] else None
-    calls = [a1.alloc - a0.alloc, a2.alloc - a1.alloc]
-    taken = [s1 - s0, s2 - s1]
     if taken[1] <= taken[0]:
-        raise RuntimeError(f"the string stopped early (steps {taken}, codes {code_a}, {code_b}): nothing measured")
+        raise RuntimeError(f"the string stopped early (steps {taken}, codes {codes}): nothing measured")
+    # the fast method's RKL1 loop (lambda_max = 1e3 only sets its stage count here)
+    move_cap = 0.5 * params.dist_ext / (params.n_images - 1)
+    rkl_taken, rkl_calls, _, _ = _allocations_of_two_calls(new_string(1e-3),
+                                                        lambda s, total: s.run_rkl(total, 1e3, move_cap, 1.0))
     return {"n": n, "images": params.n_images, "steps": taken,
             "nrt_allocs_first_call": calls[0], "nrt_allocs_second_call": calls[1],
-            "allocs_per_step": (calls[1] - calls[0]) / (taken[1] - taken[0]),
-            "rkl_steps": rkl_taken, "rkl_allocs_per_step": rkl_per_step,
+            "allocs_per_step": _per_step(taken, calls),
+            "rkl_steps": rkl_taken, "rkl_allocs_per_step": _per_step(rkl_taken, rkl_calls),
             "string_array_bytes": int(string.X.nbytes + string.G.nbytes + string.E.nbytes),
-            "peak_rss_growth_kb": int(rss1 - rss0), "peak_rss_mb": rss1 / 1024.0}
+            "peak_rss_growth_kb": int(rss_growth), "peak_rss_mb": rss1 / 1024.0}
 
 
 STEPS_A, STEPS_B = 20, 220

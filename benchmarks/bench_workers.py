@@ -131,7 +131,8 @@ def _explore_once(workers: int, max_minima: int, directory: str, tag: str) -> di
 
 
 def measure(quick: bool) -> tuple[list[dict], dict]:
-    """Alternating 1- and 2-worker explorations of paper24 (runs, 2/1 ratios of the span and steady rates)."""
+    """Alternating 1- and 2-worker explorations of paper24: the runs, and 2/1 ratios of the span, steady and
+    wall-clock rates and of the busy and database time per task."""
     repeats = 1 if quick else 3
     max_minima = 3 if quick else 12
     rows = []
@@ -143,7 +144,7 @@ def measure(quick: bool) -> tuple[list[dict], dict]:
     one = [r for r in rows if r["workers"] == 1]
     two = [r for r in rows if r["workers"] == 2]
     ratios = {key: ratio_spread([r[key] for r in two], [r[key] for r in one])
-              for key in ("tasks_per_s_span", "tasks_per_s_steady", "tasks_per_s")}
+              for key in ("tasks_per_s_span", "tasks_per_s_steady", "tasks_per_s", "busy_s_per_task", "db_s_per_task")}
     return rows, ratios
 
 
@@ -152,7 +153,6 @@ def run(quick: bool = False, out_dir=None) -> dict:
     rows, ratios = measure(quick)
     max_minima = rows[0]["max_minima"]
     one = [r for r in rows if r["workers"] == 1]
-    two = [r for r in rows if r["workers"] == 2]
     t_task = float(np.median([r["busy_s_per_task"] for r in one]))
     t_db = float(np.median([r["db_s_per_task"] for r in one]))
     cores = os.cpu_count() or 1
@@ -165,8 +165,8 @@ def run(quick: bool = False, out_dir=None) -> dict:
         "speedup_2_over_1": ratios["tasks_per_s_span"],
         "speedup_2_over_1_steady": ratios["tasks_per_s_steady"],
         "speedup_2_over_1_wall": ratios["tasks_per_s"],
-        "busy_per_task_2_over_1": ratio_spread([r["busy_s_per_task"] for r in two], [r["busy_s_per_task"] for r in one]),
-        "db_per_task_2_over_1": ratio_spread([r["db_s_per_task"] for r in two], [r["db_s_per_task"] for r in one]),
+        "busy_per_task_2_over_1": ratios["busy_s_per_task"],
+        "db_per_task_2_over_1": ratios["db_s_per_task"],
         "model": {"t_task_s": t_task, "t_db_s": t_db, "cores": cores,
                   "projection": projection(t_task, t_db, cores=cores),
                   "description": "exact MVA: k workers, delay station t_task (one core each), one FCFS database server t_db"},

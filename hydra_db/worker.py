@@ -36,7 +36,7 @@ from .errors import HydraInputError
 from .params import HSMParams
 from .store.arrays import from_bytes
 from .store.db import Database, open_db
-from .store.dedup import StateRecord, prepare_state
+from .store.dedup import StateRecord, prepare_state, unpack_mask
 from .store.queue import (
     ClaimedTask,
     LeaseLost,
@@ -59,6 +59,7 @@ DEFAULT_LEASE_S = 120.0
 _CLIMB_OUTCOMES = {
     "not_converged": "not_converged", "index_not_one": "index_not_one", "runaway": "runaway",
     "not_linked": "not_linked", "left_basin": "left_basin", "collapsed": "collapsed",
+    "known_saddle": "duplicate",  # stopped early into a stored saddle (ClimbRecord.known_saddle_id)
 }
 
 
@@ -75,7 +76,7 @@ class TaskInput:
     saddle: np.ndarray | None = None
     unstable_mode: np.ndarray | None = None
     minimum_energy: float | None = None
-    # climb: the stored saddles linked to x_min, as (saddle id, coords, energy)
+    # climb: the stored saddles linked to x_min, as (saddle id, coords, energy, rattler mask)
     known_saddles: list = field(default_factory=list)
 
 
@@ -97,11 +98,11 @@ class EngineExecutor:
 
         known = inp.known_saddles
         r = climb(self.potential, inp.x_min, self.params, int(inp.task.seed),
-                  known_saddles=[(coords, energy) for _, coords, energy in known])
+                  known_saddles=[state for _, *state in known])
         rec = ClimbRecord(outcome=_CLIMB_OUTCOMES.get(r.status, "not_converged"), status=r.status, message=r.message,
                           n_cuts=r.n_cuts, steps=r.steps, grad_calls=r.grad_calls, wall_s=r.wall_s)
-        if r.status == Status.KNOWN_SADDLE:
-            rec.outcome, rec.known_saddle_id = "duplicate", int(known[r.known_saddle][0])
+        if r.status == Status.KNOWN_SADDLE:  # complete_climb records it as a duplicate of that saddle
+            rec.known_saddle_id = int(known[r.known_saddle][0])
         if r.success:
             rec.saddle = StateRecord(coords=r.saddle, energy=r.energy, eigenvalues=r.eigenvalues,
                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max,
@@ -198,8 +199,9 @@ def _claim_and_load(session, run_id: int, worker_id: str, lease_s: float, reap: 
         coords, mode = conn.execute(sql.saddle_input, {"id": task.saddle_id}).one()
         inp.saddle, inp.unstable_mode = from_bytes(coords), from_bytes(mode)
     else:
-        inp.known_saddles = [(sid, from_bytes(coords), float(energy))
-                             for sid, coords, energy in conn.execute(sql.known_saddles, {"id": task.minimum_id})]
+        inp.known_saddles = [(sid, from_bytes(coords), float(energy), unpack_mask(rattlers, n_particles))
+                             for sid, coords, energy, rattlers, n_particles
+                             in conn.execute(sql.known_saddles, {"id": task.minimum_id})]
     return inp
 
 

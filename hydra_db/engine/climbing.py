@@ -31,7 +31,8 @@ from ..errors import HydraInputError
 from ..identity import rattler_mask, state_distance
 from . import loops
 from .adapter import kernel_of, period_of
-from .descent import UNJAMMED_ENERGY, check_positions, descend_along, resample_path, stiffness
+from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_path, stiffness,
+                      unjammed_energy_scale)
 from .refine import refine_saddle
 from .results import ClimbResult, Status
 from .strings import INTERP_CODES
@@ -208,10 +209,11 @@ _CODE_STATUS = {
 def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
     """One string from the minimum ``x_min``: see the module docstring. A failure is a status, not an exception.
 
-    ``known_saddles``: optional ``[(coords, energy), ...]`` of verified saddles already linked to ``x_min``. A
-    ``fast`` climb that is clearly heading into one of them (see :func:`match_known_saddle`) stops before the
-    refinement or before the link check, with status ``known_saddle`` and ``known_saddle`` = its index: the work
-    that would only rediscover a stored saddle is skipped. ``paper`` ignores it (the authors' algorithm)."""
+    ``known_saddles``: optional ``[(coords, energy), ...]`` or ``[(coords, energy, rattler_mask), ...]`` of
+    verified saddles already linked to ``x_min`` (a stored mask saves recomputing it for every string). A ``fast``
+    climb whose refined saddle is one of them (see :func:`match_known_saddle`) stops before the link check, with
+    status ``known_saddle`` and ``known_saddle`` = its index: the work that would only rediscover a stored saddle
+    is skipped. ``paper`` ignores it (the authors' algorithm)."""
     params.validate()
     x_min = check_positions(potential, x_min, "x_min")
     known = _known_saddles(potential, known_saddles)
@@ -285,10 +287,11 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
 def _unjammed_start(potential, x_min) -> str:
     """Soft disks with (numerically) no overlap at the start: a flat zero-energy region, no basin to climb out
     of (the string would wander for n_step_max steps). '' otherwise."""
-    if getattr(potential, "kind", "") != "soft_disks":
+    scale = unjammed_energy_scale(potential)
+    if scale is None:
         return ""
     energy = float(potential.energy(x_min))
-    if energy <= UNJAMMED_ENERGY * potential.n_particles * float(getattr(potential, "epsilon", 1.0)):
+    if energy <= UNJAMMED_ENERGY * scale:
         return (f"the start has energy {energy:.3g} (no overlapping pairs to speak of): unjammed packing, no basin "
                 "and no saddle to climb to")
     return ""
@@ -322,14 +325,24 @@ def _known_saddles(potential, known_saddles) -> list[tuple[np.ndarray, float, np
     out = []
     for i, item in enumerate(known_saddles or ()):
         try:
-            coords, energy = item
+            coords, energy, *mask = item
             energy = float(energy)
+            if len(mask) > 1:
+                raise ValueError
         except (TypeError, ValueError):
-            raise HydraInputError(f"known_saddles[{i}] must be a (coords, energy) pair, got {item!r:.80}") from None
+            raise HydraInputError(f"known_saddles[{i}] must be a (coords, energy) pair or a (coords, energy, "
+                                  f"rattler_mask) triple, got {item!r:.80}") from None
         if not np.isfinite(energy):
             raise HydraInputError(f"known_saddles[{i}]: energy must be finite, got {energy!r}")
         coords = check_positions(potential, coords, f"known_saddles[{i}]")
-        out.append((coords, energy, rattler_mask(potential, coords)))
+        if mask:
+            rattlers = np.asarray(mask[0], dtype=bool).reshape(-1)
+            if rattlers.size != potential.n_particles:
+                raise HydraInputError(f"known_saddles[{i}]: rattler_mask must have {potential.n_particles} "
+                                      f"entries (one per particle), got {rattlers.size}")
+        else:
+            rattlers = rattler_mask(potential, coords)
+        out.append((coords, energy, rattlers))
     return out
 
 
@@ -339,8 +352,8 @@ def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> i
     A match needs both: the state distance (minimum image, rattlers excluded: what uniqueness uses) is at most
     ``tol_sad``, and the energy is what a point that close to that stationary point must have. At a saddle s the
     gradient vanishes, so E(x) - E(s) = (x-s)^T H (x-s) / 2 + O(|x-s|^3), bounded by lam_max d^2 with a factor 2
-    for the cubic term. The callers check only points whose force has already fallen (the hand-off threshold,
-    or a converged refinement), so a string merely passing near a known saddle does not stop."""
+    for the cubic term. The caller checks only a converged refinement (|grad V| <= refine_tol), so a string merely
+    passing near a known saddle does not stop, and the match is the identity the store's dedup would find."""
     if not known:
         return -1
     e = float(potential.energy(x))
@@ -350,10 +363,6 @@ def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> i
         if d <= tol_sad and abs(e - energy) <= lam_max * d * d + 1e-12 * max(1.0, abs(energy)):
             return i
     return -1
-
-
-def _known_check(index: int, where: str) -> SaddleCheck:
-    return SaddleCheck(Status.KNOWN_SADDLE, f"stopped {where}: heading into known saddle {index}", known=index)
 
 
 def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
@@ -411,7 +420,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         if ref.converged:
             hit = match_known_saddle(potential, ref.x, known, params.tol_sad, lam_max)
             if hit >= 0:
-                return loops.CODE_CONVERGED, ref.x, iters, calls, _known_check(hit, "after the refinement")
+                return loops.CODE_CONVERGED, ref.x, iters, calls, SaddleCheck(
+                    Status.KNOWN_SADDLE, f"stopped after the refinement: known saddle {hit}", known=hit)
             check = check_saddle(potential, ref.x, x_min, params)
             timings["link_s"] += time.perf_counter() - t2
             if check.status == Status.CONVERGED:

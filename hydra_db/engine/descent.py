@@ -89,11 +89,19 @@ def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0,
     return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
 
 
+def unjammed_energy_scale(potential) -> float | None:
+    """The energy that UNJAMMED_ENERGY and NEAR_UNJAMMED_ENERGY are relative to (n_particles * epsilon) for
+    soft disks, the only potentials with flat zero-energy regions; None for the others."""
+    if getattr(potential, "kind", "") != "soft_disks":
+        return None
+    return potential.n_particles * float(getattr(potential, "epsilon", 1.0))
+
+
 def unjammed_reason(potential, energy: float, ver) -> str:
     """Why a descent's end point is an unjammed (flat, zero-energy) soft-disk packing; '' when it is not."""
-    if getattr(potential, "kind", "") != "soft_disks":
+    scale = unjammed_energy_scale(potential)
+    if scale is None:
         return ""
-    scale = potential.n_particles * float(getattr(potential, "epsilon", 1.0))
     flat = ver.n_zero + ver.n_negative
     if (energy <= UNJAMMED_ENERGY * scale and ver.n_zero > 0) or (energy <= NEAR_UNJAMMED_ENERGY * scale and flat > 0):
         return (f"energy {energy:.3g} (~0 for {potential.n_particles} particles) with {ver.n_zero} zero and "

@@ -103,7 +103,8 @@ def reinterpolate(X, k, m, period, interp, out):
 @numba.njit(cache=True)
 def interp_workspace(k, ndof):
     """Scratch of :func:`reinterpolate_into` for strings of up to k images: the compiled loops allocate it once
-    per call instead of once per step."""
+    per call instead of once per step. Entry 4 is an (ndof,) vector, which the loops also hand to max_move
+    (never while a re-interpolation is using it)."""
     return (np.empty((k, ndof)), np.empty(k), np.empty(k, dtype=np.int64), np.empty(k), np.empty(ndof),
             np.empty((ndof, k)), np.empty(k), np.empty(k), np.empty(k), np.empty(k))
 

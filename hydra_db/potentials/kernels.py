@@ -193,7 +193,8 @@ def _build_cells(x, dim, box, n_cells, strides, periodic, head, nxt, cell):
 
 @numba.njit(cache=True)
 def _cell_workspace(n, dim, n_cells):
-    """Row-major strides, cell count, and the linked-list arrays (head per cell, next per particle)."""
+    """Row-major strides, cell count, and the linked-list arrays (head per cell, next per particle), plus two cell
+    coordinate vectors. Kernels hold one per potential (kernel_scratch); contact searches make their own."""
     strides = np.empty(dim, dtype=np.int64)
     total = 1
     for a in range(dim - 1, -1, -1):
@@ -236,7 +237,6 @@ def _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon,
 
 @numba.njit(cache=True, inline="always")
 def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, dim, scratch):
-    n = radii.shape[0]
     three = dim == 3
     Lx, Ly = box[0], box[1]
     Lz = box[2] if three else 1.0
@@ -436,13 +436,7 @@ def kernel_scratch(n: int, dim: int, n_cells: np.ndarray) -> tuple:
     """Work arrays of one potential's kernel, allocated once so that no kernel call allocates: the wrapped
     image (ndof), then the cell list's strides, cell count, head per cell, next per particle, and two cell
     coordinate vectors. Kernels run with the GIL held, so one potential never runs two kernels at once."""
-    strides = np.empty(dim, dtype=np.int64)
-    total = 1
-    for a in range(dim - 1, -1, -1):
-        strides[a] = total
-        total *= int(n_cells[a])
-    return (np.empty(n * dim), strides, np.int64(total), np.empty(total, dtype=np.int64), np.empty(n, dtype=np.int64),
-            np.empty(dim, dtype=np.int64), np.empty(dim, dtype=np.int64))
+    return (np.empty(n * dim),) + tuple(_cell_workspace(n, dim, np.asarray(n_cells, dtype=np.int64)))
 
 
 @numba.njit(cache=True)

@@ -4,7 +4,8 @@ Two states of one run and kind are duplicates when ``identity.state_distance`` (
 rattlers excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles).
 
 **Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy)`` (on SQLite a
-covering index that also holds the coordinates, read through the raw DB-API cursor); nothing scans a table. Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
+covering index that also holds the coordinates, read through the raw DB-API cursor); nothing scans a table.
+Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
 the energy difference is *third* order in their distance: writing ``E(b) - E(a)`` as the integral of
 ``grad V . d`` along ``d = b - a`` and applying the trapezoid rule (whose end values are ``<= g |d|``),
 
@@ -125,15 +126,17 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
     """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
     from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
     image, rattlers of either state excluded), computed for all candidates at once."""
-    conn, sql, lo, hi = session.connection(), stmts(session), energy - window, energy + window
-    if conn.dialect.name == "sqlite":
+    conn, sql = session.connection(), stmts(session)
+    params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
+    if model.__tablename__ in sql.candidates_sqlite:
+        text_sql, order = sql.candidates_sqlite[model.__tablename__]
         cursor = conn.connection.dbapi_connection.cursor()  # the session's own connection and transaction
         try:
-            rows = cursor.execute(sql.candidates_sqlite[model.__tablename__], (run_id, lo, hi)).fetchall()
+            rows = cursor.execute(text_sql, tuple(params[k] for k in order)).fetchall()
         finally:
             cursor.close()
     else:
-        rows = conn.execute(sql.candidates[model.__tablename__], {"run_id": run_id, "lo": lo, "hi": hi}).all()
+        rows = conn.execute(sql.candidates[model.__tablename__], params).all()
     if not rows:
         return None
     n, dim = potential.n_particles, potential.dim

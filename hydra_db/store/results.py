@@ -43,7 +43,6 @@ class ClimbRecord:
     otherwise ``outcome`` says why not (one of models.ATTEMPT_OUTCOMES)."""
 
     outcome: str
-    known_saddle_id: int | None = None
     status: str = ""
     message: str = ""
     saddle: StateRecord | PreparedState | None = None
@@ -53,6 +52,7 @@ class ClimbRecord:
     steps: int = 0
     grad_calls: int = 0
     wall_s: float = 0.0
+    known_saddle_id: int | None = None
 
 
 @dataclass

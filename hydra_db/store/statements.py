@@ -67,7 +67,8 @@ def build(dialect: str) -> SimpleNamespace:
     ns.saddle_input = select(S.c.coords, S.c.unstable_mode).where(S.c.id == bindparam("id"))
     # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it that heads
     # into one of them stops early (engine.climb's known_saddles); ix_edges_minimum serves it
-    ns.known_saddles = (select(S.c.id, S.c.coords, S.c.energy).join(E, E.c.saddle_id == S.c.id)
+    ns.known_saddles = (select(S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
+                        .join(E, E.c.saddle_id == S.c.id)
                         .where(E.c.minimum_id == bindparam("id")).order_by(S.c.id))
     ns.minimum_energy = select(M.c.energy).where(M.c.id == bindparam("id"))
     ns.minimum_depth = select(M.c.depth).where(M.c.id == bindparam("id"))
@@ -82,10 +83,13 @@ def build(dialect: str) -> SimpleNamespace:
         ns.candidates[table.name] = select(table.c.id, table.c.coords, table.c.rattlers).where(
             table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
         ns.insert_state[table.name] = insert(table).returning(table.c.id)
-    # the same candidate query as DB-API SQL for SQLite: read through the raw cursor it costs half the time per
-    # row of a SQLAlchemy result (thousands of rows per lookup at 10^5 stored states)
-    ns.candidates_sqlite = {t.name: f"SELECT id, coords, rattlers FROM {t.name} WHERE run_id = ? AND energy >= ? "
-                                    "AND energy <= ?" for t in (M, S)}
+    # the same candidate queries compiled to DB-API SQL (text, parameter order) for SQLite: read through the raw
+    # cursor a row costs half of what a SQLAlchemy result row does (thousands of rows per lookup at 10^5 states)
+    ns.candidates_sqlite = {}
+    if dialect == "sqlite":
+        for name, stmt in ns.candidates.items():
+            compiled = stmt.compile(dialect=sqlite_dialect.dialect())
+            ns.candidates_sqlite[name] = (compiled.string, tuple(compiled.positiontup))
     ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"])
     ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"])
     ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"])
