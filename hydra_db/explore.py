@@ -31,7 +31,7 @@ from .store.dedup import StateRecord, energy_window
 from .store.queue import expire_dead_local_workers, run_finished
 from .store.read import run_status
 from .store.runs import KEEP, check_compatible, create_run, lock_run_creation, select_run, update_stop_rules
-from .worker import DEFAULT_LEASE_S, WorkerSummary, run_worker
+from .worker import DEFAULT_BATCH_S, DEFAULT_LEASE_S, WorkerSummary, run_worker, check_batch_s
 
 
 @dataclass
@@ -115,9 +115,9 @@ def prepare_run(db: Database, system, params: HSMParams, *, run_id: int | None =
     return existing.id
 
 
-def _worker_main(db_url: str, run_id: int, lease_s: float, factory, out) -> None:
+def _worker_main(db_url: str, run_id: int, lease_s: float, batch_s: float, factory, out) -> None:
     try:
-        summary = run_worker(db_url, run_id, lease_s=lease_s, executor_factory=factory)
+        summary = run_worker(db_url, run_id, lease_s=lease_s, batch_s=batch_s, executor_factory=factory)
         out.put(summary)
     except KeyboardInterrupt:
         pass
@@ -137,12 +137,13 @@ def _progress_line(st: dict[str, Any], wall: float) -> str:
 def explore(db_url: str, system, params: HSMParams | None = None, *, workers: int | None = None,
             run_id: int | None = None, seed: int | None = None, order: Any = KEEP, max_minima: Any = KEEP,
             max_energy: Any = KEEP, max_depth: Any = KEEP, lease_s: float = DEFAULT_LEASE_S, max_attempts: int = 3,
-            progress: bool = False, poll_s: float = 0.5,
+            batch_s: float = DEFAULT_BATCH_S, progress: bool = False, poll_s: float = 0.5,
             executor_factory: Callable | None = None) -> ExploreResult:
     """Explore ``system`` into the database at ``db_url`` with ``workers`` local processes (default: CPU
     count) until the run is finished; resumes an existing run. ``KEEP`` leaves a stored stop rule as it is;
-    ``None`` removes a limit."""
+    ``None`` removes a limit. ``batch_s``: seconds of computation a worker claims at once (run_worker)."""
     params = HSMParams() if params is None else params
+    check_batch_s(batch_s, lease_s)  # before anything is written
     if workers is None:
         workers = os.cpu_count() or 1
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -162,7 +163,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
         rid = prepare_run(db, system, params, run_id=run_id, seed=seed, order=order, max_minima=max_minima,
                           max_energy=max_energy, max_depth=max_depth, max_attempts=max_attempts)
         _release_dead_workers(db, rid, host)
-        procs = [ctx.Process(target=_worker_main, args=(db_url, rid, lease_s, executor_factory, out), daemon=False)
+        procs = [ctx.Process(target=_worker_main, args=(db_url, rid, lease_s, batch_s, executor_factory, out), daemon=False)
                  for _ in range(workers)]
         for p in procs:
             p.start()

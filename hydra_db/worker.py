@@ -1,18 +1,20 @@
-"""One queue worker: claim a task, run the engine with no transaction open, commit the result fenced.
+"""One queue worker: claim tasks, run the engine with no transaction open, commit the results fenced.
 
 ``run_worker(db_url, run_id)`` is what ``hydra-db worker`` and each process of ``hydra-db explore`` run. The
 loop (RELIABILITY.md):
 
-1. claim (one short write transaction, committed at once);
-2. read the task's inputs (one short read);
-3. compute with a heartbeat thread extending the lease, fenced by the lease token; a heartbeat that touches
-   no row means the lease was lost and the result will be abandoned;
-4. commit everything in one transaction whose first statement marks the task done ``WHERE id AND
-   state='running' AND lease_token=?`` (exactly one row, else nothing is written);
-5. an exception is recorded (``last_error``) and the task retried until ``max_attempts``, then ``failed``.
+1. claim a batch of tasks and read their inputs (one short write transaction, committed at once); the batch
+   holds about ``batch_s`` seconds of computation (:class:`BatchSizer`), one task until a task has been timed;
+2. compute them one after another with a heartbeat thread extending their leases, each fenced by its lease
+   token; a heartbeat that no longer touches a task's row means that lease was lost and its result will be
+   abandoned;
+3. commit the batch's results in the transaction that claims the next batch: each task is marked done
+   ``WHERE id AND state='running' AND lease_token=?``, and a task whose fence fails writes nothing
+   (``store.results.complete_tasks``);
+4. an exception is recorded (``last_error``) and the task retried until ``max_attempts``, then ``failed``.
 
-SIGTERM (or SIGINT): the first one lets the current task finish and then stops; a second one interrupts
-the computation, releases the task back to the queue and stops.
+SIGTERM (or SIGINT): the first one lets the current task finish, releases the batch's unstarted tasks and
+stops; a second one interrupts the computation, releases the current task too and stops.
 
 The work itself is an :class:`Executor`. :class:`EngineExecutor` (the default) calls ``hydra_db.engine``;
 tests may pass another executor to exercise queue semantics.
@@ -39,20 +41,25 @@ from .store.db import Database, open_db
 from .store.dedup import StateRecord, prepare_state, unpack_mask
 from .store.queue import (
     ClaimedTask,
-    LeaseLost,
-    claim_task,
+    claim_tasks,
     fail_task,
-    heartbeat,
+    heartbeat_many,
     register_worker,
-    release_task,
+    release_tasks,
     run_finished,
     worker_heartbeat,
 )
-from .store.results import ClimbRecord, DescentRecord, RunInfo, complete_climb, complete_descend, path_columns
+from .store.results import ClimbRecord, DescentRecord, Finished, RunInfo, complete_tasks, path_columns
 from .store.runs import select_run
 from .store.statements import stmts
 
 DEFAULT_LEASE_S = 120.0
+# Seconds of computation claimed at once: a paper24 string takes ~12 ms and a claim plus commit ~1.5 ms on
+# SQLite and ~8 ms on PostgreSQL, so single tasks spend 10-30 % of the time in the database; batches of
+# ~0.2 s bring that under 5 % (benchmarks/bench_store.py) and still leave a minimum's 24 strings to several
+# batches, so a second worker does not wait for the first one's minimum.
+DEFAULT_BATCH_S = 0.2
+MAX_BATCH = 64
 
 # Engine status -> string-attempt outcome (models.ATTEMPT_OUTCOMES); `converged` becomes new_saddle or
 # duplicate once the store has checked uniqueness.
@@ -76,7 +83,10 @@ class TaskInput:
     saddle: np.ndarray | None = None
     unstable_mode: np.ndarray | None = None
     minimum_energy: float | None = None
-    # climb: the stored saddles linked to x_min, as (saddle id, coords, energy, rattler mask)
+    minimum_depth: int | None = None
+    saddle_energy: float | None = None  # descend
+    # climb: the saddles linked to x_min, as (saddle id, coords, energy, rattler mask); the id is a BatchSaddle
+    # for one found earlier in the same batch
     known_saddles: list = field(default_factory=list)
 
 
@@ -101,8 +111,8 @@ class EngineExecutor:
                   known_saddles=[state for _, *state in known])
         rec = ClimbRecord(outcome=_CLIMB_OUTCOMES.get(r.status, "not_converged"), status=r.status, message=r.message,
                           n_cuts=r.n_cuts, steps=r.steps, grad_calls=r.grad_calls, wall_s=r.wall_s)
-        if r.status == Status.KNOWN_SADDLE:  # complete_climb records it as a duplicate of that saddle
-            rec.known_saddle_id = int(known[r.known_saddle][0])
+        if r.status == Status.KNOWN_SADDLE:  # committed as a duplicate of that saddle
+            rec.known_saddle_id = known[r.known_saddle][0]
         if r.success:
             rec.saddle = StateRecord(coords=r.saddle, energy=r.energy, eigenvalues=r.eigenvalues,
                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max,
@@ -143,20 +153,21 @@ class WorkerSummary:
 
 
 class _Heartbeat(threading.Thread):
-    """One thread per worker: every ``interval`` s it extends the lease of the current task (fenced by its
-    token) and stamps the worker row. A beat that touches no task row marks that task's lease lost."""
+    """One thread per worker: every ``interval`` s it extends the leases of the tasks the worker holds (each
+    fenced by its token, one statement) and stamps the worker row. A task whose row the beat no longer
+    touches is marked lost: its result will be abandoned."""
 
     def __init__(self, db: Database, lease_s: float, interval: float, worker_id: str) -> None:
         super().__init__(daemon=True, name="hydra-heartbeat")
         self.db, self.lease_s, self.interval, self.worker_id = db, lease_s, interval, worker_id
         self._lock = threading.Lock()
-        self._task: ClaimedTask | None = None
+        self._tasks: tuple[ClaimedTask, ...] = ()
         self._lost: set[int] = set()
         self._stop_event = threading.Event()
 
-    def watch(self, task: ClaimedTask | None) -> None:
+    def watch(self, tasks) -> None:
         with self._lock:
-            self._task = task
+            self._tasks = tuple(tasks)
             self._lost.clear()
 
     def lost(self, task: ClaimedTask) -> bool:
@@ -166,43 +177,100 @@ class _Heartbeat(threading.Thread):
     def run(self) -> None:
         while not self._stop_event.wait(self.interval):
             with self._lock:
-                task = self._task
+                tasks = self._tasks
             try:
-                ok = self.db.write(_beat, task, self.worker_id, self.lease_s)
+                held = self.db.write(_beat, tasks, self.worker_id, self.lease_s)
             except Exception:  # a transient DB failure: try again next beat; the fence protects the commit
                 continue
-            if task is not None and not ok:
-                with self._lock:
-                    if self._task is task:
-                        self._lost.add(task.id)
+            with self._lock:
+                if self._tasks is tasks:
+                    self._lost.update(t.id for t in tasks if t.id not in held)
 
     def stop(self) -> None:
         self._stop_event.set()
         self.join(timeout=30)
 
 
-def _beat(session, task: ClaimedTask | None, worker_id: str, lease_s: float) -> bool:
+def _beat(session, tasks, worker_id: str, lease_s: float) -> set[int]:
     worker_heartbeat(session, worker_id)
-    return True if task is None else heartbeat(session, task, lease_s)
+    return heartbeat_many(session, list(tasks), lease_s)
 
 
-def _claim_and_load(session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> TaskInput | None:
-    """Claim the next task and read its inputs in the same (short) transaction."""
-    task = claim_task(session, run_id, worker_id, lease_s, reap=reap)
-    if task is None:
-        return None
-    inp = TaskInput(task=task)
+@dataclass(frozen=True)
+class BatchSaddle:
+    """A saddle found by an earlier climb of the same batch and not stored yet: a later climb of the batch
+    that stops into it is committed as its duplicate (``results.Finished.same_as``)."""
+
+    index: int  # position of that climb in the batch
+
+
+def _load_inputs(session, tasks: list[ClaimedTask]) -> list[TaskInput]:
+    """The inputs of a claimed batch, one query per kind of input for all its tasks."""
+    if not tasks:
+        return []
     sql, conn = stmts(session), session.connection()
-    x_min, inp.minimum_energy = conn.execute(sql.minimum_input, {"id": task.minimum_id}).one()
-    inp.x_min = from_bytes(x_min)
-    if task.kind == "descend":
-        coords, mode = conn.execute(sql.saddle_input, {"id": task.saddle_id}).one()
-        inp.saddle, inp.unstable_mode = from_bytes(coords), from_bytes(mode)
-    else:
-        inp.known_saddles = [(sid, from_bytes(coords), float(energy), unpack_mask(rattlers, n_particles))
-                             for sid, coords, energy, rattlers, n_particles
-                             in conn.execute(sql.known_saddles, {"id": task.minimum_id})]
-    return inp
+    minima = {mid: (from_bytes(x), float(e), int(depth)) for mid, x, e, depth
+              in conn.execute(sql.minimum_inputs, {"ids": sorted({t.minimum_id for t in tasks})})}
+    saddle_ids = sorted({t.saddle_id for t in tasks if t.kind == "descend"})
+    saddles = {sid: (from_bytes(x), from_bytes(mode), float(e)) for sid, x, mode, e
+               in conn.execute(sql.saddle_inputs, {"ids": saddle_ids})} if saddle_ids else {}
+    climb_minima = sorted({t.minimum_id for t in tasks if t.kind == "climb"})
+    known: dict[int, list] = {mid: [] for mid in climb_minima}
+    if climb_minima:
+        for mid, sid, coords, energy, rattlers, n_particles in conn.execute(sql.known_saddles, {"ids": climb_minima}):
+            known[mid].append((sid, from_bytes(coords), float(energy), unpack_mask(rattlers, n_particles)))
+    out = []
+    for task in tasks:
+        inp = TaskInput(task=task)
+        inp.x_min, inp.minimum_energy, inp.minimum_depth = minima[task.minimum_id]
+        if task.kind == "descend":
+            inp.saddle, inp.unstable_mode, inp.saddle_energy = saddles[task.saddle_id]
+        else:
+            inp.known_saddles = list(known[task.minimum_id])  # a copy: the batch appends its own saddles
+        out.append(inp)
+    return out
+
+
+def _commit_and_claim(session, potential, params: HSMParams, info: RunInfo, worker_id: str, finished: list[Finished],
+                      release: list[ClaimedTask], limit: int, lease_s: float, reap: bool, timings: dict):
+    """One transaction: commit the finished tasks, release the unstarted ones, and claim (``limit`` > 0) the
+    next batch with its inputs. Returns ``(completed, released ids, inputs)``."""
+    t0 = time.perf_counter()
+    completed = complete_tasks(session, potential, finished, worker_id=worker_id, run=info, tol_min=params.tol_min,
+                               tol_sad=params.tol_sad) if finished else []
+    released = release_tasks(session, release) if release else set()
+    t1 = time.perf_counter()
+    inputs = _load_inputs(session, claim_tasks(session, info.id, worker_id, lease_s, limit=limit, reap=reap)) \
+        if limit > 0 else []
+    timings["commit"], timings["claim"] = t1 - t0, time.perf_counter() - t1
+    return completed, released, inputs
+
+
+def check_batch_s(batch_s: float, lease_s: float) -> None:
+    """A batch must fit well inside a lease: 0 <= batch_s <= lease_s / 4 (and lease_s > 0)."""
+    if not (lease_s > 0):
+        raise HydraInputError(f"--lease must be > 0 seconds, got {lease_s!r}")
+    if not (0 <= batch_s <= lease_s / 4):
+        raise HydraInputError(f"--batch-seconds must be between 0 and a quarter of the lease ({lease_s / 4:g} s), "
+                              f"got {batch_s!r}")
+
+
+class BatchSizer:
+    """How many tasks to claim at once: enough that a batch holds about ``batch_s`` seconds of computation
+    (so the per-transaction cost is shared), never more than ``max_batch``. The task time is a running mean;
+    until one task has been timed, batches hold one task. Long tasks (>= batch_s) are claimed one by one."""
+
+    def __init__(self, batch_s: float, max_batch: int) -> None:
+        self.batch_s, self.max_batch = batch_s, max_batch
+        self.mean_s: float | None = None
+
+    def observe(self, task_s: float) -> None:
+        self.mean_s = task_s if self.mean_s is None else 0.8 * self.mean_s + 0.2 * task_s
+
+    def size(self) -> int:
+        if self.mean_s is None or self.batch_s <= 0:
+            return 1
+        return max(1, min(self.max_batch, int(self.batch_s / max(self.mean_s, 1e-6))))
 
 
 class _Signals:
@@ -233,13 +301,19 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                heartbeat_s: float | None = None, poll_s: float = 0.5, exit_when_done: bool = True,
                max_tasks: int | None = None, idle_timeout_s: float | None = None,
                executor_factory: Callable[[object, HSMParams], Executor] | None = None,
-               stop: Callable[[], bool] | None = None) -> WorkerSummary:
+               stop: Callable[[], bool] | None = None, batch_s: float = DEFAULT_BATCH_S,
+               max_batch: int = MAX_BATCH) -> WorkerSummary:
     """Work on one run until it is finished (a stop rule holds and nothing is in flight), ``max_tasks`` tasks
-    are done, ``stop()`` returns True, or a signal arrives. Returns counters of what this worker did."""
+    are done, ``stop()`` returns True, or a signal arrives. Returns counters of what this worker did.
+
+    Short tasks are claimed in batches of about ``batch_s`` seconds of computation (at most ``max_batch``
+    tasks; :class:`BatchSizer`); each batch's results are committed in the same transaction that claims the
+    next batch. ``batch_s=0`` claims one task at a time."""
     from .systems import system_from_spec
 
-    if not (lease_s > 0):
-        raise HydraInputError(f"--lease must be > 0 seconds, got {lease_s!r}")
+    check_batch_s(batch_s, lease_s)
+    if int(max_batch) != max_batch or max_batch < 1:
+        raise HydraInputError(f"max_batch must be an integer >= 1, got {max_batch!r}")
     db = open_db(db_url, create=False, write=True)
     try:
         run = db.read(select_run, run_id)
@@ -252,33 +326,37 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         worker_id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         db.write(register_worker, worker_id, run.id, socket.gethostname(), os.getpid())
         summary = WorkerSummary(worker_id=worker_id, run_id=run.id)
-        info = RunInfo.of(run)
+        ctx = _WorkerContext(db, executor, potential, params, RunInfo.of(run), worker_id, lease_s, summary,
+                             BatchSizer(batch_s, int(max_batch)))
         interval = heartbeat_s if heartbeat_s is not None else max(0.05, lease_s / 4.0)
         beat = _Heartbeat(db, lease_s, interval, worker_id)
         beat.start()
         idle_since, idle_polls = None, 0
         # re-queue expired leases every few seconds (a local timer for scheduling only; leases use the DB clock)
         last_reap, reap_every = -1e9, min(5.0, lease_s / 4.0)
+        finished: list[Finished] = []  # computed, waiting to be committed with the next claim
         with _Signals() as signals:
             try:
                 while True:
                     if signals.count:
                         summary.stopped_by = "signal"
-                        break
-                    if stop is not None and stop():
+                    elif stop is not None and stop():
                         summary.stopped_by = "stop"
-                        break
-                    if max_tasks is not None and summary.done >= max_tasks:
+                    elif max_tasks is not None and summary.done + len(finished) >= max_tasks:
                         summary.stopped_by = "max_tasks"
-                        break
+                    limit = 0 if summary.stopped_by else ctx.sizer.size()
+                    if max_tasks is not None:
+                        limit = min(limit, max_tasks - summary.done - len(finished))
                     t0 = time.perf_counter()
                     reap = t0 - last_reap > reap_every
-                    inp = db.write(_claim_and_load, run.id, worker_id, lease_s, reap)
-                    if reap:
+                    inputs = ctx.commit_and_claim(finished, [], limit, reap)
+                    finished = []
+                    beat.watch([inp.task for inp in inputs])
+                    if reap and limit > 0:
                         last_reap = t0
-                    summary.claim_s += time.perf_counter() - t0
-                    summary.db_s += time.perf_counter() - t0
-                    if inp is None:
+                    if summary.stopped_by:
+                        break
+                    if not inputs:
                         if exit_when_done and db.read(run_finished, run.id):
                             summary.stopped_by = "finished"
                             break
@@ -291,11 +369,7 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                         idle_polls += 1
                         continue
                     idle_since, idle_polls = None, 0
-                    beat.watch(inp.task)
-                    try:
-                        _work_one(db, executor, potential, params, info, inp, beat, worker_id, summary)
-                    finally:
-                        beat.watch(None)
+                    finished = ctx.compute_batch(inputs, beat, lambda: signals.count > 0 or (stop is not None and stop()))
             except WorkerInterrupted:
                 summary.stopped_by = "signal"
             finally:
@@ -309,53 +383,123 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         db.dispose()
 
 
-def _work_one(db: Database, executor: Executor, potential, params: HSMParams, info: RunInfo, inp: TaskInput,
-              beat: _Heartbeat, worker_id: str, summary: WorkerSummary) -> None:
-    task = inp.task
-    t1 = time.perf_counter()
-    try:
+@dataclass
+class _WorkerContext:
+    """What one worker's batches share: the database, the executor and the run's constants."""
+
+    db: Database
+    executor: Executor
+    potential: object
+    params: HSMParams
+    info: RunInfo
+    worker_id: str
+    lease_s: float
+    summary: WorkerSummary
+    sizer: BatchSizer
+
+    def commit_and_claim(self, finished: list[Finished], release: list[ClaimedTask], limit: int,
+                         reap: bool) -> list[TaskInput]:
+        """Commit ``finished``, release ``release`` and claim up to ``limit`` tasks, in one transaction when
+        all goes well. A batch whose commit fails for another reason than a lost lease is committed again one
+        task at a time, and a task whose commit still fails is recorded as a failed attempt."""
+        summary, timings = self.summary, {}
+        t0 = time.perf_counter()
         try:
-            record = executor.climb(inp) if task.kind == "climb" else executor.descend(inp)
-            # the numerical part of storing (wrapping, rattlers, contact hash, bytes) stays outside the lock
-            state = record.saddle if task.kind == "climb" else record.minimum
-            if state is not None:
-                state = prepare_state(potential, state)
-            path = path_columns(potential, record.path_images, record.path_energies, reverse=task.kind == "descend")
-        finally:
-            summary.busy_s += time.perf_counter() - t1
-    except WorkerInterrupted:
-        if db.write(release_task, task):
-            summary.released += 1
-        raise
-    except Exception:
-        summary.failed_attempts += 1
-        db.write(fail_task, task, traceback.format_exc())
-        return
-    if beat.lost(task):
-        summary.abandoned += 1
-        summary.events.append(("lease_lost_heartbeat", task.id))
-        return
-    t2 = time.perf_counter()
-    try:
-        if task.kind == "climb":
-            record.saddle = state
-            outcome, _ = db.write(complete_climb, potential, task, record, worker_id=worker_id, tol_sad=params.tol_sad,
-                                  run=info, minimum_energy=inp.minimum_energy, path=path)
-            summary.climbs += 1
-            summary.new_saddles += outcome == "new_saddle"
-        else:
-            record.minimum = state
-            _, is_new = db.write(complete_descend, potential, task, record, tol_min=params.tol_min, run=info, path=path)
-            summary.descents += 1
-            summary.new_minima += bool(is_new)
-        summary.done += 1
-    except LeaseLost:
-        summary.abandoned += 1
-        summary.events.append(("lease_lost_commit", task.id))
-    except Exception:
-        # storing the result failed (not a lost lease): count it as a failed attempt of the task
-        summary.failed_attempts += 1
-        db.write(fail_task, task, traceback.format_exc())
-    finally:
-        summary.commit_s += time.perf_counter() - t2
-        summary.db_s += time.perf_counter() - t2
+            completed, released, inputs = self.db.write(
+                _commit_and_claim, self.potential, self.params, self.info, self.worker_id, finished, release, limit,
+                self.lease_s, reap, timings)
+            summary.commit_s += timings.get("commit", 0.0)
+            summary.claim_s += timings.get("claim", 0.0)
+        except Exception:
+            if not finished and not release:
+                raise  # the claim itself failed: the database is unusable
+            completed, released = [], set()
+            for item in finished:
+                try:
+                    completed += self.db.write(_commit_and_claim, self.potential, self.params, self.info,
+                                               self.worker_id, [item], [], 0, self.lease_s, False, {})[0]
+                except Exception:
+                    summary.failed_attempts += 1
+                    self.db.write(fail_task, item.task, traceback.format_exc())
+            if release:
+                released = self.db.write(lambda s: release_tasks(s, release))
+            inputs = self.db.write(_claim_batch, self.info.id, self.worker_id, self.lease_s, limit, reap) \
+                if limit > 0 else []
+        summary.db_s += time.perf_counter() - t0
+        summary.released += len(released)
+        for c in completed:
+            if c.released:
+                summary.released += 1
+            elif not c.committed:
+                summary.abandoned += 1
+                summary.events.append(("lease_lost_commit", c.task.id))
+            else:
+                summary.done += 1
+                if c.task.kind == "climb":
+                    summary.climbs += 1
+                    summary.new_saddles += c.outcome == "new_saddle"
+                else:
+                    summary.descents += 1
+                    summary.new_minima += bool(c.is_new)
+        return inputs
+
+    def compute_batch(self, inputs: list[TaskInput], beat: _Heartbeat, stopping: Callable[[], bool]) -> list[Finished]:
+        """Run the batch's tasks in order; returns what is ready to commit. A stop request releases the tasks
+        not started yet; a second signal (WorkerInterrupted) releases the current one too, after committing
+        those already finished."""
+        finished: list[Finished] = []
+        for j, inp in enumerate(inputs):
+            if stopping():
+                self.commit_and_claim(finished, [i.task for i in inputs[j:]], 0, False)
+                return []
+            try:
+                item = self._compute(inp)
+            except WorkerInterrupted:
+                self.commit_and_claim(finished, [i.task for i in inputs[j:]], 0, False)
+                raise
+            if item is None:  # the executor raised: recorded as a failed attempt
+                continue
+            if beat.lost(inp.task):
+                self.summary.abandoned += 1
+                self.summary.events.append(("lease_lost_heartbeat", inp.task.id))
+                continue
+            finished.append(item)
+            saddle = item.record.saddle if inp.task.kind == "climb" else None
+            if saddle is not None:  # later climbs of the batch from the same minimum may stop into it
+                local = (BatchSaddle(len(finished) - 1), saddle.coords, saddle.energy, saddle.rattlers)
+                for later in inputs[j + 1:]:
+                    if later.task.kind == "climb" and later.task.minimum_id == inp.task.minimum_id:
+                        later.known_saddles.append(local)
+        return finished
+
+    def _compute(self, inp: TaskInput) -> Finished | None:
+        task, potential, summary = inp.task, self.potential, self.summary
+        t1 = time.perf_counter()
+        try:
+            try:
+                record = self.executor.climb(inp) if task.kind == "climb" else self.executor.descend(inp)
+                # the numerical part of storing (wrapping, rattlers, contact hash, bytes) stays outside the lock
+                if task.kind == "climb" and record.saddle is not None:
+                    record.saddle = prepare_state(potential, record.saddle)
+                elif task.kind == "descend" and record.minimum is not None:
+                    record.minimum = prepare_state(potential, record.minimum)
+                path = path_columns(potential, record.path_images, record.path_energies, reverse=task.kind == "descend")
+            finally:
+                dt = time.perf_counter() - t1
+                summary.busy_s += dt
+                self.sizer.observe(dt)
+        except WorkerInterrupted:
+            raise
+        except Exception:
+            summary.failed_attempts += 1
+            self.db.write(fail_task, task, traceback.format_exc())
+            return None
+        same_as = None
+        if task.kind == "climb" and isinstance(record.known_saddle_id, BatchSaddle):
+            same_as, record.known_saddle_id = record.known_saddle_id.index, None
+        return Finished(task, record, path, minimum_energy=inp.minimum_energy, saddle_energy=inp.saddle_energy,
+                        same_as=same_as, origin_depth=inp.minimum_depth)
+
+
+def _claim_batch(session, run_id: int, worker_id: str, lease_s: float, limit: int, reap: bool) -> list[TaskInput]:
+    return _load_inputs(session, claim_tasks(session, run_id, worker_id, lease_s, limit=limit, reap=reap))

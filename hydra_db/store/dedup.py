@@ -32,7 +32,8 @@ without contacts (so it would match everything) and flips when a marginal contac
 transaction began with ``BEGIN IMMEDIATE`` (db.py), so writers are serialized. On PostgreSQL
 :func:`lock_energy_bins` takes ``pg_advisory_xact_lock`` on bins ``floor(E/delta)`` and ``floor(E/delta)+1``
 in ascending key order with ``delta = w``: two duplicates differ by at most ``w`` in energy, so their bins
-are equal or adjacent and the two lock pairs always share one lock.
+are equal or adjacent and the two lock pairs always share one lock. A transaction that stores several states
+(a worker's batch) takes all their bin locks first, in one ascending pass (:func:`lock_keys`).
 """
 
 from __future__ import annotations
@@ -42,7 +43,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import text
 from sqlalchemy.orm import Session
 
 from .arrays import to_bytes
@@ -111,28 +111,46 @@ def _bin_lock_key(run_id: int, kind: str, bin_index: int) -> int:
     return int.from_bytes(h, "little", signed=True)
 
 
-def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, delta: float) -> None:
-    """PostgreSQL: transaction-scoped advisory locks on bins floor(E/delta) and +1 (no-op on SQLite,
-    whose BEGIN IMMEDIATE already serializes writers)."""
-    if session.get_bind().dialect.name != "postgresql":
-        return
+def energy_bin_keys(run_id: int, kind: str, energy: float, delta: float) -> list[int]:
+    """The advisory-lock keys of bins floor(E/delta) and +1 for a state of ``kind`` at ``energy``."""
     b = math.floor(energy / delta)
-    for key in sorted((_bin_lock_key(run_id, kind, b), _bin_lock_key(run_id, kind, b + 1))):
-        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": key})
+    return [_bin_lock_key(run_id, kind, b), _bin_lock_key(run_id, kind, b + 1)]
+
+
+def lock_keys(session: Session, keys) -> None:
+    """PostgreSQL: take transaction advisory locks on ``keys`` in ascending order, in one statement (no-op on
+    SQLite, whose BEGIN IMMEDIATE already serializes writers). Every transaction takes all the bin locks it
+    needs at once, in the same global order, so two of them can never wait on each other in a cycle."""
+    if session.get_bind().dialect.name != "postgresql" or not keys:
+        return
+    session.connection().execute(stmts(session).advisory_locks, {"keys": sorted(set(keys))})
+
+
+def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, delta: float) -> None:
+    """PostgreSQL: transaction-scoped advisory locks on bins floor(E/delta) and +1 (no-op on SQLite)."""
+    lock_keys(session, energy_bin_keys(run_id, kind, energy, delta))
 
 
 def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
                    window: float, tol: float, rattlers: np.ndarray | None = None) -> int | None:
-    """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
-    from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
-    image, rattlers of either state excluded), computed for all candidates at once."""
+    """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none)."""
+    row = find_duplicate_row(session, model, run_id, potential, coords, energy, window, tol, rattlers)
+    return None if row is None else row[0]
+
+
+def find_duplicate_row(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
+                       window: float, tol: float, rattlers: np.ndarray | None = None) -> tuple[int, float] | None:
+    """``(id, energy)`` of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none);
+    candidates from the indexed energy range only. The distance is identity.state_distance's (per-particle
+    minimum image, rattlers of either state excluded), computed for all candidates at once."""
     conn, sql = session.connection(), stmts(session)
     params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
-    if model.__tablename__ in sql.candidates_sqlite:
-        text_sql, order = sql.candidates_sqlite[model.__tablename__]
-        cursor = conn.connection.dbapi_connection.cursor()  # the session's own connection and transaction
+    if model.__tablename__ in sql.candidates_raw and _raw_cursor_ok(conn):
+        text_sql, order = sql.candidates_raw[model.__tablename__]
+        dbapi = conn.connection.dbapi_connection  # the session's own connection and transaction
+        cursor = dbapi.cursor(binary=True) if conn.dialect.name == "postgresql" else dbapi.cursor()
         try:
-            rows = cursor.execute(text_sql, tuple(params[k] for k in order)).fetchall()
+            rows = cursor.execute(text_sql, params if order is None else tuple(params[k] for k in order)).fetchall()
         finally:
             cursor.close()
     else:
@@ -150,7 +168,12 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
         sq = np.where(mine[None, :] | theirs.astype(bool), 0.0, sq)
     dist = np.sqrt(sq.sum(axis=1))
     k = int(np.argmin(dist))
-    return int(rows[k][0]) if dist[k] <= tol else None
+    return (int(rows[k][0]), float(rows[k][3])) if dist[k] <= tol else None
+
+
+def _raw_cursor_ok(conn) -> bool:
+    """The raw-cursor path needs the driver its SQL was compiled for (sqlite3 or psycopg 3)."""
+    return conn.dialect.driver in ("pysqlite", "psycopg")
 
 
 def pack_mask(mask: np.ndarray) -> bytes:
@@ -200,34 +223,55 @@ def prepare_state(potential, rec: StateRecord | PreparedState) -> PreparedState:
 
 
 def insert_unique_minimum(session: Session, run, potential, rec: StateRecord | PreparedState, *, depth: int,
-                          found_by_saddle_id: int | None = None, tol: float) -> tuple[int, bool]:
+                          found_by_saddle_id: int | None = None, tol: float, locked: bool = False) -> tuple[int, bool]:
     """Dedup-insert a minimum inside the caller's write transaction: ``(id, is_new)``. A duplicate reached
     along a shorter path gets its depth lowered. ``run`` needs ``id`` and ``energy_window_min``."""
+    mid, is_new, _ = insert_unique_minimum_row(session, run, potential, rec, depth=depth,
+                                               found_by_saddle_id=found_by_saddle_id, tol=tol, locked=locked)
+    return mid, is_new
+
+
+def insert_unique_minimum_row(session: Session, run, potential, rec: StateRecord | PreparedState, *, depth: int,
+                              found_by_saddle_id: int | None = None, tol: float,
+                              locked: bool = False) -> tuple[int, bool, float]:
+    """:func:`insert_unique_minimum` returning ``(id, is_new, stored energy)``. ``locked``: the caller
+    already holds the energy-bin locks (``lock_keys`` of ``energy_bin_keys``)."""
     st = prepare_state(potential, rec)
-    lock_energy_bins(session, run.id, "minimum", st.energy, run.energy_window_min)
-    dup = find_duplicate(session, Minimum, run.id, potential, st.coords, st.energy, run.energy_window_min, tol,
-                         rattlers=st.rattlers)
+    if not locked:
+        lock_energy_bins(session, run.id, "minimum", st.energy, run.energy_window_min)
+    dup = find_duplicate_row(session, Minimum, run.id, potential, st.coords, st.energy, run.energy_window_min, tol,
+                             rattlers=st.rattlers)
     sql = stmts(session)
     if dup is not None:
-        session.connection().execute(sql.lower_depth, {"b_id": dup, "b_depth": depth})
-        return dup, False
+        session.connection().execute(sql.lower_depth, {"b_id": dup[0], "b_depth": depth})
+        return dup[0], False, dup[1]
     values = {k: v for k, v in st.columns.items() if k != "unstable_mode"}
     values.update(run_id=run.id, depth=depth, explore_state="new", climbs_left=0, opened_seq=None,
                   found_by_saddle_id=found_by_saddle_id)
-    return session.connection().execute(sql.insert_state["minima"], values).scalar_one(), True
+    return session.connection().execute(sql.insert_state["minima"], values).scalar_one(), True, st.energy
 
 
 def insert_unique_saddle(session: Session, run, potential, rec: StateRecord | PreparedState, *,
-                         found_from_minimum_id: int | None, tol: float) -> tuple[int, bool]:
+                         found_from_minimum_id: int | None, tol: float, locked: bool = False) -> tuple[int, bool]:
     """Dedup-insert a saddle inside the caller's write transaction: ``(id, is_new)``. ``run`` needs ``id``
     and ``energy_window_sad``."""
+    sid, is_new, _ = insert_unique_saddle_row(session, run, potential, rec, found_from_minimum_id=found_from_minimum_id,
+                                              tol=tol, locked=locked)
+    return sid, is_new
+
+
+def insert_unique_saddle_row(session: Session, run, potential, rec: StateRecord | PreparedState, *,
+                             found_from_minimum_id: int | None, tol: float,
+                             locked: bool = False) -> tuple[int, bool, float]:
+    """:func:`insert_unique_saddle` returning ``(id, is_new, stored energy)``; ``locked`` as for minima."""
     st = prepare_state(potential, rec)
-    lock_energy_bins(session, run.id, "saddle", st.energy, run.energy_window_sad)
-    dup = find_duplicate(session, Saddle, run.id, potential, st.coords, st.energy, run.energy_window_sad, tol,
-                         rattlers=st.rattlers)
+    if not locked:
+        lock_energy_bins(session, run.id, "saddle", st.energy, run.energy_window_sad)
+    dup = find_duplicate_row(session, Saddle, run.id, potential, st.coords, st.energy, run.energy_window_sad, tol,
+                             rattlers=st.rattlers)
     if dup is not None:
-        return dup, False
+        return dup[0], False, dup[1]
     values = {k: v for k, v in st.columns.items() if k != "content_key"}
     values.update(run_id=run.id, found_from_minimum_id=found_from_minimum_id, descent_state="pending",
                   descent_minimum_id=None)
-    return session.connection().execute(stmts(session).insert_state["saddles"], values).scalar_one(), True
+    return session.connection().execute(stmts(session).insert_state["saddles"], values).scalar_one(), True, st.energy

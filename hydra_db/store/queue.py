@@ -4,14 +4,15 @@ Every function here takes a ``Session`` inside a write transaction opened by ``D
 SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protocol (RELIABILITY.md):
 
 * **Claim** -- one ``UPDATE tasks SET state='running', lease_token=lease_token+1, lease_expires_at=<db now>+L
-  WHERE id=(SELECT id ... WHERE state='todo' ORDER BY priority, id LIMIT 1 [FOR UPDATE SKIP LOCKED])
-  RETURNING ...``, committed at once by the caller. Expired leases are first put back to ``todo`` (or
+  WHERE id IN (SELECT id ... WHERE state='todo' ORDER BY priority, id LIMIT n [FOR UPDATE SKIP LOCKED])
+  RETURNING ...``, committed at once by the caller. ``n`` is 1 unless the worker batches short tasks; each
+  task of a batch keeps its own lease token. Expired leases are first put back to ``todo`` (or
   ``failed`` once ``max_attempts`` claims have been used). When nothing is claimable the next minimum is
   *opened* (its ``n_strings`` climb tasks enqueued) following the run's order and stop rules.
 * **Heartbeat** -- ``UPDATE ... SET lease_expires_at=<db now>+L WHERE id AND state='running' AND
   lease_token=?``; touching no row means the lease was lost.
-* **Completion** -- :func:`fence_done` marks the task done with the same fence and must hit exactly one
-  row, else :class:`LeaseLost` rolls the whole transaction back (results included).
+* **Completion** -- :func:`fence_done` marks tasks done with the same fence; a task whose row it does not
+  hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task).
 
 Lease times are float epoch seconds from the database clock.
 """
@@ -22,8 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy import case, exists, func, select, update
-from sqlalchemy.dialects import postgresql as pg_dialect
-from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.orm import Session
 
 from .models import Minimum, Run, Saddle, StringAttempt, Task, Worker
@@ -48,6 +47,7 @@ class ClaimedTask:
     string_index: int | None
     seed: int
     attempts: int
+    priority: int = 1
 
 
 def now_expr(session: Session):
@@ -59,16 +59,8 @@ def _is_pg(session: Session) -> bool:
     return session.get_bind().dialect.name == "postgresql"
 
 
-def insert_ignore(session: Session, model, values: dict, conflict: list[str]) -> bool:
-    """INSERT ... ON CONFLICT (conflict) DO NOTHING; True when a row was inserted."""
-    ins = (pg_dialect.insert if _is_pg(session) else sqlite_dialect.insert)(model).values(**values)
-    # RETURNING rather than rowcount: with implicit RETURNING the driver's rowcount is not reliable
-    row = session.execute(ins.on_conflict_do_nothing(index_elements=conflict).returning(model.id)).first()
-    return row is not None
-
-
-def _run_sql(session: Session, stmt, params: dict):
-    """Execute a prebuilt statement (statements.py) on the session's connection."""
+def _run_sql(session: Session, stmt, params: dict | list[dict]):
+    """Execute a prebuilt statement (statements.py) on the session's connection (a list: one row each)."""
     return session.connection().execute(stmt, params)
 
 
@@ -90,15 +82,14 @@ def _task_row(run, kind: str, key: str, minimum_id, saddle_id, string_index, see
 
 
 def enqueue_climbs(session: Session, run: Run, minimum: Minimum, n_strings: int) -> None:
-    for i in range(n_strings):
-        _run_sql(session, stmts(session).insert_task, _task_row(
-            run, "climb", f"climb:{minimum.id}:{i}", minimum.id, None, i, task_seed(run.seed, minimum.content_key, i),
-            PRIORITY_CLIMB))
+    _run_sql(session, stmts(session).insert_task, [_task_row(
+        run, "climb", f"climb:{minimum.id}:{i}", minimum.id, None, i, task_seed(run.seed, minimum.content_key, i),
+        PRIORITY_CLIMB) for i in range(n_strings)])
 
 
-def enqueue_descend(session: Session, run, saddle_id: int, origin_minimum_id: int) -> None:
-    _run_sql(session, stmts(session).insert_task, _task_row(
-        run, "descend", f"descend:{saddle_id}", origin_minimum_id, saddle_id, None, 0, PRIORITY_DESCEND))
+def descend_task_row(run, saddle_id: int, origin_minimum_id: int) -> dict:
+    """The descent task of a new saddle (inserted with statements.insert_task)."""
+    return _task_row(run, "descend", f"descend:{saddle_id}", origin_minimum_id, saddle_id, None, 0, PRIORITY_DESCEND)
 
 
 # -- opening minima ------------------------------------------------------------------------------
@@ -143,12 +134,12 @@ def open_next_minimum(session: Session, run_id: int) -> int | None:
 
 
 # -- claim ---------------------------------------------------------------------------------------
-def _claim_todo(session: Session, run_id: int, worker_id: str, lease_s: float) -> ClaimedTask | None:
-    # UPDATE tasks SET state='running', lease_token+1, lease_expires_at=<db now>+L ... WHERE id = (SELECT id
-    # ... state='todo' ORDER BY priority, id LIMIT 1 [FOR UPDATE SKIP LOCKED]) RETURNING ...
-    row = _run_sql(session, stmts(session).claim,
-                   {"b_run_id": run_id, "worker_id": worker_id, "lease_s": float(lease_s)}).first()
-    return None if row is None else ClaimedTask(*row)
+def _claim_todo(session: Session, run_id: int, worker_id: str, lease_s: float, limit: int) -> list[ClaimedTask]:
+    # UPDATE tasks SET state='running', lease_token+1, lease_expires_at=<db now>+L ... WHERE id IN (SELECT id
+    # ... state='todo' ORDER BY priority, id LIMIT n [FOR UPDATE SKIP LOCKED]) RETURNING ...
+    rows = _run_sql(session, stmts(session).claim, {"b_run_id": run_id, "worker_id": worker_id,
+                                                    "lease_s": float(lease_s), "b_limit": int(limit)}).all()
+    return sorted((ClaimedTask(*row) for row in rows), key=lambda t: (t.priority, t.id))  # RETURNING has no order
 
 
 def reap_expired(session: Session, run_id: int) -> int:
@@ -171,31 +162,41 @@ def reap_expired(session: Session, run_id: int) -> int:
     return len(expired)
 
 
-def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:
-    """Claim the next task of the run (opening the next minimum if the queue is empty), or None.
+def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *, limit: int = 1,
+                reap: bool = True) -> list[ClaimedTask]:
+    """Claim up to ``limit`` tasks of the run in queue order (opening the next minimum if the queue is
+    empty); an empty list when there is nothing to do.
 
     ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
     seconds, not on every claim); with an empty todo list expired leases are always reaped first.
     A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing."""
-    if _run_sql(session, stmts(session).run_state, {"id": run_id}).scalar() == "paused":
-        return None
+    if limit < 1:
+        raise ValueError(f"claim limit must be >= 1, got {limit!r}")
     if reap:
         reap_expired(session, run_id)
-    task = _claim_todo(session, run_id, worker_id, lease_s)
-    if task is not None:
-        return task
+    tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)  # nothing while the run is paused
+    if tasks:
+        return tasks
+    if _run_sql(session, stmts(session).run_state, {"id": run_id}).scalar() == "paused":
+        return []
     if not reap and reap_expired(session, run_id):
-        task = _claim_todo(session, run_id, worker_id, lease_s)
-        if task is not None:
-            return task
+        tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)
+        if tasks:
+            return tasks
     _lock_run(session, run_id)
     # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
-    task = _claim_todo(session, run_id, worker_id, lease_s)
-    if task is not None:
-        return task
+    tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)
+    if tasks:
+        return tasks
     if open_next_minimum(session, run_id) is None:
-        return None
-    return _claim_todo(session, run_id, worker_id, lease_s)
+        return []
+    return _claim_todo(session, run_id, worker_id, lease_s, limit)
+
+
+def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:
+    """Claim the next task (:func:`claim_tasks` with ``limit=1``), or None."""
+    tasks = claim_tasks(session, run_id, worker_id, lease_s, limit=1, reap=reap)
+    return tasks[0] if tasks else None
 
 
 # -- heartbeat, completion, failure, release -----------------------------------------------------
@@ -203,24 +204,43 @@ def _fenced(task: ClaimedTask):
     return (Task.id == task.id, Task.state == "running", Task.lease_token == task.lease_token)
 
 
+def _fence_params(tasks) -> dict:
+    return {"ids": [t.id for t in tasks], "pairs": [(t.id, t.lease_token) for t in tasks]}
+
+
+def heartbeat_many(session: Session, tasks: list[ClaimedTask], lease_s: float) -> set[int]:
+    """Extend the leases of ``tasks``; returns the ids whose lease is still ours."""
+    if not tasks:
+        return set()
+    rows = _run_sql(session, stmts(session).heartbeat_many, {**_fence_params(tasks), "lease_s": float(lease_s)})
+    return set(rows.scalars().all())
+
+
 def heartbeat(session: Session, task: ClaimedTask, lease_s: float) -> bool:
     """Extend the lease; False when the lease is no longer ours."""
-    result = _run_sql(session, stmts(session).heartbeat,
-                      {"task_id": task.id, "token": task.lease_token, "lease_s": float(lease_s)})
-    return result.rowcount == 1
+    return task.id in heartbeat_many(session, [task], lease_s)
+
+
+def fence_done_many(session: Session, tasks: list[ClaimedTask]) -> set[int]:
+    """Mark ``tasks`` done where the fence (id, state='running', our lease token) holds; returns their ids.
+    A task left out lost its lease: the caller must write none of its results."""
+    if not tasks:
+        return set()
+    return set(_run_sql(session, stmts(session).fence_done, _fence_params(tasks)).scalars().all())
 
 
 def fence_done(session: Session, task: ClaimedTask) -> None:
-    """Mark the task done; raises LeaseLost (rolling back the caller's transaction) unless exactly one row
-    matched id, state='running' and our lease token."""
-    result = _run_sql(session, stmts(session).fence_done, {"task_id": task.id, "token": task.lease_token})
-    if result.rowcount != 1:
+    """Mark one task done; raises LeaseLost (rolling back the caller's transaction) unless the fence holds."""
+    if task.id not in fence_done_many(session, [task]):
         raise LeaseLost(f"task {task.id}: lease token {task.lease_token} no longer holds; result abandoned")
 
 
-def mark_minimum_climb_finished(session: Session, minimum_id: int) -> None:
-    """One of the minimum's climb tasks is finished (done or failed); the last one makes it explored."""
-    _run_sql(session, stmts(session).climb_finished, {"minimum_id": minimum_id})
+def mark_climbs_finished(session: Session, counts: dict[int, int]) -> None:
+    """``counts[minimum_id]`` of the minimum's climb tasks finished (done or failed); the last one makes it
+    explored."""
+    if counts:
+        _run_sql(session, stmts(session).climbs_finished,
+                 [{"b_minimum_id": mid, "b_n": n} for mid, n in sorted(counts.items())])
 
 
 def _on_task_failed(session: Session, task: Task) -> None:
@@ -229,7 +249,7 @@ def _on_task_failed(session: Session, task: Task) -> None:
         session.add(StringAttempt(run_id=task.run_id, minimum_id=task.minimum_id, string_index=task.string_index,
                                   seed=task.seed, outcome="task_failed", status="error",
                                   message=(task.last_error or "")[:2000], worker_id=task.worker_id))
-        mark_minimum_climb_finished(session, task.minimum_id)
+        mark_climbs_finished(session, {task.minimum_id: 1})
     elif task.kind == "descend" and task.saddle_id is not None:
         session.execute(update(Saddle).where(Saddle.id == task.saddle_id).values(descent_state="failed")
                         .execution_options(synchronize_session=False))
@@ -252,14 +272,24 @@ def fail_task(session: Session, task: ClaimedTask, error: str) -> str | None:
     return row[0]
 
 
+def release_tasks(session: Session, tasks: list[ClaimedTask]) -> set[int]:
+    """Give claimed tasks back unfinished (shutdown); the claims do not count as attempts. Returns the ids
+    released (a task whose lease was lost is left alone)."""
+    released = set()
+    for task in tasks:  # rare (shutdown only): one fenced statement each
+        result = session.execute(
+            update(Task).where(*_fenced(task))
+            .values(state="todo", attempts=Task.attempts - 1, worker_id=None, lease_expires_at=None)
+            .execution_options(synchronize_session=False)
+        )
+        if result.rowcount == 1:
+            released.add(task.id)
+    return released
+
+
 def release_task(session: Session, task: ClaimedTask) -> bool:
-    """Give a claimed task back unfinished (shutdown); the claim does not count as an attempt."""
-    result = session.execute(
-        update(Task).where(*_fenced(task))
-        .values(state="todo", attempts=Task.attempts - 1, worker_id=None, lease_expires_at=None)
-        .execution_options(synchronize_session=False)
-    )
-    return result.rowcount == 1
+    """Give one claimed task back unfinished (:func:`release_tasks`)."""
+    return task.id in release_tasks(session, [task])
 
 
 # -- workers -------------------------------------------------------------------------------------

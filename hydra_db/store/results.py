@@ -2,9 +2,10 @@
 
 The worker converts engine results into :class:`ClimbRecord` / :class:`DescentRecord` and prepares the new
 state's columns (``dedup.prepare_state``: wrapping, rattlers, contact hash) *before* it opens the transaction;
-:func:`complete_climb` / :func:`complete_descend` then fence the task (exactly one row, else ``LeaseLost``
-rolls everything back), dedup-insert the new state, insert the edge and its path with ``ON CONFLICT DO
-NOTHING``, enqueue follow-up work and record the string attempt, all in one transaction.
+:func:`complete_tasks` then commits a batch of them in one transaction: it fences each task (a task whose
+lease was lost writes nothing), dedup-inserts the new states, inserts edges and paths with ``ON CONFLICT DO
+NOTHING``, enqueues follow-up work and records the string attempts. :func:`complete_climb` and
+:func:`complete_descend` commit a single task and raise ``LeaseLost`` when its fence fails.
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from .arrays import to_bytes
-from .dedup import PreparedState, StateRecord, insert_unique_minimum, insert_unique_saddle
-from .models import Minimum, Run, Saddle
-from .queue import ClaimedTask, enqueue_descend, fence_done, mark_minimum_climb_finished
+from .dedup import PreparedState, StateRecord, insert_unique_minimum_row, insert_unique_saddle_row, prepare_state
+from .models import Run
+from .queue import ClaimedTask, LeaseLost, descend_task_row, fence_done_many, mark_climbs_finished, release_tasks
 from .statements import stmts
 
 
@@ -79,74 +80,171 @@ def path_columns(potential, images: np.ndarray | None, energies: np.ndarray | No
     return to_bytes(imgs), to_bytes(e), int(imgs.shape[0])
 
 
-def _link(session: Session, run_id: int, minimum_id: int, saddle_id: int, barrier: float, half: str, path) -> bool:
-    """Edge minimum--saddle plus its path (minimum first); both ignored if the edge exists."""
+@dataclass
+class Finished:
+    """A computed task waiting for its commit. ``path`` (from :func:`path_columns`, minimum first for a climb,
+    saddle first for a descent) and the record's state (``dedup.prepare_state``) are best prepared before the
+    transaction opens. ``minimum_energy`` (climb: its start minimum) and ``saddle_energy`` (descent: its
+    saddle) are read at claim time; None reads them in the transaction. ``same_as``: this climb stopped
+    early into the saddle found by item ``same_as`` of the same batch (not stored yet when it stopped).
+    ``origin_depth`` (descent: depth of the minimum it started from) is read at claim time too; a depth lowered
+    meanwhile (a shorter path found) is not seen, as depths are not propagated to descendants anyway."""
+
+    task: ClaimedTask
+    record: ClimbRecord | DescentRecord
+    path: tuple | None = None
+    minimum_energy: float | None = None
+    saddle_energy: float | None = None
+    same_as: int | None = None
+    origin_depth: int | None = None
+
+
+@dataclass
+class Completed:
+    """What committing one task did. ``committed`` is False when its lease was lost (nothing was written).
+    Climb: ``outcome`` (models.ATTEMPT_OUTCOMES) and ``state_id`` the saddle; descent: ``state_id`` the
+    minimum (None when the descent failed). ``is_new``: that state was stored by this task. ``released``: not
+    committed but put back to the queue (a climb whose ``same_as`` item lost its lease)."""
+
+    task: ClaimedTask
+    committed: bool
+    released: bool = False
+    outcome: str | None = None
+    state_id: int | None = None
+    is_new: bool = False
+
+
+def _energies(session: Session, stmt, ids) -> dict[int, float]:
+    ids = sorted(set(ids))
+    return dict(session.connection().execute(stmt, {"ids": ids}).all()) if ids else {}
+
+
+def complete_tasks(session: Session, potential, items: list[Finished], *, worker_id: str | None, run: RunInfo,
+                   tol_min: float | None = None, tol_sad: float | None = None) -> list[Completed]:
+    """Commit a batch of finished tasks in the caller's (one) write transaction, in order.
+
+    Each task is fenced (its lease token must still hold, else nothing of it is written). Then, for each
+    task, its new state is dedup-inserted (one candidate query each; on PostgreSQL under the bin locks of all
+    the batch's states, taken first in one ascending pass), and the rows that follow from it -- edges, paths,
+    descent tasks, string attempts, climb counters, saddle descent states -- are collected and
+    written at the end, one multi-row statement per table. ``tol_sad`` is needed for climbs, ``tol_min`` for
+    descents."""
+    from .dedup import energy_bin_keys, lock_keys
+
     sql, conn = stmts(session), session.connection()
-    key = {"run_id": run_id, "minimum_id": minimum_id, "saddle_id": saddle_id}
-    inserted = conn.execute(sql.insert_edge, {**key, "barrier": float(barrier)}).first() is not None
-    if inserted and path is not None:
-        images, energies, n = path
-        conn.execute(sql.insert_path, {**key, "half": half, "images": images, "energies": energies, "n_images": n})
-    return inserted
+    fenced = fence_done_many(session, [it.task for it in items if it.same_as is None])
+    # a climb that stopped into the saddle of an earlier item is written only if that item is; otherwise it goes
+    # back to the queue (its lease still holds), to be recomputed
+    dependent = [it for it in items if it.same_as is not None]
+    if dependent:
+        fenced |= fence_done_many(session, [it.task for it in dependent if items[it.same_as].task.id in fenced])
+        released = release_tasks(session, [it.task for it in dependent if it.task.id not in fenced])
+    else:
+        released = set()
+    live = [it.task.id in fenced for it in items]
+    out = [Completed(task=it.task, committed=ok, released=it.task.id in released) for it, ok in zip(items, live)]
+    todo = [(i, it) for i, it in enumerate(items) if live[i]]
+    climbs = [(i, it) for i, it in todo if it.task.kind == "climb"]
+    descents = [(i, it) for i, it in todo if it.task.kind == "descend"]
+    if climbs and tol_sad is None or descents and tol_min is None:
+        raise ValueError("complete_tasks: tol_sad is needed for climbs and tol_min for descents")
+    for _, it in todo:
+        state = it.record.saddle if it.task.kind == "climb" else it.record.minimum
+        if state is not None:
+            if it.task.kind == "climb":
+                it.record.saddle = prepare_state(potential, state)
+            else:
+                it.record.minimum = prepare_state(potential, state)
+    keys = []
+    for _, it in climbs:
+        if it.record.saddle is not None:
+            keys += energy_bin_keys(run.id, "saddle", it.record.saddle.energy, run.energy_window_sad)
+    for _, it in descents:
+        if it.record.minimum is not None:
+            keys += energy_bin_keys(run.id, "minimum", it.record.minimum.energy, run.energy_window_min)
+    lock_keys(session, keys)
+    minimum_energy = _energies(session, sql.minimum_energies,
+                               [it.task.minimum_id for _, it in climbs if it.minimum_energy is None])
+    saddle_energy = _energies(session, sql.saddle_energies,
+                              [it.task.saddle_id for _, it in descents if it.saddle_energy is None])
+    depths = _energies(session, sql.minimum_depths, [it.task.minimum_id for _, it in descents
+                                                     if it.record.minimum is not None and it.origin_depth is None])
+    edges, paths, new_tasks, attempts, descended = [], [], [], [], []
+    finished_climbs: dict[int, int] = {}
 
+    def link(minimum_id, saddle_id, barrier, half, path):
+        key = {"run_id": run.id, "minimum_id": minimum_id, "saddle_id": saddle_id}
+        edges.append({**key, "barrier": float(barrier)})
+        if path is not None:
+            images, energies, n = path
+            paths.append({**key, "half": half, "images": images, "energies": energies, "n_images": n})
 
-def _run_info(session: Session, run_id: int, run: RunInfo | None) -> RunInfo:
-    return run if run is not None else RunInfo.of(session.get(Run, run_id))
-
-
-def _energy(session: Session, model, row_id: int) -> float:
-    sql = stmts(session)
-    stmt = sql.minimum_energy if model is Minimum else sql.saddle_energy
-    return float(session.connection().execute(stmt, {"id": row_id}).scalar_one())
+    for i, it in todo:
+        task, rec, c = it.task, it.record, out[i]
+        if task.kind == "climb":
+            e_min = it.minimum_energy if it.minimum_energy is not None else minimum_energy[task.minimum_id]
+            outcome, saddle_id = rec.outcome, None
+            if rec.saddle is not None:
+                saddle_id, c.is_new, e_sad = insert_unique_saddle_row(
+                    session, run, potential, rec.saddle, found_from_minimum_id=task.minimum_id, tol=tol_sad,
+                    locked=True)
+                outcome = "new_saddle" if c.is_new else "duplicate"
+                path = it.path if it.path is not None else path_columns(potential, rec.path_images, rec.path_energies)
+                link(task.minimum_id, saddle_id, e_sad - e_min, "climb", path)
+                if c.is_new:
+                    new_tasks.append(descend_task_row(run, saddle_id, task.minimum_id))
+            elif it.same_as is not None:  # its edge is written by the earlier item
+                outcome, saddle_id = "duplicate", out[it.same_as].state_id
+            elif rec.known_saddle_id is not None:  # its edge to this minimum is stored already
+                outcome, saddle_id = "duplicate", int(rec.known_saddle_id)
+            c.outcome, c.state_id = outcome, saddle_id
+            attempts.append(dict(
+                run_id=run.id, minimum_id=task.minimum_id, string_index=task.string_index, seed=task.seed,
+                outcome=outcome, saddle_id=saddle_id, status=str(rec.status)[:64], message=str(rec.message)[:2000],
+                n_cuts=int(rec.n_cuts), steps=int(rec.steps), grad_calls=int(rec.grad_calls), wall_s=float(rec.wall_s),
+                worker_id=worker_id))
+            finished_climbs[task.minimum_id] = finished_climbs.get(task.minimum_id, 0) + 1
+        elif rec.minimum is None:
+            descended.append({"b_id": task.saddle_id, "b_state": "failed", "b_minimum_id": None})
+        else:
+            e_sad = it.saddle_energy if it.saddle_energy is not None else saddle_energy[task.saddle_id]
+            # the depth lowering of a duplicate is done by insert_unique_minimum_row itself
+            mid, c.is_new, e_min = insert_unique_minimum_row(
+                session, run, potential, rec.minimum, depth=int(it.origin_depth if it.origin_depth is not None else depths[task.minimum_id]) + 1,
+                found_by_saddle_id=task.saddle_id, tol=tol_min, locked=True)
+            path = it.path if it.path is not None else path_columns(potential, rec.path_images, rec.path_energies,
+                                                                    reverse=True)
+            link(mid, task.saddle_id, e_sad - e_min, "descent", path)
+            descended.append({"b_id": task.saddle_id, "b_state": "done", "b_minimum_id": mid})
+            c.state_id = mid
+    for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
+                       (sql.insert_attempt, attempts), (sql.saddle_descended, descended)):
+        if rows:
+            conn.execute(stmt, rows)
+    mark_climbs_finished(session, finished_climbs)
+    return out
 
 
 def complete_climb(session: Session, potential, task: ClaimedTask, rec: ClimbRecord, *, worker_id: str | None,
                    tol_sad: float, run: RunInfo | None = None, minimum_energy: float | None = None,
                    path=None) -> tuple[str, int | None]:
-    """Commit one climb task's result: returns ``(outcome, saddle_id)``. ``run``, ``minimum_energy`` and
-    ``path`` (from :func:`path_columns`) may be given to save work inside the transaction."""
-    fence_done(session, task)
-    run = _run_info(session, task.run_id, run)
-    if minimum_energy is None:
-        minimum_energy = _energy(session, Minimum, task.minimum_id)
-    outcome, saddle_id = rec.outcome, None
-    if rec.saddle is not None:
-        saddle = rec.saddle
-        saddle_id, is_new = insert_unique_saddle(session, run, potential, saddle,
-                                                 found_from_minimum_id=task.minimum_id, tol=tol_sad)
-        outcome = "new_saddle" if is_new else "duplicate"
-        saddle_energy = saddle.energy if is_new else _energy(session, Saddle, saddle_id)
-        if path is None:
-            path = path_columns(potential, rec.path_images, rec.path_energies)
-        _link(session, run.id, task.minimum_id, saddle_id, saddle_energy - minimum_energy, "climb", path)
-        if is_new:
-            enqueue_descend(session, run, saddle_id, task.minimum_id)
-    elif rec.known_saddle_id is not None:  # its edge to this minimum is stored already
-        outcome, saddle_id = "duplicate", int(rec.known_saddle_id)
-    session.connection().execute(stmts(session).insert_attempt, dict(
-        run_id=run.id, minimum_id=task.minimum_id, string_index=task.string_index, seed=task.seed, outcome=outcome,
-        saddle_id=saddle_id, status=str(rec.status)[:64], message=str(rec.message)[:2000], n_cuts=int(rec.n_cuts),
-        steps=int(rec.steps), grad_calls=int(rec.grad_calls), wall_s=float(rec.wall_s), worker_id=worker_id))
-    mark_minimum_climb_finished(session, task.minimum_id)
-    return outcome, saddle_id
+    """Commit one climb task's result (:func:`complete_tasks`): returns ``(outcome, saddle_id)``; raises
+    :class:`LeaseLost` when the lease no longer holds."""
+    c = _complete_one(session, potential, Finished(task, rec, path, minimum_energy=minimum_energy),
+                      worker_id=worker_id, run=run, tol_sad=tol_sad)
+    return c.outcome, c.state_id
 
 
 def complete_descend(session: Session, potential, task: ClaimedTask, rec: DescentRecord, *, tol_min: float,
                      run: RunInfo | None = None, path=None) -> tuple[int | None, bool]:
     """Commit one descent: returns ``(minimum_id, is_new)`` (``(None, False)`` when the descent failed)."""
-    fence_done(session, task)
-    run = _run_info(session, task.run_id, run)
-    sql, conn = stmts(session), session.connection()
-    if rec.minimum is None:
-        conn.execute(sql.saddle_descended, {"b_id": task.saddle_id, "b_state": "failed", "b_minimum_id": None})
-        return None, False
-    origin_depth = conn.execute(sql.minimum_depth, {"id": task.minimum_id}).scalar_one()
-    saddle_energy = _energy(session, Saddle, task.saddle_id)
-    mid, is_new = insert_unique_minimum(session, run, potential, rec.minimum, depth=origin_depth + 1,
-                                        found_by_saddle_id=task.saddle_id, tol=tol_min)
-    minimum_energy = rec.minimum.energy if is_new else _energy(session, Minimum, mid)
-    if path is None:
-        path = path_columns(potential, rec.path_images, rec.path_energies, reverse=True)
-    _link(session, run.id, mid, task.saddle_id, saddle_energy - minimum_energy, "descent", path)
-    conn.execute(sql.saddle_descended, {"b_id": task.saddle_id, "b_state": "done", "b_minimum_id": mid})
-    return mid, is_new
+    c = _complete_one(session, potential, Finished(task, rec, path), worker_id=None, run=run, tol_min=tol_min)
+    return c.state_id, c.is_new
+
+
+def _complete_one(session: Session, potential, item: Finished, *, run: RunInfo | None, **kwargs) -> Completed:
+    run = run if run is not None else RunInfo.of(session.get(Run, item.task.run_id))
+    c = complete_tasks(session, potential, [item], run=run, **kwargs)[0]
+    if not c.committed:
+        raise LeaseLost(f"task {item.task.id}: lease token {item.task.lease_token} no longer holds; result abandoned")
+    return c

@@ -11,9 +11,10 @@ from __future__ import annotations
 import functools
 from types import SimpleNamespace
 
-from sqlalchemy import Float, bindparam, case, insert, literal_column, select, update
+from sqlalchemy import Float, Integer, bindparam, case, exists, insert, literal_column, select, text, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
+from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
 from sqlalchemy.orm import Session
 
 from .models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Task, Worker
@@ -31,48 +32,65 @@ def db_now_column(dialect: str):
 
 def _insert_ignore(dialect: str, table, conflict: list[str]):
     ins = (pg_dialect.insert if dialect == "postgresql" else sqlite_dialect.insert)(table)
-    # RETURNING rather than rowcount: with implicit RETURNING the driver's rowcount is not reliable
-    return ins.on_conflict_do_nothing(index_elements=conflict).returning(table.c.id)
+    return ins.on_conflict_do_nothing(index_elements=conflict)
 
 
 @functools.lru_cache(maxsize=4)
 def build(dialect: str) -> SimpleNamespace:
     now = db_now_column(dialect)
     fenced = (T.c.id == bindparam("task_id"), T.c.state == "running", T.c.lease_token == bindparam("token"))
+    # the same fence for several tasks at once: id IN (...) finds the rows by primary key (PostgreSQL does not
+    # use an index for a row-value IN list alone), (id, lease_token) IN ((?, ?), ...) checks each token
+    fenced_many = (T.c.id.in_(bindparam("ids", expanding=True)), T.c.state == "running",
+                   tuple_(T.c.id, T.c.lease_token).in_(bindparam("pairs", expanding=True)))
     # (bind parameters of UPDATE statements may not share a column's name, hence the b_ prefixes)
-    todo = (select(T.c.id).where(T.c.run_id == bindparam("b_run_id"), T.c.state == "todo")
-            .order_by(T.c.priority, T.c.id).limit(1))
+    # one claim takes up to :limit todo tasks in queue order (a worker batches short tasks, worker.py)
+    # (a paused run hands out nothing; checked in the same statement to save a round trip)
+    R = Run.__table__
+    not_paused = exists().where(R.c.id == bindparam("b_run_id"), R.c.state != "paused")
+    todo = (select(T.c.id).where(T.c.run_id == bindparam("b_run_id"), T.c.state == "todo", not_paused)
+            .order_by(T.c.priority, T.c.id).limit(bindparam("b_limit", type_=Integer)))
     if dialect == "postgresql":
         todo = todo.with_for_update(skip_locked=True)
     ns = SimpleNamespace()
     ns.now = now
     ns.claim = (
-        update(T).where(T.c.id == todo.scalar_subquery())
+        update(T).where(T.c.id.in_(todo.scalar_subquery()))
         .values(state="running", attempts=T.c.attempts + 1, lease_token=T.c.lease_token + 1,
                 lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
         .returning(T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id, T.c.string_index,
-                   T.c.seed, T.c.attempts)
+                   T.c.seed, T.c.attempts, T.c.priority)
     )
+    # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
+    # PostgreSQL from using ix_tasks_lease
     ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
-                                      T.c.lease_expires_at < now)
+                                      T.c.lease_expires_at < select(now).scalar_subquery())
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
-    ns.fence_done = update(T).where(*fenced).values(state="done", finished_at=now, lease_expires_at=None)
+    ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
+                         .returning(T.c.id))
+    ns.fence_done = (update(T).where(*fenced_many).values(state="done", finished_at=now, lease_expires_at=None)
+                     .returning(T.c.id))
     ns.worker_beat = (update(W).where(W.c.id == bindparam("worker_id"))
                       .values(last_heartbeat=now, tasks_done=W.c.tasks_done + bindparam("done_delta")))
-    ns.climb_finished = (update(M).where(M.c.id == bindparam("minimum_id"))
-                         .values(climbs_left=M.c.climbs_left - 1,
-                                 explore_state=case((M.c.climbs_left <= 1, "explored"), else_=M.c.explore_state)))
+    # :n of the minimum's climb tasks finished (done or failed); the last one makes it explored
+    n_finished = bindparam("b_n", type_=Integer)
+    ns.climbs_finished = (update(M).where(M.c.id == bindparam("b_minimum_id"))
+                          .values(climbs_left=M.c.climbs_left - n_finished,
+                                  explore_state=case((M.c.climbs_left <= n_finished, "explored"),
+                                                     else_=M.c.explore_state)))
     ns.run_state = select(Run.__table__.c.state).where(Run.__table__.c.id == bindparam("id"))
-    ns.minimum_input = select(M.c.coords, M.c.energy).where(M.c.id == bindparam("id"))
-    ns.saddle_input = select(S.c.coords, S.c.unstable_mode).where(S.c.id == bindparam("id"))
+    # a claimed batch's inputs, one query each for all its minima / saddles
+    ids = bindparam("ids", expanding=True)
+    ns.minimum_inputs = select(M.c.id, M.c.coords, M.c.energy, M.c.depth).where(M.c.id.in_(ids))
+    ns.saddle_inputs = select(S.c.id, S.c.coords, S.c.unstable_mode, S.c.energy).where(S.c.id.in_(ids))
+    ns.minimum_energies = select(M.c.id, M.c.energy).where(M.c.id.in_(ids))
+    ns.minimum_depths = select(M.c.id, M.c.depth).where(M.c.id.in_(ids))
+    ns.saddle_energies = select(S.c.id, S.c.energy).where(S.c.id.in_(ids))
     # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it that heads
     # into one of them stops early (engine.climb's known_saddles); ix_edges_minimum serves it
-    ns.known_saddles = (select(S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
+    ns.known_saddles = (select(E.c.minimum_id, S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
                         .join(E, E.c.saddle_id == S.c.id)
-                        .where(E.c.minimum_id == bindparam("id")).order_by(S.c.id))
-    ns.minimum_energy = select(M.c.energy).where(M.c.id == bindparam("id"))
-    ns.minimum_depth = select(M.c.depth).where(M.c.id == bindparam("id"))
-    ns.saddle_energy = select(S.c.energy).where(S.c.id == bindparam("id"))
+                        .where(E.c.minimum_id.in_(ids)).order_by(E.c.minimum_id, S.c.id))
     ns.lower_depth = (update(M).where(M.c.id == bindparam("b_id"), M.c.depth > bindparam("b_depth"))
                       .values(depth=bindparam("b_depth")))
     ns.saddle_descended = update(S).where(S.c.id == bindparam("b_id")).values(
@@ -80,19 +98,27 @@ def build(dialect: str) -> SimpleNamespace:
     ns.candidates = {}
     ns.insert_state = {}
     for table in (M, S):
-        ns.candidates[table.name] = select(table.c.id, table.c.coords, table.c.rattlers).where(
+        ns.candidates[table.name] = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
             table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
         ns.insert_state[table.name] = insert(table).returning(table.c.id)
-    # the same candidate queries compiled to DB-API SQL (text, parameter order) for SQLite: read through the raw
-    # cursor a row costs half of what a SQLAlchemy result row does (thousands of rows per lookup at 10^5 states)
-    ns.candidates_sqlite = {}
-    if dialect == "sqlite":
+    # the same candidate queries compiled to DB-API SQL (text, parameter order or None for named parameters),
+    # read through the raw cursor: thousands of rows per lookup at 10^5 states, where a SQLAlchemy result row
+    # costs twice a raw one (SQLite) and psycopg's default text format sends bytea as hex (PostgreSQL: the raw
+    # cursor asks for binary results, 6.1 -> 3.7 ms per 1300-row lookup here)
+    ns.candidates_raw = {}
+    compiler = {"sqlite": sqlite_dialect.dialect, "postgresql": pg_psycopg_dialect}.get(dialect)
+    if compiler is not None:
         for name, stmt in ns.candidates.items():
-            compiled = stmt.compile(dialect=sqlite_dialect.dialect())
-            ns.candidates_sqlite[name] = (compiled.string, tuple(compiled.positiontup))
+            compiled = stmt.compile(dialect=compiler())
+            ns.candidates_raw[name] = (compiled.string,
+                                       tuple(compiled.positiontup) if compiled.positional else None)
+    # executed with many rows at once (one round trip); a row whose key exists is skipped
     ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"])
     ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"])
     ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"])
+    # PostgreSQL: transaction advisory locks on the given keys, taken in the array's order (dedup.py)
+    ns.advisory_locks = (text("SELECT pg_advisory_xact_lock(k) FROM unnest(CAST(:keys AS BIGINT[])) AS k")
+                         if dialect == "postgresql" else None)
     ns.insert_attempt = insert(A)
     return ns
 
