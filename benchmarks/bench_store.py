@@ -3,14 +3,16 @@
     /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres]
 
 1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
-   minima opened. Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
+   minima opened, with the default task batching (``--batch-seconds`` 0.2) and, side by side, one task per
+   claim (``batch_s=0``). Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
    state's columns) and database transactions (``db_s`` = claim with inputs + commit of results); the overhead
    is ``db_s / (busy_s + db_s)``. Start-up (spawn, imports, numba cache loading) and idle polling are in
    neither.
 2. **Dedup lookup** (target <= 2 ms): 10^5 minima in one run, coordinates of paper24 shape (48 floats,
    uniform in the unit box), energies drawn from a normal distribution with the mean and spread of the
    paper24 minima the overhead run found (the density of minima per energy sets how many rows the window
-   returns); the energy window is that run's. Timed: ``dedup.find_duplicate`` inside a read transaction for
+   returns); the energy window is that run's, and each row's key (dedup.dedup_key) is its key coordinate.
+   Timed: ``dedup.find_duplicate``, each in its own read transaction, for
    probes that hit (a stored minimum displaced by 1e-3) and probes that miss, with the candidate count.
 3. **Scaling** (target >= 1.8x): ``bench_workers.measure``: tasks per second of 1 and 2 workers on paper24,
    alternating runs into fresh SQLite files; throughput = tasks done / span between the first and last task
@@ -28,7 +30,6 @@ import tempfile
 import time
 import uuid
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -59,21 +60,23 @@ def _pg_schema_url():
     return f"{PG_URL}{sep}options=-csearch_path%3D{schema}", cleanup
 
 
-def _explore(url: str, workers: int, max_minima: int):
+def _explore(url: str, workers: int, max_minima: int, batch_s: float):
     from hydra_db.explore import explore
     from hydra_db.params import HSMParams
     from hydra_db.systems import get_system
 
-    return explore(url, get_system("paper24"), HSMParams(method="fast"), workers=workers, max_minima=max_minima)
+    return explore(url, get_system("paper24"), HSMParams(method="fast"), workers=workers, max_minima=max_minima,
+                   batch_s=batch_s)
 
 
-def overhead(url: str, max_minima: int) -> dict:
-    r = _explore(url, 1, max_minima)
+def overhead(url: str, max_minima: int, batch_s: float) -> dict:
+    r = _explore(url, 1, max_minima, batch_s)
     busy = sum(s.busy_s for s in r.summaries)
     db_s = sum(s.db_s for s in r.summaries)
     done = sum(s.done for s in r.summaries)
     return {
-        "backend": url.split(":")[0], "max_minima": max_minima, "tasks": done, "busy_s": busy, "db_s": db_s,
+        "backend": url.split(":")[0], "batch_s": batch_s, "max_minima": max_minima, "tasks": done, "busy_s": busy,
+        "db_s": db_s,
         "claim_ms_per_task": 1e3 * sum(s.claim_s for s in r.summaries) / done,
         "commit_ms_per_task": 1e3 * sum(s.commit_s for s in r.summaries) / done,
         "engine_ms_per_task": 1e3 * busy / done, "overhead_fraction": db_s / (busy + db_s),
@@ -99,7 +102,7 @@ def dedup_lookup(url: str, energies: np.ndarray, window: float, n_stored: int, n
 
     from hydra_db.store import open_db
     from hydra_db.store.arrays import to_bytes
-    from hydra_db.store.dedup import find_duplicate
+    from hydra_db.store.dedup import dedup_key, find_duplicate, key_dof, key_ranges
     from hydra_db.store.models import Minimum, Run
     from hydra_db.systems import get_system
 
@@ -112,16 +115,19 @@ def dedup_lookup(url: str, energies: np.ndarray, window: float, n_stored: int, n
     rng = np.random.default_rng(0)
     mu, sigma = float(energies.mean()), float(energies.std())
     coords = rng.uniform(size=(n_stored, pot.ndof))
+    no_rattlers = np.zeros(pot.n_particles, dtype=bool)
     e = rng.normal(mu, sigma, size=n_stored)
     t0 = time.perf_counter()
     batch = 5000
     for start in range(0, n_stored, batch):
         rows = [dict(run_id=run_id, energy=float(e[i]), coords=to_bytes(coords[i]), n_particles=pot.n_particles,
                      dim=pot.dim, content_key=i, contact_hash="x", n_rattlers=0, rattlers=bytes(pot.n_particles),
-                     depth=1, explore_state="new", climbs_left=0) for i in range(start, min(n_stored, start + batch))]
+                     dedup_key=dedup_key(pot, coords[i], no_rattlers), depth=1, explore_state="new", climbs_left=0)
+                for i in range(start, min(n_stored, start + batch))]
         db.write(lambda s: s.execute(insert(Minimum), rows))
     fill_s = time.perf_counter() - t0
-    hits, misses, cands = [], [], []
+    keys = coords[:, key_dof(pot)]
+    hits, misses, cands, read = [], [], [], []
     for k in range(n_probes):
         i = int(rng.integers(n_stored))
         if k % 2 == 0:  # a stored minimum, slightly displaced: must be found
@@ -140,11 +146,14 @@ def dedup_lookup(url: str, energies: np.ndarray, window: float, n_stored: int, n
         else:
             misses.append(dt)
         lo, hi = energy - window, energy + window
-        cands.append(int(np.count_nonzero((e >= lo) & (e <= hi))))
+        in_window = (e >= lo) & (e <= hi)
+        cands.append(int(np.count_nonzero(in_window)))
+        (a1, b1), (a2, b2) = key_ranges(pot, x, no_rattlers, 0.01)
+        read.append(int(np.count_nonzero(in_window & (((keys >= a1) & (keys <= b1)) | ((keys >= a2) & (keys <= b2))))))
     db.dispose()
     return {"backend": url.split(":")[0], "stored": n_stored, "window": window, "energy_mean": mu,
             "energy_std": sigma, "fill_s": fill_s, "hit_ms": spread([1e3 * t for t in hits]),
-            "miss_ms": spread([1e3 * t for t in misses]), "candidates": spread(cands)}
+            "miss_ms": spread([1e3 * t for t in misses]), "candidates": spread(cands), "rows_read": spread(read)}
 
 
 def scaling(quick: bool) -> dict:
@@ -176,19 +185,31 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
     _warm_numba_cache()
     result["load_average_before"] = os.getloadavg()
     max_minima = 3 if quick else 8
+    from hydra_db.worker import DEFAULT_BATCH_S
+
     with tempfile.TemporaryDirectory() as tmp:
-        urls = [f"sqlite:///{Path(tmp) / 'overhead.db'}"]
+        backends = ["sqlite"]
         cleanups = []
         if postgres:
             pg, cleanup = _pg_schema_url()
             if pg:
-                urls.append(pg)
+                backends.append("postgresql")
                 cleanups.append(cleanup)
+        urls = [f"sqlite:///{Path(tmp) / 'dedup-energies.db'}"] + ([pg] if len(backends) > 1 else [])
         try:
             result["overhead"] = []
-            for url in urls:
-                result["overhead"].append(overhead(url, max_minima))
-                log(f"overhead {result['overhead'][-1]['backend']}: {100 * result['overhead'][-1]['overhead_fraction']:.1f} %")
+            for k, batch_s in enumerate((DEFAULT_BATCH_S, 0.0)):  # batched (the default) and one task per claim
+                for backend in backends:
+                    if backend == "sqlite":
+                        url = urls[0] if k == 0 else f"sqlite:///{Path(tmp) / f'overhead{k}.db'}"
+                    elif k == 0:
+                        url = pg
+                    else:  # a fresh schema: the first run's schema already holds a finished run
+                        url, cleanup = _pg_schema_url()
+                        cleanups.append(cleanup)
+                    o = overhead(url, max_minima, batch_s)
+                    result["overhead"].append(o)
+                    log(f"overhead {o['backend']} batch_s={batch_s}: {100 * o['overhead_fraction']:.1f} %")
             energies, window = _energies_and_window(urls[0])
             result["dedup"] = []
             n_stored = 20_000 if quick else 100_000
@@ -211,10 +232,13 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
 def table(result: dict) -> str:
     lines = ["| measurement | backend | value | target |", "|---|---|---|---|"]
     for o in result.get("overhead", []):
-        lines.append(f"| DB overhead of worker time ({o['tasks']} tasks, engine {o['engine_ms_per_task']:.1f} ms/task) "
+        how = f"batches of {o['batch_s']:g} s" if o.get("batch_s") else "one task per claim"
+        lines.append(f"| DB overhead of worker time, {how} ({o['tasks']} tasks, engine {o['engine_ms_per_task']:.1f} "
+                     f"ms/task, DB {o['claim_ms_per_task'] + o['commit_ms_per_task']:.2f} ms/task) "
                      f"| {o['backend']} | {100 * o['overhead_fraction']:.1f} % | <= 5 % |")
     for d in result.get("dedup", []):
-        lines.append(f"| dedup lookup, {d['stored']} minima, median {d['candidates']['median']:.0f} candidates "
+        rows = f", {d['rows_read']['median']:.0f} read after the key" if "rows_read" in d else ""
+        lines.append(f"| dedup lookup, {d['stored']} minima, median {d['candidates']['median']:.0f} in the window{rows} "
                      f"| {d['backend']} | hit {d['hit_ms']['median']:.2f} ms, miss {d['miss_ms']['median']:.2f} ms | <= 2 ms |")
     sc = result.get("scaling")
     if sc:

@@ -28,7 +28,6 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
-import numpy as np
 
 from .common import (RESULTS_DIR, fmt, log, markdown_table, prepared, ratio_spread, saddle_error, spread, state_gap,
                      write_json)

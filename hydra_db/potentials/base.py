@@ -89,6 +89,10 @@ class Potential:
         """a - b, taking the minimum image per particle where the box is periodic. Works on (..., ndof)."""
         return np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
 
+    def period(self, dof: int) -> float | None:
+        """The period of coordinate ``dof`` under :meth:`displacement` (None: not periodic)."""
+        return None
+
     def wrap(self, x: np.ndarray) -> np.ndarray:
         """Positions mapped into the primary box (identity for non-periodic systems)."""
         return np.array(x, dtype=np.float64, copy=True)

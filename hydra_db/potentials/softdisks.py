@@ -224,6 +224,9 @@ class SoftDisks(Potential):
             raise HydraInputError(f"positions need a last axis that is a multiple of dim={self.dim}, got shape {shape}")
         return np.tile(self.box, shape[-1] // self.dim)
 
+    def period(self, dof: int) -> float | None:
+        return float(self.box[int(dof) % self.dim]) if self.periodic else None
+
     def displacement(self, a, b) -> np.ndarray:
         """a - b with the minimum image per particle coordinate (periodic); plain difference for walls.
         Works on (..., ndof) arrays, and on (..., k*dim) slices of particles."""

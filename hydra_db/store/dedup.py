@@ -3,8 +3,15 @@
 Two states of one run and kind are duplicates when ``identity.state_distance`` (per-particle minimum image,
 rattlers excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles).
 
-**Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy)`` (on SQLite a
-covering index that also holds the coordinates, read through the raw DB-API cursor); nothing scans a table.
+**Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy, dedup_key)`` (on
+SQLite a covering index that also holds the coordinates; both read through the raw DB-API cursor), narrowed by
+the **key**: ``dedup_key`` is one coordinate (:func:`key_dof`, wrapped into the box) of one particle, NULL in a
+state where that particle is a rattler. If it is a rattler in neither state, two states within ``tol`` have
+keys within ``tol`` of each other (minimum image), since the distance bounds every non-rattler particle's
+displacement; so the candidates are the window's states with a key in ``[key - tol, key + tol]`` (two ranges
+where that wraps) plus those without a key, and all of them when the new state's own key particle is a
+rattler. The index checks the key on its entries, so only those rows are read: at 10^5 paper24-like minima
+about 30 of the window's 1400. Nothing scans a table.
 Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
 the energy difference is *third* order in their distance: writing ``E(b) - E(a)`` as the integral of
 ``grad V . d`` along ``d = b - a`` and applying the trapezoid rule (whose end values are ``<= g |d|``),
@@ -131,6 +138,43 @@ def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, de
     lock_keys(session, energy_bin_keys(run_id, kind, energy, delta))
 
 
+def key_dof(potential) -> int:
+    """The coordinate behind ``dedup_key``: the first coordinate of the first particle with no pinned DOF."""
+    free = np.asarray(potential.free_mask, dtype=bool).reshape(potential.n_particles, potential.dim).all(axis=1)
+    return int(np.argmax(free)) * potential.dim
+
+
+def dedup_key(potential, coords: np.ndarray, rattlers: np.ndarray) -> float | None:
+    """The key column of a state: coordinate :func:`key_dof` (wrapped), None when its particle is a rattler."""
+    k = key_dof(potential)
+    if rattlers[k // potential.dim]:
+        return None
+    x = float(np.asarray(coords, dtype=np.float64)[k])
+    period = potential.period(k)
+    return x % period if period else x
+
+
+def key_ranges(potential, coords: np.ndarray, rattlers: np.ndarray, tol: float):
+    """The two key ranges that hold the key of every keyed state within ``tol`` of ``coords`` (the second one
+    empty unless a periodic range wraps), or None when the key cannot narrow the search (the key particle is
+    a rattler here, or the range covers the whole period)."""
+    key = dedup_key(potential, coords, rattlers)
+    if key is None:
+        return None
+    period = potential.period(key_dof(potential))
+    lo, hi = key - tol, key + tol
+    empty = (1.0, 0.0)
+    if not period:
+        return (lo, hi), empty
+    if 2.0 * tol >= period:
+        return None
+    if lo < 0.0:
+        return (0.0, hi), (lo + period, period)
+    if hi >= period:
+        return (lo, period), (0.0, hi - period)
+    return (lo, hi), empty
+
+
 def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
                    window: float, tol: float, rattlers: np.ndarray | None = None) -> int | None:
     """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none)."""
@@ -145,8 +189,14 @@ def find_duplicate_row(session: Session, model, run_id: int, potential, coords: 
     minimum image, rattlers of either state excluded), computed for all candidates at once."""
     conn, sql = session.connection(), stmts(session)
     params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
-    if model.__tablename__ in sql.candidates_raw and _raw_cursor_ok(conn):
-        text_sql, order = sql.candidates_raw[model.__tablename__]
+    mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
+    ranges = key_ranges(potential, coords, mine, tol)
+    keyed = ranges is not None
+    if keyed:
+        (params["k1lo"], params["k1hi"]), (params["k2lo"], params["k2hi"]) = ranges
+    name = model.__tablename__
+    if (name, keyed) in sql.candidates_raw and _raw_cursor_ok(conn):
+        text_sql, order = sql.candidates_raw[name, keyed]
         dbapi = conn.connection.dbapi_connection  # the session's own connection and transaction
         cursor = dbapi.cursor(binary=True) if conn.dialect.name == "postgresql" else dbapi.cursor()
         try:
@@ -154,14 +204,13 @@ def find_duplicate_row(session: Session, model, run_id: int, potential, coords: 
         finally:
             cursor.close()
     else:
-        rows = conn.execute(sql.candidates[model.__tablename__], params).all()
+        rows = conn.execute((sql.candidates_keyed if keyed else sql.candidates)[name], params).all()
     if not rows:
         return None
     n, dim = potential.n_particles, potential.dim
     stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
     d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(rows), n, dim)
     sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
-    mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
     none = bytes(n)
     theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
     if mine.any() or theirs.any():
@@ -216,6 +265,7 @@ def prepare_state(potential, rec: StateRecord | PreparedState) -> PreparedState:
         "contact_hash": contact_hash(potential, coords),
         "n_rattlers": int(np.count_nonzero(mask)),
         "rattlers": pack_mask(mask),
+        "dedup_key": dedup_key(potential, coords, mask),
         "content_key": content_key(coords),
         "unstable_mode": None if rec.unstable_mode is None else to_bytes(rec.unstable_mode),
     }

@@ -35,7 +35,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: dedup_key on minima and saddles
 
 # Enumerations stored as short strings (portable across SQLite and PostgreSQL).
 RUN_STATES = ("running", "paused", "done")
@@ -117,6 +117,8 @@ class Minimum(Base):
     contact_hash: Mapped[str] = mapped_column(String(64))
     n_rattlers: Mapped[int] = mapped_column(Integer, default=0)
     rattlers: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # uint8 per particle, 1 = rattler
+    # one coordinate of the key particle (dedup.dedup_key), NULL when it is a rattler: narrows the dedup candidates
+    dedup_key: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     eigenvalues: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # lowest, ascending
     n_negative: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     n_zero: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
@@ -129,12 +131,14 @@ class Minimum(Base):
     created_at: Mapped[dt.datetime] = _created_at()
 
     __table_args__ = (
-        # the dedup candidates (energy window) on SQLite: a covering index, so the window is one sequential
-        # index range instead of a table lookup per candidate (2.2 -> 1.2 us per row measured at 10^5 minima),
-        # at the price of a second copy of the coordinates; PostgreSQL keeps a plain index (its index tuples
-        # are limited to ~2.7 kB, which the coordinates of ~170 disks already exceed)
-        Index("ix_minima_run_energy", "run_id", "energy").ddl_if(dialect="postgresql"),
-        Index("ix_minima_run_energy_cover", "run_id", "energy", "id", "coords", "rattlers").ddl_if(dialect="sqlite"),
+        # the dedup candidates: an energy range, filtered on dedup_key inside the index (dedup.py), so only the
+        # few rows near the key are read. On SQLite a covering index, so the range is one sequential index walk
+        # with no table lookup (2.2 -> 1.2 us per row measured at 10^5 minima), at the price of a second copy of
+        # the coordinates; PostgreSQL keeps a plain index (its index tuples are limited to ~2.7 kB, which the
+        # coordinates of ~170 disks already exceed)
+        Index("ix_minima_run_energy", "run_id", "energy", "dedup_key").ddl_if(dialect="postgresql"),
+        Index("ix_minima_run_energy_cover", "run_id", "energy", "dedup_key", "id", "coords", "rattlers")
+        .ddl_if(dialect="sqlite"),
         Index("ix_minima_open_bfs", "run_id", "explore_state", "depth", "id"),
         Index("ix_minima_open_energy", "run_id", "explore_state", "energy", "id"),
         Index("ix_minima_run_hash", "run_id", "contact_hash"),
@@ -153,6 +157,7 @@ class Saddle(Base):
     contact_hash: Mapped[str] = mapped_column(String(64))
     n_rattlers: Mapped[int] = mapped_column(Integer, default=0)
     rattlers: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # uint8 per particle, 1 = rattler
+    dedup_key: Mapped[Optional[float]] = mapped_column(Float, nullable=True)  # see Minimum
     eigenvalues: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)
     n_negative: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     n_zero: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
@@ -164,8 +169,9 @@ class Saddle(Base):
     created_at: Mapped[dt.datetime] = _created_at()
 
     __table_args__ = (
-        Index("ix_saddles_run_energy", "run_id", "energy").ddl_if(dialect="postgresql"),  # see Minimum
-        Index("ix_saddles_run_energy_cover", "run_id", "energy", "id", "coords", "rattlers").ddl_if(dialect="sqlite"),
+        Index("ix_saddles_run_energy", "run_id", "energy", "dedup_key").ddl_if(dialect="postgresql"),  # see Minimum
+        Index("ix_saddles_run_energy_cover", "run_id", "energy", "dedup_key", "id", "coords", "rattlers")
+        .ddl_if(dialect="sqlite"),
         Index("ix_saddles_run_hash", "run_id", "contact_hash"),
         Index("ix_saddles_run_id", "run_id", "id"),
     )

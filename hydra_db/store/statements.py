@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, bindparam, case, exists, insert, literal_column, select, text, tuple_, update
+from sqlalchemy import Float, Integer, bindparam, case, exists, insert, literal_column, select, text, tuple_, union_all, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -97,9 +97,18 @@ def build(dialect: str) -> SimpleNamespace:
         descent_state=bindparam("b_state"), descent_minimum_id=bindparam("b_minimum_id"))
     ns.candidates = {}
     ns.insert_state = {}
+    ns.candidates_keyed = {}
     for table in (M, S):
-        ns.candidates[table.name] = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
+        window = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
             table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
+        ns.candidates[table.name] = window
+        # the window narrowed by the key (dedup.py): two key ranges (a periodic range may wrap) and the states
+        # without a key, as simple conditions the index checks on its entries before any row is read
+        key = table.c.dedup_key
+        ns.candidates_keyed[table.name] = union_all(
+            window.where(key >= bindparam("k1lo"), key <= bindparam("k1hi")),
+            window.where(key >= bindparam("k2lo"), key <= bindparam("k2hi")),
+            window.where(key.is_(None)))
         ns.insert_state[table.name] = insert(table).returning(table.c.id)
     # the same candidate queries compiled to DB-API SQL (text, parameter order or None for named parameters),
     # read through the raw cursor: thousands of rows per lookup at 10^5 states, where a SQLAlchemy result row
@@ -108,10 +117,11 @@ def build(dialect: str) -> SimpleNamespace:
     ns.candidates_raw = {}
     compiler = {"sqlite": sqlite_dialect.dialect, "postgresql": pg_psycopg_dialect}.get(dialect)
     if compiler is not None:
-        for name, stmt in ns.candidates.items():
-            compiled = stmt.compile(dialect=compiler())
-            ns.candidates_raw[name] = (compiled.string,
-                                       tuple(compiled.positiontup) if compiled.positional else None)
+        for keyed, statements in ((False, ns.candidates), (True, ns.candidates_keyed)):
+            for name, stmt in statements.items():
+                compiled = stmt.compile(dialect=compiler())
+                ns.candidates_raw[name, keyed] = (compiled.string,
+                                                  tuple(compiled.positiontup) if compiled.positional else None)
     # executed with many rows at once (one round trip); a row whose key exists is skipped
     ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"])
     ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"])

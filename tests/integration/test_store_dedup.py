@@ -76,9 +76,10 @@ def test_copies_of_one_minimum_fall_inside_the_window():
 
 
 def test_batched_distance_equals_identity_state_distance(sqlite_url):
-    """find_duplicate's vectorized distance is identity.state_distance (minimum image, rattlers excluded)."""
+    """find_duplicate's vectorized distance is identity.state_distance (minimum image, rattlers excluded), and
+    the key that narrows the candidates (stored as prepare_state stores it) never hides a duplicate."""
     from hydra_db.identity import state_distance
-    from hydra_db.store.dedup import find_duplicate, pack_mask
+    from hydra_db.store.dedup import dedup_key, find_duplicate, pack_mask
 
     system = get_system("disks", n=16, phi=0.9, seed=1)  # a random packing: half its disks are rattlers
     pot = system.potential
@@ -96,7 +97,8 @@ def test_batched_distance_equals_identity_state_distance(sqlite_url):
         def store(s):
             s.query(Minimum).delete()
             s.add(Minimum(run_id=run_id, energy=0.0, coords=np.asarray(y).tobytes(), n_particles=pot.n_particles,
-                          dim=pot.dim, content_key=0, contact_hash="", rattlers=pack_mask(mask), depth=0))
+                          dim=pot.dim, content_key=0, contact_hash="", rattlers=pack_mask(mask), depth=0,
+                          dedup_key=dedup_key(pot, pot.wrap(y), mask)))
 
         db.write(store)
         for tol in (expected * 0.999, expected * 1.001):
@@ -238,4 +240,53 @@ def test_status_and_pages_after_workflow(db_url):
         np.testing.assert_allclose(e["path"][-1], [0.4, 0.0])
         assert e["path_energies"][-1] == pytest.approx(0.7)
         assert e["barrier"] == pytest.approx(0.7 - mins[e["minimum_id"]]["energy"])
+    db.dispose()
+
+
+def test_key_ranges_wrap_at_the_box_edge_and_step_aside_for_rattlers():
+    """The key of a state within tol lies in key_ranges (periodic: the ranges wrap); a rattling key particle
+    or a tolerance as wide as the box turns the key off."""
+    from hydra_db.store.dedup import dedup_key, key_dof, key_ranges
+
+    pot = get_system("paper24").potential  # particle 0 is pinned: the key is particle 1's x
+    k = key_dof(pot)
+    assert k == pot.dim and pot.period(k) == 1.0
+    none = np.zeros(pot.n_particles, dtype=bool)
+    x = np.array(get_system("paper24").start, dtype=float)
+    for xk, expected in ((0.5, ((0.49, 0.51), (1.0, 0.0))), (0.004, ((0.0, 0.014), (0.994, 1.0))),
+                         (0.995, ((0.985, 1.0), (0.0, 0.005)))):
+        x[k] = xk
+        got = key_ranges(pot, x, none, 0.01)
+        assert np.allclose(np.ravel(got), np.ravel(expected)), (xk, got)
+    x[k] = 1.003  # unwrapped input: the key is wrapped
+    assert dedup_key(pot, x, none) == pytest.approx(0.003)
+    rattling = none.copy()
+    rattling[k // pot.dim] = True
+    assert dedup_key(pot, x, rattling) is None and key_ranges(pot, x, rattling, 0.01) is None
+    assert key_ranges(pot, x, none, 0.6) is None
+    pot2 = get_system("paper2d").potential  # not periodic: one plain range
+    assert key_ranges(pot2, np.array([-2.5, 0.3]), np.zeros(1, dtype=bool), 0.1) == ((-2.6, -2.4), (1.0, 0.0))
+
+
+def test_duplicate_across_the_box_edge_is_found_through_the_key(db_url):
+    """The issue's example: the key particle at x = 0.999 in the stored state and 0.001 in the new one (same
+    state otherwise) is a duplicate. (Stored states whose key particle rattles, with no key, are in
+    test_batched_distance_equals_identity_state_distance.)"""
+    from hydra_db.store.dedup import StateRecord, insert_unique_minimum
+
+    db = open_db(db_url, create=True)
+    pot = get_system("paper24").potential
+    run_id = make_run(db, n_minima=0)
+    run = _run(run_id, window=1e-3)
+    x = np.array(get_system("paper24").start, dtype=float)
+    x[2] = 0.999
+    a, new_a = db.write(insert_unique_minimum, run, pot, StateRecord(coords=x, energy=0.25), depth=0, tol=TOL)
+    y = x.copy()
+    y[2] = 0.001
+    b, new_b = db.write(insert_unique_minimum, run, pot, StateRecord(coords=y, energy=0.25), depth=0, tol=TOL)
+    assert new_a and not new_b and b == a
+    z = x.copy()
+    z[2] = 0.5  # far: a new state
+    c, new_c = db.write(insert_unique_minimum, run, pot, StateRecord(coords=z, energy=0.25), depth=0, tol=TOL)
+    assert new_c
     db.dispose()

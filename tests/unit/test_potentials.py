@@ -10,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hydra_db.errors import HydraInputError
-from hydra_db.potentials.analytic import MullerBrown, Paper2D
 from hydra_db.potentials.softdisks import SoftDisks, check_positions
 from hydra_db.systems import get_system
 
