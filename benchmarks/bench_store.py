@@ -3,8 +3,8 @@
     /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres]
 
 1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
-   minima opened, with the default task batching (``--batch-seconds`` 0.2) and, side by side, one task per
-   claim (``batch_s=0``). Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
+   minima opened, with the default task batching (``--batch-seconds`` 0.2 s on SQLite, 0.5 s on PostgreSQL)
+   and, side by side, one task per claim (``batch_s=0``). Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
    state's columns) and database transactions (``db_s`` = claim with inputs + commit of results); the overhead
    is ``db_s / (busy_s + db_s)``. Start-up (spawn, imports, numba cache loading) and idle polling are in
    neither.
@@ -74,8 +74,13 @@ def overhead(url: str, max_minima: int, batch_s: float) -> dict:
     busy = sum(s.busy_s for s in r.summaries)
     db_s = sum(s.db_s for s in r.summaries)
     done = sum(s.done for s in r.summaries)
+    from hydra_db.worker import DEFAULT_BATCH_S
+
+    backend = url.split(":")[0]
+    if batch_s is None:
+        batch_s = DEFAULT_BATCH_S["sqlite" if backend == "sqlite" else "postgresql"]
     return {
-        "backend": url.split(":")[0], "batch_s": batch_s, "max_minima": max_minima, "tasks": done, "busy_s": busy,
+        "backend": backend, "batch_s": batch_s, "max_minima": max_minima, "tasks": done, "busy_s": busy,
         "db_s": db_s,
         "claim_ms_per_task": 1e3 * sum(s.claim_s for s in r.summaries) / done,
         "commit_ms_per_task": 1e3 * sum(s.commit_s for s in r.summaries) / done,
@@ -185,8 +190,6 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
     _warm_numba_cache()
     result["load_average_before"] = os.getloadavg()
     max_minima = 3 if quick else 8
-    from hydra_db.worker import DEFAULT_BATCH_S
-
     with tempfile.TemporaryDirectory() as tmp:
         backends = ["sqlite"]
         cleanups = []
@@ -198,7 +201,7 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
         urls = [f"sqlite:///{Path(tmp) / 'dedup-energies.db'}"] + ([pg] if len(backends) > 1 else [])
         try:
             result["overhead"] = []
-            for k, batch_s in enumerate((DEFAULT_BATCH_S, 0.0)):  # batched (the default) and one task per claim
+            for k, batch_s in enumerate((None, 0.0)):  # batched (the backend's default) and one task per claim
                 for backend in backends:
                     if backend == "sqlite":
                         url = urls[0] if k == 0 else f"sqlite:///{Path(tmp) / f'overhead{k}.db'}"

@@ -31,7 +31,7 @@ from .store.dedup import StateRecord, energy_window
 from .store.queue import expire_dead_local_workers, run_finished
 from .store.read import run_status
 from .store.runs import KEEP, check_compatible, create_run, lock_run_creation, select_run, update_stop_rules
-from .worker import DEFAULT_BATCH_S, DEFAULT_LEASE_S, WorkerSummary, run_worker, check_batch_s
+from .worker import DEFAULT_LEASE_S, WorkerSummary, check_batch_s, run_worker
 
 
 @dataclass
@@ -137,11 +137,11 @@ def _progress_line(st: dict[str, Any], wall: float) -> str:
 def explore(db_url: str, system, params: HSMParams | None = None, *, workers: int | None = None,
             run_id: int | None = None, seed: int | None = None, order: Any = KEEP, max_minima: Any = KEEP,
             max_energy: Any = KEEP, max_depth: Any = KEEP, lease_s: float = DEFAULT_LEASE_S, max_attempts: int = 3,
-            batch_s: float = DEFAULT_BATCH_S, progress: bool = False, poll_s: float = 0.5,
+            batch_s: float | None = None, progress: bool = False, poll_s: float = 0.5,
             executor_factory: Callable | None = None) -> ExploreResult:
     """Explore ``system`` into the database at ``db_url`` with ``workers`` local processes (default: CPU
     count) until the run is finished; resumes an existing run. ``KEEP`` leaves a stored stop rule as it is;
-    ``None`` removes a limit. ``batch_s``: seconds of computation a worker claims at once (run_worker)."""
+    ``None`` removes a limit. ``batch_s``: seconds of computation a worker claims at once (run_worker; None: the backend's default)."""
     params = HSMParams() if params is None else params
     check_batch_s(batch_s, lease_s)  # before anything is written
     if workers is None:

@@ -54,11 +54,13 @@ from .store.runs import select_run
 from .store.statements import stmts
 
 DEFAULT_LEASE_S = 120.0
-# Seconds of computation claimed at once: a paper24 string takes ~12 ms and a claim plus commit ~1.5 ms on
-# SQLite and ~8 ms on PostgreSQL, so single tasks spend 10-30 % of the time in the database; batches of
-# ~0.2 s bring that under 5 % (benchmarks/bench_store.py) and still leave a minimum's 24 strings to several
-# batches, so a second worker does not wait for the first one's minimum.
-DEFAULT_BATCH_S = 0.2
+# Seconds of computation claimed at once, per backend (``batch_s=None``): a paper24 string takes ~12 ms and a
+# claim plus commit ~1.5 ms on SQLite and ~8 ms on PostgreSQL over loopback here, so single tasks spend 10-30 %
+# of the time in the database. Batches of ~0.2 s bring SQLite to ~3.5 % and still leave a minimum's 24
+# strings to a few batches, so a second worker does not wait for the first one's minimum; a PostgreSQL round
+# trip costs several times more (and more again across a network), so its batches are larger
+# (benchmarks/bench_store.py).
+DEFAULT_BATCH_S = {"sqlite": 0.2, "postgresql": 0.5}
 MAX_BATCH = 64
 
 # Engine status -> string-attempt outcome (models.ATTEMPT_OUTCOMES); `converged` becomes new_saddle or
@@ -246,11 +248,11 @@ def _commit_and_claim(session, potential, params: HSMParams, info: RunInfo, work
     return completed, released, inputs
 
 
-def check_batch_s(batch_s: float, lease_s: float) -> None:
-    """A batch must fit well inside a lease: 0 <= batch_s <= lease_s / 4 (and lease_s > 0)."""
+def check_batch_s(batch_s: float | None, lease_s: float) -> None:
+    """A batch must fit well inside a lease: 0 <= batch_s <= lease_s / 4 (and lease_s > 0); None: the default."""
     if not (lease_s > 0):
         raise HydraInputError(f"--lease must be > 0 seconds, got {lease_s!r}")
-    if not (0 <= batch_s <= lease_s / 4):
+    if batch_s is not None and not (0 <= batch_s <= lease_s / 4):
         raise HydraInputError(f"--batch-seconds must be between 0 and a quarter of the lease ({lease_s / 4:g} s), "
                               f"got {batch_s!r}")
 
@@ -301,14 +303,14 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                heartbeat_s: float | None = None, poll_s: float = 0.5, exit_when_done: bool = True,
                max_tasks: int | None = None, idle_timeout_s: float | None = None,
                executor_factory: Callable[[object, HSMParams], Executor] | None = None,
-               stop: Callable[[], bool] | None = None, batch_s: float = DEFAULT_BATCH_S,
+               stop: Callable[[], bool] | None = None, batch_s: float | None = None,
                max_batch: int = MAX_BATCH) -> WorkerSummary:
     """Work on one run until it is finished (a stop rule holds and nothing is in flight), ``max_tasks`` tasks
     are done, ``stop()`` returns True, or a signal arrives. Returns counters of what this worker did.
 
     Short tasks are claimed in batches of about ``batch_s`` seconds of computation (at most ``max_batch``
     tasks; :class:`BatchSizer`); each batch's results are committed in the same transaction that claims the
-    next batch. ``batch_s=0`` claims one task at a time."""
+    next batch. ``batch_s=0`` claims one task at a time; None takes the backend's default (DEFAULT_BATCH_S)."""
     from .systems import system_from_spec
 
     check_batch_s(batch_s, lease_s)
@@ -316,6 +318,8 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         raise HydraInputError(f"max_batch must be an integer >= 1, got {max_batch!r}")
     db = open_db(db_url, create=False, write=True)
     try:
+        if batch_s is None:
+            batch_s = DEFAULT_BATCH_S["sqlite" if db.is_sqlite else "postgresql"]
         run = db.read(select_run, run_id)
         if run is None:
             raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")

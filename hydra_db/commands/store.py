@@ -77,8 +77,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None, help="run seed (new runs: 0); every string's seed derives from it")
     p.add_argument("--lease", type=float, default=None, metavar="SECONDS", help="task lease (default 120 s)")
     p.add_argument("--batch-seconds", type=float, default=None, metavar="SECONDS", dest="batch_s",
-                   help="claim short tasks in batches of about this much computation (default 0.2 s; 0: one task "
-                        "at a time); larger batches cut database round trips, e.g. to a remote PostgreSQL")
+                   help="claim short tasks in batches of about this much computation (default 0.2 s on SQLite, 0.5 s "
+                        "on PostgreSQL; 0: one task at a time); larger batches cut database round trips, e.g. to "
+                        "a PostgreSQL server across a network")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_explore)
 
@@ -89,8 +90,9 @@ def register(subparsers) -> None:
     _add_run_arg(p)
     p.add_argument("--lease", type=float, default=None, metavar="SECONDS", help="task lease (default 120 s)")
     p.add_argument("--batch-seconds", type=float, default=None, metavar="SECONDS", dest="batch_s",
-                   help="claim short tasks in batches of about this much computation (default 0.2 s; 0: one task "
-                        "at a time); larger batches cut database round trips, e.g. to a remote PostgreSQL")
+                   help="claim short tasks in batches of about this much computation (default 0.2 s on SQLite, 0.5 s "
+                        "on PostgreSQL; 0: one task at a time); larger batches cut database round trips, e.g. to "
+                        "a PostgreSQL server across a network")
     p.add_argument("--max-tasks", type=_positive_int, default=None, help="stop after this many tasks")
     p.add_argument("--wait", action="store_true", help="keep polling when the run is finished (for new work)")
     p.set_defaults(func=cmd_worker)
@@ -167,7 +169,7 @@ def cmd_explore(args) -> int:
     from ..explore import explore
     from ..store import open_db
     from ..store.runs import KEEP, select_run
-    from ..worker import DEFAULT_BATCH_S, DEFAULT_LEASE_S
+    from ..worker import DEFAULT_LEASE_S
 
     db = open_db(args.db, create=True, write=True)
     try:
@@ -180,7 +182,7 @@ def cmd_explore(args) -> int:
         stop["max_minima"] = NEW_RUN_MAX_MINIMA
     result = explore(args.db, system, params, workers=args.workers, run_id=args.run, seed=args.seed,
                      lease_s=args.lease or DEFAULT_LEASE_S, progress=not args.quiet,
-                     batch_s=DEFAULT_BATCH_S if args.batch_s is None else args.batch_s, **stop)
+                     batch_s=args.batch_s, **stop)
     st = result.status
     state = "finished" if result.finished else "stopped (run `explore` again to resume)"
     print(f"run {result.run_id}: {state}; {st['minima']['total']} minima ({st['minima']['explored']} explored), "
@@ -189,7 +191,7 @@ def cmd_explore(args) -> int:
 
 
 def cmd_worker(args) -> int:
-    from ..worker import DEFAULT_BATCH_S, DEFAULT_LEASE_S, run_worker
+    from ..worker import DEFAULT_LEASE_S, run_worker
 
     from ..store.runs import check_compatible
     from ..systems import system_from_spec
@@ -200,7 +202,7 @@ def cmd_worker(args) -> int:
     system = system_from_args(args) if _system_given(args) else system_from_spec(run.system_spec)
     check_compatible(run, system, params_from_args(args, base=_params_of(run)))
     summary = run_worker(args.db, run.id, lease_s=args.lease or DEFAULT_LEASE_S, max_tasks=args.max_tasks,
-                         batch_s=DEFAULT_BATCH_S if args.batch_s is None else args.batch_s,
+                         batch_s=args.batch_s,
                          exit_when_done=not args.wait)
     print(f"worker {summary.worker_id}: {summary.done} tasks done, {summary.failed_attempts} failed attempts, "
           f"{summary.abandoned} abandoned (lease lost), stopped: {summary.stopped_by}")

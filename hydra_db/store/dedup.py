@@ -187,9 +187,16 @@ def find_duplicate_row(session: Session, model, run_id: int, potential, coords: 
     """``(id, energy)`` of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none);
     candidates from the indexed energy range only. The distance is identity.state_distance's (per-particle
     minimum image, rattlers of either state excluded), computed for all candidates at once."""
+    mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
+    best = _closest_stored(session, model, run_id, potential, coords, energy, window, tol, mine)
+    return None if best is None else best[:2]
+
+
+def _closest_stored(session: Session, model, run_id: int, potential, coords, energy: float, window: float,
+                    tol: float, mine: np.ndarray) -> tuple[int, float, float] | None:
+    """``(id, energy, distance)`` of the closest stored candidate within ``tol``, or None."""
     conn, sql = session.connection(), stmts(session)
     params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
-    mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
     ranges = key_ranges(potential, coords, mine, tol)
     keyed = ranges is not None
     if keyed:
@@ -207,17 +214,60 @@ def find_duplicate_row(session: Session, model, run_id: int, potential, coords: 
         rows = conn.execute((sql.candidates_keyed if keyed else sql.candidates)[name], params).all()
     if not rows:
         return None
-    n, dim = potential.n_particles, potential.dim
+    n = potential.n_particles
     stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
-    d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(rows), n, dim)
-    sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
     none = bytes(n)
     theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
-    if mine.any() or theirs.any():
-        sq = np.where(mine[None, :] | theirs.astype(bool), 0.0, sq)
-    dist = np.sqrt(sq.sum(axis=1))
+    dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
     k = int(np.argmin(dist))
-    return (int(rows[k][0]), float(rows[k][3])) if dist[k] <= tol else None
+    return (int(rows[k][0]), float(rows[k][3]), float(dist[k])) if dist[k] <= tol else None
+
+
+def _distances(potential, coords: np.ndarray, mine: np.ndarray, stored: np.ndarray, theirs: np.ndarray) -> np.ndarray:
+    """identity.state_distance from ``coords`` to each row of ``stored`` (k, ndof): per-particle minimum image,
+    the rattlers of either state (``mine`` (n,), ``theirs`` (k, n)) excluded."""
+    n, dim = potential.n_particles, potential.dim
+    d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(stored), n, dim)
+    sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
+    if mine.any() or theirs.any():
+        sq = np.where(mine[None, :] | theirs, 0.0, sq)
+    return np.sqrt(sq.sum(axis=1))
+
+
+def store_unique(session: Session, model, run_id: int, potential, states: list["PreparedState"], *, tol: float,
+                 window: float, values: list[dict]) -> list[tuple[int, bool, float]]:
+    """Dedup-insert several states of one kind in the caller's write transaction, which holds their bin locks
+    (PostgreSQL): for each, ``(id, is_new, stored energy)``.
+
+    Each state is looked up among the stored ones (one indexed candidate query) and among the new states of
+    this call before it, and is a duplicate of the closest within ``tol``; the new ones are inserted together,
+    in one multi-row statement, with ``values[j]`` (run-specific columns) added to their columns."""
+    table = model.__table__
+    new: list[int] = []  # indices of the states to insert
+    found: list[tuple] = []  # per state: ("stored", id, energy) or ("new", index into states)
+    for j, st in enumerate(states):
+        best = _closest_stored(session, model, run_id, potential, st.coords, st.energy, window, tol, st.rattlers)
+        near = [i for i in new if abs(states[i].energy - st.energy) <= window]
+        if near:
+            dist = _distances(potential, st.coords, st.rattlers, np.array([states[i].coords for i in near]),
+                              np.array([states[i].rattlers for i in near]))
+            k = int(np.argmin(dist))
+            if dist[k] <= tol and (best is None or dist[k] < best[2]):
+                found.append(("new", near[k]))
+                continue
+        if best is not None:
+            found.append(("stored", best[0], best[1]))
+        else:
+            found.append(("new", j))
+            new.append(j)
+    ids = {}
+    if new:
+        columns = set(table.c.keys())  # (content_key is a minimum's column, unstable_mode a saddle's)
+        rows = [{**{k: v for k, v in states[j].columns.items() if k in columns}, **values[j]} for j in new]
+        inserted = session.connection().execute(stmts(session).insert_states[table.name], rows).scalars().all()
+        ids = dict(zip(new, inserted))
+    return [(f[1], False, f[2]) if f[0] == "stored" else (ids[f[1]], f[1] == j, states[f[1]].energy)
+            for j, f in enumerate(found)]
 
 
 def _raw_cursor_ok(conn) -> bool:
@@ -275,53 +325,37 @@ def prepare_state(potential, rec: StateRecord | PreparedState) -> PreparedState:
 def insert_unique_minimum(session: Session, run, potential, rec: StateRecord | PreparedState, *, depth: int,
                           found_by_saddle_id: int | None = None, tol: float, locked: bool = False) -> tuple[int, bool]:
     """Dedup-insert a minimum inside the caller's write transaction: ``(id, is_new)``. A duplicate reached
-    along a shorter path gets its depth lowered. ``run`` needs ``id`` and ``energy_window_min``."""
-    mid, is_new, _ = insert_unique_minimum_row(session, run, potential, rec, depth=depth,
-                                               found_by_saddle_id=found_by_saddle_id, tol=tol, locked=locked)
-    return mid, is_new
-
-
-def insert_unique_minimum_row(session: Session, run, potential, rec: StateRecord | PreparedState, *, depth: int,
-                              found_by_saddle_id: int | None = None, tol: float,
-                              locked: bool = False) -> tuple[int, bool, float]:
-    """:func:`insert_unique_minimum` returning ``(id, is_new, stored energy)``. ``locked``: the caller
-    already holds the energy-bin locks (``lock_keys`` of ``energy_bin_keys``)."""
+    along a shorter path gets its depth lowered. ``run`` needs ``id`` and ``energy_window_min``; ``locked``:
+    the caller already holds the energy-bin locks (``lock_keys`` of ``energy_bin_keys``)."""
     st = prepare_state(potential, rec)
     if not locked:
         lock_energy_bins(session, run.id, "minimum", st.energy, run.energy_window_min)
-    dup = find_duplicate_row(session, Minimum, run.id, potential, st.coords, st.energy, run.energy_window_min, tol,
-                             rattlers=st.rattlers)
-    sql = stmts(session)
-    if dup is not None:
-        session.connection().execute(sql.lower_depth, {"b_id": dup[0], "b_depth": depth})
-        return dup[0], False, dup[1]
-    values = {k: v for k, v in st.columns.items() if k != "unstable_mode"}
-    values.update(run_id=run.id, depth=depth, explore_state="new", climbs_left=0, opened_seq=None,
-                  found_by_saddle_id=found_by_saddle_id)
-    return session.connection().execute(sql.insert_state["minima"], values).scalar_one(), True, st.energy
+    (mid, is_new, _), = store_unique(session, Minimum, run.id, potential, [st], tol=tol, window=run.energy_window_min,
+                                     values=[minimum_values(run.id, depth, found_by_saddle_id)])
+    if not is_new:
+        session.connection().execute(stmts(session).lower_depth, [{"b_id": mid, "b_depth": depth}])
+    return mid, is_new
+
+
+def minimum_values(run_id: int, depth: int, found_by_saddle_id: int | None) -> dict:
+    """The run-specific columns of a new minimum (store_unique's ``values``)."""
+    return dict(run_id=run_id, depth=depth, explore_state="new", climbs_left=0, opened_seq=None,
+                found_by_saddle_id=found_by_saddle_id)
+
+
+def saddle_values(run_id: int, found_from_minimum_id: int | None) -> dict:
+    """The run-specific columns of a new saddle (store_unique's ``values``)."""
+    return dict(run_id=run_id, found_from_minimum_id=found_from_minimum_id, descent_state="pending",
+                descent_minimum_id=None)
 
 
 def insert_unique_saddle(session: Session, run, potential, rec: StateRecord | PreparedState, *,
                          found_from_minimum_id: int | None, tol: float, locked: bool = False) -> tuple[int, bool]:
     """Dedup-insert a saddle inside the caller's write transaction: ``(id, is_new)``. ``run`` needs ``id``
     and ``energy_window_sad``."""
-    sid, is_new, _ = insert_unique_saddle_row(session, run, potential, rec, found_from_minimum_id=found_from_minimum_id,
-                                              tol=tol, locked=locked)
-    return sid, is_new
-
-
-def insert_unique_saddle_row(session: Session, run, potential, rec: StateRecord | PreparedState, *,
-                             found_from_minimum_id: int | None, tol: float,
-                             locked: bool = False) -> tuple[int, bool, float]:
-    """:func:`insert_unique_saddle` returning ``(id, is_new, stored energy)``; ``locked`` as for minima."""
     st = prepare_state(potential, rec)
     if not locked:
         lock_energy_bins(session, run.id, "saddle", st.energy, run.energy_window_sad)
-    dup = find_duplicate_row(session, Saddle, run.id, potential, st.coords, st.energy, run.energy_window_sad, tol,
-                             rattlers=st.rattlers)
-    if dup is not None:
-        return dup[0], False, dup[1]
-    values = {k: v for k, v in st.columns.items() if k != "content_key"}
-    values.update(run_id=run.id, found_from_minimum_id=found_from_minimum_id, descent_state="pending",
-                  descent_minimum_id=None)
-    return session.connection().execute(stmts(session).insert_state["saddles"], values).scalar_one(), True, st.energy
+    (sid, is_new, _), = store_unique(session, Saddle, run.id, potential, [st], tol=tol, window=run.energy_window_sad,
+                                     values=[saddle_values(run.id, found_from_minimum_id)])
+    return sid, is_new

@@ -117,8 +117,11 @@ def _lock_run(session: Session, run_id: int) -> Run:
 
 
 def open_next_minimum(session: Session, run_id: int) -> int | None:
-    """Enqueue the climb tasks of the next minimum; returns its id, or None if nothing may be opened."""
+    """Enqueue the climb tasks of the next minimum; returns its id, or None if nothing may be opened (or the
+    run is paused)."""
     run = _lock_run(session, run_id)
+    if run.state == "paused":
+        return None
     mid = next_openable_minimum_id(session, run)
     if mid is None:
         return None
@@ -164,33 +167,31 @@ def reap_expired(session: Session, run_id: int) -> int:
 
 def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *, limit: int = 1,
                 reap: bool = True) -> list[ClaimedTask]:
-    """Claim up to ``limit`` tasks of the run in queue order (opening the next minimum if the queue is
-    empty); an empty list when there is nothing to do.
+    """Claim up to ``limit`` tasks of the run in queue order; when the queue holds fewer, the next minima are
+    opened (their climbs enqueued) to fill the batch. An empty list when there is nothing to do.
 
     ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
-    seconds, not on every claim); with an empty todo list expired leases are always reaped first.
+    seconds, not on every claim); with too few todo tasks expired leases are always reaped first.
     A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing."""
     if limit < 1:
         raise ValueError(f"claim limit must be >= 1, got {limit!r}")
     if reap:
         reap_expired(session, run_id)
     tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)  # nothing while the run is paused
-    if tasks:
-        return tasks
-    if _run_sql(session, stmts(session).run_state, {"id": run_id}).scalar() == "paused":
-        return []
-    if not reap and reap_expired(session, run_id):
-        tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)
-        if tasks:
-            return tasks
-    _lock_run(session, run_id)
-    # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
-    tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)
-    if tasks:
-        return tasks
-    if open_next_minimum(session, run_id) is None:
-        return []
-    return _claim_todo(session, run_id, worker_id, lease_s, limit)
+    if len(tasks) < limit and not reap and reap_expired(session, run_id):
+        tasks += _claim_todo(session, run_id, worker_id, lease_s, limit - len(tasks))
+    while len(tasks) < limit:
+        _lock_run(session, run_id)
+        # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
+        more = _claim_todo(session, run_id, worker_id, lease_s, limit - len(tasks))
+        if not more:
+            if open_next_minimum(session, run_id) is None:  # none left, a stop rule holds, or paused
+                break
+            more = _claim_todo(session, run_id, worker_id, lease_s, limit - len(tasks))
+            if not more:
+                break
+        tasks += more
+    return sorted(tasks, key=lambda t: (t.priority, t.id))
 
 
 def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:

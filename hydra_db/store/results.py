@@ -16,8 +16,8 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from .arrays import to_bytes
-from .dedup import PreparedState, StateRecord, insert_unique_minimum_row, insert_unique_saddle_row, prepare_state
-from .models import Run
+from .dedup import PreparedState, StateRecord, minimum_values, prepare_state, saddle_values, store_unique
+from .models import Minimum, Run, Saddle
 from .queue import ClaimedTask, LeaseLost, descend_task_row, fence_done_many, mark_climbs_finished, release_tasks
 from .statements import stmts
 
@@ -123,9 +123,10 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
                    tol_min: float | None = None, tol_sad: float | None = None) -> list[Completed]:
     """Commit a batch of finished tasks in the caller's (one) write transaction, in order.
 
-    Each task is fenced (its lease token must still hold, else nothing of it is written). Then, for each
-    task, its new state is dedup-inserted (one candidate query each; on PostgreSQL under the bin locks of all
-    the batch's states, taken first in one ascending pass), and the rows that follow from it -- edges, paths,
+    Each task is fenced (its lease token must still hold, else nothing of it is written). Then the batch's new
+    states are dedup-inserted, each kind in one pass (``dedup.store_unique``: one candidate query per state,
+    one insert for all new ones; on PostgreSQL under the bin locks of all the batch's states, taken first in
+    one ascending pass), and the rows that follow from them -- edges, paths,
     descent tasks, string attempts, climb counters, saddle descent states -- are collected and
     written at the end, one multi-row statement per table. ``tol_sad`` is needed for climbs, ``tol_min`` for
     descents."""
@@ -169,8 +170,20 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
                               [it.task.saddle_id for _, it in descents if it.saddle_energy is None])
     depths = _energies(session, sql.minimum_depths, [it.task.minimum_id for _, it in descents
                                                      if it.record.minimum is not None and it.origin_depth is None])
-    edges, paths, new_tasks, attempts, descended = [], [], [], [], []
+    edges, paths, new_tasks, attempts, descended, lowered = [], [], [], [], [], []
     finished_climbs: dict[int, int] = {}
+    # the batch's new states, each kind in one pass (store_unique), in the batch's order
+    with_saddle = [(i, it) for i, it in climbs if it.record.saddle is not None]
+    saddles = dict(zip([i for i, _ in with_saddle], store_unique(
+        session, Saddle, run.id, potential, [it.record.saddle for _, it in with_saddle], tol=tol_sad,
+        window=run.energy_window_sad, values=[saddle_values(run.id, it.task.minimum_id) for _, it in with_saddle])))
+    with_minimum = [(i, it) for i, it in descents if it.record.minimum is not None]
+    depth = {i: 1 + int(it.origin_depth if it.origin_depth is not None else depths[it.task.minimum_id])
+             for i, it in with_minimum}
+    minima = dict(zip([i for i, _ in with_minimum], store_unique(
+        session, Minimum, run.id, potential, [it.record.minimum for _, it in with_minimum], tol=tol_min,
+        window=run.energy_window_min,
+        values=[minimum_values(run.id, depth[i], it.task.saddle_id) for i, it in with_minimum])))
 
     def link(minimum_id, saddle_id, barrier, half, path):
         key = {"run_id": run.id, "minimum_id": minimum_id, "saddle_id": saddle_id}
@@ -184,10 +197,8 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
         if task.kind == "climb":
             e_min = it.minimum_energy if it.minimum_energy is not None else minimum_energy[task.minimum_id]
             outcome, saddle_id = rec.outcome, None
-            if rec.saddle is not None:
-                saddle_id, c.is_new, e_sad = insert_unique_saddle_row(
-                    session, run, potential, rec.saddle, found_from_minimum_id=task.minimum_id, tol=tol_sad,
-                    locked=True)
+            if i in saddles:
+                saddle_id, c.is_new, e_sad = saddles[i]
                 outcome = "new_saddle" if c.is_new else "duplicate"
                 path = it.path if it.path is not None else path_columns(potential, rec.path_images, rec.path_energies)
                 link(task.minimum_id, saddle_id, e_sad - e_min, "climb", path)
@@ -204,21 +215,20 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
                 n_cuts=int(rec.n_cuts), steps=int(rec.steps), grad_calls=int(rec.grad_calls), wall_s=float(rec.wall_s),
                 worker_id=worker_id))
             finished_climbs[task.minimum_id] = finished_climbs.get(task.minimum_id, 0) + 1
-        elif rec.minimum is None:
+        elif i not in minima:
             descended.append({"b_id": task.saddle_id, "b_state": "failed", "b_minimum_id": None})
         else:
             e_sad = it.saddle_energy if it.saddle_energy is not None else saddle_energy[task.saddle_id]
-            # the depth lowering of a duplicate is done by insert_unique_minimum_row itself
-            mid, c.is_new, e_min = insert_unique_minimum_row(
-                session, run, potential, rec.minimum, depth=int(it.origin_depth if it.origin_depth is not None else depths[task.minimum_id]) + 1,
-                found_by_saddle_id=task.saddle_id, tol=tol_min, locked=True)
+            mid, c.is_new, e_min = minima[i]
+            if not c.is_new:  # reached along a shorter path: its depth is lowered
+                lowered.append({"b_id": mid, "b_depth": depth[i]})
             path = it.path if it.path is not None else path_columns(potential, rec.path_images, rec.path_energies,
                                                                     reverse=True)
             link(mid, task.saddle_id, e_sad - e_min, "descent", path)
             descended.append({"b_id": task.saddle_id, "b_state": "done", "b_minimum_id": mid})
             c.state_id = mid
     for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
-                       (sql.insert_attempt, attempts), (sql.saddle_descended, descended)):
+                       (sql.insert_attempt, attempts), (sql.saddle_descended, descended), (sql.lower_depth, lowered)):
         if rows:
             conn.execute(stmt, rows)
     mark_climbs_finished(session, finished_climbs)

@@ -78,7 +78,6 @@ def build(dialect: str) -> SimpleNamespace:
                           .values(climbs_left=M.c.climbs_left - n_finished,
                                   explore_state=case((M.c.climbs_left <= n_finished, "explored"),
                                                      else_=M.c.explore_state)))
-    ns.run_state = select(Run.__table__.c.state).where(Run.__table__.c.id == bindparam("id"))
     # a claimed batch's inputs, one query each for all its minima / saddles
     ids = bindparam("ids", expanding=True)
     ns.minimum_inputs = select(M.c.id, M.c.coords, M.c.energy, M.c.depth).where(M.c.id.in_(ids))
@@ -96,7 +95,7 @@ def build(dialect: str) -> SimpleNamespace:
     ns.saddle_descended = update(S).where(S.c.id == bindparam("b_id")).values(
         descent_state=bindparam("b_state"), descent_minimum_id=bindparam("b_minimum_id"))
     ns.candidates = {}
-    ns.insert_state = {}
+    ns.insert_states = {}
     ns.candidates_keyed = {}
     for table in (M, S):
         window = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
@@ -109,7 +108,8 @@ def build(dialect: str) -> SimpleNamespace:
             window.where(key >= bindparam("k1lo"), key <= bindparam("k1hi")),
             window.where(key >= bindparam("k2lo"), key <= bindparam("k2hi")),
             window.where(key.is_(None)))
-        ns.insert_state[table.name] = insert(table).returning(table.c.id)
+        # many rows in one statement, their ids returned in the rows' order
+        ns.insert_states[table.name] = insert(table).returning(table.c.id, sort_by_parameter_order=True)
     # the same candidate queries compiled to DB-API SQL (text, parameter order or None for named parameters),
     # read through the raw cursor: thousands of rows per lookup at 10^5 states, where a SQLAlchemy result row
     # costs twice a raw one (SQLite) and psycopg's default text format sends bytea as hex (PostgreSQL: the raw

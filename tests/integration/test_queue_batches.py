@@ -192,3 +192,37 @@ def test_short_tasks_are_claimed_and_committed_in_batches(sqlite_url, tmp_path):
         event.remove(Engine, "commit", listener)
     assert counts[0.0] >= 12, counts  # a commit of each task (merged with the next claim)
     assert counts[0.2] <= counts[0.0] / 2, counts
+
+
+def test_one_batch_finding_a_state_twice_stores_it_once(db_url):
+    """Two climbs of a batch reach the same new saddle: one row, the second is its duplicate. Two descents of
+    a batch reach the same new minimum: one row, at the lower of the two depths."""
+    from hydra_db.store.results import DescentRecord
+
+    db = open_db(db_url, create=True)
+    run_id = make_run(db, n_strings=3)
+    pot = get_system("paper2d").potential
+    info = _run_info(db, run_id)
+    c0, c1, c2 = db.write(claim_tasks, run_id, "A", 30.0, limit=3)
+    other = StateRecord(coords=np.array([1.0, 0.5]), energy=1.75, eigenvalues=np.array([-1.0, 2.0]), n_negative=1,
+                        n_zero=0, grad_max=0.0, unstable_mode=np.array([1.0, 0.0]))
+    items = [Finished(c0, ClimbRecord(outcome="converged", saddle=_saddle_record())),
+             Finished(c1, ClimbRecord(outcome="converged", saddle=_saddle_record())),
+             Finished(c2, ClimbRecord(outcome="converged", saddle=other))]
+    done = db.write(complete_tasks, pot, items, worker_id="A", run=info, tol_sad=TOL)
+    assert [c.outcome for c in done] == ["new_saddle", "duplicate", "new_saddle"]
+    assert done[0].state_id == done[1].state_id != done[2].state_id
+    assert db.read(lambda s: len(s.execute(select(Saddle)).all())) == 2
+    assert db.read(lambda s: len(s.execute(select(Edge)).all())) == 2  # the repeated edge is written once
+    d0, d1 = db.write(claim_tasks, run_id, "A", 30.0, limit=2)
+    assert d0.kind == d1.kind == "descend"
+    new_min = StateRecord(coords=np.array([2.0, 0.0]), energy=-1.0)
+    items = [Finished(d0, DescentRecord(status="converged", minimum=new_min), origin_depth=3),
+             Finished(d1, DescentRecord(status="converged", minimum=new_min), origin_depth=1)]
+    done = db.write(complete_tasks, pot, items, worker_id="A", run=info, tol_min=TOL)
+    assert [c.is_new for c in done] == [True, False] and done[0].state_id == done[1].state_id
+    m = db.read(lambda s: s.get(Minimum, done[0].state_id))
+    assert m.depth == 2  # 1 + the lower origin depth
+    ends = db.read(lambda s: s.execute(select(Saddle.descent_minimum_id)).scalars().all())
+    assert ends == [m.id, m.id]
+    db.dispose()
