@@ -25,7 +25,7 @@ import numpy as np
 from sqlalchemy import case, exists, func, select, update
 from sqlalchemy.orm import Session
 
-from .models import Minimum, Run, Saddle, StringAttempt, Task, Worker
+from .models import Run, Saddle, StringAttempt, Task, Worker
 from .statements import db_now_column, stmts
 
 PRIORITY_DESCEND = 0  # descents first: they are short and produce the minima that feed the queue
@@ -81,9 +81,10 @@ def _task_row(run, kind: str, key: str, minimum_id, saddle_id, string_index, see
                 last_error=None, finished_at=None)
 
 
-def enqueue_climbs(session: Session, run: Run, minimum: Minimum, n_strings: int) -> None:
+def enqueue_climbs(session: Session, run, minimum_id: int, content_key: int, n_strings: int) -> None:
+    """The minimum's ``n_strings`` climb tasks (``run`` needs ``id``, ``seed`` and ``max_attempts``)."""
     _run_sql(session, stmts(session).insert_task, [_task_row(
-        run, "climb", f"climb:{minimum.id}:{i}", minimum.id, None, i, task_seed(run.seed, minimum.content_key, i),
+        run, "climb", f"climb:{minimum_id}:{i}", minimum_id, None, i, task_seed(run.seed, content_key, i),
         PRIORITY_CLIMB) for i in range(n_strings)])
 
 
@@ -93,27 +94,39 @@ def descend_task_row(run, saddle_id: int, origin_minimum_id: int) -> dict:
 
 
 # -- opening minima ------------------------------------------------------------------------------
-def next_openable_minimum_id(session: Session, run: Run) -> int | None:
-    """The next minimum to explore under the run's order and stop rules, or None."""
+def next_openable_minimum(session: Session, run) -> tuple[int, int] | None:
+    """``(id, content_key)`` of the next minimum to explore under the run's order and stop rules, or None.
+    ``run`` is a Run or a row of statements.run_for_open."""
     if run.max_minima is not None and run.n_opened >= run.max_minima:
         return None
-    q = select(Minimum.id).where(Minimum.run_id == run.id, Minimum.explore_state == "new")
-    if run.max_energy is not None:
-        q = q.where(Minimum.energy <= run.max_energy)
-    if run.max_depth is not None:
-        q = q.where(Minimum.depth <= run.max_depth)
-    if run.explore_order == "energy":
-        q = q.order_by(Minimum.energy, Minimum.id)
-    else:  # bfs: the paper's first-found-first-explored list, by depth from the start
-        q = q.order_by(Minimum.depth, Minimum.id)
-    return session.execute(q.limit(1)).scalar()
+    sql = stmts(session)
+    # bfs: the paper's first-found-first-explored list, by depth from the start; energy: lowest first
+    stmt = sql.next_openable["energy" if run.explore_order == "energy" else "bfs"]
+    row = _run_sql(session, stmt, {"run_id": run.id, "max_energy": run.max_energy, "max_depth": run.max_depth}).first()
+    return None if row is None else (int(row[0]), int(row[1]))
 
 
-def _lock_run(session: Session, run_id: int) -> Run:
-    q = select(Run).where(Run.id == run_id).execution_options(populate_existing=True)
-    if _is_pg(session):
-        q = q.with_for_update()  # serializes opening minima (SQLite: BEGIN IMMEDIATE already did)
-    return session.execute(q).scalar_one()
+def next_openable_minimum_id(session: Session, run) -> int | None:
+    """The id of :func:`next_openable_minimum`, or None."""
+    row = next_openable_minimum(session, run)
+    return None if row is None else row[0]
+
+
+def _lock_run(session: Session, run_id: int):
+    """The run's row (statements.run_for_open), locked on PostgreSQL: that serializes opening minima (SQLite:
+    BEGIN IMMEDIATE already did)."""
+    return _run_sql(session, stmts(session).run_for_open, {"id": run_id}).one()
+
+
+def open_minimum(session: Session, run, minimum_id: int, content_key: int) -> int:
+    """Open one minimum: mark it exploring, count it as the run's next opened minimum and enqueue its climbs.
+    ``run`` (a Run or a run_for_open row) must be locked by the caller. Returns the number of climbs."""
+    n_strings = int(run.params.get("n_strings", 24))
+    sql = stmts(session)
+    _run_sql(session, sql.open_minimum, {"b_id": minimum_id, "b_n": n_strings, "b_seq": run.n_opened})
+    _run_sql(session, sql.count_opened, {"b_id": run.id})
+    enqueue_climbs(session, run, minimum_id, content_key, n_strings)
+    return n_strings
 
 
 def open_next_minimum(session: Session, run_id: int) -> int | None:
@@ -122,18 +135,11 @@ def open_next_minimum(session: Session, run_id: int) -> int | None:
     run = _lock_run(session, run_id)
     if run.state == "paused":
         return None
-    mid = next_openable_minimum_id(session, run)
-    if mid is None:
+    row = next_openable_minimum(session, run)
+    if row is None:
         return None
-    n_strings = int(run.params.get("n_strings", 24))
-    m = session.get(Minimum, mid)
-    m.explore_state = "exploring"
-    m.climbs_left = n_strings
-    m.opened_seq = run.n_opened
-    run.n_opened += 1
-    session.flush()
-    enqueue_climbs(session, run, m, n_strings)
-    return mid
+    open_minimum(session, run, *row)
+    return row[0]
 
 
 # -- claim ---------------------------------------------------------------------------------------
@@ -167,31 +173,54 @@ def reap_expired(session: Session, run_id: int) -> int:
 
 def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *, limit: int = 1,
                 reap: bool = True) -> list[ClaimedTask]:
-    """Claim up to ``limit`` tasks of the run in queue order; when the queue holds fewer, the next minima are
-    opened (their climbs enqueued) to fill the batch. An empty list when there is nothing to do.
+    """Claim up to ``limit`` tasks of the run in queue order, but no more than a fair share of the queue:
+    ``ceil(todo / live workers)``, so one worker's batch never starves the others of a thin queue. When the
+    claim empties the queue, the next minima are opened (their climbs enqueued) and shared the same way to
+    fill the batch. An empty list when there is nothing to do.
 
     ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
-    seconds, not on every claim); with too few todo tasks expired leases are always reaped first.
+    seconds, not on every claim); with an empty queue expired leases are always reaped first.
     A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing."""
     if limit < 1:
         raise ValueError(f"claim limit must be >= 1, got {limit!r}")
     if reap:
         reap_expired(session, run_id)
-    tasks = _claim_todo(session, run_id, worker_id, lease_s, limit)  # nothing while the run is paused
-    if len(tasks) < limit and not reap and reap_expired(session, run_id):
-        tasks += _claim_todo(session, run_id, worker_id, lease_s, limit - len(tasks))
+    tasks: list[ClaimedTask] = []
+    reaped, locked = reap, False
     while len(tasks) < limit:
-        _lock_run(session, run_id)
-        # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
-        more = _claim_todo(session, run_id, worker_id, lease_s, limit - len(tasks))
-        if not more:
-            if open_next_minimum(session, run_id) is None:  # none left, a stop rule holds, or paused
-                break
-            more = _claim_todo(session, run_id, worker_id, lease_s, limit - len(tasks))
-            if not more:
-                break
-        tasks += more
+        want, todo = _fair_share(session, run_id, lease_s, limit - len(tasks))
+        got = _claim_todo(session, run_id, worker_id, lease_s, want) if todo != 0 else []  # none while paused
+        tasks += got
+        if got:
+            if todo is None or len(got) < min(want, todo) or want < todo:
+                break  # the rest of the queue is the other workers' share (or locked by them)
+            continue  # this claim emptied the queue: fill the batch from the next minimum
+        if not reaped:
+            reaped = True
+            if reap_expired(session, run_id):
+                continue
+        if not locked:
+            _lock_run(session, run_id)
+            locked = True
+            # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
+            got = _claim_todo(session, run_id, worker_id, lease_s, _fair_share(session, run_id, lease_s,
+                                                                               limit - len(tasks))[0])
+            if got:
+                tasks += got
+                continue
+        if open_next_minimum(session, run_id) is None:  # none left, a stop rule holds, or paused
+            break
     return sorted(tasks, key=lambda t: (t.priority, t.id))
+
+
+def _fair_share(session: Session, run_id: int, lease_s: float, limit: int) -> tuple[int, int | None]:
+    """``(tasks to claim, todo tasks)``: at most ``limit`` and at most ``ceil(todo / live workers)``, where a
+    live worker has stamped its row within the lease (heartbeats come every quarter lease). A single task
+    needs no count: ``(1, None)``."""
+    if limit <= 1:
+        return 1, None
+    todo, workers = _run_sql(session, stmts(session).queue_load, {"run_id": run_id, "since_s": float(lease_s)}).one()
+    return max(1, min(limit, -(-int(todo) // max(1, int(workers))))), int(todo)
 
 
 def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, bindparam, case, exists, insert, literal_column, select, text, tuple_, union_all, update
+from sqlalchemy import Float, Integer, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, union_all, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -63,6 +63,28 @@ def build(dialect: str) -> SimpleNamespace:
     )
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
+    # opening minima (queue.open_next_minimum): the run's row, locked on PostgreSQL; the next openable
+    # minimum per order, with the optional stop rules as NULL-able bounds (ix_minima_open_bfs / _energy)
+    run_row = select(R.c.id, R.c.state, R.c.n_opened, R.c.max_minima, R.c.max_energy, R.c.max_depth,
+                     R.c.explore_order, R.c.params, R.c.seed, R.c.max_attempts).where(R.c.id == bindparam("id"))
+    ns.run_for_open = run_row.with_for_update() if dialect == "postgresql" else run_row
+    max_e, max_d = bindparam("max_energy", type_=Float), bindparam("max_depth", type_=Integer)
+    openable = select(M.c.id, M.c.content_key).where(
+        M.c.run_id == bindparam("run_id"), M.c.explore_state == "new",
+        # (CAST: PostgreSQL cannot type a bare NULL parameter)
+        or_(cast(max_e, Float).is_(None), M.c.energy <= max_e), or_(cast(max_d, Integer).is_(None), M.c.depth <= max_d))
+    ns.next_openable = {"bfs": openable.order_by(M.c.depth, M.c.id).limit(1),
+                        "energy": openable.order_by(M.c.energy, M.c.id).limit(1)}
+    ns.open_minimum = (update(M).where(M.c.id == bindparam("b_id"))
+                       .values(explore_state="exploring", climbs_left=bindparam("b_n"), opened_seq=bindparam("b_seq")))
+    ns.count_opened = update(R).where(R.c.id == bindparam("b_id")).values(n_opened=R.c.n_opened + 1)
+    # the queue's load for a fair batch (queue.claim_tasks): todo tasks, and workers stamped within the lease
+    ns.queue_load = select(
+        select(func.count()).select_from(T).where(T.c.run_id == bindparam("run_id"), T.c.state == "todo")
+        .scalar_subquery(),
+        select(func.count()).select_from(W).where(
+            W.c.run_id == bindparam("run_id"), W.c.state == "running",
+            W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float)).scalar_subquery())
     ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
                                       T.c.lease_expires_at < select(now).scalar_subquery())
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))

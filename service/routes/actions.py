@@ -99,14 +99,8 @@ def enqueue_minimum(request: Request, run: RunId, minimum: ObjectId) -> ActionRe
             raise HTTPException(status_code=409, detail=f"run {r.id} is done; resume it first")
         if m.explore_state != "new":
             raise HTTPException(status_code=409, detail=f"minimum {m.id} is already {m.explore_state}")
-        n_strings = int(r.params.get("n_strings", 24))
-        # the same bookkeeping as queue.open_next_minimum, for a chosen minimum instead of the next one
-        m.explore_state = "exploring"
-        m.climbs_left = n_strings
-        m.opened_seq = r.n_opened
-        r.n_opened += 1
-        session.flush()
-        store_queue.enqueue_climbs(session, r, m, n_strings)
+        # what queue.open_next_minimum does, for a chosen minimum instead of the next one
+        n_strings = store_queue.open_minimum(session, r, m.id, m.content_key)
         return ActionResult(run_id=r.id, state=r.state, detail=f"minimum {m.id}: {n_strings} climb tasks enqueued")
 
     result = request.app.state.db.write(enqueue)

@@ -226,3 +226,22 @@ def test_one_batch_finding_a_state_twice_stores_it_once(db_url):
     ends = db.read(lambda s: s.execute(select(Saddle.descent_minimum_id)).scalars().all())
     assert ends == [m.id, m.id]
     db.dispose()
+
+
+def test_a_batch_takes_only_its_fair_share_of_a_thin_queue(db_url):
+    """Two live workers and one minimum of 6 strings: a batch of up to 16 takes ceil(6/2) = 3 and leaves the
+    rest; a worker stamped longer ago than the lease does not count."""
+    from hydra_db.store.models import Worker
+    from hydra_db.store.queue import register_worker
+
+    db = open_db(db_url, create=True)
+    run_id = make_run(db, n_strings=6)
+    db.write(register_worker, "A", run_id, "h", 1)
+    db.write(register_worker, "B", run_id, "h", 2)
+    db.write(register_worker, "gone", run_id, "h", 3)
+    db.write(lambda s: s.execute(update(Worker).where(Worker.id == "gone").values(last_heartbeat=now_expr(s) - 100.0)))
+    a = db.write(claim_tasks, run_id, "A", 30.0, limit=16)
+    assert [t.string_index for t in a] == [0, 1, 2]
+    b = db.write(claim_tasks, run_id, "B", 30.0, limit=16)
+    assert [t.string_index for t in b] == [3, 4]  # ceil(3 / 2)
+    db.dispose()
