@@ -109,8 +109,10 @@ def headline(name: str, entry: dict) -> str:
                     f"{s['pele_default']['n_linked']}/{s['pele_default']['n']}; pele/fast per linked saddle "
                     f"{fmt(rd['per_linked_saddle_pele_over_fast'])}")
         if name == "workers":
-            sp = r["speedup_2_over_1"]
-            return f"2/1 workers throughput median {fmt(sp['median'])} (min-max {fmt(sp['min'])}-{fmt(sp['max'])})"
+            sp, wr = r["speedup_2_over_1"], r.get("work_rate_2_over_1")
+            work = f"; engine work rate {fmt(wr['median'])} (min-max {fmt(wr['min'])}-{fmt(wr['max'])})" if wr else ""
+            return (f"2/1 workers throughput median {fmt(sp['median'])} (min-max {fmt(sp['min'])}-{fmt(sp['max'])})"
+                    f"{work}")
         if name == "skips":
             c = r["cell_list"]["cases"][-1]
             return (f"cells save {100 * c['time_saved_fraction']:.0f}% at N={c['n']}; freeze images: "

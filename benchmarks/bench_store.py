@@ -167,6 +167,7 @@ def scaling(quick: bool) -> dict:
 
     rows, ratios = measure(quick)
     return {"runs": rows, "speedup": ratios["tasks_per_s_span"], "speedup_steady": ratios["tasks_per_s_steady"],
+            "work_rate": ratios["work_rate_span"],
             "cpu_count": os.cpu_count()}
 
 
@@ -245,7 +246,9 @@ def table(result: dict) -> str:
                      f"| {d['backend']} | hit {d['hit_ms']['median']:.2f} ms, miss {d['miss_ms']['median']:.2f} ms | <= 2 ms |")
     sc = result.get("scaling")
     if sc:
-        lines.append(f"| 2 vs 1 workers throughput ({sc['cpu_count']} cores) | sqlite | {sc['speedup']['median']:.2f}x | >= 1.8x |")
+        work = f"; engine work rate {sc['work_rate']['median']:.2f}x" if "work_rate" in sc else ""
+        lines.append(f"| 2 vs 1 workers throughput ({sc['cpu_count']} cores) | sqlite | tasks/s {sc['speedup']['median']:.2f}x"
+                     f"{work} | >= 1.8x |")
     return "\n".join(lines)
 
 

@@ -119,8 +119,12 @@ def _explore_once(workers: int, max_minima: int, directory: str, tag: str) -> di
     busy = sum(s.busy_s for s in r.summaries)
     db = sum(s.db_s for s in r.summaries)
     rates = steady_throughput(url)
+    span_s = done / rates["span"] if rates["span"] else None
     return {"workers": workers, "finished": r.finished, "wall_s": r.wall_s, "tasks_done": done, "minima": r.n_minima,
             "tasks_per_s_span": rates["span"], "tasks_per_s_steady": rates["steady"],
+            # engine seconds per second over the span: unlike tasks/s it does not depend on which tasks a run
+            # did (with 2 workers `max_minima` may open other minima, whose strings can be much slower)
+            "work_rate_span": busy / span_s if span_s else None,
             "tasks_per_worker": rates["tasks_per_worker"],
             "saddles": r.n_saddles, "busy_s": busy, "db_s": db, "tasks_per_s": done / r.wall_s if r.wall_s > 0 else None,
             "busy_s_per_task": busy / done if done else None, "db_s_per_task": db / done if done else None,
@@ -144,7 +148,8 @@ def measure(quick: bool) -> tuple[list[dict], dict]:
     one = [r for r in rows if r["workers"] == 1]
     two = [r for r in rows if r["workers"] == 2]
     ratios = {key: ratio_spread([r[key] for r in two], [r[key] for r in one])
-              for key in ("tasks_per_s_span", "tasks_per_s_steady", "tasks_per_s", "busy_s_per_task", "db_s_per_task")}
+              for key in ("tasks_per_s_span", "tasks_per_s_steady", "tasks_per_s", "busy_s_per_task", "db_s_per_task",
+                          "work_rate_span")}
     return rows, ratios
 
 
@@ -165,6 +170,7 @@ def run(quick: bool = False, out_dir=None) -> dict:
         "speedup_2_over_1": ratios["tasks_per_s_span"],
         "speedup_2_over_1_steady": ratios["tasks_per_s_steady"],
         "speedup_2_over_1_wall": ratios["tasks_per_s"],
+        "work_rate_2_over_1": ratios["work_rate_span"],
         "busy_per_task_2_over_1": ratios["busy_s_per_task"],
         "db_per_task_2_over_1": ratios["db_s_per_task"],
         "model": {"t_task_s": t_task, "t_db_s": t_db, "cores": cores,
@@ -180,9 +186,10 @@ def table(result: dict) -> str:
     from .common import fmt
 
     head = ["workers", "repeat", "wall s", "tasks", "tasks/s (span)", "tasks/s (steady)", "tasks/s (wall)",
-            "busy s/task", "db s/task", "start-up/idle s"]
+            "busy s/task", "db s/task", "work rate", "start-up/idle s"]
     rows = [[r["workers"], r["repeat"], r["wall_s"], r["tasks_done"], r["tasks_per_s_span"], r["tasks_per_s_steady"],
-             r["tasks_per_s"], r["busy_s_per_task"], r["db_s_per_task"], r["overhead_s"]] for r in result["runs"]]
+             r["tasks_per_s"], r["busy_s_per_task"], r["db_s_per_task"], r.get("work_rate_span"), r["overhead_s"]]
+            for r in result["runs"]]
     s, st, c = result["speedup_2_over_1"], result["speedup_2_over_1_steady"], result["cpu_ceiling_2_over_1"]
     text = markdown_table(head, rows)
     text += (f"\n\nMeasured 2 / 1 workers throughput (first to last completion): median {fmt(s['median'])} "
@@ -190,7 +197,10 @@ def table(result: dict) -> str:
              f"wall clock incl. start-up: {fmt(result['speedup_2_over_1_wall']['median'])}. "
              f"The machine's own ceiling (two processes climbing, no database): median {fmt(c['median'])} "
              f"(min-max {fmt(c['min'])}-{fmt(c['max'])}). Busy s per task 2/1: "
-             f"{fmt(result['busy_per_task_2_over_1']['median'])}.")
+             f"{fmt(result['busy_per_task_2_over_1']['median'])}; engine work rate (engine s per s of span, "
+             f"independent of which tasks a run did) 2/1: median {fmt(result['work_rate_2_over_1']['median'])} "
+             f"(min-max {fmt(result['work_rate_2_over_1']['min'])}-{fmt(result['work_rate_2_over_1']['max'])}). "
+             f"Tasks per run: {sorted({r['tasks_done'] for r in result['runs']})}.")
     m = result["model"]
     text += f"\n\nModel (t_task = {fmt(m['t_task_s'])} s, t_db = {fmt(m['t_db_s'])} s per task):\n\n"
     text += markdown_table(["workers", "tasks/s (k cores)", "speedup", "DB contention", f"tasks/s ({m['cores']} cores)"],
