@@ -169,8 +169,9 @@ def cmd_explore(args) -> int:
     from ..explore import explore
     from ..store import open_db
     from ..store.runs import KEEP, select_run
-    from ..worker import DEFAULT_LEASE_S
+    from ..worker import DEFAULT_LEASE_S, check_batch_s
 
+    check_batch_s(args.batch_s, args.lease or DEFAULT_LEASE_S)  # before the database is created
     db = open_db(args.db, create=True, write=True)
     try:
         run = db.read(select_run, args.run)

@@ -253,5 +253,11 @@ def test_cli_refuses_changed_system_or_params_and_writes_nothing(full_run, tmp_p
     assert r.returncode == 2 and "cannot open database" in r.stderr
     r = _cli("explore", "--db", curl, "--max-minima", "-3")
     assert r.returncode == 2 and "max-minima" in r.stderr
+    r = _cli("worker", "--db", curl, "--batch-seconds", "-1")
+    assert r.returncode == 2 and "--batch-seconds must be between 0 and a quarter of the lease" in r.stderr
+    assert open(copy, "rb").read() == digest
+    fresh = tmp_path / "never.db"
+    r = _cli("explore", "--db", f"sqlite:///{fresh}", "--batch-seconds", "100", "--quiet")
+    assert r.returncode == 2 and "--batch-seconds" in r.stderr and not fresh.exists()  # refused before creating it
     r = _cli("status", "--db", curl, "--json")
     assert r.returncode == 0 and json.loads(r.stdout)[0]["minima"]["total"] == 4
