@@ -242,8 +242,7 @@ def _commit_and_claim(session, potential, params: HSMParams, info: RunInfo, work
                                tol_sad=params.tol_sad) if finished else []
     released = release_tasks(session, release) if release else set()
     t1 = time.perf_counter()
-    inputs = _load_inputs(session, claim_tasks(session, info.id, worker_id, lease_s, limit=limit, reap=reap)) \
-        if limit > 0 else []
+    inputs = _claim_batch(session, info.id, worker_id, lease_s, limit, reap) if limit > 0 else []
     timings["commit"], timings["claim"] = t1 - t0, time.perf_counter() - t1
     return completed, released, inputs
 
@@ -506,4 +505,5 @@ class _WorkerContext:
 
 
 def _claim_batch(session, run_id: int, worker_id: str, lease_s: float, limit: int, reap: bool) -> list[TaskInput]:
+    """Claim up to ``limit`` tasks (queue.claim_tasks) and read their inputs, in the caller's transaction."""
     return _load_inputs(session, claim_tasks(session, run_id, worker_id, lease_s, limit=limit, reap=reap))

@@ -177,19 +177,12 @@ def key_ranges(potential, coords: np.ndarray, rattlers: np.ndarray, tol: float):
 
 def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
                    window: float, tol: float, rattlers: np.ndarray | None = None) -> int | None:
-    """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none)."""
-    row = find_duplicate_row(session, model, run_id, potential, coords, energy, window, tol, rattlers)
-    return None if row is None else row[0]
-
-
-def find_duplicate_row(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
-                       window: float, tol: float, rattlers: np.ndarray | None = None) -> tuple[int, float] | None:
-    """``(id, energy)`` of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none);
-    candidates from the indexed energy range only. The distance is identity.state_distance's (per-particle
-    minimum image, rattlers of either state excluded), computed for all candidates at once."""
+    """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
+    from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
+    image, rattlers of either state excluded), computed for all candidates at once."""
     mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
     best = _closest_stored(session, model, run_id, potential, coords, energy, window, tol, mine)
-    return None if best is None else best[:2]
+    return None if best is None else best[0]
 
 
 def _closest_stored(session: Session, model, run_id: int, potential, coords, energy: float, window: float,

@@ -11,8 +11,8 @@ SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protoc
   *opened* (its ``n_strings`` climb tasks enqueued) following the run's order and stop rules.
 * **Heartbeat** -- ``UPDATE ... SET lease_expires_at=<db now>+L WHERE id AND state='running' AND
   lease_token=?``; touching no row means the lease was lost.
-* **Completion** -- :func:`fence_done` marks tasks done with the same fence; a task whose row it does not
-  hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task).
+* **Completion** -- :func:`fence_done_many` marks tasks done with the same fence; a task whose row it does
+  not hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task).
 
 Lease times are float epoch seconds from the database clock.
 """
@@ -104,12 +104,6 @@ def next_openable_minimum(session: Session, run) -> tuple[int, int] | None:
     stmt = sql.next_openable["energy" if run.explore_order == "energy" else "bfs"]
     row = _run_sql(session, stmt, {"run_id": run.id, "max_energy": run.max_energy, "max_depth": run.max_depth}).first()
     return None if row is None else (int(row[0]), int(row[1]))
-
-
-def next_openable_minimum_id(session: Session, run) -> int | None:
-    """The id of :func:`next_openable_minimum`, or None."""
-    row = next_openable_minimum(session, run)
-    return None if row is None else row[0]
 
 
 def _lock_run(session: Session, run_id: int):
@@ -259,12 +253,6 @@ def fence_done_many(session: Session, tasks: list[ClaimedTask]) -> set[int]:
     return set(_run_sql(session, stmts(session).fence_done, _fence_params(tasks)).scalars().all())
 
 
-def fence_done(session: Session, task: ClaimedTask) -> None:
-    """Mark one task done; raises LeaseLost (rolling back the caller's transaction) unless the fence holds."""
-    if task.id not in fence_done_many(session, [task]):
-        raise LeaseLost(f"task {task.id}: lease token {task.lease_token} no longer holds; result abandoned")
-
-
 def mark_climbs_finished(session: Session, counts: dict[int, int]) -> None:
     """``counts[minimum_id]`` of the minimum's climb tasks finished (done or failed); the last one makes it
     explored."""
@@ -317,11 +305,6 @@ def release_tasks(session: Session, tasks: list[ClaimedTask]) -> set[int]:
     return released
 
 
-def release_task(session: Session, task: ClaimedTask) -> bool:
-    """Give one claimed task back unfinished (:func:`release_tasks`)."""
-    return task.id in release_tasks(session, [task])
-
-
 # -- workers -------------------------------------------------------------------------------------
 def register_worker(session: Session, worker_id: str, run_id: int | None, host: str, pid: int) -> None:
     now = now_expr(session)
@@ -363,7 +346,7 @@ def run_finished(session: Session, run_id: int) -> bool:
     if busy:
         return False
     run = session.get(Run, run_id, populate_existing=True)
-    return next_openable_minimum_id(session, run) is None
+    return next_openable_minimum(session, run) is None
 
 
 def task_counts(session: Session, run_id: int) -> dict[str, int]:

@@ -114,7 +114,8 @@ class Completed:
     is_new: bool = False
 
 
-def _energies(session: Session, stmt, ids) -> dict[int, float]:
+def _column_by_id(session: Session, stmt, ids) -> dict[int, float]:
+    """``{id: value}`` from a prebuilt (id, value) statement over ``ids``; no query when there are none."""
     ids = sorted(set(ids))
     return dict(session.connection().execute(stmt, {"ids": ids}).all()) if ids else {}
 
@@ -149,35 +150,28 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
     descents = [(i, it) for i, it in todo if it.task.kind == "descend"]
     if climbs and tol_sad is None or descents and tol_min is None:
         raise ValueError("complete_tasks: tol_sad is needed for climbs and tol_min for descents")
-    for _, it in todo:
-        state = it.record.saddle if it.task.kind == "climb" else it.record.minimum
-        if state is not None:
-            if it.task.kind == "climb":
-                it.record.saddle = prepare_state(potential, state)
-            else:
-                it.record.minimum = prepare_state(potential, state)
-    keys = []
-    for _, it in climbs:
-        if it.record.saddle is not None:
-            keys += energy_bin_keys(run.id, "saddle", it.record.saddle.energy, run.energy_window_sad)
-    for _, it in descents:
-        if it.record.minimum is not None:
-            keys += energy_bin_keys(run.id, "minimum", it.record.minimum.energy, run.energy_window_min)
-    lock_keys(session, keys)
-    minimum_energy = _energies(session, sql.minimum_energies,
-                               [it.task.minimum_id for _, it in climbs if it.minimum_energy is None])
-    saddle_energy = _energies(session, sql.saddle_energies,
-                              [it.task.saddle_id for _, it in descents if it.saddle_energy is None])
-    depths = _energies(session, sql.minimum_depths, [it.task.minimum_id for _, it in descents
-                                                     if it.record.minimum is not None and it.origin_depth is None])
+    # the batch's new states (prepared already when the worker computed them), each kind in batch order
+    with_saddle = [(i, it) for i, it in climbs if it.record.saddle is not None]
+    with_minimum = [(i, it) for i, it in descents if it.record.minimum is not None]
+    for _, it in with_saddle:
+        it.record.saddle = prepare_state(potential, it.record.saddle)
+    for _, it in with_minimum:
+        it.record.minimum = prepare_state(potential, it.record.minimum)
+    lock_keys(session, [key for _, it in with_saddle
+                        for key in energy_bin_keys(run.id, "saddle", it.record.saddle.energy, run.energy_window_sad)]
+              + [key for _, it in with_minimum
+                 for key in energy_bin_keys(run.id, "minimum", it.record.minimum.energy, run.energy_window_min)])
+    minimum_energy = _column_by_id(session, sql.minimum_energies,
+                                   [it.task.minimum_id for _, it in climbs if it.minimum_energy is None])
+    saddle_energy = _column_by_id(session, sql.saddle_energies,
+                                  [it.task.saddle_id for _, it in descents if it.saddle_energy is None])
+    depths = _column_by_id(session, sql.minimum_depths,
+                           [it.task.minimum_id for _, it in with_minimum if it.origin_depth is None])
     edges, paths, new_tasks, attempts, descended, lowered = [], [], [], [], [], []
     finished_climbs: dict[int, int] = {}
-    # the batch's new states, each kind in one pass (store_unique), in the batch's order
-    with_saddle = [(i, it) for i, it in climbs if it.record.saddle is not None]
     saddles = dict(zip([i for i, _ in with_saddle], store_unique(
         session, Saddle, run.id, potential, [it.record.saddle for _, it in with_saddle], tol=tol_sad,
         window=run.energy_window_sad, values=[saddle_values(run.id, it.task.minimum_id) for _, it in with_saddle])))
-    with_minimum = [(i, it) for i, it in descents if it.record.minimum is not None]
     depth = {i: 1 + int(it.origin_depth if it.origin_depth is not None else depths[it.task.minimum_id])
              for i, it in with_minimum}
     minima = dict(zip([i for i, _ in with_minimum], store_unique(
