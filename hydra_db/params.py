@@ -15,6 +15,12 @@ from typing import Any
 from .errors import HydraInputError
 
 METHODS = ("fast", "paper")
+# The length unit in which Table 1 is written: the mean contact distance (2 * mean radius) of the paper's 24
+# disks, R1 + R2 = 0.13360268 + 0.09543049 (their xy_24ParticleData.mat). dist_ext = 0.16 is 0.70 of it.
+TABLE1_LENGTH_UNIT = 0.22903317
+# Table 1's parameters that are lengths (scaled by for_system) and the one that is a time (flow time scales as
+# length^2 / energy for the gradient flow x' = -grad V).
+LENGTH_PARAMS = ("dist_ext", "tol", "tol_min", "tol_sad", "tol_diff")
 EXTENSIONS = ("random", "particle")
 INTERPOLATIONS = ("linear", "spline")
 
@@ -42,7 +48,9 @@ class HSMParams:
     interp: str = "linear"
     # The authors' MATLAB code descends half the gradient (its dV is grad(V)/2); `paper` keeps that.
     paper_grad_scale: float = 0.5
-    # `fast` refines the saddle and the minima until max|grad V| over free DOF is at most this.
+    # `fast` refines the saddle and the minima until max|grad V| over free DOF is at most this many force units
+    # (the system's energy_scale / length_scale, hydra_db.engine.scales): relative, so it means the same at any
+    # epsilon and length scale.
     refine_tol: float = 1e-10
     # Number of images stored per half of each MEP (climb and descent); None means n_images.
     mep_images: int | None = None
@@ -89,6 +97,22 @@ class HSMParams:
         if self.energy_cap is not None:
             positive("energy_cap")
         return self
+
+    @classmethod
+    def for_system(cls, potential, **overrides: Any) -> "HSMParams":
+        """Table 1 read in the system's own units: its lengths (LENGTH_PARAMS) are multiplied by
+        potential.length_scale / TABLE1_LENGTH_UNIT and dt by that ratio squared over potential.energy_scale,
+        so a packing of smaller disks gets a proportionally shorter extension and tighter tolerances (on
+        paper24 the result is Table 1 itself, to 1e-8). ``overrides`` are applied afterwards, unscaled."""
+        ratio = float(potential.length_scale) / TABLE1_LENGTH_UNIT
+        energy = float(potential.energy_scale)
+        base = cls()
+        scaled = {name: getattr(base, name) * ratio for name in LENGTH_PARAMS}
+        scaled["dt"] = base.dt * ratio * ratio / energy
+        unknown = sorted(set(overrides) - {f.name for f in fields(cls)})
+        if unknown:
+            raise HydraInputError(f"unknown HSM parameter(s) {unknown}")
+        return cls(**{**scaled, **overrides})
 
     def replace(self, **changes: Any) -> "HSMParams":
         return dataclasses.replace(self, **changes)

@@ -35,6 +35,7 @@ from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_
                       unjammed_energy_scale)
 from .refine import refine_saddle
 from .results import ClimbResult, Status
+from .scales import gradient_tolerance
 from .strings import INTERP_CODES
 from .verification import free_grad_max, verify
 
@@ -47,7 +48,12 @@ HANDOFF_ATTEMPTS = 4  # each failed hand-off tightens the threshold 10x
 HANDOFF_RADIUS = 0.25
 FAST_INTEGRATOR = "rkl"  # "rkl" (Runge-Kutta-Legendre, stiffness-stabilised) or "euler"
 MOVE_CAP = 0.5  # RKL: no image moves more than MOVE_CAP * (dist_ext / (n_images - 1)) in one step
-H_CAP = 1.0  # RKL: largest time step (in units of the flow's time, i.e. of grad V)  # the refined saddle must lie within this fraction of dist_ext of the climbing image
+# RKL: largest time step, in units of 1/lambda_max (so at most ~sqrt(1.25 * H_CAP_STIFF) = 18 stages a step);
+# 261 keeps the step of 1.0 measured best on paper24 (lambda_max = 261) and scales with epsilon and lengths
+H_CAP_STIFF = 261.0
+# fast's "the string has stopped moving": no image moves more than tol_diff per STOP_TIME_STIFF / lambda_max of
+# flow time -- the paper's effective step dt * paper_grad_scale = 5e-4 on paper24 is 0.13 / lambda_max there
+STOP_TIME_STIFF = 0.13
 RUNAWAY_LENGTH = 50.0  # both methods: a string longer than this many dist_ext is a runaway
 REFINE_MAX_ITER = 30  # a hand-off that has not converged after this many P-RFO steps started too far away
 # fast: a climb has at most this many integrator steps (or n_step_max if smaller). Every converged fast climb
@@ -69,9 +75,17 @@ def extension_end(potential, x_min, params, rng: np.random.Generator) -> np.ndar
     """End point of the initial string, dist_ext from x_min.
 
     ``random``: a uniformly random unit direction in free-DOF space. ``particle`` (the authors' code): one random
-    free particle displaced by dist_ext in a uniformly random direction."""
+    free particle displaced by dist_ext in a uniformly random direction.
+
+    Rattlers of x_min (caged particles without enough contacts: zero modes) are left out of both: a string that
+    moves a rattler climbs nothing (flat energy) and creeps to its step budget. They stay free to move when the
+    climb pushes a neighbour into them; only the initial direction skips them."""
     x_end = np.array(x_min, dtype=np.float64)
-    free = potential.free_mask
+    rattler_dof = np.repeat(rattler_mask(potential, x_min), potential.dim)
+    free = potential.free_mask & ~rattler_dof
+    if not free.any():
+        raise HydraInputError("every free particle of x_min is a rattler: no direction to extend the string in "
+                              "(an unjammed packing has no basin to climb out of)")
     if params.extend == "random":
         d = rng.standard_normal(potential.ndof)
         d[~free] = 0.0
@@ -115,7 +129,7 @@ class ClimbingString:
         self.period = period_of(potential)
         self.fn, self.args = kernel_of(potential)
         self.interp = INTERP_CODES[params.interp]
-        self.min_length = 1e-12 * max(1.0, params.dist_ext)
+        self.min_length = 1e-12 * params.dist_ext
         # a string this long climbs towards infinity (the paper's basins are ~dist_ext across)
         self.max_length = RUNAWAY_LENGTH * params.dist_ext
 
@@ -126,12 +140,17 @@ class ClimbingString:
                     float(self.params.tol_diff if tol_diff is None else tol_diff), int(n_step_max), self.interp,
                     float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters)
 
-    def run_rkl(self, n_step_max: int, lam_max: float, move_cap: float, h_cap: float, handoff_gtol: float = 0.0) -> int:
-        """Like :meth:`run` with the RKL1 integrator (see loops.climb_rkl_loop)."""
+    def run_rkl(self, n_step_max: int, lam_max: float, move_cap: float, h_cap: float, handoff_gtol: float = 0.0,
+                stop_time: float | None = None) -> int:
+        """Like :meth:`run` with the RKL1 integrator (see loops.climb_rkl_loop); ``stop_time``: the flow time
+        per which tol_diff is judged (default: the paper's step dt * paper_grad_scale)."""
         loop = loops.compiled("climb_rkl", self.args)
+        if stop_time is None:
+            stop_time = self.params.dt * self.params.paper_grad_scale
         return loop(self.fn, self.args, self.X, self.E, self.G, self.period, float(lam_max), float(move_cap),
                     float(h_cap), float(self.params.nu), float(self.params.tol_diff), int(n_step_max), self.interp,
-                    float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters)
+                    float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters,
+                    float(stop_time))
 
     def irun(self, n_step_max: int | None = None):
         """Generator: one step per iteration (ASE ``irun`` style); yields (step, code or None)."""
@@ -196,6 +215,28 @@ def _resample_numpy(potential, X, m):
 
 def _no_nan(values: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(values), np.inf, values)
+
+
+# ``paper``: a stopped string's climbing image is a saddle only if it lies within PAPER_STATIONARY_REL * dist_ext
+# of the stationary point, estimated by Newton as max |grad V| / (the softest non-zero |lambda|). The paper's
+# stopping rule leaves 2e-5 / 1.0 ~ 1e-4 dist_ext on paper24 and ~4e-5 dist_ext on Mueller-Brown; with
+# tol_diff = 1e-6 it stops 2e-3 / 1.0 ~ 1e-2 dist_ext away on paper24, which is not a saddle yet.
+PAPER_STATIONARY_REL = 1e-3
+
+
+def _stationarity(potential, x, ver, params) -> SaddleCheck | None:
+    """None when x passes the paper method's stationarity check, else the failing SaddleCheck."""
+    lam = np.abs(np.asarray(ver.eigenvalues, dtype=np.float64))
+    soft = lam[lam > ver.zero_tol]
+    if soft.size == 0:
+        return None  # no curvature to judge by: the index check has already spoken
+    distance = ver.grad_max / float(soft.min())
+    limit = PAPER_STATIONARY_REL * params.dist_ext
+    if distance <= limit:
+        return None
+    return SaddleCheck(Status.NOT_STATIONARY, f"the string stopped ~{distance:.3g} from the stationary point "
+                       f"(max |grad V| {ver.grad_max:.3g} / softest |lambda| {float(soft.min()):.3g}) > "
+                       f"{PAPER_STATIONARY_REL:g} dist_ext: not a saddle yet (tighten tol_diff)", ver)
 
 
 _CODE_STATUS = {
@@ -370,7 +411,12 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     mode pointing towards x_min) must come back to x_min within tol_min (rattlers excluded)."""
     ver = verify(potential, saddle, 1)
     if not ver.ok:
-        return SaddleCheck(Status.INDEX_NOT_ONE, f"stopping point: {ver.message}", ver)
+        return SaddleCheck(ver.status if ver.status != Status.NOT_CONVERGED else Status.INDEX_NOT_ONE,
+                           f"stopping point: {ver.message}", ver)
+    if params.method == "paper":
+        failed = _stationarity(potential, saddle, ver, params)
+        if failed is not None:
+            return failed
     mode = ver.lowest_mode.copy()
     if float(mode @ potential.displacement(saddle, x_min)) < 0.0:
         mode = -mode
@@ -393,6 +439,9 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     gtol = HANDOFF_REL * lam_max * params.dist_ext
     iters = calls = 0
     radius = HANDOFF_RADIUS * params.dist_ext
+    h_cap = H_CAP_STIFF / lam_max
+    stop_time = STOP_TIME_STIFF / lam_max
+    refine_gtol = gradient_tolerance(potential, params)
     failure = None
     budget = min(params.n_step_max, FAST_MAX_STEPS)
     for key in ("integrate_s", "refine_s", "link_s"):
@@ -402,7 +451,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         t0 = time.perf_counter()
         if FAST_INTEGRATOR == "rkl":
             code = string.run_rkl(budget, lam_max, MOVE_CAP * params.dist_ext / (params.n_images - 1),
-                                  H_CAP, handoff_gtol=0.0 if final else gtol)
+                                  h_cap, handoff_gtol=0.0 if final else gtol, stop_time=stop_time)
         else:
             code = string.run(budget, handoff_gtol=0.0 if final else gtol)
         t1 = time.perf_counter()
@@ -411,7 +460,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
         tau = potential.displacement(string.X[-1], string.X[-2])
-        ref = refine_saddle(potential, start, tau, params.refine_tol, trust=0.05 * params.dist_ext,
+        ref = refine_saddle(potential, start, tau, refine_gtol, trust=0.05 * params.dist_ext,
                             max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER)
         iters += ref.iterations
         calls += ref.grad_calls
@@ -427,7 +476,11 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             if check.status == Status.CONVERGED:
                 return loops.CODE_CONVERGED, ref.x, iters, calls, check  # the caller counts check.grad_calls
             calls += check.grad_calls
+            repeated = failure is not None and failure[1].ver is not None and state_gap(
+                potential, failure[0], ref.x) <= params.tol_sad
             failure = (ref.x, check)
+            if repeated and check.status == Status.NOT_LINKED:
+                break  # the string keeps handing off into the same verified saddle: its verdict is final
         elif failure is None or failure[1].status == Status.LEFT_BASIN:
             status = Status.LEFT_BASIN if "max_distance" in ref.message else Status.NOT_CONVERGED
             message = (f"refined saddle moved beyond {HANDOFF_RADIUS} dist_ext from the climbing image"

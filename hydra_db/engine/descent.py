@@ -22,6 +22,7 @@ from .adapter import kernel_of, period_of
 from .linalg import spectral_radius
 from .refine import refine_minimum
 from .results import DescentResult, MinimizeResult, Status
+from .scales import force_scale, gradient_tolerance
 from .strings import INTERP_CODES, INTERP_LINEAR, reinterpolate
 from .verification import free_grad_max, verify
 
@@ -31,15 +32,21 @@ from .verification import free_grad_max, verify
 # with overlaps ~1e-6 whose tension terms give tiny negative curvature): there is no isolated minimum.
 UNJAMMED_ENERGY = 1e-14
 NEAR_UNJAMMED_ENERGY = 1e-10
-# Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * max(1, lambda_max).
-HANDOFF_REL = 1e-5
+# Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * lambda_max * length_scale (a
+# gradient: stiffness times length; 2.6e-3 on paper24, where lambda_max = 261 and the length unit is 0.229).
+HANDOFF_REL = 4.4e-5
 # ... and once it is at most PEAK_FRAC of the largest gradient met on the way (a descent from next to a saddle
 # starts with a tiny gradient and must first fall off the saddle)
 PEAK_FRAC = 0.1
 # Fast descents integrate the flow with RKL1 (see loops.climb_rkl_loop): no step moves the point more than
-# FLOW_MOVE_CAP * dist_ext / (n_images - 1), and no time step exceeds FLOW_H_CAP.
+# FLOW_MOVE_CAP * dist_ext / (n_images - 1), and no time step exceeds FLOW_H_CAP_STIFF / lambda_max (1.0 on
+# paper24, as measured best there; ~18 stages at most).
 FLOW_MOVE_CAP = 0.5
-FLOW_H_CAP = 1.0
+FLOW_H_CAP_STIFF = 261.0
+# Flow + Newton rounds of a fast descent. A round ends when Newton meets negative curvature (the flow slowed down
+# next to a saddle of the landscape: high-dimensional descents pass close to many); the next round starts with
+# a step off along the negative mode, downhill, so at most this many saddles are passed.
+DESCENT_ROUNDS = 8
 # Points kept along a descent trajectory before re-sampling it to mep_images images.
 PATH_BUFFER = 4096
 
@@ -124,27 +131,35 @@ def _minimum_status(potential, energy, ver, converged: bool, what: str):
 
 def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
     """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory, code).
-    ``lam_max``: the largest Hessian eigenvalue near x if the caller knows it (else computed here)."""
+    ``lam_max``: the largest Hessian eigenvalue near x if the caller knows it (else computed here). A start
+    whose gradient is already within the refinement tolerance returns at once (the caller verifies it)."""
     n_step_max = params.n_step_max * max(1, params.n_images)
     if params.method == "paper":
         h = params.dt * params.paper_grad_scale
         code, steps, calls, traj = _flow(potential, x, h, params.tol_diff / params.paper_grad_scale, 0.0,
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
-    lam_max = max(stiffness(potential, x) if lam_max is None else float(lam_max), 1.0)
-    gtol = HANDOFF_REL * lam_max
+    lam_max = stiffness(potential, x) if lam_max is None else float(lam_max)
+    if not (np.isfinite(lam_max) and lam_max > 0.0):  # no curvature at the start (a flat region): its own unit
+        lam_max = force_scale(potential) / potential.length_scale
+    gtol = HANDOFF_REL * lam_max * potential.length_scale
+    tol = gradient_tolerance(potential, params)
     move_cap = FLOW_MOVE_CAP * params.dist_ext / (params.n_images - 1)
+    h_cap = FLOW_H_CAP_STIFF / lam_max
     steps = calls = 0
     trajs = []
-    for attempt in range(4):
-        code, s, c, traj = _flow(potential, x, FLOW_H_CAP, max(gtol, params.refine_tol), 0.0, n_step_max - steps,
-                                 record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
+    code = loops.CODE_MAX_STEPS
+    if free_grad_max(potential, potential.gradient(x)) <= tol:
+        return x, True, 0, 1, x[None, :].copy(), loops.CODE_CONVERGED
+    for _ in range(DESCENT_ROUNDS):
+        code, s, c, traj = _flow(potential, x, h_cap, max(gtol, tol), 0.0, n_step_max - steps, record_ds,
+                                 peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
         steps += s
         calls += c
         trajs.append(traj)
         if code == loops.CODE_RUNAWAY:
             return x, False, steps, calls, np.concatenate(trajs), code
-        ref = refine_minimum(potential, x, params.refine_tol, trust=0.1 * params.dist_ext)
+        ref = refine_minimum(potential, x, tol, trust=0.1 * params.dist_ext)
         calls += ref.grad_calls
         steps += ref.iterations
         if ref.converged:
@@ -153,8 +168,42 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
             return x, True, steps, calls, np.concatenate(trajs), loops.CODE_CONVERGED
         if code == loops.CODE_MAX_STEPS or steps >= n_step_max:
             break
-        gtol *= 1e-2  # Newton met negative curvature or stalled: keep following the flow, closer this time
+        if "negative curvature" in ref.message:
+            # next to a saddle of the landscape: leave it downhill along its negative mode, then flow on
+            kicked, c = _step_off_negative_mode(potential, ref.x, getattr(ref, "mode", None), params)
+            calls += c
+            if kicked is None:
+                break
+            x[:] = kicked
+            trajs.append(kicked[None, :])
+        else:
+            gtol *= 1e-2  # Newton stalled: follow the flow closer to the minimum this time
     return x, False, steps, calls, np.concatenate(trajs), code
+
+
+def _step_off_negative_mode(potential, x, mode, params):
+    """A point below x along its lowest (negative) Hessian mode, on the side where the energy falls first, or
+    None; (point, grad_calls). The step starts at a tenth of the string spacing and is halved until the
+    energy is lower (at most 30 halvings)."""
+    if mode is None:
+        ver = verify(potential, x, 1)
+        mode = ver.lowest_mode
+    direction = np.asarray(mode, dtype=np.float64).copy()
+    direction[~potential.free_mask] = 0.0
+    norm = float(np.linalg.norm(direction))
+    if not norm > 0.0:
+        return None, 0
+    direction /= norm
+    e0, g = potential.energy_gradient(x)
+    if float(g @ direction) > 0.0:
+        direction = -direction
+    delta = 0.1 * params.dist_ext / (params.n_images - 1)
+    for k in range(30):
+        trial = x + delta * direction
+        if potential.energy(trial) < e0:
+            return trial, k + 2
+        delta *= 0.5
+    return None, 31
 
 
 def descend(potential, x0, params) -> MinimizeResult:

@@ -37,6 +37,11 @@ CODE_RUNAWAY = 2
 CODE_COLLAPSED = 3
 CODE_HANDOFF = 4
 
+# Step control of the RKL loops: a rejected step halves the step; the loop gives up (CODE_RUNAWAY) once the step
+# is below MIN_STEP_FRACTION of its cap, so a run of rejections is bounded (~40 halvings) for any input.
+MIN_STEP_FRACTION = 1e-12
+RECOVER_AFTER = 8  # accepted steps in a row after which the step and the stiffness estimate relax back
+
 # counters layout: [steps, grad_calls, n_cuts]
 
 
@@ -131,7 +136,7 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
 
 
 def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_diff, n_step_max, interp,
-                   handoff_gtol, energy_cap, min_length, max_length, counters):
+                   handoff_gtol, energy_cap, min_length, max_length, counters, stop_time):
     """The fast method's climb: the same climbing-string flow as :func:`climb_loop`, integrated by the first-order
     Runge-Kutta-Legendre scheme RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102 (2012); J. Comput. Phys. 257, 594
     (2014)) instead of explicit Euler.
@@ -140,8 +145,13 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     not tied to the stiffest contact: h is set by accuracy (no image moves more than ``move_cap`` per step,
     h <= ``h_cap``) and s by stability (s^2 + s >= 1.25 h lambda_max). s = 1 is explicit Euler. A step in which
     an image moves more than 4x what the force predicts (lambda_max was underestimated: a new stiff contact) is
-    undone and lambda_max doubled. Re-interpolation, the monotonicity cut and the stopping tests follow every
-    step exactly as in climb_loop.
+    undone, lambda_max doubled and the step halved (``h_local``): a new stiff contact -- unbounded curvature at
+    contact when alpha < 2 -- is crossed with short steps instead of ever more stages at a fixed step. After
+    RECOVER_AFTER accepted steps in a row both relax back towards their planned values, so one stiff episode
+    does not slow the rest of the climb. Re-interpolation, the monotonicity cut and the stopping tests follow
+    every step as in climb_loop, except that "no image moves more than tol_diff" is judged per ``stop_time``
+    of flow (a move of m in a step h counts as m * stop_time / h): the paper's rule at the paper's step, scaled
+    to this step, so the string stops where paper's would instead of needing a move ~h/dt times smaller.
     """
     m = X.shape[0]
     ndof = X.shape[1]
@@ -158,6 +168,8 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     Gs = np.empty_like(G)
     e_limit = E[0] + energy_cap
     lam = lam_max
+    h_local = h_cap
+    accepted_run = 0
     while counters[0] < n_step_max:
         string_force(X, G, m, nu, period, tau, F)
         fmax = 0.0
@@ -165,7 +177,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             a = row_abs_max(F, i)
             if a > fmax:
                 fmax = a
-        h, s, w1 = rkl_plan(fmax, h_cap, move_cap, lam)
+        h, s, w1 = rkl_plan(fmax, h_local, move_cap, lam)
         X0[:, :] = X
         E0[:] = E
         G0[:, :] = G
@@ -192,11 +204,18 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             E[:] = E0
             G[:, :] = G0
             lam *= 2.0
-            if lam > 1e300:
+            h_local = 0.5 * h
+            accepted_run = 0
+            if lam > 1e300 or h_local < MIN_STEP_FRACTION * h_cap:
                 return CODE_RUNAWAY
             continue
-        code = _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_length, max_length, tol_diff,
-                            handoff_gtol, False, counters)
+        accepted_run += 1
+        if accepted_run >= RECOVER_AFTER:
+            accepted_run = 0
+            lam = max(lam_max, 0.5 * lam)
+            h_local = min(h_cap, 2.0 * h_local)
+        code = _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_length, max_length,
+                            tol_diff * h / stop_time, handoff_gtol, False, counters)
         if code != CODE_CONTINUE:
             return code
     return CODE_MAX_STEPS
@@ -236,9 +255,10 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
 
     Stops (CODE_CONVERGED) when max |grad V| <= gtol and also <= peak_frac times the largest max |grad V| met so
     far -- so a start next to a saddle, where the gradient is small, first has to fall off it -- or, if
-    tol_move > 0, when the step moves no coordinate more than tol_move. An energy increase halves h (Euler) or
-    doubles lam_max (RKL) and retries the step: below the stability limit both decrease the energy, so an
-    increase means the step was too large for the local curvature. Points at
+    tol_move > 0, when the step moves no coordinate more than tol_move. An energy increase halves the step (and,
+    for RKL, doubles lam_max) and retries it: below the stability limit the energy decreases, so an increase
+    means the step was too large for the local curvature; after RECOVER_AFTER accepted steps the step and
+    lam_max relax back (see climb_rkl_loop). Points at
     least ``record_ds`` apart (Euclidean, unwrapped trajectory) are recorded into ``path``; the number of rows
     written is returned in counters[2] (the last row is always the final point).
     """
@@ -252,6 +272,8 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
     Yp = np.empty((1, ndof))
     Ypp = np.empty((1, ndof))
     lam = lam_max
+    h_local = h
+    accepted_run = 0
     fn(X, E, G, args)
     counters[1] += 1
     n_rec = 0
@@ -273,9 +295,9 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
         if counters[0] >= n_step_max:
             code = CODE_MAX_STEPS
             break
-        hs = h
+        hs = h_local
         if lam > 0.0:
-            hs, st, w1 = rkl_plan(gmax, h, move_cap, lam)
+            hs, st, w1 = rkl_plan(gmax, h_local, move_cap, lam)
             for q in range(ndof):
                 Ypp[0, q] = X[0, q]
                 Yp[0, q] = X[0, q] - w1 * hs * G[0, q]
@@ -295,17 +317,21 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
         fn(Xt, Et, Gt, args)
         counters[1] += 1
         if not Et[0] <= E[0] + 1e-14 * abs(E[0]):
+            # too large a step for the local curvature: shorten it (and, for RKL, add stages), bounded
+            h_local = 0.5 * hs
+            accepted_run = 0
             if lam > 0.0:
                 lam *= 2.0
-                if lam > 1e300:
-                    counters[2] = n_rec
-                    return CODE_RUNAWAY
-            else:
-                h *= 0.5
-                if h < 1e-300:
-                    counters[2] = n_rec
-                    return CODE_RUNAWAY
+            if lam > 1e300 or h_local < MIN_STEP_FRACTION * h:
+                counters[2] = n_rec
+                return CODE_RUNAWAY
             continue
+        accepted_run += 1
+        if accepted_run >= RECOVER_AFTER:
+            accepted_run = 0
+            if lam > 0.0:
+                lam = max(lam_max, 0.5 * lam)
+            h_local = min(h, 2.0 * h_local)
         counters[0] += 1
         moved = hs * gmax
         X[0, :] = Xt[0]
@@ -340,7 +366,7 @@ def _signature(name, kt, at):
     if name == "climb":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV)
     if name == "climb_rkl":
-        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV)
+        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV, _F8)
     if name == "descent_string":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _IV)
     if name == "flow":

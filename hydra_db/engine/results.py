@@ -29,9 +29,11 @@ class Status:
     UNJAMMED = "unjammed"  # zero energy with zero modes: a flat region, no isolated minimum
     # the climb was stopped early: it was heading into a saddle the caller already knows (``known_saddles``)
     KNOWN_SADDLE = "known_saddle"
+    # paper: the string stopped moving where |grad V| is still far above the method's accuracy (tol_diff too loose)
+    NOT_STATIONARY = "not_stationary"
 
     ALL = (CONVERGED, NOT_CONVERGED, INDEX_NOT_ONE, NOT_MINIMUM, RUNAWAY, LEFT_BASIN, COLLAPSED, NOT_LINKED, UNJAMMED,
-           KNOWN_SADDLE)
+           KNOWN_SADDLE, NOT_STATIONARY)
 
 
 def _jsonable(value: Any) -> Any:

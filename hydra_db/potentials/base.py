@@ -37,6 +37,18 @@ class Potential:
         self.free_index.setflags(write=False)
 
     @property
+    def energy_scale(self) -> float:
+        """The energy unit of the surface (epsilon for particle systems; 1 for the analytic surfaces, which are
+        given in their own units). Every engine threshold on energies is relative to it."""
+        return 1.0
+
+    @property
+    def length_scale(self) -> float:
+        """The length unit of the surface (the mean contact distance for particle systems; 1 for the analytic
+        surfaces). Every engine threshold on lengths and gradients (energy_scale / length_scale) uses it."""
+        return 1.0
+
+    @property
     def ndof(self) -> int:
         return self.n_particles * self.dim
 

@@ -169,6 +169,17 @@ class SoftDisks(Potential):
             return bool(cells_possible)
         return bool(cells_possible and self.n_particles > CELL_LIST_MIN_PARTICLES)
 
+    # -- scales --------------------------------------------------------------------------------
+    @property
+    def energy_scale(self) -> float:
+        return self.epsilon
+
+    @property
+    def length_scale(self) -> float:
+        """Mean contact distance sigma_ij = R_i + R_j over all pairs (2 * mean radius): a property of the system
+        alone, so every configuration and every worker of a run uses the same unit."""
+        return 2.0 * float(np.mean(self.radii))
+
     # -- evaluation ----------------------------------------------------------------------------
     def numba_kernel(self):
         """``(fn, args)``: ``fn(X, E, G, args)`` fills energies and gradients from nopython code."""

@@ -17,6 +17,7 @@ import queue as queue_mod
 import numpy as np
 import pytest
 
+from hydra_db.engine.scales import gradient_tolerance
 from hydra_db.engine import Status
 
 
@@ -78,7 +79,7 @@ def assert_climb_sane(potential, x_min, c, params) -> None:
     ver = verify(potential, c.saddle, 1)
     assert ver.ok and ver.n_negative == 1, ver.message
     if params.method == "fast":
-        assert c.grad_max <= 10 * params.refine_tol, c.grad_max
+        assert c.grad_max <= 10 * gradient_tolerance(potential, params), c.grad_max
     else:
         polished = polish(potential, c.saddle)
         assert polished["index"] == 1 and polished["grad_max"] <= 1e-10

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
+from hydra_db.engine.scales import gradient_tolerance
 from hydra_db.engine import verify
 from hydra_db.errors import HydraInputError
 from hydra_db.explore import explore
@@ -105,10 +106,10 @@ def test_every_stored_saddle_is_verified_index_one_within_tolerance(explored):
     for row in all_rows(url)["saddles"]:
         x = np.frombuffer(bytes(row["coords"]), dtype="<f8")
         assert row["n_negative"] == 1
-        assert row["grad_max"] <= 10 * params.refine_tol
+        assert row["grad_max"] <= 10 * gradient_tolerance(p, params)
         ver = verify(p, x, 1)  # recomputed from the stored (wrapped) coordinates
         assert ver.ok, ver.message
-        assert ver.grad_max <= 10 * params.refine_tol
+        assert ver.grad_max <= 10 * gradient_tolerance(p, params)
         assert abs(p.energy(x) - row["energy"]) <= 1e-12 * max(1.0, abs(row["energy"]))
 
 
@@ -118,7 +119,7 @@ def test_every_minimum_is_index_zero(explored):
     for row in all_rows(url)["minima"]:
         x = np.frombuffer(bytes(row["coords"]), dtype="<f8")
         ver = verify(system.potential, x, 0)
-        assert ver.ok and ver.grad_max <= 10 * params.refine_tol, ver.message
+        assert ver.ok and ver.grad_max <= 10 * gradient_tolerance(system.potential, params), ver.message
 
 
 @pytest.mark.timeout(300)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
+from hydra_db.engine.scales import gradient_tolerance
 from hydra_db.engine import Status, climb, descend, descend_from_saddle, hydra_step, verify
 from hydra_db.params import HSMParams
 from hydra_db.potentials.analytic import MullerBrown, Paper2D
@@ -45,8 +46,8 @@ def test_mb_minima_match_published(mb, mb_minima):
     for name, res in mb_minima.items():
         assert res.status == Status.CONVERGED, res.message
         assert math.dist(res.x, MB_MINIMA[name]) < PUBLISHED_TOL
-        assert res.grad_max <= MB_FAST.refine_tol
-        assert np.max(np.abs(mb.gradient(res.x))) <= MB_FAST.refine_tol  # against the analytic gradient
+        assert res.grad_max <= gradient_tolerance(mb, MB_FAST)
+        assert np.max(np.abs(mb.gradient(res.x))) <= gradient_tolerance(mb, MB_FAST)  # against the analytic gradient
         assert res.verification.n_negative == 0
 
 
@@ -61,7 +62,7 @@ def test_mb_fast_strings_find_published_adjacent_saddles(mb, mb_minima, minimum)
         assert c.status == Status.CONVERGED, c.message
         name, dist = nearest(MB_SADDLES, c.saddle)
         assert dist < PUBLISHED_TOL, (name, c.saddle)
-        assert np.max(np.abs(mb.gradient(c.saddle))) <= MB_FAST.refine_tol
+        assert np.max(np.abs(mb.gradient(c.saddle))) <= gradient_tolerance(mb, MB_FAST)
         assert c.n_negative == 1 and c.linked
         found.add(name)
     assert found == MB_ADJACENT[minimum]

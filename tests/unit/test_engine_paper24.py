@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hydra_db.engine import Status, climb, descend, hydra_step
+from hydra_db.engine.scales import gradient_tolerance
 from hydra_db.params import HSMParams
 from hydra_db.systems import get_system
 
@@ -30,7 +31,7 @@ def _agreement(pot, x_min, seeds):
         p = climb(pot, x_min, paper, seed)
         f = climb(pot, x_min, fast, seed)
         if f.status == Status.CONVERGED:
-            assert f.grad_max <= fast.refine_tol and f.n_negative == 1 and f.linked
+            assert f.grad_max <= gradient_tolerance(pot, fast) and f.n_negative == 1 and f.linked
         if p.status != Status.CONVERGED:
             continue  # the paper string itself did not give a linked index-1 saddle: nothing to agree with
         compared += 1
@@ -60,7 +61,7 @@ def test_hydra_step_on_paper24_links_minima(start):
     assert step.minima[0]["coords"] == pytest.approx(pot.wrap(x_min))
     assert step.saddles
     for s in step.saddles:
-        assert s["n_negative"] == 1 and s["linked"] and s["grad_max"] <= params.refine_tol
+        assert s["n_negative"] == 1 and s["linked"] and s["grad_max"] <= gradient_tolerance(pot, params)
         j = s["minima"][1]
         assert s["minima"][0] == 0 and j is not None and 0 < j < len(step.minima)
         assert s["energy"] > step.minima[0]["energy"] and s["energy"] > step.minima[j]["energy"]

@@ -1,0 +1,237 @@
+"""The engine on the packings users study: ``fast`` against ``paper`` from the same initial strings, per scene.
+
+    python -m benchmarks.bench_scenes [--scenes NAME,...] [--quick] [--repeats R] [--out DIR]
+
+Scenes: paper24; periodic harmonic disks at N = 64, 256, 1024, 4096 and phi = 0.86, 0.90, 0.95; Hertzian
+(alpha = 2.5) disks in walled boxes (N = 19 close to jamming, N = 64); alpha = 1.5 disks; 3-D spheres at N = 64
+and 512. Every scene runs in its own process (one BLAS thread; its peak RSS is the process's), descends its
+start with ``fast`` to a verified minimum and climbs the same strings (seeds ``string_seed(SEED, i)``) with
+both methods, interleaved paper, fast, paper, ... so a noisy neighbour hits both alike. Parameters are Table 1
+in the system's units (``HSMParams.for_system``).
+
+Per string and method: status, whether it ended on a verified linked saddle, wall time of the climb plus the
+descent from the saddle to the next minimum, and the link check's share. Per scene: success fractions,
+agreement (the fast saddle within tol_sad of the paper saddle, over strings where paper linked), time per
+verified linked saddle with and without the link check (median over repeats) and the paper/fast ratio.
+``paper`` runs where it finishes in reasonable time (up to N = 256). Writes benchmarks/results/scenes.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from benchmarks.common import fmt, log, loglog_slope, markdown_table, write_json
+
+SEED = 1
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    system: str  # get_system name
+    options: dict = field(default_factory=dict)
+    n_strings: int = 8
+    paper: bool = True  # run the paper method beside fast
+    jammed: bool = True  # above jamming (counts towards the >= 90 % success target)
+
+
+def _disks(n, phi, strings, paper, **extra):
+    return Scene(f"disks{n}-phi{phi:g}" + "".join(f"-{k}{v}" for k, v in extra.items() if k != "seed"), "disks",
+                 {"n": n, "phi": phi, "seed": extra.pop("seed", 0), **extra}, strings, paper)
+
+
+SCENES = (
+    [Scene("paper24", "paper24", {}, 12, True)]
+    + [_disks(64, phi, 8, True) for phi in (0.86, 0.90, 0.95)]
+    + [_disks(256, phi, 4, True) for phi in (0.86, 0.90, 0.95)]
+    + [_disks(1024, phi, 3, False) for phi in (0.86, 0.90, 0.95)]
+    + [_disks(4096, phi, 2, False) for phi in (0.86, 0.90, 0.95)]
+    + [Scene("hertz-walls19", "disks", {"n": 19, "phi": 0.86, "alpha": 2.5, "boundary": "walls", "seed": 0}, 12, True),
+       Scene("hertz-walls64", "disks", {"n": 64, "phi": 0.88, "alpha": 2.5, "boundary": "walls", "seed": 0}, 8, True),
+       Scene("alpha1.5-disks64", "disks", {"n": 64, "phi": 0.9, "alpha": 1.5, "seed": 0}, 8, True),
+       Scene("spheres64-phi0.68", "disks", {"n": 64, "phi": 0.68, "dim": 3, "seed": 0}, 6, True),
+       Scene("spheres512-phi0.68", "disks", {"n": 512, "phi": 0.68, "dim": 3, "seed": 0}, 2, False)]
+)
+QUICK = ("paper24", "disks64-phi0.9", "disks256-phi0.9", "disks1024-phi0.9", "hertz-walls19", "spheres64-phi0.68")
+
+
+def _string(potential, x_min, params, seed):
+    from hydra_db.engine import climb, descend_from_saddle
+
+    t0 = time.perf_counter()
+    c = climb(potential, x_min, params, seed)
+    d = descend_from_saddle(potential, c.saddle, x_min, params, c.unstable_mode) if c.success else None
+    wall = time.perf_counter() - t0
+    return {"status": c.status, "message": c.message[:160], "linked": bool(c.success and d is not None
+                                                                           and d.status == "converged"),
+            "index_one_linked": bool(c.success), "energy": c.energy, "grad_max": c.grad_max, "saddle": c.saddle,
+            "wall_s": wall, "link_s": float(c.timings.get("link_s", 0.0)), "climb_steps": c.climb_steps,
+            "grad_calls": c.grad_calls + (0 if d is None else d.grad_calls),
+            "descent_status": None if d is None else d.status}
+
+
+def _per_saddle(records):
+    n = sum(r["linked"] for r in records)
+    total = sum(r["wall_s"] for r in records)
+    link = sum(r["link_s"] for r in records)
+    return {"n_linked": n, "n_strings": len(records),
+            "wall_s_per_saddle": total / n if n else None,
+            "wall_s_per_saddle_without_link": (total - link) / n if n else None}
+
+
+def run_scene(scene: Scene, repeats: int) -> dict:
+    """One scene in this process (see the module docstring)."""
+    from hydra_db.engine import descend
+    from hydra_db.engine.hydra import string_seed
+    from hydra_db.identity import rattler_mask, state_distance
+    from hydra_db.params import HSMParams
+    from hydra_db.systems import get_system
+
+    system = get_system(scene.system, **scene.options)
+    pot = system.potential
+    fast = HSMParams.for_system(pot, method="fast")
+    paper = HSMParams.for_system(pot, method="paper")
+    t0 = time.perf_counter()
+    start = descend(pot, system.start, fast)
+    out = {"scene": scene.name, "system": system.name, "n_particles": pot.n_particles, "dim": pot.dim,
+           "params_fast": fast.to_dict(), "start_descent": {"status": start.status, "message": start.message,
+                                                            "wall_s": time.perf_counter() - t0}}
+    if start.status != "converged":
+        out["error"] = f"start descent: {start.status}: {start.message}"
+        return out
+    x_min = start.x
+    methods = {"fast": fast, **({"paper": paper} if scene.paper else {})}
+    seeds = [string_seed(SEED, i) for i in range(scene.n_strings)]
+    _string(pot, x_min, fast, seeds[0])  # load the compiled loops of this kernel before timing
+    runs = []
+    for r in range(repeats):
+        recs = {name: [] for name in methods}
+        for seed in seeds:
+            for name, params in (methods.items() if r % 2 == 0 else reversed(list(methods.items()))):
+                if name == "paper" and r > 0 and not scene.name.startswith(("paper24", "disks64")):
+                    continue  # paper repeats only where they are cheap
+                recs[name].append(_string(pot, x_min, params, seed))
+        runs.append(recs)
+        log(f"{scene.name} repeat {r}: " + ", ".join(
+            f"{k} {sum(x['linked'] for x in v)}/{len(v)} linked" for k, v in recs.items()))
+    first = runs[0]
+    stats = {name: {"per_repeat": [_per_saddle(rep[name]) for rep in runs if rep[name]]} for name in methods}
+    for name, st in stats.items():
+        per = st["per_repeat"]
+        st["linked_fraction"] = per[0]["n_linked"] / per[0]["n_strings"]
+        for key in ("wall_s_per_saddle", "wall_s_per_saddle_without_link"):
+            vals = [p[key] for p in per if p[key] is not None]
+            st[key] = float(np.median(vals)) if vals else None
+    out["methods"] = stats
+    if scene.paper:
+        compared = same = 0
+        for p_rec, f_rec in zip(first["paper"], first["fast"]):
+            if not p_rec["linked"]:
+                continue
+            compared += 1
+            excl = rattler_mask(pot, p_rec["saddle"]) | rattler_mask(pot, f_rec["saddle"])
+            gap = float(state_distance(pot, p_rec["saddle"], f_rec["saddle"], exclude=excl))
+            same += bool(f_rec["linked"] and gap <= fast.tol_sad)
+        out["agreement"] = {"compared": compared, "same_saddle": same}
+        p_, f_ = stats["paper"], stats["fast"]
+        if p_["wall_s_per_saddle"] and f_["wall_s_per_saddle"]:
+            out["speedup"] = p_["wall_s_per_saddle"] / f_["wall_s_per_saddle"]
+            out["speedup_without_link"] = p_["wall_s_per_saddle_without_link"] / f_["wall_s_per_saddle_without_link"]
+    out["strings"] = [{name: {k: v for k, v in rec.items() if k != "saddle"} for name, rec in
+                       zip(methods, recs)} for recs in zip(*(first[name] for name in methods))]
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return out
+
+
+def _child(scene_name: str, repeats: int, timeout: float) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "scene.json")
+        cmd = [sys.executable, "-m", "benchmarks.bench_scenes", "--child", scene_name, "--repeats", str(repeats),
+               "--child-out", path]
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            return {"scene": scene_name, "error": f"timed out after {timeout:.0f} s"}
+        if proc.returncode != 0 or not os.path.exists(path):
+            return {"scene": scene_name, "error": proc.stderr[-800:]}
+        with open(path) as fh:
+            result = json.load(fh)
+        result["process_wall_s"] = time.perf_counter() - t0
+        return result
+
+
+def _row(r):
+    if "error" in r and "methods" not in r:
+        return [r["scene"], "-", "-", "-", "-", "-", "-", r["error"][:60]]
+    f = r["methods"]["fast"]
+    p = r["methods"].get("paper")
+    agree = r.get("agreement")
+    return [r["scene"], f"{f['per_repeat'][0]['n_linked']}/{f['per_repeat'][0]['n_strings']}",
+            f"{p['per_repeat'][0]['n_linked']}/{p['per_repeat'][0]['n_strings']}" if p else "-",
+            f"{agree['same_saddle']}/{agree['compared']}" if agree else "-",
+            fmt(f["wall_s_per_saddle"]), fmt(p["wall_s_per_saddle"]) if p else "-",
+            fmt(r.get("speedup")) + " / " + fmt(r.get("speedup_without_link")) if r.get("speedup") else "-",
+            fmt(r.get("peak_rss_mb"))]
+
+
+HEADER = ["scene", "fast linked", "paper linked", "same saddle", "fast s/saddle", "paper s/saddle",
+          "speed-up (with / without link check)", "peak RSS MB"]
+
+
+def table(result: dict) -> str:
+    return markdown_table(HEADER, [_row(r) for r in result["scenes"]])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    ap.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)}")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per scene")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    by_name = {s.name: s for s in SCENES}
+    if args.child:
+        result = run_scene(by_name[args.child], args.repeats)
+        with open(args.child_out, "w") as fh:
+            json.dump(result, fh, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))
+        return 0
+    names = args.scenes.split(",") if args.scenes else (list(QUICK) if args.quick else [s.name for s in SCENES])
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        ap.error(f"unknown scene(s) {unknown}; allowed: {sorted(by_name)}")
+    results = []
+    for name in names:
+        log(f"scene {name}")
+        results.append(_child(name, args.repeats, args.timeout))
+        print(markdown_table(HEADER, [_row(results[-1])]), flush=True)
+    growth = [(r["n_particles"], r["methods"]["fast"]["wall_s_per_saddle"]) for r in results
+              if r["scene"].startswith("disks") and "-phi0.9" in r["scene"] and "methods" in r
+              and r["methods"]["fast"]["wall_s_per_saddle"]]
+    summary = {"scenes": results, "seed": SEED, "repeats": args.repeats,
+               "growth_phi0.9": {"points": growth,
+                                 "exponent": loglog_slope([g[0] for g in growth], [g[1] for g in growth])
+                                 if len(growth) >= 2 else None}}
+    path = write_json(summary, "scenes.json", args.out)
+    print(table(summary))
+    print(f"growth exponent of fast s/saddle with N (phi 0.9): {fmt(summary['growth_phi0.9']['exponent'])}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
