@@ -33,6 +33,7 @@ import numpy as np
 from benchmarks.common import fmt, log, loglog_slope, markdown_table, write_json
 
 SEED = 1
+PAPER_STEPS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,9 @@ def run_scene(scene: Scene, repeats: int) -> dict:
     system = get_system(scene.system, **scene.options)
     pot = system.potential
     fast = HSMParams.for_system(pot, method="fast")
-    paper = HSMParams.for_system(pot, method="paper")
+    # Table 1's n_step_max cuts the paper method short beyond paper24 (softer modes: its strings and its
+    # descent strings need more steps); give it PAPER_STEPS so that it finishes where it can
+    paper = HSMParams.for_system(pot, method="paper", n_step_max=PAPER_STEPS if pot.n_particles > 24 else 100_000)
     t0 = time.perf_counter()
     start = descend(pot, system.start, fast)
     out = {"scene": scene.name, "system": system.name, "n_particles": pot.n_particles, "dim": pot.dim,

@@ -103,7 +103,9 @@ class HSMParams:
         """Table 1 read in the system's own units: its lengths (LENGTH_PARAMS) are multiplied by
         potential.length_scale / TABLE1_LENGTH_UNIT and dt by that ratio squared over potential.energy_scale,
         so a packing of smaller disks gets a proportionally shorter extension and tighter tolerances (on
-        paper24 the result is Table 1 itself, to 1e-8). ``overrides`` are applied afterwards, unscaled."""
+        paper24 the result is Table 1 itself, to 1e-8). n_step_max is a count and stays: under a pure change of
+        units dt * lambda_max is unchanged and so is the number of steps; larger packings have softer modes
+        and may need more (pass n_step_max). ``overrides`` are applied afterwards, unscaled."""
         ratio = float(potential.length_scale) / TABLE1_LENGTH_UNIT
         energy = float(potential.energy_scale)
         base = cls()
