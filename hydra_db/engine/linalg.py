@@ -1,4 +1,5 @@
-"""Symmetric eigensolvers for the small free-DOF Hessians, compiled.
+"""Symmetric eigensolvers for the small free-DOF Hessians, compiled; the stiffness (spectral radius) of dense
+and sparse Hessians; and where the engine switches from dense to sparse linear algebra.
 
 numba's ``np.linalg.eigh`` calls LAPACK through scipy's bundled OpenBLAS; numpy's own ``np.linalg.eigh`` goes
 through numpy's multi-threaded OpenBLAS, which on a 46x46 Hessian on this 2-core machine took 3-8x longer
@@ -9,6 +10,13 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from scipy import sparse
+
+from ..potentials.base import Potential
+
+# Free DOF from which verification, refinement and stiffness use the sparse Hessian and sparse factorisations
+# instead of dense eigendecompositions: the measured crossover (benchmarks/bench_linalg.py, results/linalg.json).
+SPARSE_MIN_FREE_DOF = 500
 
 
 @numba.njit(cache=True)
@@ -54,13 +62,64 @@ def _spectral_radius(H, iterations):
     return est
 
 
-def spectral_radius(H: np.ndarray, iterations: int = 60) -> float:
-    """max |lambda| of the symmetric matrix H by power iteration (a few microseconds for 46x46; a slight
-    underestimate when the top two |lambda| are close, which callers cover with a safety factor)."""
+@numba.njit(cache=True)
+def _spectral_radius_csr(indptr, indices, data, iterations):
+    """_spectral_radius on a CSR matrix: the same start vector and iterations, so dense and sparse agree to
+    rounding; O(nnz) per iteration."""
+    n = indptr.shape[0] - 1
+    v = np.empty(n)
+    for i in range(n):
+        v[i] = 1.0 + 0.01 * ((i * 7919) % 13)
+    v /= np.linalg.norm(v)
+    w = np.empty(n)
+    est = 0.0
+    for _ in range(iterations):
+        for i in range(n):
+            acc = 0.0
+            for p in range(indptr[i], indptr[i + 1]):
+                acc += data[p] * v[indices[p]]
+            w[i] = acc
+        nrm = np.linalg.norm(w)
+        if nrm == 0.0:
+            return 0.0
+        est = nrm
+        for i in range(n):
+            v[i] = w[i] / nrm
+    return est
+
+
+def spectral_radius(H, iterations: int = 60) -> float:
+    """max |lambda| of the symmetric matrix H (dense array or scipy.sparse) by power iteration: a few
+    microseconds for 46x46, 60 sparse products (~5 ms) at N = 4096. Power iteration approaches max |lambda|
+    from below, so it is a slight UNDERestimate when the top two |lambda| are close; callers cover that with a
+    safety factor (an overestimate, e.g. Gershgorin's bound, would cost RKL stages on every step instead)."""
+    if sparse.issparse(H):
+        H = sparse.csr_matrix(H, dtype=np.float64)
+        if H.shape[0] == 0:
+            return 0.0
+        return float(_spectral_radius_csr(H.indptr.astype(np.int64), H.indices.astype(np.int64), H.data,
+                                          iterations))
     H = np.ascontiguousarray(H, dtype=np.float64)
     if H.shape[0] == 0:
         return 0.0
     return float(_spectral_radius(H, iterations))
+
+
+def use_sparse(potential) -> bool:
+    """True when the free-DOF Hessian of ``potential`` is large enough for sparse linear algebra to pay
+    (SPARSE_MIN_FREE_DOF) and the potential builds it natively (the analytic surfaces only convert a dense one)."""
+    return potential.nfree >= SPARSE_MIN_FREE_DOF and type(potential).hessian_sparse is not Potential.hessian_sparse
+
+
+def free_hessian(potential, x):
+    """The free-DOF Hessian at x: dense below the crossover, scipy.sparse CSR above it."""
+    return potential.hessian_sparse(x) if use_sparse(potential) else potential.hessian(x)
+
+
+def stiffness(potential, x) -> float:
+    """max |lambda| of the free-DOF Hessian at x (power iteration, dense or sparse by size): what limits an
+    explicit step."""
+    return spectral_radius(free_hessian(potential, x))
 
 
 @numba.njit(cache=True)

@@ -84,6 +84,13 @@ class Potential:
         """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
         raise NotImplementedError
 
+    def hessian_sparse(self, x: np.ndarray):
+        """The free-DOF Hessian as a scipy.sparse CSR matrix (nfree, nfree). This default converts the dense
+        :meth:`hessian` (fine for the few-DOF analytic surfaces); particle systems build it in O(N) memory."""
+        from scipy import sparse
+
+        return sparse.csr_matrix(self.hessian(x))
+
     # -- geometry ----------------------------------------------------------------------------------
     def displacement(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """a - b, taking the minimum image per particle where the box is periodic. Works on (..., ndof)."""

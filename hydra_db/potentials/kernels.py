@@ -449,3 +449,72 @@ def soft_disks_kernel(X, E, G, args):
                                scratch)
     else:
         _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, scratch[0])
+
+
+@numba.njit(cache=True)
+def _hessian_coo(x, pairs, radii, box, periodic, walls, alpha, epsilon, free_pos):
+    """The free-DOF Hessian as COO triplets (rows, cols, values; duplicates to be summed), O(pairs) memory.
+
+    ``free_pos[q]`` is the row of DOF q among the free DOF, -1 for a pinned DOF. Same pair and wall terms as
+    _hessian_full: each pair gives the blocks +K at (i,i), (j,j) and -K at (i,j), (j,i)."""
+    n = radii.shape[0]
+    dim = box.shape[0]
+    inv_box = 1.0 / box
+    cap = 4 * dim * dim * pairs.shape[0] + (2 * n * dim if walls else 0)
+    rows = np.empty(cap, dtype=np.int64)
+    cols = np.empty(cap, dtype=np.int64)
+    vals = np.empty(cap)
+    count = 0
+    u = np.empty(dim)
+    for p in range(pairs.shape[0]):
+        i = pairs[p, 0]
+        j = pairs[p, 1]
+        sigma = radii[i] + radii[j]
+        r2 = 0.0
+        for a in range(dim):
+            d = x[i * dim + a] - x[j * dim + a]
+            if periodic:
+                d = _min_image(d, box[a], inv_box[a])
+            u[a] = d
+            r2 += d * d
+        if r2 >= sigma * sigma or r2 == 0.0:
+            continue
+        r = math.sqrt(r2)
+        for a in range(dim):
+            u[a] /= r
+        overlap = 1.0 - r / sigma
+        dphi = -epsilon * alpha * overlap ** (alpha - 1.0) / sigma
+        d2phi = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (sigma * sigma)
+        for a in range(dim):
+            for b in range(dim):
+                k = (d2phi - dphi / r) * u[a] * u[b]
+                if a == b:
+                    k += dphi / r
+                for side in range(4):  # (i,i) +K, (j,j) +K, (i,j) -K, (j,i) -K
+                    ra = (i if side == 0 or side == 2 else j) * dim + a
+                    cb = (i if side == 0 or side == 3 else j) * dim + b
+                    fr = free_pos[ra]
+                    fc = free_pos[cb]
+                    if fr < 0 or fc < 0:
+                        continue
+                    rows[count] = fr
+                    cols[count] = fc
+                    vals[count] = k if side < 2 else -k
+                    count += 1
+    if walls:
+        for i in range(n):
+            R = radii[i]
+            for a in range(dim):
+                q = x[i * dim + a]
+                f = free_pos[i * dim + a]
+                if f < 0:
+                    continue
+                for wall in range(2):
+                    D = q if wall == 0 else box[a] - q
+                    if D < R:
+                        overlap = 1.0 - D / R
+                        rows[count] = f
+                        cols[count] = f
+                        vals[count] = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (R * R)
+                        count += 1
+    return rows[:count].copy(), cols[:count].copy(), vals[:count].copy()

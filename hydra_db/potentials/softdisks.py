@@ -128,6 +128,8 @@ class SoftDisks(Potential):
         self._n_cells = np.maximum(np.floor(box_arr / diameter).astype(np.int64), 1)
         self._offsets = kernels.half_shell_offsets(dim)
         self.uses_cells = self._choose_cells(neighbor)
+        self._free_pos = np.full(self.ndof, -1, dtype=np.int64)  # row of each DOF among the free DOF (-1: pinned)
+        self._free_pos[self.free_index] = np.arange(self.nfree)
         self._kernel_args = (self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon,
                              self.free_mask, self.uses_cells, self._n_cells, self._offsets,
                              kernels.kernel_scratch(n, dim, self._n_cells if self.uses_cells else np.ones(dim, np.int64)))
@@ -216,6 +218,16 @@ class SoftDisks(Potential):
                                   self.alpha, self.epsilon)
         idx = self.free_index
         return H[np.ix_(idx, idx)]
+
+    def hessian_sparse(self, x):
+        """The free-DOF Hessian as scipy.sparse CSR (nfree, nfree), built from the contact list in O(N) memory:
+        no ndof x ndof array (the dense one is 537 MB at N = 4096)."""
+        from scipy import sparse
+
+        x = self._flat(x)
+        rows, cols, vals = kernels._hessian_coo(x, self.contact_pairs(x), self.radii, self.box, self.periodic,
+                                                not self.periodic, self.alpha, self.epsilon, self._free_pos)
+        return sparse.csr_matrix((vals, (rows, cols)), shape=(self.nfree, self.nfree))
 
     # -- geometry ------------------------------------------------------------------------------
     def _sides(self, shape) -> np.ndarray:
