@@ -1,9 +1,12 @@
-"""Second-order refinement on the analytic free-DOF Hessian: P-RFO for saddles, Newton for minima.
+"""Second-order refinement on the analytic free-DOF Hessian: P-RFO (dense) or min-mode following (sparse) for
+saddles, Newton for minima.
 
-Both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an eigendecomposition is tens of
+Below linalg.SPARSE_MIN_FREE_DOF both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an eigendecomposition is tens of
 microseconds), leave zero modes (rattlers, |lambda| below the scale-aware threshold) alone, and control the
 step with a trust radius, so a start outside the quadratic region takes short, safe steps instead of the
-bare Newton jumps that ENGINE-NOTES saw land on index-2 points.
+bare Newton jumps that ENGINE-NOTES saw land on index-2 points. Above it nothing dense is built: one sparse
+factorisation per Hessian gives the Newton solve and the inertia (negative curvature), shift-invert Lanczos the
+few lowest modes (spectral.py), under the same trust-radius control.
 
 References: Baker, J. Comput. Chem. 7, 385 (1986) (partitioned rational function optimisation);
 Banerjee, Adams, Simons & Shepard, J. Phys. Chem. 89, 52 (1985).
@@ -17,8 +20,19 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .linalg import eigh, newton_step
-from .verification import zero_threshold
+from .linalg import eigh, newton_step, spectral_radius, use_sparse
+from .spectral import ShiftedFactor, SpectralError, backbone, factor_below_spectrum, lowest_eigenpairs, sparse_row_max
+from .verification import ZERO_REL, zero_threshold
+
+# The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
+# caller gave); a shrunk trust radius never goes below TRUST_FLOOR_REL of it.
+TRUST_COLLAPSE_REL = 1e-12
+TRUST_FLOOR_REL = 1e-10
+# A P-RFO or min-mode iteration reuses its last Hessian while the gradient falls at least this factor per step
+# (quadratic convergence: a slightly stale Hessian still contracts there).
+LAZY_GRAD_DROP = 30.0
+# sparse min-mode following: lowest modes computed per iteration, beyond the negative ones
+FOLLOW_MODES = 4
 
 
 @dataclass(frozen=True)
@@ -30,6 +44,9 @@ class Refinement:
     iterations: int
     grad_calls: int
     message: str
+    # at "negative curvature" (refine_minimum): the unit lowest Hessian mode (ndof, 0 on pinned DOF), so the
+    # caller can step off along it; None otherwise
+    mode: np.ndarray | None = None
 
 
 @numba.njit(cache=True)
@@ -47,11 +64,16 @@ def _lowest_rfo_shift(lam, F):
     if lam.shape[0] == 0:
         return 0.0
     F2 = F * F
+    scale = np.abs(lam).max()  # the spectrum's own scale: every offset below is relative to it
+    if scale == 0.0:
+        return 0.0
     lo_bound = lam.min()
-    hi = lo_bound - 1e-14 * max(1.0, abs(lo_bound))
-    lo = min(lo_bound, 0.0) - 1.0 - math.sqrt(F2.sum())
-    while _rfo_f(lo, lam, F2) > 0.0:
-        lo = 2.0 * lo - 1.0
+    hi = lo_bound - 1e-14 * scale
+    lo = min(lo_bound, 0.0) - scale - math.sqrt(F2.sum())
+    for _ in range(200):  # lo - lam_i grows geometrically: a few doublings bracket the root
+        if _rfo_f(lo, lam, F2) <= 0.0:
+            break
+        lo = 2.0 * lo - scale
     if _rfo_f(hi, lam, F2) < 0.0:  # F on the lowest mode is ~0: the shift sits just below min(lam)
         return min(hi, 0.0)
     for _ in range(200):
@@ -60,15 +82,15 @@ def _lowest_rfo_shift(lam, F):
             hi = mid
         else:
             lo = mid
-        if hi - lo <= 1e-15 * max(1.0, abs(mid)):
+        if hi - lo <= 1e-15 * max(scale, abs(mid)):
             break
     return min(0.5 * (lo + hi), 0.0)
 
 
 class _LazyEigen:
     """Eigendecomposition of the free-DOF Hessian for a P-RFO iteration that converges quadratically: while the
-    gradient falls at least 30x per step the last decomposition is reused (a slightly stale Hessian still
-    contracts there) and an eigendecomposition is saved."""
+    gradient falls at least LAZY_GRAD_DROP x per step the last decomposition is reused (a slightly stale Hessian
+    still contracts there) and an eigendecomposition is saved."""
 
     def __init__(self, potential) -> None:
         self.potential = potential
@@ -76,7 +98,7 @@ class _LazyEigen:
         self.previous_gmax = np.inf
 
     def at(self, x, gmax: float):
-        fresh = self.lam is None or gmax > self.previous_gmax / 30.0
+        fresh = self.lam is None or gmax > self.previous_gmax / LAZY_GRAD_DROP
         if fresh:
             self.lam, self.V = eigh(self.potential.hessian(x))
         self.previous_gmax = gmax
@@ -89,29 +111,26 @@ def _free_state(potential, x):
     return energy, gf, (float(np.max(np.abs(gf))) if gf.size else 0.0)
 
 
-def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
-                  max_distance: float | None = None) -> Refinement:
-    """P-RFO with mode following: maximise along the Hessian mode that overlaps most with ``tangent`` (then with
-    the previously followed mode), minimise along all others, until max |grad V| over free DOF <= tol."""
-    free = potential.free_index
-    x = np.array(x0, dtype=np.float64)
-    follow = np.asarray(tangent, dtype=np.float64)[free].copy()
-    nrm = np.linalg.norm(follow)
-    follow = follow / nrm if nrm > 0 else None
-    energy, gf, gmax = _free_state(potential, x)
-    calls = 1
-    hessian = _LazyEigen(potential)
-    for it in range(max_iter):
-        if not np.isfinite(gmax):
-            return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
-        if gmax <= tol:
-            return Refinement(True, x, energy, gmax, it, calls, "converged")
-        lam, V, _ = hessian.at(x, gmax)
+def _stop(x, energy, gmax, it, calls, tol) -> Refinement | None:
+    """The result when an iteration has nothing left to do (converged, or a non-finite gradient), else None."""
+    if not np.isfinite(gmax):
+        return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
+    if gmax <= tol:
+        return Refinement(True, x, energy, gmax, it, calls, "converged")
+    return None
+
+
+class _PRFOStep:
+    """Dense P-RFO: maximise along the Hessian mode that overlaps most with the followed direction, minimise
+    (RFO shift) along all others, zero modes left alone."""
+
+    def __init__(self, potential) -> None:
+        self.hessian = _LazyEigen(potential)
+
+    def __call__(self, x, gf, gmax, follow):
+        lam, V, _ = self.hessian.at(x, gmax)
         F = V.T @ gf
-        if follow is None:
-            k = 0
-        else:
-            k = int(np.argmax(np.abs(V.T @ follow)))
+        k = 0 if follow is None else int(np.argmax(np.abs(V.T @ follow)))
         follow = V[:, k] * np.sign(V[:, k] @ follow) if follow is not None else V[:, k]
         zero = np.abs(lam) <= zero_threshold(lam)
         others = np.ones(lam.size, dtype=bool)
@@ -124,7 +143,94 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         if active.any():
             lam_n = _lowest_rfo_shift(np.ascontiguousarray(lam[active]), np.ascontiguousarray(F[active]))
             step_coef[active] = -F[active] / (lam[active] - lam_n)
-        step = V @ step_coef
+        return V @ step_coef, follow
+
+
+class _SparseBlock:
+    """The sparse free-DOF Hessian at x restricted to the backbone (rattler DOF with ~0 rows removed), factored
+    at -zero_tol: solves with H + zero_tol I (a Levenberg shift of 1e-9 lambda_max, which keeps rigid
+    translations and other zero modes finite) and the exact count of eigenvalues below -zero_tol."""
+
+    def __init__(self, potential, x) -> None:
+        H = potential.hessian_sparse(x)
+        self.lam_max = spectral_radius(H)
+        self.zero_tol = ZERO_REL * self.lam_max
+        self.keep = backbone(potential, x, sparse_row_max(H), self.zero_tol).keep
+        self.H = H[self.keep][:, self.keep]
+        self.shifted = ShiftedFactor(self.H, -self.zero_tol)
+
+    def lowest(self, k: int, guess: float | None = None):
+        """The max(k, n_negative + 1) lowest eigenpairs of the block."""
+        F, n_neg = factor_below_spectrum(self.H, self.zero_tol, self.lam_max, guess, at_zero_tol=self.shifted)
+        return lowest_eigenpairs(self.H, max(k, n_neg + 1), F)
+
+    def to_free(self, v: np.ndarray, nfree: int) -> np.ndarray:
+        out = np.zeros(nfree)
+        out[self.keep] = v
+        return out
+
+
+class _MinModeStep:
+    """Sparse min-mode following: a Newton step on H with the curvature of the lowest modes reset, the followed
+    one (most overlap with the previous mode / the tangent) to -|lambda| and every other computed one to
+    +|lambda|, i.e. s = -M^-1 g with M = H + sum_i (c_i - lambda_i) v_i v_i^T, where
+    M^-1 g = H^-1 g + sum_i (1/c_i - 1/lambda_i) (v_i . g) v_i: one sparse solve and a few eigenpairs. (For a
+    followed mode with lambda > 0 this is M = H - 2 lambda v v^T; a followed mode that is already negative is
+    left as it is, since flipping it would step downhill along it.) The factorisation and modes are reused while
+    the gradient falls LAZY_GRAD_DROP x per step, as in the dense P-RFO."""
+
+    def __init__(self, potential) -> None:
+        self.potential = potential
+        self.block = None
+        self.previous_gmax = np.inf
+        self.guess = None
+
+    def __call__(self, x, gf, gmax, follow):
+        nfree = self.potential.nfree
+        if self.block is None or gmax > self.previous_gmax / LAZY_GRAD_DROP:
+            self.block = _SparseBlock(self.potential, x)
+            self.lam, self.V = self.block.lowest(FOLLOW_MODES, self.guess)
+            self.guess = float(self.lam[0])
+        self.previous_gmax = gmax
+        b, lam, V = self.block, self.lam, self.V
+        gb = gf[b.keep]
+        k = 0 if follow is None else int(np.argmax(np.abs(V.T @ follow[b.keep])))
+        v = V[:, k]
+        if follow is not None and v @ follow[b.keep] < 0.0:
+            v = -v
+        step = -b.shifted.solve(gb)
+        for i in range(lam.size):
+            if abs(lam[i]) <= b.zero_tol:
+                continue  # a zero mode: the gradient has no component there to follow
+            target = -abs(lam[i]) if i == k else abs(lam[i])
+            step -= (1.0 / target - 1.0 / (lam[i] + b.zero_tol)) * float(V[:, i] @ gb) * V[:, i]
+        return b.to_free(step, nfree), b.to_free(v, nfree)
+
+
+def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
+                  max_distance: float | None = None, sparse: bool | None = None) -> Refinement:
+    """Saddle refinement with mode following until max |grad V| over free DOF <= tol: dense P-RFO (maximise along
+    the Hessian mode that overlaps most with ``tangent``, then with the previously followed mode; minimise along
+    all others) below the sparse crossover, sparse min-mode following above it (``sparse`` forces either). The
+    step is controlled by a trust radius (start ``trust``, at most ``max_trust``)."""
+    free = potential.free_index
+    x = np.array(x0, dtype=np.float64)
+    follow = np.asarray(tangent, dtype=np.float64)[free].copy()
+    nrm = np.linalg.norm(follow)
+    follow = follow / nrm if nrm > 0 else None
+    energy, gf, gmax = _free_state(potential, x)
+    calls = 1
+    use = use_sparse(potential) if sparse is None else bool(sparse)
+    propose = _MinModeStep(potential) if use else _PRFOStep(potential)
+    trust0 = float(trust)
+    for it in range(max_iter):
+        done = _stop(x, energy, gmax, it, calls, tol)
+        if done is not None:
+            return done
+        try:
+            step, follow = propose(x, gf, gmax, follow)
+        except SpectralError as exc:
+            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}")
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length
@@ -139,12 +245,12 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
             trust = 0.25 * length
             step *= 0.25
             length *= 0.25
-            if length < 1e-14:
+            if length < TRUST_COLLAPSE_REL * trust0:
                 return Refinement(False, x, energy, gmax, it, calls, "trust radius collapsed")
         if gmax_try < gmax and length >= 0.99 * trust:
             trust = min(2.0 * trust, max_trust)
         elif gmax_try >= gmax:
-            trust = max(0.5 * length, 1e-12)
+            trust = max(0.5 * length, TRUST_FLOOR_REL * trust0)
         x, energy, gf, gmax = x_try, e_try, g_try, gmax_try
         if max_distance is not None and np.linalg.norm(potential.displacement(x, x0)) > max_distance:
             return Refinement(False, x, energy, gmax, it + 1, calls, "refinement moved beyond max_distance")
@@ -152,30 +258,56 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
                       "converged" if gmax <= tol else f"max_iter reached, max |grad V| = {gmax:.3g}")
 
 
-def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50) -> Refinement:
+def _dense_newton(potential, x, gf):
+    """(step over the free DOF, lowest mode over the free DOF or None): Newton by Cholesky (rattler rows, all
+    zero, left out), ~20x cheaper than an eigendecomposition; only when it fails (a negative or a zero mode
+    outside the rattlers) is the spectrum looked at. A step of None means negative curvature."""
+    H = potential.hessian(x)
+    step, positive_definite = newton_step(H, gf)
+    if positive_definite:
+        return step, None
+    lam, V = eigh(H)
+    thr = zero_threshold(lam)
+    if np.any(lam < -thr):
+        return None, V[:, 0]
+    F = V.T @ gf
+    pos = lam > thr
+    return V[:, pos] @ (-F[pos] / lam[pos]), None
+
+
+def _sparse_newton(potential, x, gf):
+    """As _dense_newton, on the sparse backbone block: the inertia of the factorisation at -zero_tol tells a
+    negative curvature (then the lowest mode by shift-invert Lanczos), else its solve is the Newton step."""
+    block = _SparseBlock(potential, x)
+    if block.shifted.n_below > 0:
+        lam, V = block.lowest(1)
+        return None, block.to_free(V[:, 0], potential.nfree)
+    return block.to_free(-block.shifted.solve(gf[block.keep]), potential.nfree), None
+
+
+def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
+                   sparse: bool | None = None) -> Refinement:
     """Newton steps on the free-DOF Hessian (zero modes left alone) with a trust radius and backtracking, until
-    max |grad V| <= tol. Stops (not converged) at a negative curvature, so the caller can keep descending."""
+    max |grad V| <= tol; dense (Cholesky) below the sparse crossover, a sparse factorisation above it. At a
+    negative curvature it stops, not converged, with message "negative curvature" and the lowest mode in
+    ``mode``, so the caller can step off along it."""
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
+    use = use_sparse(potential) if sparse is None else bool(sparse)
     for it in range(max_iter):
-        if not np.isfinite(gmax):
-            return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
-        if gmax <= tol:
-            return Refinement(True, x, energy, gmax, it, calls, "converged")
-        H = potential.hessian(x)
-        # Cholesky (rattler rows, all zero, left out) is ~20x cheaper than an eigendecomposition; only when
-        # it fails (a negative or a zero mode outside the rattlers) is the spectrum looked at
-        step, positive_definite = newton_step(H, gf)
-        if not positive_definite:
-            lam, V = eigh(H)
-            thr = zero_threshold(lam)
-            if np.any(lam < -thr):
-                return Refinement(False, x, energy, gmax, it, calls, "negative curvature")
-            F = V.T @ gf
-            pos = lam > thr
-            step = V[:, pos] @ (-F[pos] / lam[pos])
+        done = _stop(x, energy, gmax, it, calls, tol)
+        if done is not None:
+            return done
+        try:
+            step, low = (_sparse_newton if use else _dense_newton)(potential, x, gf)
+        except SpectralError as exc:
+            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}")
+        if step is None:
+            mode = np.zeros(potential.ndof)
+            mode[free] = low / np.linalg.norm(low)
+            return Refinement(False, x, energy, gmax, it, calls, "negative curvature", mode)
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length
