@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hydra_db.engine import Status, climb, descend, descend_from_saddle, hydra_step, verify
+from hydra_db.engine.verification import ZERO_MODES
 from hydra_db.errors import HydraInputError
 from hydra_db.params import HSMParams
 from hydra_db.potentials.analytic import MullerBrown, Paper2D
@@ -141,3 +142,48 @@ def test_invalid_inputs_raise_naming_the_parameter():
         descend_from_saddle(pot, [1.0], x, FAST)
     with pytest.raises(HydraInputError, match="processes"):
         hydra_step(pot, x, FAST, 0, processes=0)
+
+
+def test_unexplained_zero_mode_is_a_status_not_converged():
+    """Paper2D's Hessian is diag(2 - pi^2 sin(pi x), 2 - pi^2 cos(pi y)): at sin(pi x) = 2/pi^2 one eigenvalue
+    is zero up to rounding, a flat direction that no rattler or translation explains."""
+    x = np.array([math.asin(2.0 / math.pi**2) / math.pi, 0.8])
+    v = verify(Paper2D(), x, 0)
+    assert v.status == ZERO_MODES and not v.ok
+    assert v.n_negative == 0 and v.n_zero == 1
+    assert "1 zero modes, expected 0 (0 rattler DOF removed)" in v.message
+    assert verify(Paper2D(), x - np.array([0.05, 0.0]), 0).ok  # off the flat point: positive curvature
+
+
+def test_pinned_rattler_is_reported_and_translations_counted(paper24_min, with_rattler):
+    """Pin only the rattler: it holds nothing, so the backbone keeps its 2 rigid translations. Those are the
+    zero modes expected (reported as such, with the pinned rattler named), not an unexplained 'index 0' with 2
+    zero modes; pinning a backbone particle as well removes them."""
+    big, x = with_rattler
+    r = big.n_particles - 1
+    only_rattler = SoftDisks(big.radii, big.box, pinned=[r])
+    v = verify(only_rattler, x, 0)
+    assert v.ok and v.n_negative == 0 and v.n_zero == 2 and v.n_rattler_dof == 0, v.message
+    assert f"pinned particle(s) [{r}] are rattlers and hold nothing" in v.message
+    assert "2 rigid translations" in v.message
+    both = verify(SoftDisks(big.radii, big.box, pinned=[0, r]), x, 0)
+    assert both.ok and both.n_zero == 0 and "rigid translations" not in both.message
+    assert "pinned particle(s) [%d]" % r in both.message
+
+
+@pytest.mark.parametrize("energy, length", [(1e-12, 1.0), (1e6, 1.0), (1.0, 0.01), (1.0, 100.0)])
+def test_verification_is_scale_free(paper24_min, energy, length):
+    """V -> energy * V(x / length) scales the Hessian by energy / length^2: the same index and zero modes, the
+    zero threshold scaled alike, ln prod(lambda) shifted by n_positive * ln(energy / length^2). (The old floor
+    max(1, |lambda|max) made every mode 'zero' at epsilon = 1e-12.)"""
+    pot, x = paper24_min
+    ref = verify(pot, x, 0)
+    scaled = SoftDisks(pot.radii * length, pot.box * length, alpha=pot.alpha, epsilon=pot.epsilon * energy,
+                       pinned=list(pot.pinned))
+    v = verify(scaled, x * length, 0)
+    factor = energy / length**2
+    assert v.ok, v.message
+    assert (v.n_negative, v.n_zero, v.n_positive) == (ref.n_negative, ref.n_zero, ref.n_positive)
+    assert v.zero_tol == pytest.approx(ref.zero_tol * factor, rel=1e-9)
+    assert v.ln_prod_eig == pytest.approx(ref.ln_prod_eig + ref.n_positive * math.log(factor), rel=1e-9)
+    np.testing.assert_allclose(v.eigenvalues, ref.eigenvalues * factor, rtol=1e-8)

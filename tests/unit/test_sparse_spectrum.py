@@ -1,0 +1,125 @@
+"""Sparse verification and refinement against the dense ones: inertia counts (Sylvester), index, zero modes,
+ln prod(lambda), the unstable eigenpair, min-mode following and sparse Newton."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hydra_db.engine import Status, climb, descend, verify
+from hydra_db.engine.linalg import eigh
+from hydra_db.engine.refine import refine_minimum, refine_saddle
+from hydra_db.engine.spectral import ShiftedFactor, factor_below_spectrum, lowest_eigenpairs
+from hydra_db.engine.verification import ZERO_REL
+from hydra_db.params import HSMParams
+from hydra_db.potentials.softdisks import SoftDisks
+from hydra_db.systems import get_system
+
+FAST = HSMParams()
+
+
+@pytest.fixture(scope="module")
+def disks64():
+    """disks N = 64, phi = 0.9: its minimum and an index-1 saddle linked to it."""
+    system = get_system("disks", n=64, phi=0.9, seed=1)
+    pot = system.potential
+    res = descend(pot, system.start, FAST)
+    assert res.status == Status.CONVERGED, res.message
+    c = climb(pot, res.x, FAST, 0)
+    assert c.status == Status.CONVERGED, c.message
+    return pot, res.x, c.saddle
+
+
+def _agree(pot, x, index):
+    dense = verify(pot, x, index, sparse=False)
+    sp = verify(pot, x, index, sparse=True)
+    assert dense.ok and sp.ok, (dense.message, sp.message)
+    assert (sp.n_negative, sp.n_zero, sp.n_positive) == (dense.n_negative, dense.n_zero, dense.n_positive)
+    assert sp.zero_tol == pytest.approx(dense.zero_tol, rel=1e-12)
+    assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10)
+    np.testing.assert_allclose(sp.eigenvalues[:6], dense.eigenvalues[:6], rtol=1e-9,
+                               atol=1e-9 * dense.eigenvalues[-1])
+    return dense, sp
+
+
+def test_inertia_of_the_factorisation_counts_eigenvalues_below_the_shift(disks64):
+    pot, _, saddle = disks64
+    H = pot.hessian_sparse(saddle)
+    lam = np.linalg.eigvalsh(H.toarray())
+    for sigma in (lam[0] - 1.0, 0.5 * lam[0], 0.5 * (lam[1] + lam[2]), 0.5 * (lam[9] + lam[10]), 0.5 * lam[-1]):
+        F = ShiftedFactor(H, sigma)
+        assert F.n_below == int(np.count_nonzero(lam < sigma))
+        assert F.logabsdet == pytest.approx(float(np.sum(np.log(np.abs(lam - sigma)))), rel=1e-10)
+
+
+def test_lowest_eigenpairs_with_a_certified_shift(disks64):
+    pot, _, saddle = disks64
+    H = pot.hessian_sparse(saddle)
+    lam, V = eigh(H.toarray())
+    tol = ZERO_REL * np.abs(lam).max()
+    F, n_neg = factor_below_spectrum(H, tol, float(np.abs(lam).max()))
+    assert n_neg == 1 and F.sigma < lam[0] and F.n_below == 0
+    got, vec = lowest_eigenpairs(H, 4, F)
+    np.testing.assert_allclose(got, lam[:4], rtol=1e-10)
+    assert abs(vec[:, 0] @ V[:, 0]) == pytest.approx(1.0, abs=1e-10)
+
+
+def test_sparse_verify_equals_dense_at_minimum_and_saddle(disks64):
+    pot, x_min, saddle = disks64
+    _agree(pot, x_min, 0)
+    dense, sp = _agree(pot, saddle, 1)
+    assert sp.unstable_eig < 0 and sp.unstable_eig == pytest.approx(dense.unstable_eig, rel=1e-10)
+    assert abs(sp.lowest_mode @ dense.lowest_mode) == pytest.approx(1.0, abs=1e-10)
+    assert sp.lowest_mode[~pot.free_mask].tolist() == [0.0] * int((~pot.free_mask).sum())
+    # ln prod over the positive modes: the unstable one is left out
+    assert dense.ln_prod_eig == pytest.approx(float(np.sum(np.log(dense.eigenvalues[1:]))), rel=1e-12)
+
+
+def test_sparse_verify_with_translations_and_rattler(disks64):
+    """Nothing pinned in a periodic box: 2 rigid translations, the log-determinant taken on the reduced block;
+    plus a small disk in a void, whose 2 DOF are removed as a rattler."""
+    pot, x_min, _ = disks64
+    free = SoftDisks(pot.radii, pot.box, pinned=[])
+    dense, sp = _agree(free, x_min, 0)
+    assert sp.n_zero == 2 and "2 rigid translations" in sp.message
+    centres = pot.wrap(x_min).reshape(-1, 2)
+    grid = (np.stack(np.meshgrid(*[np.arange(100) / 100 + 0.005] * 2), -1)).reshape(-1, 2)
+    d = grid[:, None, :] - centres[None]
+    d -= np.round(d)
+    clear = np.all(np.linalg.norm(d, axis=-1) > pot.radii + 0.005, axis=1)
+    big = SoftDisks(np.append(pot.radii, 0.004), pot.box, pinned=[0])
+    xr = np.append(x_min, grid[np.flatnonzero(clear)[0]])
+    dense, sp = _agree(big, xr, 0)
+    assert sp.n_zero == 2 and sp.n_rattler_dof == 2 and "2 rattler DOF removed" in sp.message
+
+
+def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64):
+    pot, _, saddle = disks64
+    mode = verify(pot, saddle, 1).lowest_mode
+    rng = np.random.default_rng(3)
+    kick = rng.normal(size=pot.ndof)
+    kick[~pot.free_mask] = 0.0
+    x0 = saddle + 5e-4 * kick / np.linalg.norm(kick) + 5e-4 * mode
+    args = dict(tol=1e-10, trust=0.05 * FAST.dist_ext, max_trust=0.1 * FAST.dist_ext)
+    dense = refine_saddle(pot, x0, mode, sparse=False, **args)
+    sp = refine_saddle(pot, x0, mode, sparse=True, **args)
+    assert dense.converged and sp.converged, (dense.message, sp.message)
+    assert np.linalg.norm(pot.displacement(sp.x, dense.x)) < 1e-9
+    assert sp.iterations <= dense.iterations + 3
+
+
+def test_sparse_refine_minimum_and_negative_curvature(disks64):
+    pot, x_min, saddle = disks64
+    rng = np.random.default_rng(5)
+    kick = rng.normal(size=pot.ndof)
+    kick[~pot.free_mask] = 0.0
+    x0 = x_min + 2e-3 * kick / np.linalg.norm(kick)
+    for use in (False, True):
+        ref = refine_minimum(pot, x0, 1e-10, trust=0.1 * FAST.dist_ext, sparse=use)
+        assert ref.converged and ref.mode is None, ref.message
+        assert np.linalg.norm(pot.displacement(ref.x, x_min)) < 1e-9
+    ver = verify(pot, saddle, 1)
+    for use in (False, True):  # at the saddle: stop, and hand the unstable mode to the caller
+        ref = refine_minimum(pot, saddle, 1e-14, trust=0.1 * FAST.dist_ext, sparse=use)
+        assert not ref.converged and ref.message == "negative curvature"
+        assert ref.mode.shape == (pot.ndof,) and abs(ref.mode @ ver.lowest_mode) == pytest.approx(1.0, abs=1e-9)
