@@ -19,7 +19,7 @@ from ..potentials.softdisks import SoftDisks
 from ..potentials.softdisks import check_positions as check_configuration
 from . import loops
 from .adapter import kernel_of, period_of
-from .linalg import spectral_radius
+from .linalg import stiffness  # noqa: F401  (re-exported: climbing, benchmarks)
 from .refine import refine_minimum
 from .results import DescentResult, MinimizeResult, Status
 from .scales import force_scale, gradient_tolerance
@@ -68,11 +68,6 @@ def check_positions(potential, x, name: str = "x") -> np.ndarray:
         except HydraInputError as exc:
             raise HydraInputError(f"{name}: {exc}") from None
     return arr
-
-
-def stiffness(potential, x) -> float:
-    """max |lambda| of the free-DOF Hessian at x (power iteration): what limits an explicit step."""
-    return spectral_radius(potential.hessian(x))
 
 
 def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
@@ -139,21 +134,24 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
         code, steps, calls, traj = _flow(potential, x, h, params.tol_diff / params.paper_grad_scale, 0.0,
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
-    lam_max = stiffness(potential, x) if lam_max is None else float(lam_max)
-    if not (np.isfinite(lam_max) and lam_max > 0.0):  # no curvature at the start (a flat region): its own unit
-        lam_max = force_scale(potential) / potential.length_scale
-    gtol = HANDOFF_REL * lam_max * potential.length_scale
     tol = gradient_tolerance(potential, params)
     move_cap = FLOW_MOVE_CAP * params.dist_ext / (params.n_images - 1)
-    h_cap = FLOW_H_CAP_STIFF / lam_max
     steps = calls = 0
     trajs = []
     code = loops.CODE_MAX_STEPS
     if free_grad_max(potential, potential.gradient(x)) <= tol:
         return x, True, 0, 1, x[None, :].copy(), loops.CODE_CONVERGED
-    for _ in range(DESCENT_ROUNDS):
-        code, s, c, traj = _flow(potential, x, h_cap, max(gtol, tol), 0.0, n_step_max - steps, record_ds,
-                                 peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
+    tighten = 1.0
+    for round_ in range(DESCENT_ROUNDS):
+        # the stiffness of where the flow is now: a random start's overlaps are far stiffer than the basin it
+        # falls into, and would set both the hand-off and the RKL stages for the whole descent
+        if round_ > 0 or lam_max is None:
+            lam_max = stiffness(potential, x)
+        if not (np.isfinite(lam_max) and lam_max > 0.0):  # no curvature here (a flat region): the system's unit
+            lam_max = force_scale(potential) / potential.length_scale
+        gtol = tighten * HANDOFF_REL * lam_max * potential.length_scale
+        code, s, c, traj = _flow(potential, x, FLOW_H_CAP_STIFF / lam_max, max(gtol, tol), 0.0, n_step_max - steps,
+                                 record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
         steps += s
         calls += c
         trajs.append(traj)
@@ -168,16 +166,16 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
             return x, True, steps, calls, np.concatenate(trajs), loops.CODE_CONVERGED
         if code == loops.CODE_MAX_STEPS or steps >= n_step_max:
             break
-        if "negative curvature" in ref.message:
-            # next to a saddle of the landscape: leave it downhill along its negative mode, then flow on
-            kicked, c = _step_off_negative_mode(potential, ref.x, getattr(ref, "mode", None), params)
+        # Newton met negative curvature or stalled: follow the flow closer to the minimum this time; next to a
+        # saddle of the landscape (negative curvature), leave it downhill along its negative mode first
+        tighten *= 1e-2
+        if ref.mode is not None:
+            kicked, c = _step_off_negative_mode(potential, ref.x, ref.mode, params)
             calls += c
             if kicked is None:
                 break
             x[:] = kicked
             trajs.append(kicked[None, :])
-        else:
-            gtol *= 1e-2  # Newton stalled: follow the flow closer to the minimum this time
     return x, False, steps, calls, np.concatenate(trajs), code
 
 

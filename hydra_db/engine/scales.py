@@ -3,7 +3,7 @@
 - energy: ``potential.energy_scale`` (epsilon for soft particles);
 - length: ``potential.length_scale`` (the mean contact distance);
 - force (gradient): energy / length;
-- stiffness: measured per configuration (largest Hessian eigenvalue, :func:`hydra_db.engine.descent.stiffness`).
+- stiffness: measured per configuration (largest Hessian eigenvalue, :func:`hydra_db.engine.linalg.stiffness`).
 
 Rescaling epsilon by c multiplies energies, gradients and curvatures by c and divides flow times by c; rescaling
 all lengths by s (radii, box, and the length parameters dist_ext, tol, tol_min, tol_sad, tol_diff) multiplies
