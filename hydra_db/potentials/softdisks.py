@@ -28,6 +28,8 @@ from . import kernels
 from .base import Potential
 
 BOUNDARIES = ("periodic", "walls")
+# The smallest contact exponent the engine supports (issue 10: the hand-off works from alpha = 1.5 to 3).
+MIN_ALPHA = 1.5
 NEIGHBOR_METHODS = ("auto", "all_pairs", "cells")
 # Above this many particles "auto" uses the cell list: measured in 2-D at phi = 0.9, cells win from n = 64
 # (4.4 vs 5.7 us per image) and by 5x at n = 192.
@@ -66,7 +68,7 @@ class SoftDisks(Potential):
     radii : (n,) radii R_i > 0.
     box : (dim,) side lengths, dim 2 (disks) or 3 (spheres).
     boundary : "periodic" (minimum image) or "walls" (hard-soft walls at 0 and L on each axis).
-    alpha : contact exponent > 1 (2 harmonic, 2.5 Hertzian).
+    alpha : contact exponent >= MIN_ALPHA = 1.5 (2 harmonic, 2.5 Hertzian).
     epsilon : energy scale > 0.
     pinned : indices of particles held fixed. Default: [0] for periodic boxes (removes the dim zero modes of
         rigid translation), none for walled boxes. Pass [] for none.
@@ -93,6 +95,11 @@ class SoftDisks(Potential):
         self.alpha = _finite_positive(alpha, "alpha")
         if self.alpha <= 1.0:
             raise HydraInputError(f"alpha must be > 1 (2 harmonic, 2.5 Hertzian), got {alpha!r}")
+        if self.alpha < MIN_ALPHA:
+            raise HydraInputError(
+                f"alpha = {alpha!r} is not supported: allowed alpha >= {MIN_ALPHA} (2 harmonic, 2.5 Hertzian). Below "
+                f"{MIN_ALPHA} the contact curvature diverges as overlap**(alpha - 2) so fast that descents stop at "
+                "non-minima (measured at alpha = 1.2)")
         self.epsilon = _finite_positive(epsilon, "epsilon")
         if neighbor not in NEIGHBOR_METHODS:
             raise HydraInputError(f"neighbor must be one of {NEIGHBOR_METHODS}, got {neighbor!r}")
@@ -111,6 +118,9 @@ class SoftDisks(Potential):
         n = radii_arr.size
         dim = box_arr.size
         pinned_list = self._validate_pinned(pinned, n, boundary)
+        if len(pinned_list) == n:
+            raise HydraInputError(f"pinned holds all {n} particles: the system has no free degrees of freedom "
+                                  "(pin at most n - 1 particles)")
 
         free = np.ones((n, dim), dtype=bool)
         free[pinned_list] = False
