@@ -119,6 +119,8 @@ def _minimum_status(potential, energy, ver, converged: bool, what: str):
         return Status.UNJAMMED, reason
     if ver.n_negative > 0:
         return Status.NOT_MINIMUM, f"{what} stopped at a point with {ver.n_negative} negative Hessian modes"
+    if ver.status != Status.CONVERGED:  # e.g. zero modes that rattlers and translations do not explain
+        return ver.status, f"{what} stopped at a point that is not an isolated minimum: {ver.message}"
     if not converged:
         return Status.NOT_CONVERGED, f"{what} did not converge (max |grad V| = {ver.grad_max:.3g})"
     return Status.CONVERGED, f"minimum, {ver.message}"

@@ -31,9 +31,12 @@ class Status:
     KNOWN_SADDLE = "known_saddle"
     # paper: the string stopped moving where |grad V| is still far above the method's accuracy (tol_diff too loose)
     NOT_STATIONARY = "not_stationary"
+    # the Hessian has more (near-)zero modes than the removed rattler DOF and rigid translations explain: the
+    # point is not an isolated critical point (a flat direction), so its index is not defined
+    ZERO_MODES = "zero_modes"
 
     ALL = (CONVERGED, NOT_CONVERGED, INDEX_NOT_ONE, NOT_MINIMUM, RUNAWAY, LEFT_BASIN, COLLAPSED, NOT_LINKED, UNJAMMED,
-           KNOWN_SADDLE, NOT_STATIONARY)
+           KNOWN_SADDLE, NOT_STATIONARY, ZERO_MODES)
 
 
 def _jsonable(value: Any) -> Any:
