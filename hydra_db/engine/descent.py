@@ -33,8 +33,12 @@ from .verification import free_grad_max, verify
 UNJAMMED_ENERGY = 1e-14
 NEAR_UNJAMMED_ENERGY = 1e-10
 # Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * lambda_max * length_scale (a
-# gradient: stiffness times length; 2.6e-3 on paper24, where lambda_max = 261 and the length unit is 0.229).
+# gradient: stiffness times length; 2.6e-3 on paper24, where lambda_max = 261 and the length unit is 0.229),
+# and at most HANDOFF_FORCE_REL force units (energy / length; 4.4e-3 on paper24): lambda_max of a random
+# start's overlaps is orders above the basin's, and Newton far from a minimum only finds negative curvature,
+# at the price of a factorisation and an eigensolve (N = 4096: a minute).
 HANDOFF_REL = 4.4e-5
+HANDOFF_FORCE_REL = 1e-3
 # ... and once it is at most PEAK_FRAC of the largest gradient met on the way (a descent from next to a saddle
 # starts with a tiny gradient and must first fall off the saddle)
 PEAK_FRAC = 0.1
@@ -47,6 +51,7 @@ FLOW_H_CAP_STIFF = 261.0
 # next to a saddle of the landscape: high-dimensional descents pass close to many); the next round starts with
 # a step off along the negative mode, downhill, so at most this many saddles are passed.
 DESCENT_ROUNDS = 8
+FLOW_CHUNK = 256  # flow steps between two measurements of the stiffness
 # Points kept along a descent trajectory before re-sampling it to mep_images images.
 PATH_BUFFER = 4096
 
@@ -144,19 +149,26 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
     if free_grad_max(potential, potential.gradient(x)) <= tol:
         return x, True, 0, 1, x[None, :].copy(), loops.CODE_CONVERGED
     tighten = 1.0
-    for round_ in range(DESCENT_ROUNDS):
-        # the stiffness of where the flow is now: a random start's overlaps are far stiffer than the basin it
-        # falls into, and would set both the hand-off and the RKL stages for the whole descent
-        if round_ > 0 or lam_max is None:
-            lam_max = stiffness(potential, x)
-        if not (np.isfinite(lam_max) and lam_max > 0.0):  # no curvature here (a flat region): the system's unit
-            lam_max = force_scale(potential) / potential.length_scale
-        gtol = tighten * HANDOFF_REL * lam_max * potential.length_scale
-        code, s, c, traj = _flow(potential, x, FLOW_H_CAP_STIFF / lam_max, max(gtol, tol), 0.0, n_step_max - steps,
-                                 record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
-        steps += s
-        calls += c
-        trajs.append(traj)
+    for _ in range(DESCENT_ROUNDS):
+        # the flow runs in chunks of FLOW_CHUNK steps, each with the stiffness of where it is now: a random
+        # start's overlaps are far stiffer than the basin it falls into and would otherwise set the RKL stages,
+        # the step cap and the hand-off for the whole descent
+        while True:
+            if lam_max is None:
+                lam_max = stiffness(potential, x)
+            if not (np.isfinite(lam_max) and lam_max > 0.0):  # no curvature here (flat): the system's unit
+                lam_max = force_scale(potential) / potential.length_scale
+            gtol = tighten * min(HANDOFF_REL * lam_max * potential.length_scale,
+                                 HANDOFF_FORCE_REL * force_scale(potential))
+            chunk = min(FLOW_CHUNK, n_step_max - steps)
+            code, s, c, traj = _flow(potential, x, FLOW_H_CAP_STIFF / lam_max, max(gtol, tol), 0.0, chunk,
+                                     record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
+            steps += s
+            calls += c
+            trajs.append(traj)
+            lam_max = None
+            if code != loops.CODE_MAX_STEPS or steps >= n_step_max:
+                break
         if code == loops.CODE_RUNAWAY:
             return x, False, steps, calls, np.concatenate(trajs), code
         ref = refine_minimum(potential, x, tol, trust=0.1 * params.dist_ext)
