@@ -19,6 +19,7 @@ verified linked saddle with and without the link check (median over repeats) and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -90,7 +91,7 @@ def _per_saddle(records):
             "wall_s_per_saddle_without_link": (total - link) / n if n else None}
 
 
-def run_scene(scene: Scene, repeats: int) -> dict:
+def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dict:
     """One scene in this process (see the module docstring)."""
     from hydra_db.engine import descend
     from hydra_db.engine.hydra import string_seed
@@ -103,7 +104,7 @@ def run_scene(scene: Scene, repeats: int) -> dict:
     fast = HSMParams.for_system(pot, method="fast")
     # Table 1's n_step_max cuts the paper method short beyond paper24 (softer modes: its strings and its
     # descent strings need more steps); give it PAPER_STEPS so that it finishes where it can
-    paper = HSMParams.for_system(pot, method="paper", n_step_max=PAPER_STEPS if pot.n_particles > 24 else 100_000)
+    paper = HSMParams.for_system(pot, method="paper", n_step_max=paper_steps if pot.n_particles > 24 else 100_000)
     t0 = time.perf_counter()
     start = descend(pot, system.start, fast)
     out = {"scene": scene.name, "system": system.name, "n_particles": pot.n_particles, "dim": pot.dim,
@@ -156,12 +157,12 @@ def run_scene(scene: Scene, repeats: int) -> dict:
     return out
 
 
-def _child(scene_name: str, repeats: int, timeout: float) -> dict:
+def _child(scene_name: str, repeats: int, timeout: float, strings: int | None, paper_steps: int) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "scene.json")
         cmd = [sys.executable, "-m", "benchmarks.bench_scenes", "--child", scene_name, "--repeats", str(repeats),
-               "--child-out", path]
+               "--child-out", path, "--paper-steps", str(paper_steps)] + (["--strings", str(strings)] if strings else [])
         t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
@@ -197,19 +198,35 @@ def table(result: dict) -> str:
     return markdown_table(HEADER, [_row(r) for r in result["scenes"]])
 
 
+def _summary(results, args) -> dict:
+    growth = [(r["n_particles"], r["methods"]["fast"]["wall_s_per_saddle"]) for r in results
+              if r["scene"].startswith("disks") and "-phi0.9" in r["scene"] and "methods" in r
+              and r["methods"]["fast"]["wall_s_per_saddle"]]
+    return {"scenes": results, "seed": SEED, "repeats": args.repeats, "paper_steps": args.paper_steps,
+            "growth_phi0.9": {"points": growth,
+                              "exponent": loglog_slope([g[0] for g in growth], [g[1] for g in growth])
+                              if len(growth) >= 2 else None}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     ap.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)}")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per scene")
+    ap.add_argument("--strings", type=int, default=None, help="strings per scene (default: the scene's own)")
+    ap.add_argument("--paper-steps", type=int, default=PAPER_STEPS,
+                    help=f"n_step_max of the paper method beyond paper24 (default {PAPER_STEPS})")
     ap.add_argument("--out", default=None)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     by_name = {s.name: s for s in SCENES}
     if args.child:
-        result = run_scene(by_name[args.child], args.repeats)
+        scene = by_name[args.child]
+        if args.strings:
+            scene = dataclasses.replace(scene, n_strings=args.strings)
+        result = run_scene(scene, args.repeats, args.paper_steps)
         with open(args.child_out, "w") as fh:
             json.dump(result, fh, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))
         return 0
@@ -220,16 +237,10 @@ def main(argv=None) -> int:
     results = []
     for name in names:
         log(f"scene {name}")
-        results.append(_child(name, args.repeats, args.timeout))
+        results.append(_child(name, args.repeats, args.timeout, args.strings, args.paper_steps))
         print(markdown_table(HEADER, [_row(results[-1])]), flush=True)
-    growth = [(r["n_particles"], r["methods"]["fast"]["wall_s_per_saddle"]) for r in results
-              if r["scene"].startswith("disks") and "-phi0.9" in r["scene"] and "methods" in r
-              and r["methods"]["fast"]["wall_s_per_saddle"]]
-    summary = {"scenes": results, "seed": SEED, "repeats": args.repeats,
-               "growth_phi0.9": {"points": growth,
-                                 "exponent": loglog_slope([g[0] for g in growth], [g[1] for g in growth])
-                                 if len(growth) >= 2 else None}}
-    path = write_json(summary, "scenes.json", args.out)
+        summary = _summary(results, args)
+        path = write_json(summary, "scenes.json", args.out)  # after every scene: a cut-short run keeps its part
     print(table(summary))
     print(f"growth exponent of fast s/saddle with N (phi 0.9): {fmt(summary['growth_phi0.9']['exponent'])}")
     print(f"wrote {path}")
