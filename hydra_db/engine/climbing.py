@@ -347,20 +347,22 @@ def _known_saddles(potential, known_saddles) -> list[tuple[np.ndarray, float, np
 
 
 def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> int:
-    """Index of the known saddle that the climbing point ``x`` is heading into, or -1.
+    """Index of the known saddle that the refined point ``x`` is, or -1.
 
-    A match needs both: the state distance (minimum image, rattlers excluded: what uniqueness uses) is at most
-    ``tol_sad``, and the energy is what a point that close to that stationary point must have. At a saddle s the
-    gradient vanishes, so E(x) - E(s) = (x-s)^T H (x-s) / 2 + O(|x-s|^3), bounded by lam_max d^2 with a factor 2
-    for the cubic term. The caller checks only a converged refinement (|grad V| <= refine_tol), so a string merely
-    passing near a known saddle does not stop, and the match is the identity the store's dedup would find."""
+    The match is the identity rule of the store's dedup (``identity.identity_verdict``, ``fast``: the state
+    distance within ``tol_sad``, the energies within both points' accuracy, the contact networks not clearly
+    different), so a climb stops early only into a saddle the store would call the same state. The caller
+    checks only a converged refinement (|grad V| <= refine_tol), so a string merely passing near a known saddle
+    does not stop. The accuracy (gradient and softest curvature) of ``x`` and of a known saddle is measured
+    only for a known saddle within ``tol_sad``. ``lam_max`` is not needed by the rule (kept for the caller)."""
     if not known:
         return -1
-    e = float(potential.energy(x))
-    rattlers = rattler_mask(potential, x)
+    from ..identity import CriticalPoint, same_state
+
+    point = CriticalPoint(np.asarray(x, dtype=np.float64), float(potential.energy(x)), measure=True)
     for i, (coords, energy, known_rattlers) in enumerate(known):
-        d = float(state_distance(potential, x, coords, exclude=rattlers | known_rattlers))
-        if d <= tol_sad and abs(e - energy) <= lam_max * d * d + 1e-12 * max(1.0, abs(energy)):
+        other = CriticalPoint(coords, energy, rattlers=known_rattlers, measure=True)
+        if same_state(potential, point, other, tol_sad, strict=True):
             return i
     return -1
 

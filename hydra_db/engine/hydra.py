@@ -1,8 +1,10 @@
 """One Hydra step without a database (Algorithm 1, lines 6-30 for one minimum).
 
 n_strings climbs from x_min (seeds derived from ``seed`` and the string index with numpy's SeedSequence, so
-results do not depend on scheduling), saddles deduplicated within tol_sad (minimum-image distance, first
-string wins), one descent from each unique saddle, minima deduplicated within tol_min (minima[0] = x_min).
+results do not depend on scheduling), saddles deduplicated by the identity rule with tol_sad
+(``identity.identity_verdict``, the store's rule: distance, and in ``fast`` mode energy within the states'
+accuracy and contact network; first string wins), one descent from each unique saddle, minima deduplicated
+the same way with tol_min (minima[0] = x_min).
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from .climbing import as_rng, climb, state_gap
+from ..identity import CriticalPoint, same_state, strict_identity
+from .climbing import as_rng, climb
 from .descent import check_positions, descend_from_saddle
 from .results import HydraStepResult, Status, StringRecord
 from .verification import free_grad_max
@@ -67,20 +70,23 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
     nproc = _auto_processes(params, n) if processes is None else processes
     climbs = _map(climb, [(potential, x_min, params, s) for s in seeds], nproc)
 
+    strict = strict_identity(params.method)
     saddles: list[dict] = []
+    saddle_points: list[CriticalPoint] = []
     records: list[StringRecord] = []
     grad_calls = 0
     for i, c in enumerate(climbs):
         grad_calls += c.grad_calls
         k = None
         if c.success:
-            for j, s in enumerate(saddles):
-                if state_gap(potential, c.saddle, s["coords"]) <= params.tol_sad:
-                    k = j
-                    s["n_strings"] += 1
-                    break
+            point = CriticalPoint.of(c.saddle, c.energy, c.grad_max, c.eigenvalues, c.n_zero)
+            k = next((j for j, other in enumerate(saddle_points)
+                      if same_state(potential, point, other, params.tol_sad, strict)), None)
+            if k is not None:
+                saddles[k]["n_strings"] += 1
             else:
                 k = len(saddles)
+                saddle_points.append(point)
                 saddles.append({
                     "energy": c.energy, "coords": potential.wrap(c.saddle), "n_negative": c.n_negative,
                     "n_zero": c.n_zero, "grad_max": c.grad_max, "linked": c.linked, "minima": [0, None],
@@ -96,6 +102,9 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
     e0, g0 = potential.energy_gradient(x_min)
     minima = [{"energy": float(e0), "coords": potential.wrap(x_min), "grad_max": free_grad_max(potential, g0),
                "status": Status.CONVERGED}]
+    # x_min's curvature is measured only if a descent ends within tol_min of it
+    minimum_points = [CriticalPoint(np.asarray(x_min, dtype=np.float64), float(e0), grad_max=minima[0]["grad_max"],
+                                    measure=True)]
     for s, d in zip(saddles, descents):
         grad_calls += d.grad_calls
         s.pop("_saddle_raw")
@@ -104,12 +113,14 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
         s["descent_energies"] = d.path_energies
         if d.status != Status.CONVERGED:
             continue
-        for j, mnm in enumerate(minima):
-            if state_gap(potential, d.minimum, mnm["coords"]) <= params.tol_min:
-                s["minima"] = [0, j]
-                break
+        point = CriticalPoint.of(d.minimum, d.energy, d.grad_max, d.eigenvalues, d.n_zero)
+        j = next((j for j, other in enumerate(minimum_points)
+                  if same_state(potential, point, other, params.tol_min, strict)), None)
+        if j is not None:
+            s["minima"] = [0, j]
         else:
             s["minima"] = [0, len(minima)]
+            minimum_points.append(point)
             minima.append({"energy": d.energy, "coords": potential.wrap(d.minimum), "grad_max": d.grad_max,
                            "n_negative": d.n_negative, "n_zero": d.n_zero, "status": d.status})
     n_ok = sum(r.status == Status.CONVERGED for r in records)

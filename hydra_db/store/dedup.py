@@ -1,7 +1,10 @@
 """Uniqueness of minima and saddles: indexed energy-window candidates, then the identity distance.
 
-Two states of one run and kind are duplicates when ``identity.state_distance`` (per-particle minimum image,
-rattlers excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles).
+Two states of one run and kind are duplicates when the identity rule says so (``identity.identity_verdict``,
+the same rule the engine uses): their ``identity.state_distance`` (per-particle minimum image, rattlers
+excluded) is at most ``tol_min`` (minima) or ``tol_sad`` (saddles) and, unless the run's method is
+``paper``, their energies agree within the accuracy their stored ``grad_max`` and eigenvalues allow and
+their contact networks (the stored ``contact_hash``, then the coordinates) do not clearly differ.
 
 **Candidates** come from an indexed energy range ``|E - E_new| <= w`` on ``(run_id, energy, dedup_key)`` (on
 SQLite a covering index that also holds the coordinates; both read through the raw DB-API cursor), narrowed by
@@ -31,9 +34,15 @@ minimum, and the last term is float rounding. On paper24 this gives w = 3.8e-4 (
 1.3e-5. Caveat: for harmonic contacts V''' is singular where a contact opens, so two *distinct* minima within
 ``tol`` that differ by a contact change could fall outside the window and both be kept; two copies of the
 *same* critical point differ in energy by about ``g^2 / lambda_min`` and are always found.
-The window is fixed per run (stored on ``runs``) because the PostgreSQL locks below depend on it. The contact
-hash is stored and indexed for queries but is *not* used to pick candidates: it is constant on surfaces
-without contacts (so it would match everything) and flips when a marginal contact breaks.
+The window is fixed per run (stored on ``runs``) because the PostgreSQL locks below depend on it.
+
+**Identity of the candidates.** The candidates within ``tol`` (few: usually none or one) are then judged by
+the identity rule, closest first, the first one it calls the same state wins. What the rule needs beyond
+the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``) is read for them only, by id,
+in one query, so the lookup of a new state costs what it did. The contact hash does not pick candidates:
+it is constant on surfaces without contacts and flips when a marginal contact breaks; within the rule,
+equal hashes skip the coordinate comparison of the contact networks. The run's method is read from
+``runs`` once per call, when a candidate is found.
 
 **Race-freedom.** The check and the insert run in the caller's single write transaction. On SQLite that
 transaction began with ``BEGIN IMMEDIATE`` (db.py), so writers are serialized. On PostgreSQL
@@ -52,7 +61,8 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session
 
-from .arrays import to_bytes
+from ..identity import CriticalPoint, contact_hash, same_state, strict_identity
+from .arrays import from_bytes, to_bytes
 from .models import Minimum, Saddle
 from .statements import stmts
 
@@ -176,18 +186,24 @@ def key_ranges(potential, coords: np.ndarray, rattlers: np.ndarray, tol: float):
 
 
 def find_duplicate(session: Session, model, run_id: int, potential, coords: np.ndarray, energy: float,
-                   window: float, tol: float, rattlers: np.ndarray | None = None) -> int | None:
-    """Id of the closest stored state of ``model`` within ``tol`` of ``coords`` (None if none); candidates
-    from the indexed energy range only. The distance is identity.state_distance's (per-particle minimum
-    image, rattlers of either state excluded), computed for all candidates at once."""
+                   window: float, tol: float, rattlers: np.ndarray | None = None,
+                   point: CriticalPoint | None = None, strict: bool | None = None) -> int | None:
+    """Id of the closest stored state of ``model`` that is the same state as ``coords`` under the identity rule
+    (None if none); candidates from the indexed energy range only. The distance is identity.state_distance's
+    (per-particle minimum image, rattlers of either state excluded), computed for all candidates at once.
+    ``point`` carries the new state's accuracy (without it, it is compared by distance only); ``strict``:
+    the rule of the method (None: the run's)."""
     mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
-    best = _closest_stored(session, model, run_id, potential, coords, energy, window, tol, mine)
+    point = point if point is not None else CriticalPoint(np.asarray(coords, dtype=np.float64), float(energy),
+                                                          rattlers=mine)
+    near = _stored_within(session, model, run_id, potential, coords, energy, window, tol, mine)
+    best = _first_same(session, model, run_id, potential, point, near, tol, strict)
     return None if best is None else best[0]
 
 
-def _closest_stored(session: Session, model, run_id: int, potential, coords, energy: float, window: float,
-                    tol: float, mine: np.ndarray) -> tuple[int, float, float] | None:
-    """``(id, energy, distance)`` of the closest stored candidate within ``tol``, or None."""
+def _stored_within(session: Session, model, run_id: int, potential, coords, energy: float, window: float,
+                   tol: float, mine: np.ndarray) -> list[tuple[int, float, float, np.ndarray, np.ndarray]]:
+    """``(id, energy, distance, coords, rattlers)`` of the stored candidates within ``tol``, closest first."""
     conn, sql = session.connection(), stmts(session)
     params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
     ranges = key_ranges(potential, coords, mine, tol)
@@ -206,14 +222,51 @@ def _closest_stored(session: Session, model, run_id: int, potential, coords, ene
     else:
         rows = conn.execute((sql.candidates_keyed if keyed else sql.candidates)[name], params).all()
     if not rows:
-        return None
+        return []
     n = potential.n_particles
     stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
     none = bytes(n)
     theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
     dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
-    k = int(np.argmin(dist))
-    return (int(rows[k][0]), float(rows[k][3]), float(dist[k])) if dist[k] <= tol else None
+    near = np.flatnonzero(dist <= tol)
+    return [(int(rows[k][0]), float(rows[k][3]), float(dist[k]), stored[k], theirs[k].astype(bool))
+            for k in near[np.argsort(dist[near], kind="stable")]]
+
+
+def _first_same(session: Session, model, run_id: int, potential, point: CriticalPoint, near: list, tol: float,
+                strict: bool | None) -> tuple[int, float, float] | None:
+    """``(id, energy, distance)`` of the first of ``near`` (closest first, from :func:`_stored_within`) that
+    the identity rule calls the same state as ``point``, or None. Reads the candidates' identity columns in
+    one query, and the run's method when ``strict`` is None."""
+    if not near:
+        return None
+    strict = run_is_strict(session, run_id) if strict is None else strict
+    stored = _stored_points(session, model, near) if strict else {}
+    for sid, energy, dist, coords, rattlers in near:
+        other = stored.get(sid) or CriticalPoint(coords, energy, rattlers=rattlers)
+        if same_state(potential, point, other, tol, strict, distance=dist):
+            return sid, energy, dist
+    return None
+
+
+def _stored_points(session: Session, model, near: list) -> dict[int, CriticalPoint]:
+    """The identity rule's view of the stored candidates ``near`` (one query by id)."""
+    rows = session.connection().execute(stmts(session).identity_columns[model.__tablename__],
+                                        {"ids": [c[0] for c in near]}).all()
+    cols = {int(r[0]): r[1:] for r in rows}
+    out = {}
+    for sid, energy, _, coords, rattlers in near:
+        grad_max, eigenvalues, n_zero, chash = cols[sid]
+        out[sid] = CriticalPoint.of(coords, energy, grad_max, from_bytes(eigenvalues), n_zero, rattlers=rattlers,
+                                    contact_hash=chash)
+    return out
+
+
+def run_is_strict(session: Session, run_id: int) -> bool:
+    """The identity rule of the run's method (identity.strict_identity); the ``fast`` rule if the run is not
+    found (a caller's own bookkeeping, as in tests)."""
+    method = session.connection().execute(stmts(session).run_method, {"run_id": run_id}).scalar()
+    return strict_identity(method or "fast")
 
 
 def _distances(potential, coords: np.ndarray, mine: np.ndarray, stored: np.ndarray, theirs: np.ndarray) -> np.ndarray:
@@ -228,27 +281,33 @@ def _distances(potential, coords: np.ndarray, mine: np.ndarray, stored: np.ndarr
 
 
 def store_unique(session: Session, model, run_id: int, potential, states: list["PreparedState"], *, tol: float,
-                 window: float, values: list[dict]) -> list[tuple[int, bool, float]]:
+                 window: float, values: list[dict], strict: bool | None = None) -> list[tuple[int, bool, float]]:
     """Dedup-insert several states of one kind in the caller's write transaction, which holds their bin locks
     (PostgreSQL): for each, ``(id, is_new, stored energy)``.
 
     Each state is looked up among the stored ones (one indexed candidate query) and among the new states of
-    this call before it, and is a duplicate of the closest within ``tol``; the new ones are inserted together,
-    in one multi-row statement, with ``values[j]`` (run-specific columns) added to their columns."""
+    this call before it, and is a duplicate of the closest one within ``tol`` that the identity rule calls the
+    same state (``strict``: the rule of the method; None reads the run's when a candidate is found); the new
+    ones are inserted together, in one multi-row statement, with ``values[j]`` (run-specific columns) added to
+    their columns."""
     table = model.__table__
     new: list[int] = []  # indices of the states to insert
     found: list[tuple] = []  # per state: ("stored", id, energy) or ("new", index into states)
     for j, st in enumerate(states):
-        best = _closest_stored(session, model, run_id, potential, st.coords, st.energy, window, tol, st.rattlers)
-        near = [i for i in new if abs(states[i].energy - st.energy) <= window]
-        if near:
-            dist = _distances(potential, st.coords, st.rattlers, np.array([states[i].coords for i in near]),
-                              np.array([states[i].rattlers for i in near]))
-            k = int(np.argmin(dist))
-            if dist[k] <= tol and (best is None or dist[k] < best[2]):
-                found.append(("new", near[k]))
-                continue
-        if best is not None:
+        near = _stored_within(session, model, run_id, potential, st.coords, st.energy, window, tol, st.rattlers)
+        batch = [i for i in new if abs(states[i].energy - st.energy) <= window]
+        if batch:
+            dist = _distances(potential, st.coords, st.rattlers, np.array([states[i].coords for i in batch]),
+                              np.array([states[i].rattlers for i in batch]))
+            batch = [(float(d), i) for d, i in sorted(zip(dist, batch)) if d <= tol]
+        if (near or batch) and strict is None:
+            strict = run_is_strict(session, run_id)
+        best = _first_same(session, model, run_id, potential, st.point, near, tol, strict)
+        twin = next((i for d, i in batch if (best is None or d < best[2])
+                     and same_state(potential, st.point, states[i].point, tol, strict, distance=d)), None)
+        if twin is not None:
+            found.append(("new", twin))
+        elif best is not None:
             found.append(("stored", best[0], best[1]))
         else:
             found.append(("new", j))
@@ -287,13 +346,18 @@ class PreparedState:
     energy: float
     rattlers: np.ndarray
     columns: dict
+    point: CriticalPoint | None = None  # what the identity rule compares (coordinates, energy, accuracy, contacts)
+
+    def __post_init__(self) -> None:
+        if self.point is None:
+            c = self.columns
+            self.point = CriticalPoint.of(self.coords, self.energy, c.get("grad_max"), from_bytes(c.get("eigenvalues")),
+                                          c.get("n_zero"), rattlers=self.rattlers, contact_hash=c.get("contact_hash"))
 
 
 def prepare_state(potential, rec: StateRecord | PreparedState) -> PreparedState:
     if isinstance(rec, PreparedState):
         return rec
-    from ..identity import contact_hash
-
     coords = potential.wrap(np.asarray(rec.coords, dtype=np.float64))
     mask = np.asarray(potential.rattler_mask(coords), dtype=bool)
     columns = {
@@ -324,10 +388,17 @@ def insert_unique_minimum(session: Session, run, potential, rec: StateRecord | P
     if not locked:
         lock_energy_bins(session, run.id, "minimum", st.energy, run.energy_window_min)
     (mid, is_new, _), = store_unique(session, Minimum, run.id, potential, [st], tol=tol, window=run.energy_window_min,
+                                     strict=_run_strict(run),
                                      values=[minimum_values(run.id, depth, found_by_saddle_id)])
     if not is_new:
         session.connection().execute(stmts(session).lower_depth, [{"b_id": mid, "b_depth": depth}])
     return mid, is_new
+
+
+def _run_strict(run) -> bool | None:
+    """The identity rule of ``run`` when it carries its method (a Run row), else None (read from ``runs``)."""
+    method = getattr(run, "method", None)
+    return None if method is None else strict_identity(method)
 
 
 def minimum_values(run_id: int, depth: int, found_by_saddle_id: int | None) -> dict:
@@ -350,5 +421,6 @@ def insert_unique_saddle(session: Session, run, potential, rec: StateRecord | Pr
     if not locked:
         lock_energy_bins(session, run.id, "saddle", st.energy, run.energy_window_sad)
     (sid, is_new, _), = store_unique(session, Saddle, run.id, potential, [st], tol=tol, window=run.energy_window_sad,
+                                     strict=_run_strict(run),
                                      values=[saddle_values(run.id, found_from_minimum_id)])
     return sid, is_new

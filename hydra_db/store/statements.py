@@ -119,6 +119,7 @@ def build(dialect: str) -> SimpleNamespace:
     ns.candidates = {}
     ns.insert_states = {}
     ns.candidates_keyed = {}
+    ns.identity_columns = {}
     for table in (M, S):
         window = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
             table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
@@ -132,6 +133,10 @@ def build(dialect: str) -> SimpleNamespace:
             window.where(key.is_(None)))
         # many rows in one statement, their ids returned in the rows' order
         ns.insert_states[table.name] = insert(table).returning(table.c.id, sort_by_parameter_order=True)
+        # what the identity rule needs of the few candidates within tol (identity.identity_verdict), by id
+        ns.identity_columns[table.name] = select(table.c.id, table.c.grad_max, table.c.eigenvalues, table.c.n_zero,
+                                                 table.c.contact_hash).where(table.c.id.in_(ids))
+    ns.run_method = select(R.c.method).where(R.c.id == bindparam("run_id"))
     # the same candidate queries compiled to DB-API SQL (text, parameter order or None for named parameters),
     # read through the raw cursor: thousands of rows per lookup at 10^5 states, where a SQLAlchemy result row
     # costs twice a raw one (SQLite) and psycopg's default text format sends bytea as hex (PostgreSQL: the raw
