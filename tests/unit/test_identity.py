@@ -1,14 +1,18 @@
-"""State identity: minimum-image distances, rattler exclusion, contact hashes."""
+"""State identity: minimum-image distances, rattler exclusion, contact hashes, and the identity rule."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hydra_db.errors import HydraInputError
-from hydra_db.identity import contact_hash, rattler_mask, state_distance
+from hydra_db.identity import (CONTACTS, ENERGY, FAR, SAME, CriticalPoint, clear_contact_change, contact_band,
+                               contact_hash, energy_tolerance, identity_verdict, rattler_mask, softest_curvature,
+                               state_distance)
 from hydra_db.potentials.softdisks import SoftDisks
 from hydra_db.systems import get_system
 
@@ -100,3 +104,161 @@ def test_analytic_surfaces_hash_to_a_constant():
     assert contact_hash(s.potential, s.start) == "none"
     assert not rattler_mask(s.potential, s.start).any()
     assert state_distance(s.potential, np.array([0.0, 0.0]), np.array([3.0, 4.0])) == pytest.approx(5.0)
+
+
+# -- the identity rule ------------------------------------------------------------------------------
+TWINS = Path(__file__).resolve().parents[1] / "data" / "disks64_twin_saddles.json"
+TOL_SAD = 1e-2  # HSMParams' default tol_sad
+
+
+def twin_saddles():
+    """The measured case of issue 10 ("Identity"): two distinct saddles of disks N = 64, phi = 0.9, 0.008 apart.
+    Coordinates as the fast method found them (the file's "source" says how); energies, gradients and the
+    softest curvature are recomputed here from the coordinates."""
+    from hydra_db.engine.verification import free_grad_max
+
+    data = json.loads(TWINS.read_text())
+    pot = get_system("disks", n=64, phi=0.9).potential
+    points = []
+    for sad in data["saddles"]:
+        x = np.array(sad["coords"])
+        energy, g = pot.energy_gradient(x)
+        assert energy == pytest.approx(sad["energy"], rel=1e-12)
+        points.append(CriticalPoint.of(x, energy, free_grad_max(pot, g), sad["eigenvalues"], sad["n_zero"]))
+    return pot, np.array(data["x_min"]), points
+
+
+def test_softest_curvature_skips_the_zero_modes():
+    # a saddle: one negative mode, two (rattler) zero modes of either sign, then the positive ones
+    assert softest_curvature([-1.9, -3e-13, 2e-13, 0.21, 1.4], 2) == pytest.approx(0.21)
+    assert softest_curvature([-0.05, 0.0, 0.3], 1) == pytest.approx(0.05)  # a soft unstable mode is the softest
+    # no stored positive non-zero mode: the softest positive one is not among the lowest stored -> unknown
+    assert softest_curvature([-1.9, 1e-13, 2e-13], 2) is None
+    assert softest_curvature([1e-13, 2e-13], 2) is None
+    assert softest_curvature(None, 0) is None and softest_curvature([0.3], None) is None
+
+
+def test_the_measured_nearby_saddles_are_two_states_in_fast_and_one_in_paper():
+    pot, _, (a, b) = twin_saddles()
+    assert max(a.grad_max, b.grad_max) <= 1e-10
+    d = state_distance(pot, a.coords, b.coords, exclude=a.rattler_mask(pot) | b.rattler_mask(pot))
+    assert 0.5 * TOL_SAD < d < TOL_SAD  # within tol_sad: the distance alone merges them
+    gap = abs(a.energy - b.energy)
+    assert 1e-5 < gap < 1e-4  # the issue's 2.2e-5
+    assert energy_tolerance(pot, a, b) < 1e-6 * gap
+    assert identity_verdict(pot, a, b, TOL_SAD, strict=True) == ENERGY
+    assert identity_verdict(pot, a, b, TOL_SAD, strict=False) == SAME  # paper: the paper's tolerance
+    assert identity_verdict(pot, a, b, 0.5 * d, strict=False) == FAR
+    # their contact networks differ as well: one contact moves (a clear change, far outside the band)
+    assert contact_hash(pot, a.coords) != contact_hash(pot, b.coords)
+    assert clear_contact_change(pot, a.coords, b.coords, contact_band(pot, a, b)) is not None
+    same_energy = CriticalPoint(b.coords, a.energy, b.grad_max, b.softest)
+    assert identity_verdict(pot, a, same_energy, TOL_SAD, strict=True) == CONTACTS
+
+
+def test_a_copy_perturbed_within_its_accuracy_is_the_same_state():
+    from hydra_db.engine.verification import free_grad_max
+
+    pot, _, (a, _) = twin_saddles()
+    rng = np.random.default_rng(11)
+    for size in (1e-9, 1e-7, 1e-6):
+        u = rng.normal(size=pot.ndof) * pot.free_mask
+        y = a.coords + size * u / np.linalg.norm(u)
+        energy, g = pot.energy_gradient(y)
+        copy = CriticalPoint(y, energy, free_grad_max(pot, g), a.softest)
+        assert identity_verdict(pot, a, copy, TOL_SAD, strict=True) == SAME
+        if size >= 1e-7:  # the energy moved by more than rounding: the gradient term of the bound is needed
+            assert abs(energy - a.energy) > 64 * np.finfo(float).eps * pot.n_particles
+        # the same copy claiming the original's accuracy is not a copy: its energy is off by far more
+        if size == 1e-6:
+            claimed = CriticalPoint(y, energy, a.grad_max, a.softest)
+            assert identity_verdict(pot, a, claimed, TOL_SAD, strict=True) == ENERGY
+
+
+def _marginal_square():
+    """Four disks in a 2x2 walled box, the two large ones on a diagonal *touching exactly* (r = sigma): each
+    disk is held by two walls and two disks, and the large radius is found (secant on the contact gap of the
+    relaxed packing) so that the diagonal pair sits on the contact edge. A minimum with one marginal contact."""
+    from hydra_db.engine import descend
+    from hydra_db.params import HSMParams
+
+    start = np.array([0.55, 0.55, 1.45, 0.45, 0.45, 1.45, 1.45, 1.45])
+
+    def relaxed(big):
+        pot = SoftDisks([big, 0.45, 0.45, big], [2.0, 2.0], boundary="walls")
+        x = descend(pot, start, HSMParams()).x
+        return np.linalg.norm(x[6:8] - x[0:2]) / 2 - big, pot, x
+
+    r0, r1 = 0.55, 0.65
+    f0, f1 = relaxed(r0)[0], relaxed(r1)[0]
+    for _ in range(30):
+        if f1 == f0:
+            break
+        r0, f0, r1 = r1, f1, r1 - f1 * (r1 - r0) / (f1 - f0)
+        f1, pot, x = relaxed(r1)
+        if abs(f1) <= 1e-14:
+            break
+    return pot, x, f1
+
+
+def test_a_contact_at_the_edge_does_not_split_a_state():
+    pot, x, gap = _marginal_square()
+    assert abs(gap) <= 1e-14  # the diagonal pair touches to rounding
+    assert not pot.rattler_mask(x).any()
+    axis = (x[6:8] - x[0:2]) / np.linalg.norm(x[6:8] - x[0:2])
+
+    def squeezed(s):  # the diagonal pair moved s closer on each side
+        y = x.copy()
+        y[0:2] += s * axis
+        y[6:8] -= s * axis
+        return y
+
+    a = CriticalPoint(squeezed(-1e-13), pot.energy(squeezed(-1e-13)), measure=True)  # just apart
+    b = CriticalPoint(squeezed(1e-13), pot.energy(squeezed(1e-13)), measure=True)  # just in contact
+    assert contact_hash(pot, a.coords) != contact_hash(pot, b.coords)  # the hash alone would split it
+    assert identity_verdict(pot, a, b, TOL_SAD, strict=True) == SAME
+    # the band follows the accuracy: copies 1e-6 off the edge, at their own (measured) gradient, are one state;
+    # claimed converged to 1e-15, the same pair is clearly made in one and clearly broken in the other
+    a = CriticalPoint(squeezed(-1e-6), pot.energy(squeezed(-1e-6)), measure=True)
+    b = CriticalPoint(squeezed(1e-6), pot.energy(squeezed(1e-6)), measure=True)
+    assert identity_verdict(pot, a, b, TOL_SAD, strict=True) == SAME
+    assert contact_band(pot, a, b) > 1e-6
+    exact_a = CriticalPoint(a.coords, a.energy, 1e-15, a.softest)
+    exact_b = CriticalPoint(b.coords, a.energy, 1e-15, b.softest)  # (the energies made equal: contacts alone)
+    assert contact_band(pot, exact_a, exact_b) < 1e-12
+    assert clear_contact_change(pot, exact_a.coords, exact_b.coords, contact_band(pot, exact_a, exact_b)) == (0, 3)
+    assert identity_verdict(pot, exact_a, exact_b, TOL_SAD, strict=True) == CONTACTS
+
+
+def test_wall_contacts_at_the_edge_and_clearly_changed():
+    p = SoftDisks([0.1] * 4, [0.5, 0.5], boundary="walls")
+    x = np.array([0.25, 0.09, 0.09, 0.09, 0.41, 0.09, 0.25, 0.45])
+    y = x.copy()
+    y[1] = 0.1 + 1e-13  # disk 0 just off the floor: inside any band
+    assert clear_contact_change(p, x, y, band=1e-12) is None
+    y[1] = 0.2  # clearly off the floor (and out of its pair contacts)
+    assert clear_contact_change(p, x, y, band=1e-12) is not None
+
+
+def test_unknown_accuracy_compares_by_distance_only():
+    pot, _, (a, b) = twin_saddles()
+    bare = CriticalPoint(b.coords, b.energy)  # no gradient, no eigenvalues, not measurable
+    assert identity_verdict(pot, a, bare, TOL_SAD, strict=True) == SAME
+    measured = CriticalPoint(b.coords, b.energy, measure=True)  # measured on demand: the two states again
+    assert identity_verdict(pot, a, measured, TOL_SAD, strict=True) == ENERGY
+    assert measured.softest == pytest.approx(b.softest, rel=1e-6)
+
+
+def test_hydra_step_keeps_the_nearby_saddles_apart():
+    """hydra_step from the twins' minimum, seed 5: its first two strings reach the two saddles (the third
+    string the first again); the paper's tolerance alone would have merged them."""
+    from hydra_db.engine.hydra import hydra_step
+    from hydra_db.params import HSMParams
+
+    pot, x_min, (a, b) = twin_saddles()
+    step = hydra_step(pot, x_min, HSMParams(method="fast", n_strings=3), seed=5, processes=1)
+    energies = sorted(s["energy"] for s in step.saddles)
+    assert len(step.saddles) == 2, energies
+    assert energies == pytest.approx(sorted([a.energy, b.energy]), abs=1e-9)
+    assert sorted(s["n_strings"] for s in step.saddles) == [1, 2]
+    assert [r.saddle for r in step.strings] == [0, 1, 0]
