@@ -290,3 +290,88 @@ def test_duplicate_across_the_box_edge_is_found_through_the_key(db_url):
     c, new_c = db.write(insert_unique_minimum, run, pot, StateRecord(coords=z, energy=0.25), depth=0, tol=TOL)
     assert new_c
     db.dispose()
+
+
+# -- the identity rule in the store ---------------------------------------------------------------
+def _twins():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit"))
+    from test_identity import twin_saddles
+
+    return twin_saddles()
+
+
+def _saddle_record(pot, point, coords=None):
+    """A StateRecord as the worker builds it from a climb: coordinates, energy, gradient, lowest eigenvalues."""
+    from hydra_db.engine.verification import free_grad_max, verify
+
+    x = point.coords if coords is None else coords
+    ver = verify(pot, x, 1)
+    energy, g = pot.energy_gradient(x)
+    return StateRecord(coords=x, energy=energy, eigenvalues=ver.eigenvalues[:6].copy(), n_negative=ver.n_negative,
+                       n_zero=ver.n_zero, grad_max=free_grad_max(pot, g))
+
+
+def test_nearby_distinct_saddles_are_two_rows_and_a_copy_within_accuracy_is_one(db_url):
+    """The issue's measured case in the store: the two saddles of disks N = 64, phi = 0.9 (0.008 apart, inside
+    tol_sad and inside the run's energy window) are two rows under the fast rule, the run's method read from
+    ``runs``; a copy perturbed within its accuracy is a duplicate, found through the same rule."""
+    from hydra_db.store.models import Saddle
+
+    pot, x_min, (a, b) = _twins()
+    db = open_db(db_url, create=True)
+    run_id = make_run(db, n_minima=0)  # method fast
+    window = energy_window(pot, x_min, pot.energy(x_min), TOL)
+    assert abs(a.energy - b.energy) < window  # the window alone does not tell them apart
+    run = _run(run_id, window=window)  # no method: store_unique reads it from runs
+    rng = np.random.default_rng(2)
+    u = rng.normal(size=pot.ndof) * pot.free_mask
+    copy = a.coords + 1e-7 * u / np.linalg.norm(u)
+    rec_a, rec_b, rec_copy = (_saddle_record(pot, a), _saddle_record(pot, b), _saddle_record(pot, a, copy))
+    assert rec_copy.grad_max > 1e3 * rec_a.grad_max  # the copy is much less accurate than a
+    ia, new_a = db.write(insert_unique_saddle, run, pot, rec_a, found_from_minimum_id=None, tol=TOL)
+    ib, new_b = db.write(insert_unique_saddle, run, pot, rec_b, found_from_minimum_id=None, tol=TOL)
+    ic, new_c = db.write(insert_unique_saddle, run, pot, rec_copy, found_from_minimum_id=None, tol=TOL)
+    assert (new_a, new_b, new_c) == (True, True, False) and ic == ia and ib != ia
+    assert db.read(lambda s: s.query(Saddle).filter_by(run_id=run_id).count()) == 2
+    db.dispose()
+
+
+def test_paper_runs_merge_within_tol(db_url):
+    from sqlalchemy import update
+
+    from hydra_db.store.models import Run, Saddle
+
+    pot, x_min, (a, b) = _twins()
+    db = open_db(db_url, create=True)
+    run_id = make_run(db, n_minima=0)
+    db.write(lambda s: s.execute(update(Run).where(Run.id == run_id).values(method="paper")))
+    run = _run(run_id, window=energy_window(pot, x_min, pot.energy(x_min), TOL))
+    ia, _ = db.write(insert_unique_saddle, run, pot, _saddle_record(pot, a), found_from_minimum_id=None, tol=TOL)
+    ib, new_b = db.write(insert_unique_saddle, run, pot, _saddle_record(pot, b), found_from_minimum_id=None, tol=TOL)
+    assert ib == ia and not new_b  # the paper's tolerance: distance only
+    assert db.read(lambda s: s.query(Saddle).filter_by(run_id=run_id).count()) == 1
+    db.dispose()
+
+
+def test_one_batch_with_both_saddles_and_a_copy(sqlite_url):
+    """store_unique within one batch (a worker's completion): the batch's earlier new states are judged by the
+    same rule as the stored ones."""
+    from hydra_db.store.dedup import prepare_state, saddle_values, store_unique
+    from hydra_db.store.models import Saddle
+
+    pot, x_min, (a, b) = _twins()
+    db = open_db(sqlite_url, create=True)
+    run_id = make_run(db, n_minima=0)
+    window = energy_window(pot, x_min, pot.energy(x_min), TOL)
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=pot.ndof) * pot.free_mask
+    states = [prepare_state(pot, r) for r in (_saddle_record(pot, a), _saddle_record(pot, b),
+                                              _saddle_record(pot, b, b.coords + 1e-8 * u / np.linalg.norm(u)))]
+    out = db.write(lambda s: store_unique(s, Saddle, run_id, pot, states, tol=TOL, window=window,
+                                          values=[saddle_values(run_id, None)] * 3))
+    assert [is_new for _, is_new, _ in out] == [True, True, False]
+    assert out[2][0] == out[1][0] != out[0][0]
+    db.dispose()

@@ -262,3 +262,18 @@ def test_hydra_step_keeps_the_nearby_saddles_apart():
     assert energies == pytest.approx(sorted([a.energy, b.energy]), abs=1e-9)
     assert sorted(s["n_strings"] for s in step.saddles) == [1, 2]
     assert [r.saddle for r in step.strings] == [0, 1, 0]
+
+
+def test_a_climb_does_not_stop_into_the_nearby_other_saddle():
+    """match_known_saddle (a fast climb's early stop) uses the same rule: the twin 0.008 away is not a match,
+    the saddle itself (its refined copy) is."""
+    from hydra_db.engine.climbing import match_known_saddle
+
+    pot, _, (a, b) = twin_saddles()
+    none = np.zeros(pot.n_particles, dtype=bool)
+    assert match_known_saddle(pot, a.coords, [(b.coords, b.energy, none)], TOL_SAD, 725.0) == -1
+    rng = np.random.default_rng(8)
+    u = rng.normal(size=pot.ndof) * pot.free_mask
+    refined_again = a.coords + 1e-9 * u / np.linalg.norm(u)
+    known = [(b.coords, b.energy, none), (a.coords, a.energy, none)]
+    assert match_known_saddle(pot, refined_again, known, TOL_SAD, 725.0) == 1
