@@ -15,17 +15,17 @@ early stop into a known saddle all call it). Two verified critical points ``p`` 
 3. (``fast``, particle systems) their contact networks do not clearly differ.
 
 *Accuracy of a critical point.* A point x with gradient g near the stationary point s it approximates,
-with H the Hessian there and lambda_s the softest curvature of H over its non-zero modes, lies at
+with H the Hessian there and lambda the softest curvature of H over its non-zero modes, lies at
 x - s = H^+ g + O(|g|^2) and has
 
-    |x - s|  <= |g|_2 / lambda_s <= sqrt(nfree) g_max / lambda_s                     (offset)
-    |E(x) - E(s)| = 1/2 g^T H^+ g <= nfree g_max^2 / (2 lambda_s)                  (energy error)
+    |x - s|  <= |g|_2 / lambda <= sqrt(nfree) g_max / lambda                       (offset)
+    |E(x) - E(s)| = 1/2 g^T H^+ g <= nfree g_max^2 / (2 lambda)                    (energy error)
 
-to second order, where g_max = max |dV/dx_i| over the free DOF (the stored ``grad_max``) and lambda_s comes
+to second order, where g_max = max |dV/dx_i| over the free DOF (the stored ``grad_max``) and lambda comes
 from the stored lowest eigenvalues (:func:`softest_curvature`). Both are scale-free: they follow from the
 state's own gradient and curvature. Two copies p, q of one s therefore have
 
-    |E_p - E_q| <= nfree (g_p^2 + g_q^2) / (2 lambda_s) + ROUNDING_TERMS * u * E_unit,
+    |E_p - E_q| <= nfree (g_p^2 / lambda_p + g_q^2 / lambda_q) / 2 + ROUNDING_TERMS * u * E_unit,
 
 the last term the rounding of a computed energy (u = 2.2e-16, E_unit = n_particles * epsilon for soft
 particles, whose energy is a sum of O(n) pair terms each at most epsilon; max(|E_p|, |E_q|) for analytic
@@ -35,8 +35,9 @@ On disks N = 64, phi = 0.9 two saddles 0.008 apart (< tol_sad = 0.01) with |grad
 2.2e-5 in energy against a bound of ~1e-12: two states (they also swap one contact).
 
 *Contacts at the edge.* Pair distances of two copies differ by at most |Delta x_i - Delta x_j| <=
-sqrt(2) (offset_p + offset_q), so a pair (or a particle-wall contact) that is at r < sigma - beta in one and
-r > sigma + beta in the other, with the band
+sqrt(2) (offset_p + offset_q) (a wall distance by at most offset_p + offset_q), so a pair (or a
+particle-wall contact) that is at r < sigma - beta in one and r > sigma + beta in the other, 2 beta apart,
+with the band
 
     beta = offset_p + offset_q + ROUNDING_TERMS * u * L          (L the largest box side: coordinate rounding)
 
@@ -44,7 +45,7 @@ cannot belong to two copies of one state: that is a clear contact change and mak
 inside the band (a marginal contact at r ~ sigma that one copy counts and the other does not, which flips
 the contact hash) decide nothing. Equal contact hashes mean equal networks and skip the comparison; pairs
 with a particle that rattles in *both* states are not compared (it sits anywhere in its cage), whereas a
-particle that rattles in one state only is (held by clear contacts in the other, it is a different state).
+particle that rattles in one state only is (if clear contacts hold it in the other, the states differ).
 
 A state whose accuracy is unknown (no stored gradient, or no non-zero mode among its stored eigenvalues)
 and cannot be measured (``CriticalPoint.measure`` False) is compared by distance only: there is no bound to
@@ -282,7 +283,8 @@ def clear_contact_change(potential, a: np.ndarray, b: np.ndarray, band: float, e
         return ((ra < sigma - band) & (rb > sigma + band)) | ((rb < sigma - band) & (ra > sigma + band))
 
     pairs = np.concatenate([np.asarray(potential.contact_pairs(x), dtype=np.int64).reshape(-1, 2) for x in (a, b)])
-    pairs = np.unique(pairs, axis=0)
+    code = np.unique(pairs[:, 0] * n + pairs[:, 1])  # the union of both contact sets (1-D unique is fast)
+    pairs = np.stack([code // n, code % n], axis=1)
     pairs = pairs[~(mask[pairs[:, 0]] | mask[pairs[:, 1]])]
     if pairs.size:
         i, j = pairs[:, 0], pairs[:, 1]
@@ -292,10 +294,11 @@ def clear_contact_change(potential, a: np.ndarray, b: np.ndarray, band: float, e
         if hit.size:
             return int(i[hit[0]]), int(j[hit[0]])
     walls_fn = getattr(potential, "wall_contacts", None)
-    if walls_fn is None:
+    if walls_fn is None or getattr(potential, "periodic", False):
         return None
     walls = np.concatenate([np.asarray(walls_fn(x), dtype=np.int64).reshape(-1, 3) for x in (a, b)])
-    walls = np.unique(walls, axis=0)
+    code = np.unique((walls[:, 0] * dim + walls[:, 1]) * 2 + walls[:, 2])
+    walls = np.stack([code // (2 * dim), (code // 2) % dim, code % 2], axis=1)
     walls = walls[~mask[walls[:, 0]]]
     if walls.size:
         i, axis, side = walls[:, 0], walls[:, 1], walls[:, 2]

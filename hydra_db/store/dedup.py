@@ -38,11 +38,10 @@ The window is fixed per run (stored on ``runs``) because the PostgreSQL locks be
 
 **Identity of the candidates.** The candidates within ``tol`` (few: usually none or one) are then judged by
 the identity rule, closest first, the first one it calls the same state wins. What the rule needs beyond
-the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``) is read for them only, by id,
-in one query, so the lookup of a new state costs what it did. The contact hash does not pick candidates:
+the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``, and the run's method) comes with
+the candidate rows, in the same query (on SQLite a table lookup per row read besides the covering index). The contact hash does not pick candidates:
 it is constant on surfaces without contacts and flips when a marginal contact breaks; within the rule,
-equal hashes skip the coordinate comparison of the contact networks. The run's method is read from
-``runs`` once per call, when a candidate is found.
+equal hashes skip the coordinate comparison of the contact networks.
 
 **Race-freedom.** The check and the insert run in the caller's single write transaction. On SQLite that
 transaction began with ``BEGIN IMMEDIATE`` (db.py), so writers are serialized. On PostgreSQL
@@ -196,14 +195,17 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
     mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
     point = point if point is not None else CriticalPoint(np.asarray(coords, dtype=np.float64), float(energy),
                                                           rattlers=mine)
-    near = _stored_within(session, model, run_id, potential, coords, energy, window, tol, mine)
-    best = _first_same(session, model, run_id, potential, point, near, tol, strict)
+    near, method = _stored_within(session, model, run_id, potential, coords, energy, window, tol, mine)
+    if not near:
+        return None
+    best = _first_same(potential, point, near, tol, strict_identity(method) if strict is None else strict)
     return None if best is None else best[0]
 
 
 def _stored_within(session: Session, model, run_id: int, potential, coords, energy: float, window: float,
-                   tol: float, mine: np.ndarray) -> list[tuple[int, float, float, np.ndarray, np.ndarray]]:
-    """``(id, energy, distance, coords, rattlers)`` of the stored candidates within ``tol``, closest first."""
+                   tol: float, mine: np.ndarray) -> tuple[list[tuple[int, float, float, CriticalPoint]], str | None]:
+    """The stored candidates within ``tol``, closest first, as ``(id, energy, distance, identity-rule view)``,
+    and the run's method (None when there is no candidate in the window)."""
     conn, sql = session.connection(), stmts(session)
     params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
     ranges = key_ranges(potential, coords, mine, tol)
@@ -222,44 +224,29 @@ def _stored_within(session: Session, model, run_id: int, potential, coords, ener
     else:
         rows = conn.execute((sql.candidates_keyed if keyed else sql.candidates)[name], params).all()
     if not rows:
-        return []
+        return [], None
     n = potential.n_particles
     stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
     none = bytes(n)
     theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
     dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
     near = np.flatnonzero(dist <= tol)
-    return [(int(rows[k][0]), float(rows[k][3]), float(dist[k]), stored[k], theirs[k].astype(bool))
-            for k in near[np.argsort(dist[near], kind="stable")]]
+    out = []
+    for k in near[np.argsort(dist[near], kind="stable")]:
+        sid, _, _, e, grad_max, eigenvalues, n_zero, chash, _ = rows[k]
+        point = CriticalPoint.of(stored[k], e, grad_max, from_bytes(eigenvalues), n_zero,
+                                 rattlers=theirs[k].astype(bool), contact_hash=chash)
+        out.append((int(sid), float(e), float(dist[k]), point))
+    return out, rows[0][8]
 
 
-def _first_same(session: Session, model, run_id: int, potential, point: CriticalPoint, near: list, tol: float,
-                strict: bool | None) -> tuple[int, float, float] | None:
+def _first_same(potential, point: CriticalPoint, near: list, tol: float, strict: bool) -> tuple[int, float, float] | None:
     """``(id, energy, distance)`` of the first of ``near`` (closest first, from :func:`_stored_within`) that
-    the identity rule calls the same state as ``point``, or None. Reads the candidates' identity columns in
-    one query, and the run's method when ``strict`` is None."""
-    if not near:
-        return None
-    strict = run_is_strict(session, run_id) if strict is None else strict
-    stored = _stored_points(session, model, near) if strict else {}
-    for sid, energy, dist, coords, rattlers in near:
-        other = stored.get(sid) or CriticalPoint(coords, energy, rattlers=rattlers)
+    the identity rule calls the same state as ``point``, or None."""
+    for sid, energy, dist, other in near:
         if same_state(potential, point, other, tol, strict, distance=dist):
             return sid, energy, dist
     return None
-
-
-def _stored_points(session: Session, model, near: list) -> dict[int, CriticalPoint]:
-    """The identity rule's view of the stored candidates ``near`` (one query by id)."""
-    rows = session.connection().execute(stmts(session).identity_columns[model.__tablename__],
-                                        {"ids": [c[0] for c in near]}).all()
-    cols = {int(r[0]): r[1:] for r in rows}
-    out = {}
-    for sid, energy, _, coords, rattlers in near:
-        grad_max, eigenvalues, n_zero, chash = cols[sid]
-        out[sid] = CriticalPoint.of(coords, energy, grad_max, from_bytes(eigenvalues), n_zero, rattlers=rattlers,
-                                    contact_hash=chash)
-    return out
 
 
 def run_is_strict(session: Session, run_id: int) -> bool:
@@ -294,15 +281,18 @@ def store_unique(session: Session, model, run_id: int, potential, states: list["
     new: list[int] = []  # indices of the states to insert
     found: list[tuple] = []  # per state: ("stored", id, energy) or ("new", index into states)
     for j, st in enumerate(states):
-        near = _stored_within(session, model, run_id, potential, st.coords, st.energy, window, tol, st.rattlers)
+        near, method = _stored_within(session, model, run_id, potential, st.coords, st.energy, window, tol,
+                                      st.rattlers)
+        if strict is None and method is not None:
+            strict = strict_identity(method)
         batch = [i for i in new if abs(states[i].energy - st.energy) <= window]
         if batch:
             dist = _distances(potential, st.coords, st.rattlers, np.array([states[i].coords for i in batch]),
                               np.array([states[i].rattlers for i in batch]))
             batch = [(float(d), i) for d, i in sorted(zip(dist, batch)) if d <= tol]
-        if (near or batch) and strict is None:
+        if batch and strict is None:  # (rare: within tol of an earlier new state, no stored one in the window)
             strict = run_is_strict(session, run_id)
-        best = _first_same(session, model, run_id, potential, st.point, near, tol, strict)
+        best = _first_same(potential, st.point, near, tol, strict) if near else None
         twin = next((i for d, i in batch if (best is None or d < best[2])
                      and same_state(potential, st.point, states[i].point, tol, strict, distance=d)), None)
         if twin is not None:
