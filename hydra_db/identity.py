@@ -343,6 +343,7 @@ def same_state(potential, p: CriticalPoint, q: CriticalPoint, tol: float, strict
     return identity_verdict(potential, p, q, tol, strict, distance) == SAME
 
 
-def strict_identity(method: str) -> bool:
-    """The identity rule of a method: ``paper`` compares by distance only (module docstring)."""
+def strict_identity(method: str | None) -> bool:
+    """The identity rule of a method: ``paper`` compares by distance only (module docstring); any other method,
+    or an unknown one (None: a run row the caller did not write), gets the full rule."""
     return method != "paper"

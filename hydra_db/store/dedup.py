@@ -38,10 +38,10 @@ The window is fixed per run (stored on ``runs``) because the PostgreSQL locks be
 
 **Identity of the candidates.** The candidates within ``tol`` (few: usually none or one) are then judged by
 the identity rule, closest first, the first one it calls the same state wins. What the rule needs beyond
-the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``, and the run's method) comes with
-the candidate rows, in the same query (on SQLite a table lookup per row read besides the covering index). The contact hash does not pick candidates:
-it is constant on surfaces without contacts and flips when a marginal contact breaks; within the rule,
-equal hashes skip the coordinate comparison of the contact networks.
+the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``, and the run's method) is read
+for them only, by id, in a second query: a lookup that finds no state within ``tol`` costs what it did.
+The contact hash does not pick candidates: it is constant on surfaces without contacts and flips when a
+marginal contact breaks; within the rule, equal hashes skip the coordinate comparison of the networks.
 
 **Race-freedom.** The check and the insert run in the caller's single write transaction. On SQLite that
 transaction began with ``BEGIN IMMEDIATE`` (db.py), so writers are serialized. On PostgreSQL
@@ -205,7 +205,7 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
 def _stored_within(session: Session, model, run_id: int, potential, coords, energy: float, window: float,
                    tol: float, mine: np.ndarray) -> tuple[list[tuple[int, float, float, CriticalPoint]], str | None]:
     """The stored candidates within ``tol``, closest first, as ``(id, energy, distance, identity-rule view)``,
-    and the run's method (None when there is no candidate in the window)."""
+    and their run's method (None when there is none)."""
     conn, sql = session.connection(), stmts(session)
     params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
     ranges = key_ranges(potential, coords, mine, tol)
@@ -231,16 +231,23 @@ def _stored_within(session: Session, model, run_id: int, potential, coords, ener
     theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
     dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
     near = np.flatnonzero(dist <= tol)
-    out = []
-    for k in near[np.argsort(dist[near], kind="stable")]:
-        sid, _, _, e, grad_max, eigenvalues, n_zero, chash, _ = rows[k]
+    if not near.size:
+        return [], None
+    near = near[np.argsort(dist[near], kind="stable")]
+    cols = {int(r[0]): r[1:] for r in conn.execute(sql.identity_columns[name],
+                                                   {"ids": [int(rows[k][0]) for k in near]}).all()}
+    out, method = [], None
+    for k in near:
+        sid, e = int(rows[k][0]), float(rows[k][3])
+        grad_max, eigenvalues, n_zero, chash, method = cols[sid]
         point = CriticalPoint.of(stored[k], e, grad_max, from_bytes(eigenvalues), n_zero,
                                  rattlers=theirs[k].astype(bool), contact_hash=chash)
-        out.append((int(sid), float(e), float(dist[k]), point))
-    return out, rows[0][8]
+        out.append((sid, e, float(dist[k]), point))
+    return out, method
 
 
-def _first_same(potential, point: CriticalPoint, near: list, tol: float, strict: bool) -> tuple[int, float, float] | None:
+def _first_same(potential, point: CriticalPoint, near: list, tol: float,
+                strict: bool) -> tuple[int, float, float] | None:
     """``(id, energy, distance)`` of the first of ``near`` (closest first, from :func:`_stored_within`) that
     the identity rule calls the same state as ``point``, or None."""
     for sid, energy, dist, other in near:
@@ -250,10 +257,8 @@ def _first_same(potential, point: CriticalPoint, near: list, tol: float, strict:
 
 
 def run_is_strict(session: Session, run_id: int) -> bool:
-    """The identity rule of the run's method (identity.strict_identity); the ``fast`` rule if the run is not
-    found (a caller's own bookkeeping, as in tests)."""
-    method = session.connection().execute(stmts(session).run_method, {"run_id": run_id}).scalar()
-    return strict_identity(method or "fast")
+    """The identity rule of the run's method (identity.strict_identity)."""
+    return strict_identity(session.connection().execute(stmts(session).run_method, {"run_id": run_id}).scalar())
 
 
 def _distances(potential, coords: np.ndarray, mine: np.ndarray, stored: np.ndarray, theirs: np.ndarray) -> np.ndarray:

@@ -119,13 +119,9 @@ def build(dialect: str) -> SimpleNamespace:
     ns.candidates = {}
     ns.insert_states = {}
     ns.candidates_keyed = {}
-    # the run's method (which identity rule applies), evaluated once per candidate query
-    run_method = select(R.c.method).where(R.c.id == bindparam("run_id")).scalar_subquery()
+    ns.identity_columns = {}
     for table in (M, S):
-        # with what the identity rule needs of a candidate (identity.identity_verdict): no second round trip
-        # for the candidates within tol; on SQLite the extra columns cost a table lookup per row read (~30)
-        window = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy, table.c.grad_max,
-                        table.c.eigenvalues, table.c.n_zero, table.c.contact_hash, run_method).where(
+        window = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
             table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
         ns.candidates[table.name] = window
         # the window narrowed by the key (dedup.py): two key ranges (a periodic range may wrap) and the states
@@ -137,6 +133,12 @@ def build(dialect: str) -> SimpleNamespace:
             window.where(key.is_(None)))
         # many rows in one statement, their ids returned in the rows' order
         ns.insert_states[table.name] = insert(table).returning(table.c.id, sort_by_parameter_order=True)
+        # what the identity rule needs of the few candidates within tol (identity.identity_verdict), by id, and
+        # their run's method (which rule): read only when a candidate is that close, so a lookup that finds
+        # none costs what it did (selecting these with the candidates costs SQLite its covering index: +40 %)
+        ns.identity_columns[table.name] = (
+            select(table.c.id, table.c.grad_max, table.c.eigenvalues, table.c.n_zero, table.c.contact_hash, R.c.method)
+            .join(R, R.c.id == table.c.run_id).where(table.c.id.in_(ids)))
     ns.run_method = select(R.c.method).where(R.c.id == bindparam("run_id"))
     # the same candidate queries compiled to DB-API SQL (text, parameter order or None for named parameters),
     # read through the raw cursor: thousands of rows per lookup at 10^5 states, where a SQLAlchemy result row
