@@ -277,3 +277,35 @@ def test_a_climb_does_not_stop_into_the_nearby_other_saddle():
     refined_again = a.coords + 1e-9 * u / np.linalg.norm(u)
     known = [(b.coords, b.energy, none), (a.coords, a.energy, none)]
     assert match_known_saddle(pot, refined_again, known, TOL_SAD, 725.0) == 1
+
+
+@pytest.mark.parametrize("energy_unit, length_unit", [(1e-9, 1.0), (1e6, 1.0), (1.0, 0.01), (1.0, 100.0)])
+def test_the_rule_is_scale_free(energy_unit, length_unit):
+    """The twins and a copy within accuracy in units rescaled by epsilon and by the box length (tol scaled with
+    the lengths): the same verdicts, and the energy tolerance and contact band scale as energy and length.
+    Gradients, curvatures and energies are recomputed in the new units."""
+    from hydra_db.engine.verification import ZERO_REL, free_grad_max, verify
+
+    pot, _, (a, b) = twin_saddles()
+    spec = pot.spec()
+    scaled = SoftDisks(np.array(spec["radii"]) * length_unit, np.array(spec["box"]) * length_unit,
+                       epsilon=spec["epsilon"] * energy_unit, pinned=spec["pinned"])
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=pot.ndof) * pot.free_mask
+    copy = a.coords + 1e-7 * u / np.linalg.norm(u)
+
+    def point(p, x):
+        energy, g = p.energy_gradient(x)
+        lam = verify(p, x, 0).eigenvalues
+        # zero modes counted relative to the largest |eigenvalue| (verification.zero_threshold still floors that
+        # scale at 1, which is not scale-free: issue 10, item 1; at epsilon = 1e-9 it counts the soft modes as zero)
+        n_zero = int(np.count_nonzero(np.abs(lam) <= ZERO_REL * np.max(np.abs(lam))))
+        return CriticalPoint.of(x, energy, free_grad_max(p, g), lam[:6], n_zero)
+
+    pa, pb, pc = (point(scaled, x * length_unit) for x in (a.coords, b.coords, copy))
+    assert identity_verdict(scaled, pa, pb, TOL_SAD * length_unit, strict=True) == ENERGY
+    assert identity_verdict(scaled, pa, pc, TOL_SAD * length_unit, strict=True) == SAME
+    qa, qc = point(pot, a.coords), point(pot, copy)
+    assert contact_band(scaled, pa, pc) == pytest.approx(length_unit * contact_band(pot, qa, qc), rel=1e-4)
+    # (the rounding term is the only part that scales differently, and it is far below the gradient term here)
+    assert energy_tolerance(scaled, pa, pc) == pytest.approx(energy_unit * energy_tolerance(pot, qa, qc), rel=1e-3)
