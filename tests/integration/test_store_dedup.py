@@ -293,16 +293,6 @@ def test_duplicate_across_the_box_edge_is_found_through_the_key(db_url):
 
 
 # -- the identity rule in the store ---------------------------------------------------------------
-def _twins():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit"))
-    from test_identity import twin_saddles
-
-    return twin_saddles()
-
-
 def _saddle_record(pot, point, coords=None):
     """A StateRecord as the worker builds it from a climb: coordinates, energy, gradient, lowest eigenvalues."""
     from hydra_db.engine.verification import free_grad_max, verify
@@ -314,13 +304,13 @@ def _saddle_record(pot, point, coords=None):
                        n_zero=ver.n_zero, grad_max=free_grad_max(pot, g))
 
 
-def test_nearby_distinct_saddles_are_two_rows_and_a_copy_within_accuracy_is_one(db_url):
+def test_nearby_distinct_saddles_are_two_rows_and_a_copy_within_accuracy_is_one(db_url, twin_saddles):
     """The issue's measured case in the store: the two saddles of disks N = 64, phi = 0.9 (0.008 apart, inside
     tol_sad and inside the run's energy window) are two rows under the fast rule, the run's method read from
     ``runs``; a copy perturbed within its accuracy is a duplicate, found through the same rule."""
     from hydra_db.store.models import Saddle
 
-    pot, x_min, (a, b) = _twins()
+    pot, x_min, (a, b) = twin_saddles
     db = open_db(db_url, create=True)
     run_id = make_run(db, n_minima=0)  # method fast
     window = energy_window(pot, x_min, pot.energy(x_min), TOL)
@@ -339,12 +329,12 @@ def test_nearby_distinct_saddles_are_two_rows_and_a_copy_within_accuracy_is_one(
     db.dispose()
 
 
-def test_paper_runs_merge_within_tol(db_url):
+def test_paper_runs_merge_within_tol(db_url, twin_saddles):
     from sqlalchemy import update
 
     from hydra_db.store.models import Run, Saddle
 
-    pot, x_min, (a, b) = _twins()
+    pot, x_min, (a, b) = twin_saddles
     db = open_db(db_url, create=True)
     run_id = make_run(db, n_minima=0)
     db.write(lambda s: s.execute(update(Run).where(Run.id == run_id).values(method="paper")))
@@ -356,13 +346,13 @@ def test_paper_runs_merge_within_tol(db_url):
     db.dispose()
 
 
-def test_one_batch_with_both_saddles_and_a_copy(sqlite_url):
+def test_one_batch_with_both_saddles_and_a_copy(sqlite_url, twin_saddles):
     """store_unique within one batch (a worker's completion): the batch's earlier new states are judged by the
     same rule as the stored ones."""
     from hydra_db.store.dedup import prepare_state, saddle_values, store_unique
     from hydra_db.store.models import Saddle
 
-    pot, x_min, (a, b) = _twins()
+    pot, x_min, (a, b) = twin_saddles
     db = open_db(sqlite_url, create=True)
     run_id = make_run(db, n_minima=0)
     window = energy_window(pot, x_min, pot.energy(x_min), TOL)

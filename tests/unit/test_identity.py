@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,25 +105,7 @@ def test_analytic_surfaces_hash_to_a_constant():
 
 
 # -- the identity rule ------------------------------------------------------------------------------
-TWINS = Path(__file__).resolve().parents[1] / "data" / "disks64_twin_saddles.json"
 TOL_SAD = 1e-2  # HSMParams' default tol_sad
-
-
-def twin_saddles():
-    """The measured case of issue 10 ("Identity"): two distinct saddles of disks N = 64, phi = 0.9, 0.008 apart.
-    Coordinates as the fast method found them (the file's "source" says how); energies, gradients and the
-    softest curvature are recomputed here from the coordinates."""
-    from hydra_db.engine.verification import free_grad_max
-
-    data = json.loads(TWINS.read_text())
-    pot = get_system("disks", n=64, phi=0.9).potential
-    points = []
-    for sad in data["saddles"]:
-        x = np.array(sad["coords"])
-        energy, g = pot.energy_gradient(x)
-        assert energy == pytest.approx(sad["energy"], rel=1e-12)
-        points.append(CriticalPoint.of(x, energy, free_grad_max(pot, g), sad["eigenvalues"], sad["n_zero"]))
-    return pot, np.array(data["x_min"]), points
 
 
 def test_softest_curvature_skips_the_zero_modes():
@@ -138,8 +118,8 @@ def test_softest_curvature_skips_the_zero_modes():
     assert softest_curvature(None, 0) is None and softest_curvature([0.3], None) is None
 
 
-def test_the_measured_nearby_saddles_are_two_states_in_fast_and_one_in_paper():
-    pot, _, (a, b) = twin_saddles()
+def test_the_measured_nearby_saddles_are_two_states_in_fast_and_one_in_paper(twin_saddles):
+    pot, _, (a, b) = twin_saddles
     assert max(a.grad_max, b.grad_max) <= 1e-10
     d = state_distance(pot, a.coords, b.coords, exclude=a.rattler_mask(pot) | b.rattler_mask(pot))
     assert 0.5 * TOL_SAD < d < TOL_SAD  # within tol_sad: the distance alone merges them
@@ -156,10 +136,10 @@ def test_the_measured_nearby_saddles_are_two_states_in_fast_and_one_in_paper():
     assert identity_verdict(pot, a, same_energy, TOL_SAD, strict=True) == CONTACTS
 
 
-def test_a_copy_perturbed_within_its_accuracy_is_the_same_state():
+def test_a_copy_perturbed_within_its_accuracy_is_the_same_state(twin_saddles):
     from hydra_db.engine.verification import free_grad_max
 
-    pot, _, (a, _) = twin_saddles()
+    pot, _, (a, _) = twin_saddles
     rng = np.random.default_rng(11)
     for size in (1e-9, 1e-7, 1e-6):
         u = rng.normal(size=pot.ndof) * pot.free_mask
@@ -240,8 +220,8 @@ def test_wall_contacts_at_the_edge_and_clearly_changed():
     assert clear_contact_change(p, x, y, band=1e-12) is not None
 
 
-def test_unknown_accuracy_compares_by_distance_only():
-    pot, _, (a, b) = twin_saddles()
+def test_unknown_accuracy_compares_by_distance_only(twin_saddles):
+    pot, _, (a, b) = twin_saddles
     bare = CriticalPoint(b.coords, b.energy)  # no gradient, no eigenvalues, not measurable
     assert identity_verdict(pot, a, bare, TOL_SAD, strict=True) == SAME
     measured = CriticalPoint(b.coords, b.energy, measure=True)  # measured on demand: the two states again
@@ -249,13 +229,13 @@ def test_unknown_accuracy_compares_by_distance_only():
     assert measured.softest == pytest.approx(b.softest, rel=1e-6)
 
 
-def test_hydra_step_keeps_the_nearby_saddles_apart():
+def test_hydra_step_keeps_the_nearby_saddles_apart(twin_saddles):
     """hydra_step from the twins' minimum, seed 5: its first two strings reach the two saddles (the third
     string the first again); the paper's tolerance alone would have merged them."""
     from hydra_db.engine.hydra import hydra_step
     from hydra_db.params import HSMParams
 
-    pot, x_min, (a, b) = twin_saddles()
+    pot, x_min, (a, b) = twin_saddles
     step = hydra_step(pot, x_min, HSMParams(method="fast", n_strings=3), seed=5, processes=1)
     energies = sorted(s["energy"] for s in step.saddles)
     assert len(step.saddles) == 2, energies
@@ -264,12 +244,12 @@ def test_hydra_step_keeps_the_nearby_saddles_apart():
     assert [r.saddle for r in step.strings] == [0, 1, 0]
 
 
-def test_a_climb_does_not_stop_into_the_nearby_other_saddle():
+def test_a_climb_does_not_stop_into_the_nearby_other_saddle(twin_saddles):
     """match_known_saddle (a fast climb's early stop) uses the same rule: the twin 0.008 away is not a match,
     the saddle itself (its refined copy) is."""
     from hydra_db.engine.climbing import match_known_saddle
 
-    pot, _, (a, b) = twin_saddles()
+    pot, _, (a, b) = twin_saddles
     none = np.zeros(pot.n_particles, dtype=bool)
     assert match_known_saddle(pot, a.coords, [(b.coords, b.energy, none)], TOL_SAD, 725.0) == -1
     rng = np.random.default_rng(8)
@@ -280,13 +260,13 @@ def test_a_climb_does_not_stop_into_the_nearby_other_saddle():
 
 
 @pytest.mark.parametrize("energy_unit, length_unit", [(1e-9, 1.0), (1e6, 1.0), (1.0, 0.01), (1.0, 100.0)])
-def test_the_rule_is_scale_free(energy_unit, length_unit):
+def test_the_rule_is_scale_free(energy_unit, length_unit, twin_saddles):
     """The twins and a copy within accuracy in units rescaled by epsilon and by the box length (tol scaled with
     the lengths): the same verdicts, and the energy tolerance and contact band scale as energy and length.
     Gradients, curvatures and energies are recomputed in the new units."""
     from hydra_db.engine.verification import ZERO_REL, free_grad_max, verify
 
-    pot, _, (a, b) = twin_saddles()
+    pot, _, (a, b) = twin_saddles
     spec = pot.spec()
     scaled = SoftDisks(np.array(spec["radii"]) * length_unit, np.array(spec["box"]) * length_unit,
                        epsilon=spec["epsilon"] * energy_unit, pinned=spec["pinned"])
