@@ -56,11 +56,14 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import HydraInputError
-from .potentials.base import Potential
+
+if TYPE_CHECKING:  # (a runtime import would load the compiled kernels into every store client)
+    from .potentials.base import Potential
 
 NO_CONTACTS_HASH = "none"
 

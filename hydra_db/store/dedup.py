@@ -1,4 +1,4 @@
-"""Uniqueness of minima and saddles: indexed energy-window candidates, then the identity distance.
+"""Uniqueness of minima and saddles: indexed energy-window candidates, then the identity rule.
 
 Two states of one run and kind are duplicates when the identity rule says so (``identity.identity_verdict``,
 the same rule the engine uses): their ``identity.state_distance`` (per-particle minimum image, rattlers
