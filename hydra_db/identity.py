@@ -47,9 +47,11 @@ the contact hash) decide nothing. Equal contact hashes mean equal networks and s
 with a particle that rattles in *both* states are not compared (it sits anywhere in its cage), whereas a
 particle that rattles in one state only is (if clear contacts hold it in the other, the states differ).
 
-A state whose accuracy is unknown (no stored gradient, or no non-zero mode among its stored eigenvalues)
-and cannot be measured (``CriticalPoint.measure`` False) is compared by distance only: there is no bound to
-test against. Only the energy window of the store's candidate query (dedup.py) limits what can match.
+A state whose softest curvature is unknown (no non-zero mode among its stored lowest eigenvalues, e.g. with
+three rattlers or more) and cannot be measured (``CriticalPoint.measure`` False) borrows the other state's:
+copies of one stationary point share its Hessian. A pair with an unknown gradient, or with both curvatures
+unknown, is compared by distance only: there is no bound to test against. Only the energy window of the
+store's candidate query (dedup.py) limits what can match.
 """
 
 from __future__ import annotations
@@ -238,16 +240,32 @@ class CriticalPoint:
             self.grad_max = float(ver.grad_max)
             self.softest = softest_curvature(ver.eigenvalues, ver.n_zero)
             self.measure = False  # measured once
-        return (self.grad_max is not None and self.softest is not None and np.isfinite(self.grad_max)
-                and self.softest > 0)
+        return self.gradient_known() and self.softest is not None and self.softest > 0
 
-    def offset(self, potential) -> float:
-        """Bound on |x - s|, the distance to the stationary point (module docstring); needs the accuracy."""
-        return float(np.sqrt(potential.nfree) * self.grad_max / self.softest)
+    def gradient_known(self) -> bool:
+        return self.grad_max is not None and bool(np.isfinite(self.grad_max))
 
-    def energy_error(self, potential) -> float:
-        """Bound on |E(x) - E(s)| to second order (module docstring); needs the accuracy."""
-        return float(potential.nfree * self.grad_max**2 / (2.0 * self.softest))
+
+def pair_curvatures(potential, p: CriticalPoint, q: CriticalPoint) -> tuple[float, float] | None:
+    """The softest curvatures the bounds use for ``p`` and ``q``, or None when the pair's accuracy is unknown.
+
+    Each state's own; a state whose curvature is unknown (its softest non-zero mode is not among its stored
+    eigenvalues: many rattler zero modes) takes the other's: the rule asks whether the two could be copies of
+    one stationary point, and copies share its Hessian. Both gradients must be known."""
+    known_p, known_q = p.accuracy_known(potential), q.accuracy_known(potential)
+    if not (p.gradient_known() and q.gradient_known()) or not (known_p or known_q):
+        return None
+    return (p.softest if known_p else q.softest), (q.softest if known_q else p.softest)
+
+
+def _offset(potential, grad_max: float, softest: float) -> float:
+    """Bound on |x - s|, the distance to the stationary point (module docstring)."""
+    return float(np.sqrt(potential.nfree) * grad_max / softest)
+
+
+def _energy_error(potential, grad_max: float, softest: float) -> float:
+    """Bound on |E(x) - E(s)| to second order (module docstring)."""
+    return float(potential.nfree * grad_max**2 / (2.0 * softest))
 
 
 def _energy_unit(potential, p: CriticalPoint, q: CriticalPoint) -> float:
@@ -258,16 +276,21 @@ def _energy_unit(potential, p: CriticalPoint, q: CriticalPoint) -> float:
 
 
 def energy_tolerance(potential, p: CriticalPoint, q: CriticalPoint) -> float:
-    """Largest |E_p - E_q| two copies of one stationary point can show (both accuracies known)."""
+    """Largest |E_p - E_q| two copies of one stationary point can show (the pair's accuracy must be known:
+    :func:`pair_curvatures`)."""
+    lam_p, lam_q = pair_curvatures(potential, p, q)
     rounding = ROUNDING_TERMS * UNIT_ROUNDOFF * _energy_unit(potential, p, q)
-    return p.energy_error(potential) + q.energy_error(potential) + rounding
+    return _energy_error(potential, p.grad_max, lam_p) + _energy_error(potential, q.grad_max, lam_q) + rounding
 
 
 def contact_band(potential, p: CriticalPoint, q: CriticalPoint) -> float:
-    """Half-width beta of the contact edge r = sigma inside which a pair decides nothing (module docstring)."""
+    """Half-width beta of the contact edge r = sigma inside which a pair decides nothing (module docstring;
+    the pair's accuracy must be known)."""
+    lam_p, lam_q = pair_curvatures(potential, p, q)
     box = getattr(potential, "box", None)
     length = float(np.max(box)) if box is not None else 0.0
-    return p.offset(potential) + q.offset(potential) + ROUNDING_TERMS * UNIT_ROUNDOFF * length
+    return (_offset(potential, p.grad_max, lam_p) + _offset(potential, q.grad_max, lam_q)
+            + ROUNDING_TERMS * UNIT_ROUNDOFF * length)
 
 
 def clear_contact_change(potential, a: np.ndarray, b: np.ndarray, band: float, exclude=None) -> tuple | None:
@@ -328,7 +351,7 @@ def identity_verdict(potential, p: CriticalPoint, q: CriticalPoint, tol: float, 
         return FAR
     if not strict:
         return SAME
-    if not (p.accuracy_known(potential) and q.accuracy_known(potential)):
+    if pair_curvatures(potential, p, q) is None:
         return SAME  # no accuracy, no bound to test: distance only
     if abs(p.energy - q.energy) > energy_tolerance(potential, p, q):
         return ENERGY

@@ -353,15 +353,17 @@ def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> i
     distance within ``tol_sad``, the energies within both points' accuracy, the contact networks not clearly
     different), so a climb stops early only into a saddle the store would call the same state. The caller
     checks only a converged refinement (|grad V| <= refine_tol), so a string merely passing near a known saddle
-    does not stop. The accuracy (gradient and softest curvature) of ``x`` and of a known saddle is measured
-    only for a known saddle within ``tol_sad``. ``lam_max`` is not needed by the rule (kept for the caller)."""
+    does not stop. The softest curvature at ``x`` is measured only when a known saddle lies within ``tol_sad``;
+    a known saddle's own is not (a copy shares it: identity.pair_curvatures). ``lam_max`` is not needed by the
+    rule (kept for the caller)."""
     if not known:
         return -1
     from ..identity import CriticalPoint, same_state
 
     point = CriticalPoint(np.asarray(x, dtype=np.float64), float(potential.energy(x)), measure=True)
     for i, (coords, energy, known_rattlers) in enumerate(known):
-        other = CriticalPoint(coords, energy, rattlers=known_rattlers, measure=True)
+        grad_max = free_grad_max(potential, potential.gradient(coords))
+        other = CriticalPoint(coords, energy, grad_max=grad_max, rattlers=known_rattlers)
         if same_state(potential, point, other, tol_sad, strict=True):
             return i
     return -1

@@ -79,7 +79,7 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
         grad_calls += c.grad_calls
         k = None
         if c.success:
-            point = CriticalPoint.of(c.saddle, c.energy, c.grad_max, c.eigenvalues, c.n_zero)
+            point = CriticalPoint.of(c.saddle, c.energy, c.grad_max, c.eigenvalues, c.n_zero, measure=True)
             k = next((j for j, other in enumerate(saddle_points)
                       if same_state(potential, point, other, params.tol_sad, strict)), None)
             if k is not None:
@@ -102,7 +102,8 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
     e0, g0 = potential.energy_gradient(x_min)
     minima = [{"energy": float(e0), "coords": potential.wrap(x_min), "grad_max": free_grad_max(potential, g0),
                "status": Status.CONVERGED}]
-    # x_min's curvature is measured only if a descent ends within tol_min of it
+    # (a curvature not among a state's stored eigenvalues, as x_min's, is measured only when a pair within tol
+    # needs it)
     minimum_points = [CriticalPoint(np.asarray(x_min, dtype=np.float64), float(e0), grad_max=minima[0]["grad_max"],
                                     measure=True)]
     for s, d in zip(saddles, descents):
@@ -113,7 +114,7 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
         s["descent_energies"] = d.path_energies
         if d.status != Status.CONVERGED:
             continue
-        point = CriticalPoint.of(d.minimum, d.energy, d.grad_max, d.eigenvalues, d.n_zero)
+        point = CriticalPoint.of(d.minimum, d.energy, d.grad_max, d.eigenvalues, d.n_zero, measure=True)
         j = next((j for j, other in enumerate(minimum_points)
                   if same_state(potential, point, other, params.tol_min, strict)), None)
         if j is not None:

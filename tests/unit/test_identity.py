@@ -289,3 +289,18 @@ def test_the_rule_is_scale_free(energy_unit, length_unit, twin_saddles):
     assert contact_band(scaled, pa, pc) == pytest.approx(length_unit * contact_band(pot, qa, qc), rel=1e-4)
     # (the rounding term is the only part that scales differently, and it is far below the gradient term here)
     assert energy_tolerance(scaled, pa, pc) == pytest.approx(energy_unit * energy_tolerance(pot, qa, qc), rel=1e-3)
+
+
+def test_an_unknown_curvature_is_borrowed_from_the_other_state(twin_saddles):
+    """Many rattler zero modes can push a state's softest non-zero mode out of its stored lowest eigenvalues;
+    the pair's known one stands in (copies share a Hessian), so the rule still tells the twins apart."""
+    from hydra_db.identity import pair_curvatures
+
+    pot, _, (a, b) = twin_saddles
+    crowded = CriticalPoint.of(b.coords, b.energy, b.grad_max, [-1.9, 0, 0, 0, 0, 0], 5)
+    assert crowded.softest is None
+    assert pair_curvatures(pot, a, crowded) == (a.softest, a.softest)
+    assert identity_verdict(pot, a, crowded, TOL_SAD, strict=True) == ENERGY
+    unknown_both = CriticalPoint.of(a.coords, a.energy, a.grad_max, [-1.9, 0, 0, 0, 0, 0], 5)
+    assert pair_curvatures(pot, unknown_both, crowded) is None
+    assert identity_verdict(pot, unknown_both, crowded, TOL_SAD, strict=True) == SAME  # distance only
