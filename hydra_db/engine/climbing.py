@@ -361,10 +361,14 @@ def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> i
     from ..identity import CriticalPoint, same_state
 
     point = CriticalPoint(np.asarray(x, dtype=np.float64), float(potential.energy(x)), measure=True)
+    rattlers = point.rattler_mask(potential)
     for i, (coords, energy, known_rattlers) in enumerate(known):
+        d = float(state_distance(potential, x, coords, exclude=rattlers | known_rattlers))
+        if d > tol_sad:
+            continue  # (before the known saddle's gradient is computed)
         grad_max = free_grad_max(potential, potential.gradient(coords))
         other = CriticalPoint(coords, energy, grad_max=grad_max, rattlers=known_rattlers)
-        if same_state(potential, point, other, tol_sad, strict=True):
+        if same_state(potential, point, other, tol_sad, strict=True, distance=d):
             return i
     return -1
 
