@@ -144,6 +144,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
     ``None`` removes a limit. ``batch_s``: seconds of computation a worker claims at once (run_worker; None: the backend's default)."""
     params = HSMParams() if params is None else params
     check_batch_s(batch_s, lease_s)  # before anything is written
+    params.validate()
     if workers is None:
         workers = os.cpu_count() or 1
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:

@@ -147,6 +147,24 @@ def _open_run(args, write: bool):
     return db, run
 
 
+def _existing_run(args):
+    """The run `explore` resumes; None when the database does not exist yet (explore creates it only after
+    the system and parameters are validated)."""
+    from ..store import DatabaseNotCreated, open_db
+    from ..store.runs import select_run
+
+    try:
+        db = open_db(args.db, create=False, write=True)
+    except DatabaseNotCreated:
+        if args.run is not None:
+            raise HydraInputError(f"--run: no run {args.run}: the database does not exist yet") from None
+        return None
+    try:
+        return db.read(select_run, args.run)
+    finally:
+        db.dispose()
+
+
 def _params_of(run):
     from ..params import HSMParams
 
@@ -167,17 +185,14 @@ def cmd_init(args) -> int:
 
 def cmd_explore(args) -> int:
     from ..explore import explore
-    from ..store import open_db
-    from ..store.runs import KEEP, select_run
+    from ..store.runs import KEEP
     from ..worker import DEFAULT_LEASE_S, check_batch_s
 
-    check_batch_s(args.batch_s, args.lease or DEFAULT_LEASE_S)  # before the database is created
-    db = open_db(args.db, create=True, write=True)
-    try:
-        run = db.read(select_run, args.run)
-    finally:
-        db.dispose()
+    # everything is validated before explore() creates the database
+    check_batch_s(args.batch_s, args.lease or DEFAULT_LEASE_S)
+    run = _existing_run(args)
     system, params = _system_and_params(args, run)
+    params.validate()
     stop = {name: getattr(args, name, KEEP) for name in ("max_minima", "max_energy", "max_depth", "order")}
     if run is None and stop["max_minima"] is KEEP:
         stop["max_minima"] = NEW_RUN_MAX_MINIMA

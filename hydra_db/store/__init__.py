@@ -7,7 +7,7 @@ Public entry points::
     from hydra_db.store.read import list_runs, run_status, page_minima, page_saddles, page_edges, iter_graph
 """
 
-from .db import Database, HydraSchemaError, open_db
+from .db import Database, DatabaseNotCreated, HydraSchemaError, open_db
 from .models import SCHEMA_VERSION
 
-__all__ = ["Database", "HydraSchemaError", "open_db", "SCHEMA_VERSION"]
+__all__ = ["Database", "DatabaseNotCreated", "HydraSchemaError", "open_db", "SCHEMA_VERSION"]

@@ -30,6 +30,7 @@ from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, Operati
 from sqlalchemy.orm import Session
 
 from ..errors import HydraInputError
+from .migrations import BASELINE_VERSION, stamp_head
 from .models import SCHEMA_VERSION, Base, Meta
 
 T = TypeVar("T")
@@ -37,11 +38,17 @@ T = TypeVar("T")
 # Filesystems on which SQLite's WAL (shared-memory index, POSIX locks) is unsafe or unsupported.
 REFUSED_FS_PREFIXES = ("nfs", "cifs", "smb", "fuse", "lustre", "gpfs", "9p", "afs", "ceph", "glusterfs")
 SQLITE_BUSY_TIMEOUT_MS = 60_000
+MIN_SQLITE_VERSION = (3, 35, 0)  # RETURNING (the queue's claims) and ALTER TABLE DROP COLUMN
+SCHEMA_LOCK_KEY = 7263001  # PostgreSQL advisory lock that serializes schema creation and upgrades
 WRITE_RETRIES = 12
 
 
 class HydraSchemaError(HydraInputError):
     """The database holds another schema version, or is not a hydra-db database."""
+
+
+class DatabaseNotCreated(HydraSchemaError):
+    """No hydra-db database at the URL yet: a missing SQLite file, or a database without tables."""
 
 
 def _unescape_mount(field: str) -> str:
@@ -77,6 +84,37 @@ def filesystem_type(path: str, mounts_path: str = "/proc/mounts") -> str | None:
     return best_type
 
 
+def check_sqlite_version(version: str | None = None) -> None:
+    """Refuse an SQLite library older than MIN_SQLITE_VERSION (the queue's statements need RETURNING)."""
+    version = version or sqlite3.sqlite_version
+    if tuple(int(part) for part in version.split(".")[:3]) < MIN_SQLITE_VERSION:
+        need = ".".join(map(str, MIN_SQLITE_VERSION))
+        raise HydraInputError(
+            f"--db: this Python's SQLite library is version {version}; hydra-db needs SQLite >= {need} "
+            "(for UPDATE ... RETURNING). Use a Python built with a newer SQLite (e.g. python.org or conda builds), "
+            "or PostgreSQL"
+        )
+
+
+def schema_refusal(version: str, where: str) -> str | None:
+    """Why a database at schema ``version`` cannot be used by this code (None: it can)."""
+    if version == str(SCHEMA_VERSION):
+        return None
+    head = f"--db: {where} has schema version {version}"
+    try:
+        number = int(version)
+    except ValueError:
+        return f"{head}, which no hydra-db wrote; not a hydra-db database. Nothing was written"
+    if number > SCHEMA_VERSION:
+        return f"{head}, newer than this hydra-db's ({SCHEMA_VERSION}); use a newer hydra-db. Nothing was written"
+    if number < BASELINE_VERSION:
+        return (f"{head}, older than in-place upgrades (they start at version {BASELINE_VERSION}); keep using the "
+                "hydra-db that created it, or explore again into a new database. Nothing was written")
+    return (f"{head}, older than this hydra-db's ({SCHEMA_VERSION}). Upgrade it in place with "
+            "`hydra-db db upgrade --db URL` (stop its workers first; `hydra-db db backup` copies an SQLite file). "
+            "Nothing was written")
+
+
 def _writable(path: str) -> bool:
     return os.access(path, os.W_OK) and bool(os.stat(path).st_mode & 0o222)
 
@@ -94,7 +132,7 @@ def check_sqlite_location(path: str, *, write: bool, create: bool, mounts_path: 
         )
     exists = os.path.exists(path)
     if not exists and not create:
-        raise HydraInputError(f"--db: SQLite file {path!r} does not exist (create it with `hydra-db init` or `explore`)")
+        raise DatabaseNotCreated(f"--db: SQLite file {path!r} does not exist (create it with `hydra-db init` or `explore`)")
     if write:
         # A file without write permission bits counts as read-only even for root, who could write it anyway:
         # someone marked it so on purpose.
@@ -154,7 +192,7 @@ def is_retryable(exc: BaseException) -> bool:
     return False
 
 
-def _mask(url: URL) -> str:
+def mask_url(url: URL) -> str:
     return url.render_as_string(hide_password=True)
 
 
@@ -166,7 +204,7 @@ class Database:
     """
 
     def __init__(self, url: str | URL, *, create: bool = False, write: bool = True,
-                 mounts_path: str = "/proc/mounts", pool_size: int = 5) -> None:
+                 mounts_path: str = "/proc/mounts", pool_size: int = 5, check_schema: bool = True) -> None:
         try:
             self.url = make_url(url)
         except (ArgumentError, ValueError) as exc:
@@ -182,6 +220,7 @@ class Database:
                 if not path or path == ":memory:" or path.startswith("file:"):
                     raise HydraInputError("--db: give an SQLite file path (sqlite:///path.db); in-memory databases cannot be shared by workers")
                 self.path = os.path.abspath(path)
+                check_sqlite_version()
                 check_sqlite_location(self.path, write=write, create=create, mounts_path=mounts_path)
                 args = {"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}
                 self.writer = create_engine(self.url.set(database=self.path), connect_args=args, pool_size=pool_size)
@@ -197,54 +236,60 @@ class Database:
                 self.reader = self.writer
                 _postgres_events(self.writer)
         except NoSuchModuleError as exc:
-            raise HydraInputError(f"--db: no driver for {_mask(self.url)} ({exc}); for PostgreSQL install psycopg") from None
-        self._check_schema(create=create)
+            raise HydraInputError(f"--db: no driver for {mask_url(self.url)} ({exc}); for PostgreSQL install psycopg") from None
+        if check_schema:
+            self._check_schema(create=create)
 
     # -- schema --------------------------------------------------------------------------------
-    def _connect_error(self, exc: Exception) -> HydraInputError:
+    def connect_error(self, exc: Exception) -> HydraInputError:
         first = str(getattr(exc, "orig", exc)).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        return HydraInputError(f"--db: cannot open database {_mask(self.url)}: {first}")
+        return HydraInputError(f"--db: cannot open database {mask_url(self.url)}: {first}")
 
-    def _read_version(self) -> str | None:
+    def stored_version(self, conn=None) -> str | None:
+        """``meta.schema_version`` (None: an empty database; HydraSchemaError: someone else's tables). Read on
+        ``conn`` when given (inside its transaction), else in a short read transaction."""
+        if conn is not None:
+            return self._version_on(conn)
         try:
             with self.reader.connect() as conn:
-                insp = inspect(conn)
-                tables = set(insp.get_table_names())
-                if "meta" not in tables:
-                    if tables & set(Base.metadata.tables):
-                        raise HydraSchemaError(f"--db: {_mask(self.url)} has hydra-like tables but no meta table; not a hydra-db database")
-                    return None
-                row = conn.execute(select(Meta.value).where(Meta.key == "schema_version")).scalar()
+                version = self._version_on(conn)
                 conn.rollback()
-                return row
+                return version
         except (OperationalError, DBAPIError) as exc:
-            raise self._connect_error(exc) from None
+            raise self.connect_error(exc) from None
+
+    def _version_on(self, conn) -> str | None:
+        tables = set(inspect(conn).get_table_names())
+        if "meta" not in tables:
+            if tables & set(Base.metadata.tables):
+                raise HydraSchemaError(f"--db: {mask_url(self.url)} has hydra-like tables but no meta table; not a hydra-db database")
+            return None
+        return conn.execute(select(Meta.value).where(Meta.key == "schema_version")).scalar()
 
     def _check_schema(self, create: bool) -> None:
-        version = self._read_version()
+        version = self.stored_version()
         if version is None:
             if not create:
                 self.dispose()
-                raise HydraSchemaError(f"--db: {_mask(self.url)} holds no hydra-db schema; create it with `hydra-db init --db URL`")
+                raise DatabaseNotCreated(f"--db: {mask_url(self.url)} holds no hydra-db schema; create it with `hydra-db init --db URL`")
             try:
                 with self.writer.begin() as conn:
                     if not self.is_sqlite:
-                        conn.execute(text("SELECT pg_advisory_xact_lock(7263001)"))  # serialize concurrent creates
+                        conn.execute(text(f"SELECT pg_advisory_xact_lock({SCHEMA_LOCK_KEY})"))  # serialize concurrent creates
                     Base.metadata.create_all(conn)
                     have = conn.execute(select(Meta.value).where(Meta.key == "schema_version")).scalar()
                     if have is None:
                         conn.execute(Meta.__table__.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
+                        stamp_head(conn)
                         version = str(SCHEMA_VERSION)
                     else:
                         version = have
             except (OperationalError, DBAPIError) as exc:
-                raise self._connect_error(exc) from None
-        if version != str(SCHEMA_VERSION):
+                raise self.connect_error(exc) from None
+        refusal = schema_refusal(version, mask_url(self.url))
+        if refusal:
             self.dispose()
-            raise HydraSchemaError(
-                f"--db: {_mask(self.url)} has schema version {version}, this hydra-db ({SCHEMA_VERSION}) cannot use it; "
-                "nothing was written. Use the hydra-db version that created it, or a new database"
-            )
+            raise HydraSchemaError(refusal)
 
     # -- transactions ----------------------------------------------------------------------------
     def write(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:

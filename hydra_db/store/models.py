@@ -11,7 +11,10 @@ Conventions the rest of the package (and the HTTP service) rely on:
 * Lease and heartbeat times are float seconds since the epoch **on the database clock** (never a worker's).
   ``created_at`` columns are server-side timestamps.
 * ``SCHEMA_VERSION`` is written to ``meta``; opening a database with another version is refused
-  (``hydra_db.store.db``).
+  (``hydra_db.store.db``), an older one with the advice to run ``hydra-db db upgrade``.
+* Every schema change ships as a migration (``hydra_db/store/migrations``): bump ``SCHEMA_VERSION`` here and
+  add the script whose revision id is the new version.
+* Harmonic data (``ln_prod_eig``, ``unstable_eig``) are NULL until computed.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 2  # 2: dedup_key on minima and saddles
+SCHEMA_VERSION = 3  # 2: dedup_key on minima and saddles; 3: harmonic data (ln_prod_eig, unstable_eig)
 
 # Enumerations stored as short strings (portable across SQLite and PostgreSQL).
 RUN_STATES = ("running", "paused", "done")
@@ -123,6 +126,8 @@ class Minimum(Base):
     n_negative: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     n_zero: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     grad_max: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
+    # sum of ln(lambda) over the positive non-zero Hessian modes (harmonic rates, issue 13); NULL until computed
+    ln_prod_eig: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     depth: Mapped[int] = mapped_column(Integer, default=0)  # saddle hops from the run's first minimum
     explore_state: Mapped[str] = mapped_column(String(16), default="new")
     climbs_left: Mapped[int] = mapped_column(Integer, default=0)
@@ -163,6 +168,8 @@ class Saddle(Base):
     n_zero: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     grad_max: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     unstable_mode: Mapped[Optional[bytes]] = mapped_column(LargeBinary, nullable=True)  # over all ndof
+    ln_prod_eig: Mapped[Optional[float]] = mapped_column(Float, nullable=True)  # see Minimum; without the unstable mode
+    unstable_eig: Mapped[Optional[float]] = mapped_column(Float, nullable=True)  # the negative eigenvalue
     found_from_minimum_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     descent_state: Mapped[str] = mapped_column(String(16), default="pending")
     descent_minimum_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)

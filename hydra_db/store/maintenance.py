@@ -1,0 +1,171 @@
+"""Database maintenance behind `hydra-db db`: schema upgrades in place, the schema version, and online
+backups of SQLite files.
+
+An upgrade runs in one transaction (SQLite: ``BEGIN IMMEDIATE``; PostgreSQL: under the advisory lock that
+also serializes schema creation), so it either completes or leaves the database as it was. Every refusal
+(no hydra-db schema, a version newer than this code, one older than the baseline) comes before anything is
+written.
+
+A backup uses SQLite's online backup API in a single step: one read transaction copies every page, so the
+snapshot is consistent while workers keep committing (in WAL mode a reader never blocks writers, and a copy
+started by another connection's write is never restarted). It is written beside the output, made
+self-contained (rollback journal instead of WAL), checked, and renamed over the output only when complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import time
+from typing import Any
+
+from sqlalchemy import text
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from ..errors import HydraInputError
+from .db import SCHEMA_LOCK_KEY, Database, HydraSchemaError, mask_url, schema_refusal
+from .migrations import BASELINE_VERSION, HEAD_REVISION, revision_id, stored_revision, upgrade_connection
+from .models import SCHEMA_VERSION
+
+PG_DUMP_ADVICE = (
+    "`hydra-db db backup` copies SQLite files; for PostgreSQL use pg_dump, which takes a consistent snapshot "
+    "while workers run: pg_dump -Fc -f hydra.dump 'postgresql://USER@HOST/DB' (restore into an empty database "
+    "with pg_restore -d 'postgresql://USER@HOST/NEWDB' hydra.dump); see README, Backups"
+)
+
+
+def _upgradable(version: str | None, where: str) -> int:
+    """The schema version as a number, or HydraSchemaError when `db upgrade` cannot start from it."""
+    if version is None:
+        raise HydraSchemaError(f"--db: {where} holds no hydra-db schema (no meta table); not a hydra-db database, "
+                               "nothing to upgrade. Nothing was written")
+    if version == str(SCHEMA_VERSION):
+        return SCHEMA_VERSION
+    refusal = schema_refusal(version, where)
+    if "db upgrade" not in refusal:  # newer, older than the baseline, or not a number
+        raise HydraSchemaError(refusal)
+    return int(version)
+
+
+def upgrade_database(url: str) -> tuple[int, int]:
+    """Bring the database at ``url`` to this code's schema version in place; returns (from, to)."""
+    db = Database(url, create=False, write=True, check_schema=False)
+    where = mask_url(db.url)
+    try:
+        before = _upgradable(db.stored_version(), where)  # refusals come from a read: nothing written
+        if before == SCHEMA_VERSION:
+            return before, before
+        with db.writer.begin() as conn:
+            if not db.is_sqlite:
+                conn.execute(text(f"SELECT pg_advisory_xact_lock({SCHEMA_LOCK_KEY})"))
+            before = _upgradable(db.stored_version(conn), where)  # again under the lock: another upgrade may have run
+            if before < SCHEMA_VERSION:
+                upgrade_connection(conn, before)
+        return before, SCHEMA_VERSION
+    except (OperationalError, DBAPIError) as exc:
+        raise db.connect_error(exc) from None
+    finally:
+        db.dispose()
+
+
+def describe_database(url: str) -> dict[str, Any]:
+    """Schema version and Alembic revision of the database, against this code's head."""
+    db = Database(url, create=False, write=False, check_schema=False)
+    where = mask_url(db.url)
+    try:
+        version = db.stored_version()
+        if version is None:
+            raise HydraSchemaError(f"--db: {where} holds no hydra-db schema (no meta table); not a hydra-db database")
+        with db.reader.connect() as conn:
+            revision = stored_revision(conn)
+            conn.rollback()
+    except (OperationalError, DBAPIError) as exc:
+        raise db.connect_error(exc) from None
+    finally:
+        db.dispose()
+    refusal = schema_refusal(version, where)
+    if refusal is None:
+        state = "up to date"
+    elif "db upgrade" in refusal:
+        state = "needs `hydra-db db upgrade`"
+    else:
+        state = refusal.split(f"has schema version {version}, ", 1)[-1]
+    return {"database": where, "schema_version": version, "revision": revision,
+            "code_schema_version": SCHEMA_VERSION, "code_head": HEAD_REVISION, "state": state,
+            "baseline_revision": revision_id(BASELINE_VERSION)}
+
+
+def _check_output(output: str, source: str, force: bool) -> str:
+    out = os.path.abspath(output)
+    directory = os.path.dirname(out)
+    if not os.path.isdir(directory):
+        raise HydraInputError(f"-o: directory {directory!r} does not exist")
+    if os.path.isdir(out):
+        raise HydraInputError(f"-o: {out!r} is a directory; give a file name")
+    if os.path.exists(out):
+        if os.path.samefile(out, source):
+            raise HydraInputError(f"-o: {out!r} is the database being backed up")
+        if not force:
+            raise HydraInputError(f"-o: {out!r} exists; give --force to replace it. Nothing was written")
+    for suffix in ("-wal", "-shm", "-journal"):
+        if os.path.exists(out + suffix):
+            raise HydraInputError(f"-o: {out + suffix!r} exists: {out!r} is an SQLite database in use (or not closed "
+                                  "cleanly); choose another file. Nothing was written")
+    if not os.access(directory, os.W_OK):
+        raise HydraInputError(f"-o: directory {directory!r} is not writable")
+    return out
+
+
+def _fsync(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def backup_database(url: str, output: str, *, force: bool = False) -> dict[str, Any]:
+    """A consistent snapshot of the live SQLite database at ``url`` in the file ``output``."""
+    import sqlite3
+
+    db = Database(url, create=False, write=False, check_schema=False)
+    try:
+        if not db.is_sqlite:
+            raise HydraInputError(PG_DUMP_ADVICE)
+        where = mask_url(db.url)
+        version = db.stored_version()
+        if version is None:
+            raise HydraSchemaError(f"--db: {where} holds no hydra-db schema (no meta table); not a hydra-db database")
+        out = _check_output(output, db.path, force)
+        fd, partial = tempfile.mkstemp(prefix=f".{os.path.basename(out)}.", suffix=".partial", dir=os.path.dirname(out))
+        os.close(fd)
+        started = time.perf_counter()
+        try:
+            raw = db.reader.raw_connection()  # busy_timeout set: waits out a recovery's exclusive lock
+            target = sqlite3.connect(partial, isolation_level=None)
+            try:
+                raw.driver_connection.backup(target, pages=-1)  # every page in one step: one read snapshot
+                target.execute("PRAGMA journal_mode = DELETE")  # one self-contained file
+                check = target.execute("PRAGMA quick_check").fetchone()[0]
+                pages = target.execute("PRAGMA page_count").fetchone()[0]
+            finally:
+                target.close()
+                raw.close()
+            if check != "ok":
+                raise HydraInputError(f"--db: the snapshot of {where} failed SQLite's quick_check ({check}); "
+                                      "nothing was written to -o")
+            _fsync(partial)
+            os.replace(partial, out)
+            _fsync(os.path.dirname(out))
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(partial)
+            raise
+        return {"output": out, "schema_version": version, "pages": pages, "bytes": os.path.getsize(out),
+                "seconds": time.perf_counter() - started}
+    except (OperationalError, DBAPIError, sqlite3.DatabaseError) as exc:
+        raise db.connect_error(exc) from None
+    finally:
+        db.dispose()
+
