@@ -126,3 +126,58 @@ def test_local_filesystem_accepted_and_mount_escapes(tmp_path):
     assert filesystem_type(str(tmp_path / "a.db"), str(mounts)) == "ext4"
     assert filesystem_type(str(tmp_path / "with space" / "a.db"), str(mounts)) == "nfs"
     check_sqlite_location(str(tmp_path / "a.db"), write=True, create=True, mounts_path=str(mounts))
+
+
+@pytest.mark.parametrize("version", ["3.34.1", "3.7.17"])
+def test_sqlite_without_returning_refused_at_open(sqlite_url, tmp_path, monkeypatch, version):
+    """SQLite < 3.35 has no RETURNING (the queue's claims): refused at open with the version named, nothing
+    created; the version this Python really links passes the same check."""
+    import hydra_db.store.db as store_db
+
+    monkeypatch.setattr(store_db.sqlite3, "sqlite_version", version)
+    with pytest.raises(HydraInputError, match=rf"SQLite library is version {version}; hydra-db needs SQLite >= 3\.35"):
+        open_db(sqlite_url, create=True)
+    assert not (tmp_path / "hydra.db").exists()
+    monkeypatch.undo()
+    store_db.check_sqlite_version()
+    open_db(sqlite_url, create=True).dispose()
+
+
+def _explore_refused(url, *flags):
+    from hydra_db.cli import main
+
+    return main(["explore", "--db", url, "--quiet", "--workers", "1", *flags])
+
+
+@pytest.mark.parametrize("flags, message", [(("--system", "paper2d", "--n-strings", "0"), "n_strings must be"),
+                                            (("--system", "nosuch"), "unknown system 'nosuch'")])
+def test_explore_validates_before_it_creates_the_database(tmp_path, capsys, flags, message):
+    assert _explore_refused(f"sqlite:///{tmp_path / 'hydra.db'}", *flags) == 2
+    assert message in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.postgres
+@pytest.mark.parametrize("flags, message", [(("--system", "paper2d", "--n-strings", "0"), "n_strings must be"),
+                                            (("--system", "nosuch"), "unknown system 'nosuch'")])
+def test_explore_validates_before_it_creates_postgres_tables(pg_url, capsys, flags, message):
+    import sqlalchemy as sa
+
+    assert _explore_refused(pg_url, *flags) == 2
+    assert message in capsys.readouterr().err
+    engine = sa.create_engine(pg_url, poolclass=sa.pool.NullPool)
+    assert sa.inspect(engine).get_table_names() == []
+    engine.dispose()
+
+
+def test_explore_resume_flags_still_validated_against_the_run(tmp_path, capsys):
+    """On an existing database the parameters are checked (merged with the run's) before anything changes."""
+    url = f"sqlite:///{tmp_path / 'hydra.db'}"
+    open_db(url, create=True).dispose()
+    before = _digest(tmp_path / "hydra.db")
+    assert _explore_refused(url, "--system", "paper2d", "--n-strings", "0") == 2
+    assert "n_strings must be" in capsys.readouterr().err
+    assert _digest(tmp_path / "hydra.db") == before
+    assert _explore_refused(f"sqlite:///{tmp_path / 'other.db'}", "--run", "3") == 2
+    assert "database does not exist yet" in capsys.readouterr().err
+    assert not (tmp_path / "other.db").exists()
