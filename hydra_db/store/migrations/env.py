@@ -1,6 +1,7 @@
 """Alembic environment. hydra-db passes its own connection (``config.attributes["connection"]``) with a
 transaction already open, so a whole upgrade commits or rolls back as one. Run by hand (developers
-writing a migration), it connects to ``-x db=URL``."""
+writing a migration, with an ini file whose script_location is this directory), it connects to
+``-x db=URL``."""
 
 from __future__ import annotations
 
