@@ -96,23 +96,33 @@ def check_sqlite_version(version: str | None = None) -> None:
         )
 
 
-def schema_refusal(version: str, where: str) -> str | None:
-    """Why a database at schema ``version`` cannot be used by this code (None: it can)."""
+def schema_state(version: str) -> str:
+    """How this code stands to a database at schema ``version``: ``current``, ``upgradable`` (older, from
+    BASELINE_VERSION on), ``newer``, ``too old`` (before the baseline) or ``foreign`` (not a version number)."""
     if version == str(SCHEMA_VERSION):
-        return None
-    head = f"--db: {where} has schema version {version}"
+        return "current"
     try:
         number = int(version)
     except ValueError:
-        return f"{head}, which no hydra-db wrote; not a hydra-db database. Nothing was written"
+        return "foreign"
     if number > SCHEMA_VERSION:
-        return f"{head}, newer than this hydra-db's ({SCHEMA_VERSION}); use a newer hydra-db. Nothing was written"
-    if number < BASELINE_VERSION:
-        return (f"{head}, older than in-place upgrades (they start at version {BASELINE_VERSION}); keep using the "
-                "hydra-db that created it, or explore again into a new database. Nothing was written")
-    return (f"{head}, older than this hydra-db's ({SCHEMA_VERSION}). Upgrade it in place with "
-            "`hydra-db db upgrade --db URL` (stop its workers first; `hydra-db db backup` copies an SQLite file). "
-            "Nothing was written")
+        return "newer"
+    return "upgradable" if number >= BASELINE_VERSION else "too old"
+
+
+def schema_refusal(version: str, where: str) -> str | None:
+    """Why a database at schema ``version`` cannot be opened by this code (None: it can)."""
+    head = f"--db: {where} has schema version {version}"
+    return {
+        "current": None,
+        "foreign": f"{head}, which no hydra-db wrote; not a hydra-db database. Nothing was written",
+        "newer": f"{head}, newer than this hydra-db's ({SCHEMA_VERSION}); use a newer hydra-db. Nothing was written",
+        "too old": (f"{head}, older than in-place upgrades (they start at version {BASELINE_VERSION}); keep using "
+                    "the hydra-db that created it, or explore again into a new database. Nothing was written"),
+        "upgradable": (f"{head}, older than this hydra-db's ({SCHEMA_VERSION}). Upgrade it in place with "
+                       "`hydra-db db upgrade --db URL` (stop its workers first; `hydra-db db backup` copies an "
+                       "SQLite file). Nothing was written"),
+    }[schema_state(version)]
 
 
 def _writable(path: str) -> bool:

@@ -24,7 +24,7 @@ from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from ..errors import HydraInputError
-from .db import SCHEMA_LOCK_KEY, Database, HydraSchemaError, mask_url, schema_refusal
+from .db import SCHEMA_LOCK_KEY, Database, HydraSchemaError, mask_url, schema_refusal, schema_state
 from .migrations import BASELINE_VERSION, HEAD_REVISION, revision_id, stored_revision, upgrade_connection
 from .models import SCHEMA_VERSION
 
@@ -40,12 +40,20 @@ def _upgradable(version: str | None, where: str) -> int:
     if version is None:
         raise HydraSchemaError(f"--db: {where} holds no hydra-db schema (no meta table); not a hydra-db database, "
                                "nothing to upgrade. Nothing was written")
-    if version == str(SCHEMA_VERSION):
-        return SCHEMA_VERSION
-    refusal = schema_refusal(version, where)
-    if "db upgrade" not in refusal:  # newer, older than the baseline, or not a number
-        raise HydraSchemaError(refusal)
+    if schema_state(version) not in ("current", "upgradable"):
+        raise HydraSchemaError(schema_refusal(version, where))
     return int(version)
+
+
+def _refuse_live_leases(db: Database, conn, where: str) -> None:
+    """Workers of the old code must not commit into a schema changing under them: refuse while a task's lease
+    is live (checked once more inside the upgrade's transaction; on SQLite its write lock then keeps new
+    claims out)."""
+    live = conn.execute(text(f"SELECT count(*) FROM tasks WHERE state = 'running' AND lease_expires_at > {db.now_sql().text}")
+                        ).scalar()
+    if live:
+        raise HydraInputError(f"--db: {where} has {live} task(s) leased by running workers; stop them (SIGTERM releases "
+                              "their tasks) or wait until their leases expire, then upgrade. Nothing was written")
 
 
 def upgrade_database(url: str) -> tuple[int, int]:
@@ -53,7 +61,11 @@ def upgrade_database(url: str) -> tuple[int, int]:
     db = Database(url, create=False, write=True, check_schema=False)
     where = mask_url(db.url)
     try:
-        before = _upgradable(db.stored_version(), where)  # refusals come from a read: nothing written
+        with db.reader.connect() as conn:  # refusals come from a read: nothing written, not even the WAL switch
+            before = _upgradable(db.stored_version(conn), where)
+            if before < SCHEMA_VERSION:
+                _refuse_live_leases(db, conn, where)
+            conn.rollback()
         if before == SCHEMA_VERSION:
             return before, before
         with db.writer.begin() as conn:
@@ -61,6 +73,7 @@ def upgrade_database(url: str) -> tuple[int, int]:
                 conn.execute(text(f"SELECT pg_advisory_xact_lock({SCHEMA_LOCK_KEY})"))
             before = _upgradable(db.stored_version(conn), where)  # again under the lock: another upgrade may have run
             if before < SCHEMA_VERSION:
+                _refuse_live_leases(db, conn, where)
                 upgrade_connection(conn, before)
         return before, SCHEMA_VERSION
     except (OperationalError, DBAPIError) as exc:
@@ -84,13 +97,10 @@ def describe_database(url: str) -> dict[str, Any]:
         raise db.connect_error(exc) from None
     finally:
         db.dispose()
-    refusal = schema_refusal(version, where)
-    if refusal is None:
-        state = "up to date"
-    elif "db upgrade" in refusal:
-        state = "needs `hydra-db db upgrade`"
-    else:
-        state = refusal.split(f"has schema version {version}, ", 1)[-1]
+    state = {"current": "up to date", "upgradable": "needs `hydra-db db upgrade`",
+             "newer": "newer than this hydra-db: use a newer hydra-db",
+             "too old": f"older than in-place upgrades (they start at version {BASELINE_VERSION})",
+             "foreign": "not a hydra-db schema version"}[schema_state(version)]
     return {"database": where, "schema_version": version, "revision": revision,
             "code_schema_version": SCHEMA_VERSION, "code_head": HEAD_REVISION, "state": state,
             "baseline_revision": revision_id(BASELINE_VERSION)}

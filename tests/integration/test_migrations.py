@@ -276,3 +276,22 @@ def test_upgrade_refuses_newer_and_empty_postgres(pg_url, capsys):
     assert main(["db", "upgrade", "--db", pg_url]) == 2
     assert "newer than this hydra-db" in capsys.readouterr().err
     assert _version(pg_url) == (str(SCHEMA_VERSION + 1), HEAD_REVISION)
+
+
+def test_upgrade_waits_for_live_leases(tmp_path, capsys):
+    """A task leased by a running worker (of the old code) blocks the upgrade, nothing written; once the lease
+    has expired (a killed worker) the upgrade goes ahead."""
+    url, path = _v2_fixture(tmp_path)
+    con = sqlite3.connect(path)
+    now = con.execute("SELECT (julianday('now') - 2440587.5) * 86400.0").fetchone()[0]
+    con.execute("UPDATE tasks SET state='running', lease_expires_at=? WHERE id=(SELECT min(id) FROM tasks)", (now + 3600,))
+    con.commit()
+    digest = _digest(path)
+    assert main(["db", "upgrade", "--db", url]) == 2
+    assert "1 task(s) leased by running workers" in capsys.readouterr().err
+    assert _digest(path) == digest and _version(url) == ("2", None)
+    con.execute("UPDATE tasks SET lease_expires_at=? WHERE state='running'", (now - 1,))
+    con.commit()
+    con.close()
+    assert main(["db", "upgrade", "--db", url]) == 0
+    assert _version(url) == (str(SCHEMA_VERSION), HEAD_REVISION)
