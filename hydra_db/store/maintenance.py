@@ -31,7 +31,7 @@ from .models import SCHEMA_VERSION
 PG_DUMP_ADVICE = (
     "`hydra-db db backup` copies SQLite files; for PostgreSQL use pg_dump, which takes a consistent snapshot "
     "while workers run: pg_dump -Fc -f hydra.dump 'postgresql://USER@HOST/DB' (restore into an empty database "
-    "with pg_restore -d 'postgresql://USER@HOST/NEWDB' hydra.dump); see README, Backups"
+    "with pg_restore -d 'postgresql://USER@HOST/NEWDB' hydra.dump); see README, Upgrades and backups"
 )
 
 

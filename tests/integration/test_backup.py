@@ -183,3 +183,21 @@ def test_backup_of_postgres_points_to_pg_dump(capsys):
     err = capsys.readouterr().err
     assert "pg_dump" in err and "pg_restore" in err
     assert not os.path.exists("x.dump")
+
+
+def test_backup_of_an_older_database_before_upgrading(tmp_path, capsys):
+    """The copy to take before `db upgrade`: backing up a version-2 database works and keeps its version."""
+    import shutil
+    from pathlib import Path
+
+    source = tmp_path / "v2.db"
+    shutil.copy(Path(__file__).resolve().parents[1] / "data" / "store_v2_paper2d.db", source)
+    digest = _digest(source)
+    assert main(["db", "backup", "--db", f"sqlite:///{source}", "-o", str(tmp_path / "before.db")]) == 0
+    assert "schema version 2" in capsys.readouterr().out
+    assert _digest(source) == digest  # a backup reads only
+    assert main(["db", "current", "--db", f"sqlite:///{tmp_path / 'before.db'}"]) == 0
+    assert "schema version 2, revision none" in capsys.readouterr().out
+    con = sqlite3.connect(tmp_path / "before.db")
+    assert con.execute("SELECT count(*) FROM minima").fetchone()[0] == 4  # the fixture's (tests/data/README.md)
+    con.close()
