@@ -1,5 +1,10 @@
 """Opening a hydra-db database: engines per backend, schema-version check, transactions with retries.
 
+A database of another schema version is refused at open with nothing written; an older one (from schema
+version 2 on) with the advice to run ``hydra-db db upgrade`` (hydra_db.store.maintenance, migrations/). New
+databases are created from the models and stamped with the migrations' head revision. SQLite must be at
+least 3.35 (RETURNING).
+
 SQLite (one host): WAL journal, ``busy_timeout`` on every connection, and every transaction on the
 *writer* engine starts with ``BEGIN IMMEDIATE`` (emitted from SQLAlchemy's connect/begin events, with the
 driver's legacy transaction handling switched off). That takes the write lock before the first read, so a
@@ -48,7 +53,7 @@ class HydraSchemaError(HydraInputError):
 
 
 class DatabaseNotCreated(HydraSchemaError):
-    """No hydra-db database at the URL yet: a missing SQLite file, or a database without tables."""
+    """No hydra-db database at the URL yet: a missing SQLite file, or a database without hydra-db tables."""
 
 
 def _unescape_mount(field: str) -> str:

@@ -28,11 +28,11 @@ from .db import SCHEMA_LOCK_KEY, Database, HydraSchemaError, mask_url, schema_re
 from .migrations import BASELINE_VERSION, HEAD_REVISION, revision_id, stored_revision, upgrade_connection
 from .models import SCHEMA_VERSION
 
-PG_DUMP_ADVICE = (
-    "`hydra-db db backup` copies SQLite files; for PostgreSQL use pg_dump, which takes a consistent snapshot "
-    "while workers run: pg_dump -Fc -f hydra.dump 'postgresql://USER@HOST/DB' (restore into an empty database "
-    "with pg_restore -d 'postgresql://USER@HOST/NEWDB' hydra.dump); see README, Upgrades and backups"
-)
+def _pg_dump_advice(db: Database) -> str:
+    libpq = mask_url(db.url.set(drivername="postgresql"))  # pg_dump takes the libpq form of the URL
+    return ("`hydra-db db backup` copies SQLite files; for PostgreSQL use pg_dump, which takes a consistent snapshot "
+            f"while workers run: pg_dump -Fc -f hydra.dump '{libpq}' (restore into an empty database with "
+            "pg_restore -d 'postgresql://USER@HOST/NEWDB' hydra.dump); see README, Upgrades and backups")
 
 
 def _upgradable(version: str | None, where: str) -> int:
@@ -142,7 +142,7 @@ def backup_database(url: str, output: str, *, force: bool = False) -> dict[str, 
     db = Database(url, create=False, write=False, check_schema=False)
     try:
         if not db.is_sqlite:
-            raise HydraInputError(PG_DUMP_ADVICE)
+            raise HydraInputError(_pg_dump_advice(db))
         where = mask_url(db.url)
         version = db.stored_version()
         if version is None:
