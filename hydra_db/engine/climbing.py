@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import HydraInputError
-from ..identity import rattler_mask, state_distance
+from ..identity import CriticalPoint, rattler_mask, same_state, state_distance
 from . import loops
 from .adapter import kernel_of, period_of
 from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_path, stiffness,
@@ -399,8 +399,6 @@ def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> i
     rule (kept for the caller)."""
     if not known:
         return -1
-    from ..identity import CriticalPoint, same_state
-
     point = CriticalPoint(np.asarray(x, dtype=np.float64), float(potential.energy(x)), measure=True)
     rattlers = point.rattler_mask(potential)
     for i, (coords, energy, known_rattlers) in enumerate(known):
