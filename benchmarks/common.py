@@ -22,6 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from hydra_db.blas import one_blas_thread
+
+# every benchmark process (and the pool children that import this module) times the engine as it runs: one
+# BLAS thread per process
+one_blas_thread()
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS_DIR = HERE / "results"

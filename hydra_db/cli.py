@@ -35,6 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from .blas import one_blas_thread
+
+    # every command, a single-process `climb` too: it usually shares the machine (other commands, job-array
+    # tasks on one node), and BLAS threads fighting over cores made a N = 256 climb 10x slower (hydra_db.blas)
+    one_blas_thread()
     try:
         return int(args.func(args) or 0)
     except HydraInputError as exc:

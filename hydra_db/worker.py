@@ -310,8 +310,10 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
     Short tasks are claimed in batches of about ``batch_s`` seconds of computation (at most ``max_batch``
     tasks; :class:`BatchSizer`); each batch's results are committed in the same transaction that claims the
     next batch. ``batch_s=0`` claims one task at a time; None takes the backend's default (DEFAULT_BATCH_S)."""
+    from .blas import one_blas_thread
     from .systems import system_from_spec
 
+    one_blas_thread()  # a worker shares its machine with other workers (hydra_db.blas)
     check_batch_s(batch_s, lease_s)
     if int(max_batch) != max_batch or max_batch < 1:
         raise HydraInputError(f"max_batch must be an integer >= 1, got {max_batch!r}")

@@ -22,14 +22,13 @@ beyond which the returning fraction falls fast (the paper's thick red line and d
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..blas import engine_pool
 from ..errors import HydraInputError
 from ..params import HSMParams
 from .knee import check_grid, find_knee
@@ -218,9 +217,8 @@ def resolve_processes(processes: int | None, n_tasks: int) -> int:
 
 def run_pool(fn, tasks: list, processes: int, bar: Progress | None = None) -> list:
     """``[fn(t) for t in tasks]`` on a spawn process pool, results in task order."""
-    ctx = multiprocessing.get_context("spawn")
     results: list = [None] * len(tasks)
-    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
+    with engine_pool(processes) as pool:
         futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
         from concurrent.futures import as_completed
 

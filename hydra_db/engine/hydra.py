@@ -7,13 +7,12 @@ string wins), one descent from each unique saddle, minima deduplicated within to
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from ..blas import engine_pool
 from .climbing import as_rng, climb, state_gap
 from .descent import check_positions, descend_from_saddle
 from .results import HydraStepResult, Status, StringRecord
@@ -40,8 +39,7 @@ def _auto_processes(params, n_tasks: int) -> int:
 def _map(fn, arg_lists, processes: int):
     if processes <= 1 or len(arg_lists) <= 1:
         return [fn(*a) for a in arg_lists]
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
+    with engine_pool(processes) as pool:
         futures = [pool.submit(fn, *a) for a in arg_lists]
         return [f.result() for f in futures]
 
