@@ -354,7 +354,7 @@ _PY_LOOPS = {"climb": climb_loop, "climb_rkl": climb_rkl_loop, "descent_string":
 @functools.lru_cache(maxsize=None)
 def _compiled(name: str, args_type):
     kt = types.FunctionType(types.void(_M, _V, _M, args_type))
-    return numba.njit(_signature(name, kt, args_type), cache=True)(_PY_LOOPS[name])
+    return numba.njit(_signature(name, kt, args_type), cache=True, nogil=True)(_PY_LOOPS[name])
 
 
 def compiled(name: str, args):
