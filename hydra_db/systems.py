@@ -26,7 +26,7 @@ from .potentials.analytic import MullerBrown, Paper2D
 from .potentials.base import Potential
 from .potentials.softdisks import BOUNDARIES, SoftDisks, check_positions
 
-SYSTEM_NAMES = ("paper24", "paper2d", "muller-brown", "muller_brown", "disks")
+SYSTEM_NAMES = ("paper24", "paper2d", "muller-brown", "muller_brown", "disks", "spheres")
 KINDS = ("soft_disks", "paper2d", "muller_brown")
 
 # Start points of the analytic surfaces: local minima found by BFGS (gtol 1e-13); tests re-check the
@@ -37,6 +37,9 @@ MULLER_BROWN_START = (-0.5582236346245506, 1.4417258418158672)
 
 DISKS_DEFAULTS = {"n": 32, "phi": 0.9, "size_ratio": 1.4, "alpha": 2.0, "boundary": "periodic", "seed": 0,
                   "epsilon": 1.0, "dim": 2}
+# 3-D: phi is the volume fraction; the default 0.7 is above random close packing (~0.64 for spheres)
+SPHERES_DEFAULTS = {"n": 32, "phi": 0.7, "size_ratio": 1.4, "alpha": 2.0, "boundary": "periodic", "seed": 0,
+                    "epsilon": 1.0}
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,13 +72,17 @@ def _reject_unknown(options: dict[str, Any], allowed: tuple[str, ...], what: str
 
 
 def get_system(name: str, **options: Any) -> System:
-    """A named system: ``paper24``, ``paper2d``, ``muller-brown`` (alias ``muller_brown``) or ``disks``.
+    """A named system: ``paper24``, ``paper2d``, ``muller-brown`` (alias ``muller_brown``), ``disks`` or
+    ``spheres``.
 
     ``disks`` options: n (number of particles), phi (packing fraction: area fraction in 2-D, volume in 3-D),
     size_ratio (large/small radius, default 1.4; the first n//2 particles are large), alpha (2.0), boundary
     ("periodic"), epsilon (1.0), dim (2), seed (0). The box is the unit square/cube and the radii are
     scaled so that sum(volume of disks) / volume of box = phi. Positions are uniform random from
     ``numpy.random.default_rng(seed)`` (inside [R_i, 1 - R_i] for walled boxes).
+
+    ``spheres``: the same packing in 3-D (the unit cube; phi the volume fraction, default 0.7, n 32), with
+    the options of ``disks`` except dim.
     """
     if name == "paper24":
         _reject_unknown(options, (), "paper24")
@@ -89,6 +96,9 @@ def get_system(name: str, **options: Any) -> System:
     if name == "disks":
         _reject_unknown(options, tuple(DISKS_DEFAULTS), "disks")
         return random_disks(**{**DISKS_DEFAULTS, **options})
+    if name == "spheres":
+        _reject_unknown(options, tuple(SPHERES_DEFAULTS), "spheres")
+        return random_disks(**{**SPHERES_DEFAULTS, **options}, dim=3)
     raise HydraInputError(f"unknown system {name!r}; allowed names: {list(SYSTEM_NAMES)}")
 
 
@@ -136,7 +146,7 @@ def random_disks(n: int, phi: float, size_ratio: float = 1.4, alpha: float = 2.0
         positions = rng.uniform(0.0, 1.0, size=(n, dim))
     else:
         positions = rng.uniform(radii[:, None], 1.0 - radii[:, None], size=(n, dim))
-    tag = f"disks(n={n}, phi={phi_f:g}, size_ratio={ratio:g}, alpha={potential.alpha:g}, boundary={boundary}, seed={seed})"
+    tag = f"{'disks' if dim == 2 else 'spheres'}(n={n}, phi={phi_f:g}, size_ratio={ratio:g}, alpha={potential.alpha:g}, boundary={boundary}, seed={seed})"
     return _make(tag, potential, positions)
 
 

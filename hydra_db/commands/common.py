@@ -13,14 +13,14 @@ DEFAULT_DB_URL = "sqlite:///hydra.db"
 
 def add_system_args(parser: argparse.ArgumentParser, default: str | None = "paper24") -> None:
     group = parser.add_mutually_exclusive_group()
-    group.add_argument("--system", default=None, help=f"named system: paper24, paper2d, muller-brown, disks (default {default})")
+    group.add_argument("--system", default=None, help=f"named system: paper24, paper2d, muller-brown, disks, spheres (default {default})")
     group.add_argument("--system-file", default=None, metavar="FILE", help="JSON system file (see README)")
-    parser.add_argument("--n", type=int, default=None, help="disks: number of particles")
-    parser.add_argument("--phi", type=float, default=None, help="disks: packing fraction")
-    parser.add_argument("--size-ratio", type=float, default=None, help="disks: large/small radius ratio (default 1.4)")
-    parser.add_argument("--alpha", type=float, default=None, help="disks: contact exponent (2 harmonic, 2.5 Hertzian)")
-    parser.add_argument("--boundary", choices=("periodic", "walls"), default=None, help="disks: box boundary")
-    parser.add_argument("--system-seed", type=int, default=None, help="disks: seed of the random packing")
+    parser.add_argument("--n", type=int, default=None, help="disks, spheres: number of particles")
+    parser.add_argument("--phi", type=float, default=None, help="disks, spheres: packing fraction (area in 2-D, volume in 3-D)")
+    parser.add_argument("--size-ratio", type=float, default=None, help="disks, spheres: large/small radius ratio (default 1.4)")
+    parser.add_argument("--alpha", type=float, default=None, help="disks, spheres: contact exponent (2 harmonic, 2.5 Hertzian)")
+    parser.add_argument("--boundary", choices=("periodic", "walls"), default=None, help="disks, spheres: box boundary")
+    parser.add_argument("--system-seed", type=int, default=None, help="disks, spheres: seed of the random packing")
     parser.set_defaults(_default_system=default)
 
 

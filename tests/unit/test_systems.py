@@ -79,6 +79,10 @@ def test_unknown_names_and_options():
         get_system("disks", n=1.5, phi=0.8)
     with pytest.raises(HydraInputError, match="size_ratio"):
         get_system("disks", n=10, phi=0.8, size_ratio=0.5)
+    with pytest.raises(HydraInputError, match=r"\['dim'\] for spheres"):  # spheres are 3-D by name
+        get_system("spheres", dim=2)
+    with pytest.raises(HydraInputError, match="phi"):
+        get_system("spheres", phi=0.0)
 
 
 @pytest.mark.parametrize("make", [
@@ -87,6 +91,7 @@ def test_unknown_names_and_options():
     lambda: get_system("muller-brown"),
     lambda: get_system("disks", n=20, phi=0.8, alpha=2.5, boundary="walls", seed=2),
     lambda: get_system("disks", n=40, phi=0.5, dim=3),
+    lambda: get_system("spheres", n=24, phi=0.68, alpha=2.5, boundary="walls", seed=5, epsilon=0.01),
 ])
 def test_spec_round_trip(make, tmp_path):
     s = make()
