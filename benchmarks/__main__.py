@@ -4,7 +4,7 @@
     (--only re-runs those and keeps the other benchmarks' last results in SUMMARY.md)
     hydra-db bench [--quick] ...                    (the same, from a source checkout)
 
-Benchmarks, in order: kernels, sweep, skips, pele (in pele's own interpreter, see bench_pele), workers, and
+Benchmarks, in order: kernels, sweep, skips, pele (in pele's own interpreter, see bench_pele), workers, blas, and
 the other engineers' engine, store and service benchmarks when their modules exist. The ones defined here
 run in this process through their ``run(quick, out_dir)``; the others run as subprocesses through their own
 command lines (so a crash in one does not stop the rest), and their JSON files are summarised. Each result
@@ -25,7 +25,7 @@ from pathlib import Path
 
 from .common import RESULTS_DIR, ROOT, fmt, log, machine_info, markdown_table, write_json
 
-OWN = ("kernels", "sweep", "skips", "pele", "workers")
+OWN = ("kernels", "sweep", "skips", "pele", "workers", "blas")
 # benchmarks other modules own: command-line arguments for (quick, full) runs and the JSON file they write
 EXTERNAL = {
     "engine": {"quick": ["--n-strings", "4", "--repeats", "1"], "full": [], "out": "dir", "json": "engine.json"},
@@ -113,6 +113,9 @@ def headline(name: str, entry: dict) -> str:
             work = f"; engine work rate {fmt(wr['median'])} (min-max {fmt(wr['min'])}-{fmt(wr['max'])})" if wr else ""
             return (f"2/1 workers throughput median {fmt(sp['median'])} (min-max {fmt(sp['min'])}-{fmt(sp['max'])})"
                     f"{work}")
+        if name == "blas":
+            return "; ".join(f"{case}: as is / OMP_NUM_THREADS=1 by hand {fmt(c['ratio_as_is_over_by_hand']['median'])}"
+                             for case, c in r["cases"].items())
         if name == "skips":
             c = r["cell_list"]["cases"][-1]
             return (f"cells save {100 * c['time_saved_fraction']:.0f}% at N={c['n']}; freeze images: "

@@ -134,7 +134,13 @@ async function loadRuns() {
 }
 
 function is2d(run) { return run && run.ndof === 2; }
-function isDisks(run) { return run && run.system_spec && run.system_spec.kind === "soft_disks" && (run.system_spec.box || []).length === 2; }
+function isPacking(run) { return run && run.system_spec && run.system_spec.kind === "soft_disks" && [2, 3].includes((run.system_spec.box || []).length); }
+
+// hex colour mixed with a dark slate by t in [0, 1] (depth shading of spheres)
+function shade(hex, t) {
+  const c = [1, 3, 5].map(k => parseInt(hex.slice(k, k + 2), 16)), dark = [43, 52, 64];
+  return "rgb(" + c.map((v, k) => Math.round(v + t * (dark[k] - v))).join(", ") + ")";
+}
 
 function selectRun(run) {
   ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null; ui.view = null;
@@ -476,12 +482,13 @@ function neighbourTable(box, m) {
 }
 
 // A configuration to scale: disks with their radii in their box, periodic images where a disk crosses an
-// edge, contacts as lines; for a 2-D surface, the point on the surface.
+// edge, contacts as lines; for a 2-D surface, the point on the surface. Spheres (3-D) are seen from +z, projected
+// on the x-y plane: drawn far to near (low z first), the far ones darker.
 function drawConfiguration(svg, coords, contacts, rattlers, trail) {
   clear(svg);
   const spec = ui.run.system_spec || {};
-  if (isDisks(ui.run)) {
-    const [Lx, Ly] = spec.box, radii = spec.radii, n = radii.length, m = 0.03 * Math.max(Lx, Ly);
+  if (isPacking(ui.run)) {
+    const box = spec.box, dim = box.length, [Lx, Ly] = box, radii = spec.radii, n = radii.length, m = 0.03 * Math.max(Lx, Ly);
     svg.setAttribute("viewBox", (-m) + " " + (-m) + " " + (Lx + 2 * m) + " " + (Ly + 2 * m));
     svg.setAttribute("style", "aspect-ratio: " + (Lx + 2 * m) / (Ly + 2 * m));
     const clipId = "clip-" + Math.random().toString(36).slice(2);
@@ -491,24 +498,33 @@ function drawConfiguration(svg, coords, contacts, rattlers, trail) {
     const g = el("g", {"clip-path": "url(#" + clipId + ")"}, svg);
     const periodic = spec.boundary === "periodic", rat = new Set(rattlers), pinned = new Set(spec.pinned || []);
     const rmax = Math.max(...radii), rmin = Math.min(...radii);
-    const pos = i => {
-      let x = coords[2 * i], y = coords[2 * i + 1];
-      if (periodic) { x -= Math.floor(x / Lx) * Lx; y -= Math.floor(y / Ly) * Ly; }
-      return [x, y];
+    const pos = i => {  // [x, y] or [x, y, z], wrapped into a periodic box
+      const p = [];
+      for (let k = 0; k < dim; k++) {
+        const v = coords[dim * i + k];
+        p.push(periodic ? v - Math.floor(v / box[k]) * box[k] : v);
+      }
+      return p;
     };
     const shifts = periodic ? [-1, 0, 1] : [0];
-    for (let i = 0; i < n; i++) {
-      const [x, y] = pos(i), r = radii[i];
-      const fill = radii[i] > (rmax + rmin) / 2 ? "#9cc3e6" : "#f2c48d";
+    const order = [...Array(n).keys()];
+    if (dim === 3) order.sort((a, b) => pos(a)[2] - pos(b)[2]);
+    for (const i of order) {
+      const [x, y, z] = pos(i), r = radii[i];
+      const base = radii[i] > (rmax + rmin) / 2 ? "#9cc3e6" : "#f2c48d";
+      const fill = dim === 3 ? shade(base, 0.6 * (1 - Math.min(Math.max(z / box[2], 0), 1))) : base;
       for (const a of shifts) for (const b of shifts) {
         const cx = x + a * Lx, cy = y + b * Ly;
         if (cx + r < 0 || cx - r > Lx || cy + r < 0 || cy - r > Ly) continue;
-        const c = el("circle", {class: "disk" + (rat.has(i) ? " rattler" : ""), cx: cx, cy: Ly - cy, r: r, fill: fill}, g);
+        const attrs = {class: (dim === 3 ? "sphere" : "disk") + (rat.has(i) ? " rattler" : ""), cx: cx, cy: Ly - cy, r: r, fill: fill};
+        if (dim === 3) attrs["data-depth"] = z;
+        const c = el("circle", attrs, g);
         if (pinned.has(i)) c.setAttribute("stroke-width", 0.008);
-        el("title", {}, c).textContent = "particle " + i + " r = " + r + (rat.has(i) ? " (rattler)" : "") + (pinned.has(i) ? " (pinned)" : "");
+        el("title", {}, c).textContent = "particle " + i + " r = " + r + (dim === 3 ? " z = " + fmt(z, 3) : "") +
+          (rat.has(i) ? " (rattler)" : "") + (pinned.has(i) ? " (pinned)" : "");
       }
     }
-    const width = 0.05 * rmin;
+    const width = (dim === 3 ? 0.025 : 0.05) * rmin;  // 3-D: thinner, the projected contacts cross every sphere
     for (const [i, j] of contacts) {
       const [xi, yi] = pos(i), [xj, yj] = pos(j);
       let dx = xj - xi, dy = yj - yi;

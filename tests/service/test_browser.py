@@ -184,3 +184,49 @@ def test_read_only_dashboard_shows_no_actions(dashboard, runs):
     wait_for(lambda: d.find_element(By.ID, "c-minima").text.isdigit(), what="counts")
     time.sleep(0.5)
     assert not d.find_element(By.ID, "actions").is_displayed()
+
+
+def test_configuration_view_draws_a_sphere_packing(dashboard, tmp_path):
+    """A 3-D run (spheres, N = 32): the configuration view projects it on x-y, far spheres first and darker."""
+    from selenium.webdriver.common.by import By
+
+    from hydra_db.explore import first_minimum
+    from hydra_db.params import HSMParams
+    from hydra_db.store import open_db
+    from hydra_db.store.dedup import energy_window
+    from hydra_db.store.runs import create_run
+    from hydra_db.systems import get_system
+    from service import ServiceSettings, create_app
+
+    system, params = get_system("spheres", n=32, phi=0.7, seed=1), HSMParams()
+    first = first_minimum(system, params)
+    url = f"sqlite:///{tmp_path / 'spheres.db'}"
+    db = open_db(url, create=True, write=True)
+    try:
+        window = energy_window(system.potential, first.coords, first.energy, params.tol)
+        rid = db.write(lambda s: create_run(s, system=system, params=params, seed=0, first=first,
+                                            energy_window_min=window, energy_window_sad=window))
+    finally:
+        db.dispose()
+    _, d = dashboard
+    with serve_in_thread(create_app(ServiceSettings(db_url=url))) as base:
+        d.get(f"{base}/?run={rid}")
+        nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network [data-minimum]"), what="the minimum")
+        click(d, nodes[0])
+        spheres = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#config circle.sphere"), what="spheres")
+        assert len(spheres) >= 32  # every sphere, plus periodic images across the x and y edges
+        assert not d.find_elements(By.CSS_SELECTOR, "#config circle.disk")
+        radii = sorted({round(float(c.get_attribute("r")), 6) for c in spheres})
+        assert radii == sorted({round(float(r), 6) for r in system.potential.radii})  # to scale
+        depth = [float(c.get_attribute("data-depth")) for c in spheres]
+        assert depth == sorted(depth) and depth[0] < depth[-1]  # painted far (low z) to near
+        same_size = [c for c in spheres if c.get_attribute("r") == spheres[0].get_attribute("r")]
+        assert len({c.get_attribute("fill") for c in same_size}) > 1  # shaded by depth
+        mid = int(nodes[0].get_attribute("data-minimum"))
+        detail = d.execute_script(f"return fetch('runs/{rid}/minima/{mid}').then(r => r.json())")
+        lines = d.find_elements(By.CSS_SELECTOR, "#config line.contact")
+        assert len(lines) >= len(detail["contacts"]) > 0
+        shot = tmp_path / "dashboard_spheres.png"
+        d.save_screenshot(str(shot))
+        assert shot.stat().st_size > 10_000
+        assert severe_logs(d) == []
