@@ -84,7 +84,7 @@ def run(quick: bool = False, out_dir=None, repeats: int | None = None, code: str
                     log(f"[blas] {name} {variant} round {rnd + 1}: {wall:.2f} s")
                     times[variant].append(wall)
             ratio = ratio_spread(times["as_is"], times["by_hand"])
-            cases[name] = {"command": ["hydra-db", *make_args()[:1], "..."], "wall_s": {k: spread(v) for k, v in times.items()},
+            cases[name] = {"command": " ".join(["hydra-db", *make_args()]), "wall_s": {k: spread(v) for k, v in times.items()},
                            "walls_s": times, "ratio_as_is_over_by_hand": ratio,
                            "meets_target": ratio["median"] is not None and ratio["median"] <= TARGET_RATIO}
     result = {"benchmark": "blas", "quick": quick, "code": str(code_dir), "system": " ".join(SYSTEM),
