@@ -221,6 +221,9 @@ SYSTEMS = {
     "disks64": ("disks", {"n": 64, "phi": 0.9, "seed": 0}),
     "disks256": ("disks", {"n": 256, "phi": 0.9, "seed": 0}),
     "hertz64_walls": ("disks", {"n": 64, "phi": 0.9, "alpha": 2.5, "boundary": "walls", "seed": 0}),
+    # 3-D scenes of issue 10 (the starts descend to verified minima: N = 64 in 0.3 s, N = 512 in ~18 s here)
+    "spheres64": ("spheres", {"n": 64, "phi": 0.7, "seed": 0}),
+    "spheres512": ("spheres", {"n": 512, "phi": 0.68, "seed": 0}),
 }
 
 
