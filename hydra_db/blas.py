@@ -4,9 +4,8 @@ Every engine process (a queue worker, a process of ``explore``, a child of the s
 command, a benchmark) calls :func:`one_blas_thread` before its numerical work. OpenBLAS and MKL otherwise start
 one thread per core in every process, and several such processes on one machine fight over the cores inside
 the dense eigensolvers: on this 2-core machine a N = 256 climb took 321 s instead of 31 s while another
-process was busy, and ``explore --workers 2`` at N = 64 took 1.8x as long (issue 10). The engine's matrices
-are small enough (a few thousand rows at most) that one thread per process and one process per core is
-the faster layout.
+process was busy, and ``explore --workers 2`` at N = 64 took 1.8x as long (issue 10). Parallelism comes from
+processes (workers, the string pool, job-array elements), one per core, each with one BLAS thread.
 
 The limit is applied twice: through threadpoolctl to the BLAS/OpenMP libraries already loaded (numpy's and
 scipy's own OpenBLAS copies are loaded first, so both are reached), and through the environment variables
@@ -28,7 +27,7 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
 def one_blas_thread() -> None:
     """Limit every BLAS and OpenMP thread pool of this process, and of processes it starts, to one thread.
 
-    Idempotent and cheap after the first call (a few ms: threadpoolctl scans the loaded libraries)."""
+    Idempotent; the first call costs the scipy.linalg import (~0.5 s here), later ones well under 1 ms."""
     for var in THREAD_ENV_VARS:
         os.environ[var] = "1"
     import numpy  # noqa: F401  (load numpy's BLAS...)
@@ -40,7 +39,7 @@ def one_blas_thread() -> None:
 
 def engine_pool(processes: int) -> ProcessPoolExecutor:
     """A spawn process pool of ``processes`` children, each limited to one BLAS thread before its first task
-    (spawn, not fork: numba, SQLAlchemy and BLAS thread state do not survive a fork)."""
+    (spawn: a fresh interpreter that inherits no BLAS threads or database connections from the parent)."""
     return ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
                                initializer=one_blas_thread)
 
