@@ -19,6 +19,7 @@ from hydra_db.engine import climb
 from hydra_db.explore import first_minimum
 from hydra_db.params import HSMParams
 from hydra_db.store import open_db
+from hydra_db.store.dedup import energy_window
 from hydra_db.store.models import StringAttempt, Task
 from hydra_db.store.queue import claim_task, now_expr
 from hydra_db.store.runs import create_run
@@ -61,8 +62,9 @@ def test_string_longer_than_its_lease_keeps_the_lease(sqlite_url):
     first = first_minimum(system, HSMParams())  # the climb's tol_diff would keep a descent from ever stopping
     n_steps = _steps_lasting(3 * LEASE_S, system, first.coords)
     params = _paper_params(n_steps)
+    window = energy_window(system.potential, first.coords, first.energy, params.tol)
     run_id = db.write(lambda s: create_run(s, system=system, params=params, seed=0, first=first, max_minima=1,
-                                           energy_window_min=1e-6, energy_window_sad=1e-6))
+                                           energy_window_min=window, energy_window_sad=window))
     out = CTX.Queue()
     proc = CTX.Process(target=_worker_proc, args=(sqlite_url, run_id, out))
     proc.start()
