@@ -109,7 +109,7 @@ def table(result: dict) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--repeats", type=int, default=None, help="interleaved rounds after the warm-up (default 3)")
+    parser.add_argument("--repeats", type=int, default=None, help="interleaved rounds after the warm-up (default 3, --quick 1)")
     parser.add_argument("--code", default=None, help="checkout whose code to run (default this one)")
     parser.add_argument("--out", default=None, help="output directory (default benchmarks/results)")
     args = parser.parse_args(argv)
