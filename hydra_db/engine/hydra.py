@@ -9,13 +9,12 @@ the same way with tol_min (minima[0] = x_min).
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from ..blas import engine_pool
 from ..identity import CriticalPoint, same_state, strict_identity
 from .climbing import as_rng, climb
 from .descent import check_positions, descend_from_saddle
@@ -43,8 +42,7 @@ def _auto_processes(params, n_tasks: int) -> int:
 def _map(fn, arg_lists, processes: int):
     if processes <= 1 or len(arg_lists) <= 1:
         return [fn(*a) for a in arg_lists]
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx) as pool:
+    with engine_pool(processes) as pool:
         futures = [pool.submit(fn, *a) for a in arg_lists]
         return [f.result() for f in futures]
 
