@@ -93,7 +93,7 @@ class Source:
             from ..analysis.sampling import explore_minima
 
             self.system = system_from_args(args)
-            self.params = params_from_args(args)
+            self.params = params_from_args(args, potential=self.system.potential)
             n = default_n_minima if args.n_minima is None else args.n_minima
             ex = explore_minima(self.system, self.params, n, args.seed, progress=_progress(args))
             self.minima = ex.minima[:n]
@@ -220,7 +220,7 @@ def cmd_tune(args) -> int:
     from ..analysis.tune import tune
 
     system = system_from_args(args)
-    params = params_from_args(args)
+    params = params_from_args(args, potential=system.potential)
     result = tune(system, params, out_dir=args.out, n_minima=args.n_minima or 4, grid=parse_grid(args.grid, "--grid", True),
                   deltas=parse_grid(args.deltas, "--deltas"), n_directions=args.n_directions, rounds=args.rounds,
                   seed=args.seed, processes=args.processes, progress=_progress(args))

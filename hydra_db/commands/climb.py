@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from ..engine import Status, descend, hydra_step
 
     system = system_from_args(args)
-    params = params_from_args(args)
+    params = params_from_args(args, potential=system.potential)
     pot = system.potential
     x0 = _read_start(args.start, pot) if args.start else np.asarray(system.start, dtype=np.float64)
     start = descend(pot, x0, params)

@@ -64,16 +64,28 @@ _HSM_FLAGS = (
 def add_hsm_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("HSM parameters (defaults: the paper's Table 1, method fast)")
     group.add_argument("--params", default=None, metavar="FILE", help="JSON parameter file (as written by `hydra-db tune`)")
+    group.add_argument("--system-units", action="store_true",
+                       help="read Table 1 in the system's own units: dist_ext, tol, tol_min, tol_sad and tol_diff scaled "
+                            "by the system's mean contact distance over paper24's (0.229), dt by that ratio squared "
+                            "over epsilon (HSMParams.for_system); flags given on top stay as given")
     for flag, dest, typ, choices in _HSM_FLAGS:
         group.add_argument(flag, dest=f"hsm_{dest}", type=typ, choices=choices, default=None)
 
 
-def params_from_args(args: argparse.Namespace, base: HSMParams | None = None) -> HSMParams:
-    """HSM parameters: ``--params FILE`` (else ``base``, else Table 1) with the flags given on top."""
+def params_from_args(args: argparse.Namespace, base: HSMParams | None = None, potential=None) -> HSMParams:
+    """HSM parameters: ``--params FILE`` (else ``base``, else Table 1 -- in ``potential``'s units with
+    ``--system-units``) with the flags given on top."""
     if getattr(args, "params", None):
+        if getattr(args, "system_units", False):
+            raise HydraInputError("--system-units and --params exclude each other: a parameter file holds its own values")
         base = HSMParams.from_file(args.params)
     elif base is None:
-        base = HSMParams()
+        if getattr(args, "system_units", False):
+            if potential is None:
+                raise HydraInputError("--system-units needs a system to take the units from")
+            base = HSMParams.for_system(potential)
+        else:
+            base = HSMParams()
     changes = {dest: getattr(args, f"hsm_{dest}") for _, dest, _, _ in _HSM_FLAGS if getattr(args, f"hsm_{dest}", None) is not None}
     if "tol" in changes:
         # a new tol also moves tol_min/tol_sad unless they were given explicitly

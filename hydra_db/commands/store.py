@@ -125,7 +125,8 @@ def _system_and_params(args, run):
     from ..systems import system_from_spec
 
     if run is None:
-        return system_from_args(args), params_from_args(args)
+        system = system_from_args(args)
+        return system, params_from_args(args, potential=system.potential)
     system = system_from_args(args) if _system_given(args) else system_from_spec(run.system_spec)
     params = params_from_args(args, base=HSMParams.from_dict(run.params))
     return system, params
