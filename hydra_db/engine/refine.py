@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
-from .spectral import ShiftedFactor, SpectralError, backbone, factor_below_spectrum, lowest_eigenpairs, sparse_row_max
+from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs, sparse_row_max
 from .verification import ZERO_REL, zero_threshold
 
 # The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
@@ -161,8 +161,8 @@ class _SparseBlock:
 
     def lowest(self, k: int, guess: float | None = None):
         """The max(k, n_negative + 1) lowest eigenpairs of the block."""
-        F, n_neg = factor_below_spectrum(self.H, self.zero_tol, self.lam_max, guess, at_zero_tol=self.shifted)
-        return lowest_eigenpairs(self.H, max(k, n_neg + 1), F)
+        lam, V, _ = lowest_eigenpairs(self.H, k, self.zero_tol, self.lam_max, self.shifted, guess)
+        return lam, V
 
     def to_free(self, v: np.ndarray, nfree: int) -> np.ndarray:
         out = np.zeros(nfree)

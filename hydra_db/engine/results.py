@@ -84,7 +84,9 @@ class Verification(_ResultMixin):
     # all free-DOF eigenvalues, ascending (dense); above the sparse crossover the lowest few, then max |lambda|
     eigenvalues: np.ndarray
     lowest_mode: np.ndarray | None = None  # unit eigenvector (ndof, 0 on pinned DOF) of the lowest eigenvalue; None for index 0
-    ln_prod_eig: float = float("nan")  # sum of ln(lambda) over the positive non-zero modes (harmonic prefactor)
+    # sum of ln(lambda) over the positive non-zero modes (harmonic prefactor); NaN when the zero modes are not
+    # the expected ones
+    ln_prod_eig: float = float("nan")
     unstable_eig: float = float("nan")  # the lowest (negative) eigenvalue when there is one, else NaN
 
     @property

@@ -8,8 +8,8 @@ entries of D = diag(U) is exactly the number of eigenvalues of H below sigma. No
 no negative eigenvalue can be missed; the factor is checked to really be symmetric-pivoted (perm_r == perm_c).
 The same factor gives log|det(H - sigma I)| and the solves of shift-invert Lanczos.
 
-Lowest eigenpairs. Shift-invert Lanczos (ARPACK) returns the eigenvalues nearest the shift. With a shift
-certified (by the inertia) to lie below every eigenvalue, the nearest ones are the lowest ones.
+Lowest eigenpairs. Shift-invert Lanczos (ARPACK) returns the eigenvalues nearest the shift; the inertia
+certifies that they are the lowest ones (lowest_eigenpairs).
 """
 
 from __future__ import annotations
@@ -62,57 +62,67 @@ def _start_vector(n: int) -> np.ndarray:
     return 1.0 + 0.01 * ((np.arange(n) * 7919) % 13)
 
 
-MAX_SHIFT_TRIES = 60  # halvings of the shift below the lowest eigenvalue: from -zero_tol to -lam_max takes ~30
+MAX_SHIFT_TRIES = 60  # doublings of the shift below the lowest eigenvalue: from -zero_tol to -lam_max takes ~30
 
 
-def factor_below_spectrum(H, zero_tol: float, lam_scale: float, guess: float | None = None,
-                          at_zero_tol: ShiftedFactor | None = None) -> tuple[ShiftedFactor, int]:
-    """A factor of H - sigma I with sigma certified below the lowest eigenvalue (inertia 0), and the exact
-    number of eigenvalues below -zero_tol. ``guess``: an estimate of the lowest eigenvalue (e.g. from the last
-    iteration) to put sigma close under it, which makes shift-invert Lanczos converge in a few steps."""
-    F = at_zero_tol if at_zero_tol is not None else ShiftedFactor(H, -zero_tol)
-    n_neg = F.n_below
-    if n_neg == 0:
-        return F, 0
-    if guess is None or not guess < -zero_tol:
-        vals = eigsh(H, k=min(n_neg + 1, H.shape[0] - 1), sigma=F.sigma, which="LM", OPinv=F.operator(),
-                     v0=_start_vector(H.shape[0]), return_eigenvectors=False)
-        guess = float(np.min(vals))
-    sigma = min(1.25 * guess, -2.0 * zero_tol)
+def _nearest(H, k: int, F: ShiftedFactor) -> tuple[np.ndarray, np.ndarray]:
+    """The k eigenpairs of H nearest F's shift (ascending), by shift-invert Lanczos on F's solves."""
+    vals, vecs = eigsh(H, k=k, sigma=F.sigma, which="LM", OPinv=F.operator(), v0=_start_vector(H.shape[0]))
+    order = np.argsort(vals)
+    return vals[order], vecs[:, order]
+
+
+def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol: ShiftedFactor,
+                      guess: float | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """The k' = max(k, n_negative + 1) lowest eigenpairs of H (ascending) and the exact number n_negative of
+    eigenvalues below -zero_tol (the inertia of ``at_zero_tol``, the factor of H + zero_tol I).
+
+    First the k' eigenpairs nearest -zero_tol: when they hold all n_negative eigenvalues below -zero_tol (the
+    inertia says how many there are), the rest of them are the lowest ones above it, so they are the k' lowest
+    (certified). Otherwise the shift is moved below the spectrum (from ``guess`` or from twice the distance of
+    the furthest one found, doubled until the inertia below the shift is 0) and the k' nearest to it are the
+    k' lowest."""
+    n = H.shape[0]
+    n_neg = at_zero_tol.n_below
+    k = max(1, min(max(k, n_neg + 1), n - 1))
+    vals, vecs = _nearest(H, k, at_zero_tol)
+    if int(np.count_nonzero(vals < -zero_tol)) == n_neg:
+        return vals, vecs, n_neg
+    # the missing ones lie further below the shift than every eigenvalue found
+    below_found = at_zero_tol.sigma - 2.0 * float(np.max(np.abs(vals - at_zero_tol.sigma)))
+    sigma = min(1.25 * guess, below_found) if guess is not None and guess < -zero_tol else below_found
     for _ in range(MAX_SHIFT_TRIES):
         G = ShiftedFactor(H, sigma)
         if G.n_below == 0:
-            return G, n_neg
+            vals, vecs = _nearest(H, k, G)
+            if int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k):
+                raise SpectralError(f"Lanczos below the spectrum found {int(np.count_nonzero(vals < -zero_tol))} "
+                                    f"eigenvalues below -zero_tol, the inertia counts {n_neg}")
+            return vals, vecs, n_neg
         if sigma < -4.0 * lam_scale:  # below any eigenvalue of a matrix of spectral radius ~lam_scale
             break
         sigma *= 2.0
     raise SpectralError(f"no shift below the lowest eigenvalue found (last {sigma:.3g})")
 
 
-def lowest_eigenpairs(H, k: int, F_below: ShiftedFactor) -> tuple[np.ndarray, np.ndarray]:
-    """The k lowest eigenpairs of H (ascending) by shift-invert Lanczos with a factor whose shift lies below
-    the spectrum (``factor_below_spectrum``)."""
-    n = H.shape[0]
-    k = max(1, min(k, n - 1))
-    vals, vecs = eigsh(H, k=k, sigma=F_below.sigma, which="LM", OPinv=F_below.operator(), v0=_start_vector(n))
-    order = np.argsort(vals)
-    return vals[order], vecs[:, order]
-
-
 @dataclass(frozen=True)
 class Backbone:
     """The free DOF on which the index is counted, and the zero modes expected there.
 
-    ``keep``: positions (into the free DOF) of the block; the free DOF of rattlers whose Hessian rows are ~0
-    (at most the zero tolerance: true zero modes, decoupled) are removed. ``n_translations``: rigid
-    translations of the block (periodic box, and no particle of the block is pinned along that axis).
-    ``pinned_rattlers``: pinned particles that are rattlers (they hold nothing)."""
+    ``keep``: positions (into the free DOF) of the block. The free DOF of rattlers whose Hessian rows are ~0
+    (at most the zero tolerance: decoupled, true zero modes) are removed, DOF by DOF (a rattler touching one
+    wall has one live row). ``translation_axes``: the axes along which the block translates rigidly (periodic
+    box, and no non-rattler particle pinned along that axis). ``pinned_rattlers``: pinned particles that are
+    rattlers (they hold nothing)."""
 
     keep: np.ndarray
     n_removed: int
-    n_translations: int
+    translation_axes: tuple[int, ...]
     pinned_rattlers: tuple[int, ...]
-    block_particles: np.ndarray  # particles with DOF in the block
+
+    @property
+    def n_translations(self) -> int:
+        return len(self.translation_axes)
 
     def describe(self) -> str:
         text = f"{self.n_removed} rattler DOF removed"
@@ -128,20 +138,14 @@ def backbone(potential, x, row_max: np.ndarray, zero_tol: float) -> Backbone:
     dim, n = potential.dim, potential.n_particles
     free = np.asarray(potential.free_mask, dtype=bool).reshape(n, dim)
     rattler = np.asarray(potential.rattler_mask(x), dtype=bool)
-    row_full = np.zeros(n * dim)
-    row_full[potential.free_index] = row_max
-    quiet = np.all(row_full.reshape(n, dim) <= zero_tol, axis=1)  # pinned DOF count as quiet
-    removed = rattler & quiet
-    in_block = np.repeat(~removed, dim)[potential.free_index]
+    rattler_dof = np.repeat(rattler, dim)[potential.free_index]
+    in_block = ~(rattler_dof & (np.asarray(row_max) <= zero_tol))
     keep = np.flatnonzero(in_block)
-    pinned = ~free.any(axis=1)
-    block = ~removed
-    n_trans = 0
+    axes: tuple[int, ...] = ()
     if getattr(potential, "periodic", False) and keep.size:
-        n_trans = int(np.count_nonzero(np.all(free[block], axis=0)))
-    pinned_rattlers = tuple(int(i) for i in np.flatnonzero(pinned & rattler))
-    return Backbone(keep, int(potential.nfree - keep.size), n_trans, pinned_rattlers,
-                    np.flatnonzero(block & free.any(axis=1)))
+        axes = tuple(int(a) for a in np.flatnonzero(np.all(free[~rattler], axis=0)))
+    pinned_rattlers = tuple(int(i) for i in np.flatnonzero(~free.any(axis=1) & rattler))
+    return Backbone(keep, int(potential.nfree - keep.size), axes, pinned_rattlers)
 
 
 def sparse_row_max(H) -> np.ndarray:
@@ -150,19 +154,21 @@ def sparse_row_max(H) -> np.ndarray:
 
 
 def pseudo_logdet(H, bb: Backbone, potential) -> float:
-    """sum of ln|lambda| over the non-zero eigenvalues of the block H (sparse), whose only zero modes are
-    ``bb.n_translations`` rigid translations. With translations, one particle's DOF along those axes are
-    dropped: for a kernel with orthonormal basis K, det(H with rows/cols S removed) = pdet(H) det(K_S)^2, and
-    K_S = I / sqrt(N_block) for translations, so pdet = N_block^t det(reduced)."""
+    """sum of ln|lambda| over the non-zero eigenvalues of the block H (sparse), whose only zero modes are its
+    rigid translations. With translations, the DOF of one particle along those axes are dropped: for a kernel
+    with orthonormal basis K, det(H with rows/cols S removed) = pdet(H) det(K_S)^2; the translation along axis a
+    is 1/sqrt(N_a) on each of the N_a block DOF along a, so pdet = prod_a N_a * det(reduced)."""
     if bb.n_translations == 0:
         return ShiftedFactor(H, 0.0).logabsdet
     dim = potential.dim
-    free = np.asarray(potential.free_mask, dtype=bool).reshape(-1, dim)
-    axes = np.flatnonzero(np.all(free[bb.block_particles], axis=0))
-    first = int(bb.block_particles[0])
-    pos = np.full(potential.ndof, -1, dtype=np.int64)
+    pos = np.full(potential.ndof, -1, dtype=np.int64)  # row of each DOF in the block, -1 outside
     pos[potential.free_index[bb.keep]] = np.arange(bb.keep.size)
-    drop = pos[first * dim + axes]
+    per_particle = pos.reshape(-1, dim)[:, list(bb.translation_axes)]
+    complete = np.flatnonzero(np.all(per_particle >= 0, axis=1))
+    if complete.size == 0:
+        raise SpectralError("no particle of the block moves along every translation axis")
+    drop = per_particle[complete[0]]
+    counts = np.count_nonzero(per_particle >= 0, axis=0)
     rest = np.setdiff1d(np.arange(H.shape[0]), drop)
     H = sparse.csr_matrix(H)[rest][:, rest]
-    return ShiftedFactor(H, 0.0).logabsdet + axes.size * math.log(bb.block_particles.size)
+    return ShiftedFactor(H, 0.0).logabsdet + float(np.sum(np.log(counts)))

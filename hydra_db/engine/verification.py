@@ -20,8 +20,7 @@ import numpy as np
 
 from .linalg import eigh, eigvalsh, spectral_radius, use_sparse
 from .results import Status, Verification
-from .spectral import (Backbone, ShiftedFactor, SpectralError, backbone, factor_below_spectrum, lowest_eigenpairs,
-                       pseudo_logdet, sparse_row_max)
+from .spectral import Backbone, ShiftedFactor, SpectralError, backbone, lowest_eigenpairs, pseudo_logdet, sparse_row_max
 
 # |lambda| <= ZERO_REL * max |lambda| counts as a zero mode. Rounding in an analytic Hessian and in a backward-stable
 # eigensolver or factorisation is ~ n * 1e-16 * max |lambda| (<= 1e-12 of it at n = 8190): true zero modes land
@@ -93,7 +92,8 @@ def _dense_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
         lam = eigvalsh(Hb)
     n_neg = int(np.count_nonzero(lam < -tol))
     n_zero = int(np.count_nonzero(np.abs(lam) <= tol))
-    ln_prod = float(np.sum(np.log(lam[lam > tol])))
+    # harmonic data only for an accounted spectrum (as the sparse path, whose log-determinant needs it)
+    ln_prod = float(np.sum(np.log(lam[lam > tol]))) if n_zero == bb.n_translations else math.nan
     unstable = float(lam[0]) if n_neg else math.nan
     reported = np.sort(np.concatenate([lam, np.zeros(bb.n_removed)]))
     return _Spectrum(reported, n_neg, n_zero, lam.size, tol, mode, ln_prod, unstable, bb)
@@ -113,14 +113,11 @@ def _sparse_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     below = ShiftedFactor(Hb, -tol)
     n_neg = below.n_below
     n_zero = ShiftedFactor(Hb, tol).n_below - n_neg
-    F, _ = factor_below_spectrum(Hb, tol, lam_max, at_zero_tol=below)
-    lam, vec = lowest_eigenpairs(Hb, max(LOWEST_REPORTED, n_neg + n_zero + 1), F)
-    # certificate: Lanczos found exactly the eigenvalues the inertia counts below -tol and in [-tol, tol]
-    found_neg = int(np.count_nonzero(lam < -tol))
+    lam, vec, _ = lowest_eigenpairs(Hb, max(LOWEST_REPORTED, n_neg + n_zero + 1), tol, lam_max, below)
+    # certificate: Lanczos found the zero modes the inertia counts in [-tol, tol]
     found_zero = int(np.count_nonzero(np.abs(lam) <= tol))
-    if found_neg != min(n_neg, lam.size) or (lam.size > n_neg + n_zero and found_zero != n_zero):
-        raise SpectralError(f"Lanczos found {found_neg} negative and {found_zero} zero eigenvalues, the inertia "
-                            f"counts {n_neg} and {n_zero}")
+    if lam.size > n_neg + n_zero and found_zero != n_zero:
+        raise SpectralError(f"Lanczos found {found_zero} zero eigenvalues, the inertia counts {n_zero}")
     ln_prod = math.nan
     if n_zero == bb.n_translations and n_neg <= lam.size:
         ln_prod = pseudo_logdet(Hb, bb, potential) - float(np.sum(np.log(-lam[:n_neg])))

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import sparse
 
 from hydra_db.engine import Status, climb, descend, verify
 from hydra_db.engine.linalg import eigh
 from hydra_db.engine.refine import refine_minimum, refine_saddle
-from hydra_db.engine.spectral import ShiftedFactor, factor_below_spectrum, lowest_eigenpairs
-from hydra_db.engine.verification import ZERO_REL
+from hydra_db.engine.spectral import ShiftedFactor, lowest_eigenpairs
+from hydra_db.engine.verification import ZERO_MODES, ZERO_REL
 from hydra_db.params import HSMParams
 from hydra_db.potentials.softdisks import SoftDisks
 from hydra_db.systems import get_system
@@ -30,13 +31,15 @@ def disks64():
     return pot, res.x, c.saddle
 
 
-def _agree(pot, x, index):
+def _agree(pot, x, index, ok=True):
     dense = verify(pot, x, index, sparse=False)
     sp = verify(pot, x, index, sparse=True)
-    assert dense.ok and sp.ok, (dense.message, sp.message)
+    assert dense.ok == sp.ok == ok, (dense.message, sp.message)
+    assert sp.status == dense.status and sp.message == dense.message
     assert (sp.n_negative, sp.n_zero, sp.n_positive) == (dense.n_negative, dense.n_zero, dense.n_positive)
     assert sp.zero_tol == pytest.approx(dense.zero_tol, rel=1e-12)
-    assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10)
+    assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10, nan_ok=True)
+    assert np.isnan(dense.ln_prod_eig) == (not ok)  # harmonic data only for an accounted spectrum
     np.testing.assert_allclose(sp.eigenvalues[:6], dense.eigenvalues[:6], rtol=1e-9,
                                atol=1e-9 * dense.eigenvalues[-1])
     return dense, sp
@@ -57,11 +60,19 @@ def test_lowest_eigenpairs_with_a_certified_shift(disks64):
     H = pot.hessian_sparse(saddle)
     lam, V = eigh(H.toarray())
     tol = ZERO_REL * np.abs(lam).max()
-    F, n_neg = factor_below_spectrum(H, tol, float(np.abs(lam).max()))
-    assert n_neg == 1 and F.sigma < lam[0] and F.n_below == 0
-    got, vec = lowest_eigenpairs(H, 4, F)
+    scale = float(np.abs(lam).max())
+    at_tol = ShiftedFactor(H, -tol)
+    got, vec, n_neg = lowest_eigenpairs(H, 4, tol, scale, at_tol)
+    assert n_neg == 1
     np.testing.assert_allclose(got, lam[:4], rtol=1e-10)
     assert abs(vec[:, 0] @ V[:, 0]) == pytest.approx(1.0, abs=1e-10)
+    # a negative eigenvalue far below the others is not among the few nearest -tol: the shift is moved below
+    # the spectrum (certified by its inertia) and the lowest ones come out all the same
+    shifted = H - 0.5 * scale * sparse.diags(np.where(np.arange(H.shape[0]) == 0, 1.0, 0.0))
+    lam2, V2 = eigh(shifted.toarray())
+    got2, vec2, n2 = lowest_eigenpairs(shifted, 2, tol, scale, ShiftedFactor(shifted, -tol))
+    assert n2 == int(np.count_nonzero(lam2 < -tol)) == 2 and lam2[0] < -10 * abs(lam2[1])
+    np.testing.assert_allclose(got2, lam2[: got2.size], rtol=1e-9)
 
 
 def test_sparse_verify_equals_dense_at_minimum_and_saddle(disks64):
@@ -123,3 +134,18 @@ def test_sparse_refine_minimum_and_negative_curvature(disks64):
         ref = refine_minimum(pot, saddle, 1e-14, trust=0.1 * FAST.dist_ext, sparse=use)
         assert not ref.converged and ref.message == "negative curvature"
         assert ref.mode.shape == (pot.ndof,) and abs(ref.mode @ ver.lowest_mode) == pytest.approx(1.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("boundary", ["periodic", "walls"])
+def test_sparse_verify_equals_dense_in_3d_with_many_negative_modes(boundary):
+    """An unrelaxed random sphere packing: many negative modes, all counted by the inertia and found. In the
+    walled box a cluster touching no wall along some axes floats: 3 zero modes (its translations) that no
+    rattler explains, which both paths report as ZERO_MODES."""
+    system = get_system("disks", n=60, phi=0.8, dim=3, boundary=boundary, alpha=2.5, seed=2)
+    pot, x = system.potential, np.asarray(system.start, dtype=np.float64).ravel()
+    n_neg = verify(pot, x, 0, sparse=False).n_negative
+    assert n_neg >= 2
+    dense, sp = _agree(pot, x, n_neg, ok=boundary == "periodic")
+    if boundary == "walls":
+        assert sp.status == ZERO_MODES and sp.n_zero == 3
+    assert sp.unstable_eig == pytest.approx(dense.unstable_eig, rel=1e-10)
