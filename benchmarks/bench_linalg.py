@@ -5,7 +5,7 @@
 For each N a ``get_system("disks", n=N, phi=0.9, seed=0)`` packing is relaxed: ``descend`` with HSMParams()
 up to N = 512 (scipy L-BFGS on ``energy_gradient`` then ``refine_minimum`` if that descent does not converge,
 and always above 512, where the descent is not the subject here). An index-1 saddle comes from ``climb``
-(seeds 0-3) up to N = 256; where none is found, the index-1 verification is timed at the minimum (same work
+(seeds 0-3) up to N = 512; where none is found, the index-1 verification is timed at the minimum (same work
 but for the shift search below a negative eigenvalue; the row says which point). The timings are, side by
 side and interleaved, median of ``repeats``:
 
@@ -36,7 +36,7 @@ SIZES = (24, 64, 128, 256, 512, 1024, 4096)
 QUICK_SIZES = (64, 256, 1024)
 DENSE_MAX_N = 1024
 DESCEND_MAX_N = 512
-CLIMB_MAX_N = 256
+CLIMB_MAX_N = 512
 KICK_REL = 1e-3
 
 

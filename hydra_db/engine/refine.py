@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
-from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs, sparse_row_max
+from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs
 from .verification import ZERO_REL, zero_threshold
 
 # The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
@@ -155,8 +155,9 @@ class _SparseBlock:
         H = potential.hessian_sparse(x)
         self.lam_max = spectral_radius(H)
         self.zero_tol = ZERO_REL * self.lam_max
-        self.keep = backbone(potential, x, sparse_row_max(H), self.zero_tol).keep
-        self.H = H[self.keep][:, self.keep]
+        bb = backbone(potential, x, H, ZERO_REL)
+        self.keep = bb.keep
+        self.H = H if bb.everything else H[self.keep][:, self.keep]
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
     def lowest(self, k: int, guess: float | None = None):

@@ -119,6 +119,11 @@ class Backbone:
     n_removed: int
     translation_axes: tuple[int, ...]
     pinned_rattlers: tuple[int, ...]
+    n_rattler_dof: int  # free DOF of rattlers, removed or not
+
+    @property
+    def everything(self) -> bool:
+        return self.n_removed == 0
 
     @property
     def n_translations(self) -> int:
@@ -133,24 +138,29 @@ class Backbone:
         return text
 
 
-def backbone(potential, x, row_max: np.ndarray, zero_tol: float) -> Backbone:
-    """Zero-mode accounting at x. ``row_max``: max |H_ij| per free DOF row."""
+def backbone(potential, x, H, row_rel: float) -> Backbone:
+    """Zero-mode accounting at x for the free-DOF Hessian H (dense or sparse): a rattler's DOF is removed when
+    its row is at most ``row_rel`` times the Gershgorin bound of max |lambda| (with row_rel = ZERO_REL: rows
+    that small are zero modes to rounding)."""
     dim, n = potential.dim, potential.n_particles
     free = np.asarray(potential.free_mask, dtype=bool).reshape(n, dim)
     rattler = np.asarray(potential.rattler_mask(x), dtype=bool)
-    rattler_dof = np.repeat(rattler, dim)[potential.free_index]
-    in_block = ~(rattler_dof & (np.asarray(row_max) <= zero_tol))
-    keep = np.flatnonzero(in_block)
+    n_rattler_dof = 0
+    pinned_rattlers: tuple[int, ...] = ()
+    keep = np.arange(potential.nfree)
+    if rattler.any():  # else kept cheap: verification of paper24 runs thousands of times
+        rattler_dof = np.repeat(rattler, dim)[potential.free_index]
+        absH = abs(H)
+        row_max = absH.max(axis=1).toarray().ravel() if sparse.issparse(H) else absH.max(axis=1)
+        row_tol = row_rel * float(np.asarray(absH.sum(axis=1)).max())
+        keep = np.flatnonzero(~(rattler_dof & (row_max <= row_tol)))
+        n_rattler_dof = int(np.count_nonzero(rattler_dof))
+        pinned_rattlers = tuple(int(i) for i in np.flatnonzero(~free.any(axis=1) & rattler))
     axes: tuple[int, ...] = ()
     if getattr(potential, "periodic", False) and keep.size:
-        axes = tuple(int(a) for a in np.flatnonzero(np.all(free[~rattler], axis=0)))
-    pinned_rattlers = tuple(int(i) for i in np.flatnonzero(~free.any(axis=1) & rattler))
-    return Backbone(keep, int(potential.nfree - keep.size), axes, pinned_rattlers)
-
-
-def sparse_row_max(H) -> np.ndarray:
-    H = sparse.csr_matrix(H)
-    return np.asarray(abs(H).max(axis=1).todense()).ravel() if H.shape[0] else np.empty(0)
+        held = ~free[~rattler] if n_rattler_dof or pinned_rattlers else ~free
+        axes = tuple(int(a) for a in range(dim) if not held[:, a].any())
+    return Backbone(keep, int(potential.nfree - keep.size), axes, pinned_rattlers, n_rattler_dof)
 
 
 def pseudo_logdet(H, bb: Backbone, potential) -> float:

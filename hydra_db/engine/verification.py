@@ -18,9 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .linalg import eigh, eigvalsh, spectral_radius, use_sparse
+from scipy.sparse.linalg import eigsh
+
+from .linalg import eigh, eigvalsh, use_sparse
 from .results import Status, Verification
-from .spectral import Backbone, ShiftedFactor, SpectralError, backbone, lowest_eigenpairs, pseudo_logdet, sparse_row_max
+from .spectral import Backbone, ShiftedFactor, SpectralError, backbone, lowest_eigenpairs, pseudo_logdet
 
 # |lambda| <= ZERO_REL * max |lambda| counts as a zero mode. Rounding in an analytic Hessian and in a backward-stable
 # eigensolver or factorisation is ~ n * 1e-16 * max |lambda| (<= 1e-12 of it at n = 8190): true zero modes land
@@ -81,35 +83,43 @@ def _dense_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     H = potential.hessian(x)
     if not np.all(np.isfinite(H)):
         return None
-    tol = ZERO_REL * spectral_radius(H)
-    bb = backbone(potential, x, np.max(np.abs(H), axis=1) if H.size else np.empty(0), tol)
-    Hb = H[np.ix_(bb.keep, bb.keep)]
+    bb = backbone(potential, x, H, ZERO_REL)
+    Hb = H if bb.everything else H[np.ix_(bb.keep, bb.keep)]
     mode = None
     if want_mode:
         lam, vec = eigh(Hb)
         mode = vec[:, 0] if lam.size else None
     else:  # a minimum needs no eigenvectors (eigvalsh is ~2x cheaper)
         lam = eigvalsh(Hb)
+    tol = zero_threshold(lam)
     n_neg = int(np.count_nonzero(lam < -tol))
     n_zero = int(np.count_nonzero(np.abs(lam) <= tol))
     # harmonic data only for an accounted spectrum (as the sparse path, whose log-determinant needs it)
     ln_prod = float(np.sum(np.log(lam[lam > tol]))) if n_zero == bb.n_translations else math.nan
     unstable = float(lam[0]) if n_neg else math.nan
-    reported = np.sort(np.concatenate([lam, np.zeros(bb.n_removed)]))
+    reported = lam if bb.everything else np.sort(np.concatenate([lam, np.zeros(bb.n_removed)]))
     return _Spectrum(reported, n_neg, n_zero, lam.size, tol, mode, ln_prod, unstable, bb)
+
+
+def _largest_magnitude(H) -> float:
+    """max |lambda| of a sparse symmetric H by Lanczos (to 1e-10 relative, as exact as the dense path's)."""
+    if H.shape[0] <= 2:
+        return float(np.max(np.abs(np.linalg.eigvalsh(H.toarray())))) if H.shape[0] else 0.0
+    val = eigsh(H, k=1, which="LM", tol=1e-10, v0=np.ones(H.shape[0]), return_eigenvectors=False)
+    return float(abs(val[0]))
 
 
 def _sparse_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     H = potential.hessian_sparse(x)
     if not np.all(np.isfinite(H.data)):
         return None
-    lam_max = spectral_radius(H)
-    tol = ZERO_REL * lam_max
-    bb = backbone(potential, x, sparse_row_max(H), tol)
-    Hb = H[bb.keep][:, bb.keep]
+    bb = backbone(potential, x, H, ZERO_REL)
+    Hb = H if bb.everything else H[bb.keep][:, bb.keep]
     nb = Hb.shape[0]
     if nb <= LOWEST_REPORTED + 1:  # too small for Lanczos; and dense is cheap there anyway
         return _dense_spectrum(potential, x, want_mode)
+    lam_max = _largest_magnitude(Hb)
+    tol = ZERO_REL * lam_max
     below = ShiftedFactor(Hb, -tol)
     n_neg = below.n_below
     n_zero = ShiftedFactor(Hb, tol).n_below - n_neg
@@ -172,5 +182,5 @@ def verify(potential, x, expected_index: int, grad_tol: float | None = None,
     else:
         status = Status.CONVERGED
         message = f"index {n_neg}, {n_zero} zero modes as expected ({bb.describe()}), max |grad V| = {gmax:.3g}"
-    return Verification(status, message, expected_index, n_neg, n_zero, n_pos, rattler_dof(potential, x), gmax,
+    return Verification(status, message, expected_index, n_neg, n_zero, n_pos, bb.n_rattler_dof, gmax,
                         spec.zero_tol, spec.eigenvalues, mode, spec.ln_prod_eig, spec.unstable_eig)
