@@ -16,8 +16,8 @@ from ..potentials.base import Potential
 
 # Free DOF from which verification, refinement and stiffness use the sparse Hessian and sparse factorisations
 # instead of dense eigendecompositions: the measured crossover (benchmarks/bench_linalg.py, results/linalg.json).
-# 2-D disks, phi = 0.9: at N = 128 (254 DOF) dense verification is faster or level, at N = 256 (510 DOF) sparse
-# is 1.5-3x faster, at N = 1024 23-40x (verify) and 100x (Newton refinement).
+# 2-D disks, phi = 0.9: at N = 128 (254 DOF) dense verification is faster, at N = 256 (510 DOF) sparse is
+# 1.5-3x faster, at N = 1024 18-33x (verify) and 50-100x (Newton refinement), in two runs.
 SPARSE_MIN_FREE_DOF = 500
 
 

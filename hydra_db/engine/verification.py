@@ -53,13 +53,6 @@ def rattler_dof(potential, x: np.ndarray) -> int:
     return int(np.count_nonzero(per_dof[potential.free_index]))
 
 
-def classify(eigenvalues: np.ndarray) -> tuple[int, int, int, float]:
-    tol = zero_threshold(eigenvalues)
-    n_neg = int(np.count_nonzero(eigenvalues < -tol))
-    n_zero = int(np.count_nonzero(np.abs(eigenvalues) <= tol))
-    return n_neg, n_zero, int(eigenvalues.size - n_neg - n_zero), tol
-
-
 @dataclass(frozen=True)
 class _Spectrum:
     eigenvalues: np.ndarray  # what Verification reports
