@@ -84,10 +84,10 @@ class Verification(_ResultMixin):
     # all free-DOF eigenvalues, ascending (dense); above the sparse crossover the lowest few, then max |lambda|
     eigenvalues: np.ndarray
     lowest_mode: np.ndarray | None = None  # unit eigenvector (ndof, 0 on pinned DOF) of the lowest eigenvalue; None for index 0
-    # sum of ln(lambda) over the positive non-zero modes (harmonic prefactor); NaN when the zero modes are not
-    # the expected ones
-    ln_prod_eig: float = float("nan")
-    unstable_eig: float = float("nan")  # the lowest (negative) eigenvalue when there is one, else NaN
+    # sum of ln(lambda) over the positive non-zero modes (harmonic prefactor); None when the zero modes are not
+    # the expected ones (None, not NaN: results carry no NaN)
+    ln_prod_eig: float | None = None
+    unstable_eig: float | None = None  # the lowest (negative) eigenvalue when there is one, else None
 
     @property
     def ok(self) -> bool:

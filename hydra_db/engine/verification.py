@@ -13,7 +13,6 @@ and ln prod(lambda) from the factorisation's log|det|.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,8 +60,8 @@ class _Spectrum:
     n_block: int
     zero_tol: float
     mode: np.ndarray | None  # lowest eigenvector over the block
-    ln_prod_eig: float
-    unstable_eig: float
+    ln_prod_eig: float | None
+    unstable_eig: float | None
     backbone: Backbone
 
 
@@ -88,8 +87,8 @@ def _dense_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     n_neg = int(np.count_nonzero(lam < -tol))
     n_zero = int(np.count_nonzero(np.abs(lam) <= tol))
     # harmonic data only for an accounted spectrum (as the sparse path, whose log-determinant needs it)
-    ln_prod = float(np.sum(np.log(lam[lam > tol]))) if n_zero == bb.n_translations else math.nan
-    unstable = float(lam[0]) if n_neg else math.nan
+    ln_prod = float(np.sum(np.log(lam[lam > tol]))) if n_zero == bb.n_translations else None
+    unstable = float(lam[0]) if n_neg else None
     reported = lam if bb.everything else np.sort(np.concatenate([lam, np.zeros(bb.n_removed)]))
     return _Spectrum(reported, n_neg, n_zero, lam.size, tol, mode, ln_prod, unstable, bb)
 
@@ -121,10 +120,10 @@ def _sparse_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     found_zero = int(np.count_nonzero(np.abs(lam) <= tol))
     if lam.size > n_neg + n_zero and found_zero != n_zero:
         raise SpectralError(f"Lanczos found {found_zero} zero eigenvalues, the inertia counts {n_zero}")
-    ln_prod = math.nan
+    ln_prod = None
     if n_zero == bb.n_translations and n_neg <= lam.size:
         ln_prod = pseudo_logdet(Hb, bb, potential) - float(np.sum(np.log(-lam[:n_neg])))
-    unstable = float(lam[0]) if n_neg else math.nan
+    unstable = float(lam[0]) if n_neg else None
     reported = np.concatenate([np.sort(np.concatenate([lam, np.zeros(bb.n_removed)])), [lam_max]])
     return _Spectrum(reported, n_neg, n_zero, nb, tol, vec[:, 0] if want_mode else None, ln_prod, unstable, bb)
 

@@ -38,8 +38,9 @@ def _agree(pot, x, index, ok=True):
     assert sp.status == dense.status and sp.message == dense.message
     assert (sp.n_negative, sp.n_zero, sp.n_positive) == (dense.n_negative, dense.n_zero, dense.n_positive)
     assert sp.zero_tol == pytest.approx(dense.zero_tol, rel=1e-12)
-    assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10, nan_ok=True)
-    assert np.isnan(dense.ln_prod_eig) == (not ok)  # harmonic data only for an accounted spectrum
+    assert (dense.ln_prod_eig is None) == (sp.ln_prod_eig is None) == (not ok)  # only for an accounted spectrum
+    if ok:
+        assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10)
     np.testing.assert_allclose(sp.eigenvalues[:6], dense.eigenvalues[:6], rtol=1e-9,
                                atol=1e-9 * dense.eigenvalues[-1])
     return dense, sp
