@@ -105,8 +105,12 @@ def test_sparse_verify_with_translations_and_rattler(disks64):
     assert sp.n_zero == 2 and sp.n_rattler_dof == 2 and "2 rattler DOF removed" in sp.message
 
 
-def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64):
-    pot, _, saddle = disks64
+@pytest.mark.parametrize("pinned", [[0], []], ids=["pinned", "translations"])
+def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64, pinned):
+    """Min-mode following with sparse solves lands on the dense P-RFO's saddle; with nothing pinned the block has
+    two exact translation zero modes, which the Levenberg shift of the factorisation keeps finite."""
+    pot0, _, saddle = disks64
+    pot = SoftDisks(pot0.radii, pot0.box, pinned=pinned)
     mode = verify(pot, saddle, 1).lowest_mode
     rng = np.random.default_rng(3)
     kick = rng.normal(size=pot.ndof)
@@ -118,6 +122,7 @@ def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64):
     assert dense.converged and sp.converged, (dense.message, sp.message)
     assert np.linalg.norm(pot.displacement(sp.x, dense.x)) < 1e-9
     assert sp.iterations <= dense.iterations + 3
+    assert verify(pot, sp.x, 1, sparse=True).ok
 
 
 def test_sparse_refine_minimum_and_negative_curvature(disks64):
