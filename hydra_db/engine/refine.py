@@ -1,8 +1,8 @@
 """Second-order refinement on the analytic free-DOF Hessian: P-RFO (dense) or min-mode following (sparse) for
 saddles, Newton for minima.
 
-Below linalg.SPARSE_MIN_FREE_DOF both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an eigendecomposition is tens of
-microseconds), leave zero modes (rattlers, |lambda| below the scale-aware threshold) alone, and control the
+Below linalg.SPARSE_MIN_FREE_DOF both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an
+eigendecomposition is tens of microseconds), leave zero modes (rattlers, |lambda| below the scale-aware threshold) alone, and control the
 step with a trust radius, so a start outside the quadratic region takes short, safe steps instead of the
 bare Newton jumps that ENGINE-NOTES saw land on index-2 points. Above it nothing dense is built: one sparse
 factorisation per Hessian gives the Newton solve and the inertia (negative curvature), shift-invert Lanczos the
@@ -173,9 +173,9 @@ class _SparseBlock:
 
 class _MinModeStep:
     """Sparse min-mode following: a Newton step on H with the curvature of the lowest modes reset, the followed
-    one (most overlap with the previous mode / the tangent) to -|lambda| and every other computed one to
-    +|lambda|, i.e. s = -M^-1 g with M = H + sum_i (c_i - lambda_i) v_i v_i^T, where
-    M^-1 g = H^-1 g + sum_i (1/c_i - 1/lambda_i) (v_i . g) v_i: one sparse solve and a few eigenpairs. (For a
+    one (most overlap with the previous mode / the tangent, among the max(FOLLOW_MODES, n_negative + 1) lowest)
+    to -|lambda| and every other computed one to +|lambda|, i.e. s = -M^-1 g with
+    M = H + sum_i (c_i - lambda_i) v_i v_i^T, where M^-1 g = H^-1 g + sum_i (1/c_i - 1/lambda_i) (v_i . g) v_i: one sparse solve and a few eigenpairs. (For a
     followed mode with lambda > 0 this is M = H - 2 lambda v v^T; a followed mode that is already negative is
     left as it is, since flipping it would step downhill along it.) The factorisation and modes are reused while
     the gradient falls LAZY_GRAD_DROP x per step, as in the dense P-RFO."""

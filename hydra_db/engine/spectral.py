@@ -14,7 +14,6 @@ certifies that they are the lowest ones (lowest_eigenpairs).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -14,6 +14,7 @@ from scipy import sparse
 
 from hydra_db.engine.linalg import SPARSE_MIN_FREE_DOF, eigvalsh, spectral_radius, stiffness
 from hydra_db.potentials.analytic import MullerBrown, Paper2D
+from hydra_db.potentials.softdisks import SoftDisks
 from hydra_db.systems import get_system
 
 # random (unrelaxed) packings: many overlaps of all depths, walls touched, 2-D and 3-D, alpha from 1.5 to 3
@@ -46,13 +47,12 @@ def test_sparse_hessian_equals_dense(kw):
 
 def test_sparse_hessian_with_pinned_particles_drops_their_dof():
     system = get_system("disks", n=30, phi=1.0, seed=2)
-    from hydra_db.potentials.softdisks import SoftDisks
-
     base = system.potential
     pot = SoftDisks(base.radii, base.box, pinned=[0, 7, 29])
     x = np.asarray(system.start, dtype=np.float64).ravel()
     assert pot.nfree == pot.ndof - 6
-    np.testing.assert_allclose(pot.hessian_sparse(x).toarray(), pot.hessian(x), rtol=0, atol=1e-12 * np.abs(pot.hessian(x)).max())
+    H = pot.hessian(x)
+    np.testing.assert_allclose(pot.hessian_sparse(x).toarray(), H, rtol=0, atol=1e-12 * np.abs(H).max())
 
 
 @pytest.mark.parametrize("kw", [CASES[1], CASES[3], CASES[4]], ids=["2d-walls-a2.5", "2d-walls-a3", "3d-periodic-a2"])
