@@ -31,8 +31,10 @@ TRUST_FLOOR_REL = 1e-10
 # A P-RFO or min-mode iteration reuses its last Hessian while the gradient falls at least this factor per step
 # (quadratic convergence: a slightly stale Hessian still contracts there).
 LAZY_GRAD_DROP = 30.0
-# sparse min-mode following: lowest modes computed per iteration, beyond the negative ones
+# sparse min-mode following: lowest modes computed per iteration, beyond the negative ones, and their Lanczos
+# accuracy (an error d in a mode perturbs the step by ~d |g|: the convergence stays fast)
 FOLLOW_MODES = 4
+MODE_REL_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -124,11 +126,16 @@ class _PRFOStep:
     """Dense P-RFO: maximise along the Hessian mode that overlaps most with the followed direction, minimise
     (RFO shift) along all others, zero modes left alone."""
 
-    def __init__(self, potential) -> None:
+    def __init__(self, potential, max_negative: int | None = None) -> None:
         self.hessian = _LazyEigen(potential)
+        self.max_negative = max_negative
+        self.n_negative = 0
 
     def __call__(self, x, gf, gmax, follow):
         lam, V, _ = self.hessian.at(x, gmax)
+        self.n_negative = int(np.count_nonzero(lam < -zero_threshold(lam)))
+        if self.max_negative is not None and self.n_negative > self.max_negative:
+            return None, follow
         F = V.T @ gf
         k = 0 if follow is None else int(np.argmax(np.abs(V.T @ follow)))
         follow = V[:, k] * np.sign(V[:, k] @ follow) if follow is not None else V[:, k]
@@ -160,9 +167,14 @@ class _SparseBlock:
         self.H = H if bb.everything else H[self.keep][:, self.keep]
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
-    def lowest(self, k: int, guess: float | None = None):
-        """The max(k, n_negative + 1) lowest eigenpairs of the block."""
-        lam, V, _ = lowest_eigenpairs(self.H, k, self.zero_tol, self.lam_max, self.shifted, guess)
+    def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None):
+        """The max(k, n_negative + 1) lowest eigenpairs of the block (Lanczos from ``start``, over the free DOF,
+        when given)."""
+        if start is not None:
+            start = start[self.keep]
+            start = start if np.any(start) else None
+        lam, V, _ = lowest_eigenpairs(self.H, k, self.zero_tol, self.lam_max, self.shifted, guess, MODE_REL_TOL,
+                                      start)
         return lam, V
 
     def to_free(self, v: np.ndarray, nfree: int) -> np.ndarray:
@@ -180,17 +192,23 @@ class _MinModeStep:
     left as it is, since flipping it would step downhill along it.) The factorisation and modes are reused while
     the gradient falls LAZY_GRAD_DROP x per step, as in the dense P-RFO."""
 
-    def __init__(self, potential) -> None:
+    def __init__(self, potential, max_negative: int | None = None) -> None:
         self.potential = potential
         self.block = None
         self.previous_gmax = np.inf
         self.guess = None
+        self.max_negative = max_negative
+        self.n_negative = 0
 
     def __call__(self, x, gf, gmax, follow):
         nfree = self.potential.nfree
         if self.block is None or gmax > self.previous_gmax / LAZY_GRAD_DROP:
             self.block = _SparseBlock(self.potential, x)
-            self.lam, self.V = self.block.lowest(FOLLOW_MODES, self.guess)
+            self.n_negative = self.block.shifted.n_below  # exact, before any eigensolve
+            if self.max_negative is not None and self.n_negative > self.max_negative:
+                self.block = None
+                return None, follow
+            self.lam, self.V = self.block.lowest(FOLLOW_MODES, self.guess, follow)
             self.guess = float(self.lam[0])
         self.previous_gmax = gmax
         b, lam, V = self.block, self.lam, self.V
@@ -209,11 +227,14 @@ class _MinModeStep:
 
 
 def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
-                  max_distance: float | None = None, sparse: bool | None = None) -> Refinement:
+                  max_distance: float | None = None, sparse: bool | None = None,
+                  max_negative: int | None = None) -> Refinement:
     """Saddle refinement with mode following until max |grad V| over free DOF <= tol: dense P-RFO (maximise along
     the Hessian mode that overlaps most with ``tangent``, then with the previously followed mode; minimise along
     all others) below the sparse crossover, sparse min-mode following above it (``sparse`` forces either). The
-    step is controlled by a trust radius (start ``trust``, at most ``max_trust``)."""
+    step is controlled by a trust radius (start ``trust``, at most ``max_trust``). ``max_negative``: stop (not
+    converged) at a point with more negative Hessian modes than that, a hand-off too far from an index-1 region
+    (sparse: counted by the inertia before any eigensolve; at N = 4096 such an iteration costs 1-2 s)."""
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
     follow = np.asarray(tangent, dtype=np.float64)[free].copy()
@@ -222,7 +243,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
     use = use_sparse(potential) if sparse is None else bool(sparse)
-    propose = _MinModeStep(potential) if use else _PRFOStep(potential)
+    propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative)
     trust0 = float(trust)
     for it in range(max_iter):
         done = _stop(x, energy, gmax, it, calls, tol)
@@ -232,6 +253,9 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
             step, follow = propose(x, gf, gmax, follow)
         except SpectralError as exc:
             return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}")
+        if step is None:
+            return Refinement(False, x, energy, gmax, it, calls,
+                              f"{propose.n_negative} negative Hessian modes > max_negative = {max_negative}")
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length

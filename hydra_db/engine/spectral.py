@@ -64,15 +64,19 @@ def _start_vector(n: int) -> np.ndarray:
 MAX_SHIFT_TRIES = 60  # doublings of the shift below the lowest eigenvalue: from -zero_tol to -lam_max takes ~30
 
 
-def _nearest(H, k: int, F: ShiftedFactor) -> tuple[np.ndarray, np.ndarray]:
-    """The k eigenpairs of H nearest F's shift (ascending), by shift-invert Lanczos on F's solves."""
-    vals, vecs = eigsh(H, k=k, sigma=F.sigma, which="LM", OPinv=F.operator(), v0=_start_vector(H.shape[0]))
+def _nearest(H, k: int, F: ShiftedFactor, rel_tol: float, start: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The k eigenpairs of H nearest F's shift (ascending), by shift-invert Lanczos on F's solves, to relative
+    accuracy ``rel_tol`` (ARPACK's default, machine precision, cost 300 solves per call at N = 4096 against
+    tens), started from ``start`` (e.g. the mode of the last iteration) when given."""
+    v0 = _start_vector(H.shape[0]) if start is None else np.asarray(start, dtype=np.float64)
+    vals, vecs = eigsh(H, k=k, sigma=F.sigma, which="LM", OPinv=F.operator(), v0=v0, tol=rel_tol)
     order = np.argsort(vals)
     return vals[order], vecs[:, order]
 
 
 def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol: ShiftedFactor,
-                      guess: float | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+                      guess: float | None = None, rel_tol: float = 1e-10,
+                      start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """The k' = max(k, n_negative + 1) lowest eigenpairs of H (ascending) and the exact number n_negative of
     eigenvalues below -zero_tol (the inertia of ``at_zero_tol``, the factor of H + zero_tol I).
 
@@ -80,11 +84,11 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
     inertia says how many there are), the rest of them are the lowest ones above it, so they are the k' lowest
     (certified). Otherwise the shift is moved below the spectrum (from ``guess`` or from twice the distance of
     the furthest one found, doubled until the inertia below the shift is 0) and the k' nearest to it are the
-    k' lowest."""
+    k' lowest. ``rel_tol``: Lanczos accuracy; ``start``: its start vector."""
     n = H.shape[0]
     n_neg = at_zero_tol.n_below
     k = max(1, min(max(k, n_neg + 1), n - 1))
-    vals, vecs = _nearest(H, k, at_zero_tol)
+    vals, vecs = _nearest(H, k, at_zero_tol, rel_tol, start)
     if int(np.count_nonzero(vals < -zero_tol)) == n_neg:
         return vals, vecs, n_neg
     # the missing ones lie further below the shift than every eigenvalue found
@@ -93,7 +97,7 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
     for _ in range(MAX_SHIFT_TRIES):
         G = ShiftedFactor(H, sigma)
         if G.n_below == 0:
-            vals, vecs = _nearest(H, k, G)
+            vals, vecs = _nearest(H, k, G, rel_tol, start)
             if int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k):
                 raise SpectralError(f"Lanczos below the spectrum found {int(np.count_nonzero(vals < -zero_tol))} "
                                     f"eigenvalues below -zero_tol, the inertia counts {n_neg}")

@@ -155,3 +155,16 @@ def test_sparse_verify_equals_dense_in_3d_with_many_negative_modes(boundary):
     if boundary == "walls":
         assert sp.status == ZERO_MODES and sp.n_zero == 3
     assert sp.unstable_eig == pytest.approx(dense.unstable_eig, rel=1e-10)
+
+
+def test_refine_saddle_stops_at_too_many_negative_modes(disks64):
+    """max_negative: a hand-off point with more negative modes than allowed stops at once, dense and sparse."""
+    system = get_system("disks", n=64, phi=0.9, seed=1)
+    pot, x = system.potential, np.asarray(system.start, dtype=np.float64).ravel()  # unrelaxed: many negative
+    n_neg = verify(pot, x, 1).n_negative
+    assert n_neg > 3
+    tangent = np.ones(pot.ndof)
+    for use in (False, True):
+        ref = refine_saddle(pot, x, tangent, 1e-10, 0.01, 0.02, sparse=use, max_negative=3)
+        assert not ref.converged and ref.iterations == 0
+        assert ref.message == f"{n_neg} negative Hessian modes > max_negative = 3"
