@@ -1,10 +1,10 @@
 """Second-order refinement on the analytic free-DOF Hessian: P-RFO (dense) or min-mode following (sparse) for
 saddles, Newton for minima.
 
-Below linalg.SPARSE_MIN_FREE_DOF both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an eigendecomposition is tens of
-microseconds), leave zero modes (rattlers, |lambda| below the scale-aware threshold) alone, and control the
-step with a trust radius, so a start outside the quadratic region takes short, safe steps instead of the
-bare Newton jumps that ENGINE-NOTES saw land on index-2 points. Above it nothing dense is built: one sparse
+Below linalg.SPARSE_MIN_FREE_DOF both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an
+eigendecomposition is tens of microseconds), leave zero modes (rattlers, |lambda| below the scale-aware
+threshold) alone, and control the step with a trust radius, so a start outside the quadratic region takes
+short, safe steps instead of the bare Newton jumps that ENGINE-NOTES saw land on index-2 points. Above it nothing dense is built: one sparse
 factorisation per Hessian gives the Newton solve and the inertia (negative curvature), shift-invert Lanczos the
 few lowest modes (spectral.py), under the same trust-radius control.
 
@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
-from .spectral import ShiftedFactor, SpectralError, backbone, factor_below_spectrum, lowest_eigenpairs, sparse_row_max
+from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs
 from .verification import ZERO_REL, zero_threshold
 
 # The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
@@ -31,8 +31,10 @@ TRUST_FLOOR_REL = 1e-10
 # A P-RFO or min-mode iteration reuses its last Hessian while the gradient falls at least this factor per step
 # (quadratic convergence: a slightly stale Hessian still contracts there).
 LAZY_GRAD_DROP = 30.0
-# sparse min-mode following: lowest modes computed per iteration, beyond the negative ones
+# sparse min-mode following: lowest modes computed per iteration, beyond the negative ones, and their Lanczos
+# accuracy (an error d in a mode perturbs the step by ~d |g|: the convergence stays fast)
 FOLLOW_MODES = 4
+MODE_REL_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -124,11 +126,16 @@ class _PRFOStep:
     """Dense P-RFO: maximise along the Hessian mode that overlaps most with the followed direction, minimise
     (RFO shift) along all others, zero modes left alone."""
 
-    def __init__(self, potential) -> None:
+    def __init__(self, potential, max_negative: int | None = None) -> None:
         self.hessian = _LazyEigen(potential)
+        self.max_negative = max_negative
+        self.n_negative = 0
 
     def __call__(self, x, gf, gmax, follow):
         lam, V, _ = self.hessian.at(x, gmax)
+        self.n_negative = int(np.count_nonzero(lam < -zero_threshold(lam)))
+        if self.max_negative is not None and self.n_negative > self.max_negative:
+            return None, follow
         F = V.T @ gf
         k = 0 if follow is None else int(np.argmax(np.abs(V.T @ follow)))
         follow = V[:, k] * np.sign(V[:, k] @ follow) if follow is not None else V[:, k]
@@ -155,14 +162,20 @@ class _SparseBlock:
         H = potential.hessian_sparse(x)
         self.lam_max = spectral_radius(H)
         self.zero_tol = ZERO_REL * self.lam_max
-        self.keep = backbone(potential, x, sparse_row_max(H), self.zero_tol).keep
-        self.H = H[self.keep][:, self.keep]
+        bb = backbone(potential, x, H, ZERO_REL)
+        self.keep = bb.keep
+        self.H = H if bb.everything else H[self.keep][:, self.keep]
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
-    def lowest(self, k: int, guess: float | None = None):
-        """The max(k, n_negative + 1) lowest eigenpairs of the block."""
-        F, n_neg = factor_below_spectrum(self.H, self.zero_tol, self.lam_max, guess, at_zero_tol=self.shifted)
-        return lowest_eigenpairs(self.H, max(k, n_neg + 1), F)
+    def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None):
+        """The max(k, n_negative + 1) lowest eigenpairs of the block (Lanczos from ``start``, over the free DOF,
+        when given)."""
+        if start is not None:
+            start = start[self.keep]
+            start = start if np.any(start) else None
+        lam, V, _ = lowest_eigenpairs(self.H, k, self.zero_tol, self.lam_max, self.shifted, guess, MODE_REL_TOL,
+                                      start)
+        return lam, V
 
     def to_free(self, v: np.ndarray, nfree: int) -> np.ndarray:
         out = np.zeros(nfree)
@@ -172,24 +185,30 @@ class _SparseBlock:
 
 class _MinModeStep:
     """Sparse min-mode following: a Newton step on H with the curvature of the lowest modes reset, the followed
-    one (most overlap with the previous mode / the tangent) to -|lambda| and every other computed one to
-    +|lambda|, i.e. s = -M^-1 g with M = H + sum_i (c_i - lambda_i) v_i v_i^T, where
-    M^-1 g = H^-1 g + sum_i (1/c_i - 1/lambda_i) (v_i . g) v_i: one sparse solve and a few eigenpairs. (For a
+    one (most overlap with the previous mode / the tangent, among the max(FOLLOW_MODES, n_negative + 1) lowest)
+    to -|lambda| and every other computed one to +|lambda|, i.e. s = -M^-1 g with
+    M = H + sum_i (c_i - lambda_i) v_i v_i^T, where M^-1 g = H^-1 g + sum_i (1/c_i - 1/lambda_i) (v_i . g) v_i: one sparse solve and a few eigenpairs. (For a
     followed mode with lambda > 0 this is M = H - 2 lambda v v^T; a followed mode that is already negative is
     left as it is, since flipping it would step downhill along it.) The factorisation and modes are reused while
     the gradient falls LAZY_GRAD_DROP x per step, as in the dense P-RFO."""
 
-    def __init__(self, potential) -> None:
+    def __init__(self, potential, max_negative: int | None = None) -> None:
         self.potential = potential
         self.block = None
         self.previous_gmax = np.inf
         self.guess = None
+        self.max_negative = max_negative
+        self.n_negative = 0
 
     def __call__(self, x, gf, gmax, follow):
         nfree = self.potential.nfree
         if self.block is None or gmax > self.previous_gmax / LAZY_GRAD_DROP:
             self.block = _SparseBlock(self.potential, x)
-            self.lam, self.V = self.block.lowest(FOLLOW_MODES, self.guess)
+            self.n_negative = self.block.shifted.n_below  # exact, before any eigensolve
+            if self.max_negative is not None and self.n_negative > self.max_negative:
+                self.block = None
+                return None, follow
+            self.lam, self.V = self.block.lowest(FOLLOW_MODES, self.guess, follow)
             self.guess = float(self.lam[0])
         self.previous_gmax = gmax
         b, lam, V = self.block, self.lam, self.V
@@ -208,11 +227,14 @@ class _MinModeStep:
 
 
 def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
-                  max_distance: float | None = None, sparse: bool | None = None) -> Refinement:
+                  max_distance: float | None = None, sparse: bool | None = None,
+                  max_negative: int | None = None) -> Refinement:
     """Saddle refinement with mode following until max |grad V| over free DOF <= tol: dense P-RFO (maximise along
     the Hessian mode that overlaps most with ``tangent``, then with the previously followed mode; minimise along
     all others) below the sparse crossover, sparse min-mode following above it (``sparse`` forces either). The
-    step is controlled by a trust radius (start ``trust``, at most ``max_trust``)."""
+    step is controlled by a trust radius (start ``trust``, at most ``max_trust``). ``max_negative``: stop (not
+    converged) at a point with more negative Hessian modes than that, a hand-off too far from an index-1 region
+    (sparse: counted by the inertia before any eigensolve; at N = 4096 such an iteration costs 1-2 s)."""
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
     follow = np.asarray(tangent, dtype=np.float64)[free].copy()
@@ -221,7 +243,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
     use = use_sparse(potential) if sparse is None else bool(sparse)
-    propose = _MinModeStep(potential) if use else _PRFOStep(potential)
+    propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative)
     trust0 = float(trust)
     for it in range(max_iter):
         done = _stop(x, energy, gmax, it, calls, tol)
@@ -231,6 +253,9 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
             step, follow = propose(x, gf, gmax, follow)
         except SpectralError as exc:
             return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}")
+        if step is None:
+            return Refinement(False, x, energy, gmax, it, calls,
+                              f"{propose.n_negative} negative Hessian modes > max_negative = {max_negative}")
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import sparse
 
 from hydra_db.engine import Status, climb, descend, verify
 from hydra_db.engine.linalg import eigh
 from hydra_db.engine.refine import refine_minimum, refine_saddle
-from hydra_db.engine.spectral import ShiftedFactor, factor_below_spectrum, lowest_eigenpairs
-from hydra_db.engine.verification import ZERO_REL
+from hydra_db.engine.spectral import ShiftedFactor, lowest_eigenpairs
+from hydra_db.engine.verification import ZERO_MODES, ZERO_REL
 from hydra_db.params import HSMParams
 from hydra_db.potentials.softdisks import SoftDisks
 from hydra_db.systems import get_system
@@ -30,13 +31,16 @@ def disks64():
     return pot, res.x, c.saddle
 
 
-def _agree(pot, x, index):
+def _agree(pot, x, index, ok=True):
     dense = verify(pot, x, index, sparse=False)
     sp = verify(pot, x, index, sparse=True)
-    assert dense.ok and sp.ok, (dense.message, sp.message)
+    assert dense.ok == sp.ok == ok, (dense.message, sp.message)
+    assert sp.status == dense.status and sp.message == dense.message
     assert (sp.n_negative, sp.n_zero, sp.n_positive) == (dense.n_negative, dense.n_zero, dense.n_positive)
     assert sp.zero_tol == pytest.approx(dense.zero_tol, rel=1e-12)
-    assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10)
+    assert (dense.ln_prod_eig is None) == (sp.ln_prod_eig is None) == (not ok)  # only for an accounted spectrum
+    if ok:
+        assert sp.ln_prod_eig == pytest.approx(dense.ln_prod_eig, rel=1e-10)
     np.testing.assert_allclose(sp.eigenvalues[:6], dense.eigenvalues[:6], rtol=1e-9,
                                atol=1e-9 * dense.eigenvalues[-1])
     return dense, sp
@@ -57,11 +61,19 @@ def test_lowest_eigenpairs_with_a_certified_shift(disks64):
     H = pot.hessian_sparse(saddle)
     lam, V = eigh(H.toarray())
     tol = ZERO_REL * np.abs(lam).max()
-    F, n_neg = factor_below_spectrum(H, tol, float(np.abs(lam).max()))
-    assert n_neg == 1 and F.sigma < lam[0] and F.n_below == 0
-    got, vec = lowest_eigenpairs(H, 4, F)
+    scale = float(np.abs(lam).max())
+    at_tol = ShiftedFactor(H, -tol)
+    got, vec, n_neg = lowest_eigenpairs(H, 4, tol, scale, at_tol)
+    assert n_neg == 1
     np.testing.assert_allclose(got, lam[:4], rtol=1e-10)
     assert abs(vec[:, 0] @ V[:, 0]) == pytest.approx(1.0, abs=1e-10)
+    # a negative eigenvalue far below the others is not among the few nearest -tol: the shift is moved below
+    # the spectrum (certified by its inertia) and the lowest ones come out all the same
+    shifted = H - 0.5 * scale * sparse.diags(np.where(np.arange(H.shape[0]) == 0, 1.0, 0.0))
+    lam2, V2 = eigh(shifted.toarray())
+    got2, vec2, n2 = lowest_eigenpairs(shifted, 2, tol, scale, ShiftedFactor(shifted, -tol))
+    assert n2 == int(np.count_nonzero(lam2 < -tol)) == 2 and lam2[0] < -10 * abs(lam2[1])
+    np.testing.assert_allclose(got2, lam2[: got2.size], rtol=1e-9)
 
 
 def test_sparse_verify_equals_dense_at_minimum_and_saddle(disks64):
@@ -93,8 +105,12 @@ def test_sparse_verify_with_translations_and_rattler(disks64):
     assert sp.n_zero == 2 and sp.n_rattler_dof == 2 and "2 rattler DOF removed" in sp.message
 
 
-def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64):
-    pot, _, saddle = disks64
+@pytest.mark.parametrize("pinned", [[0], []], ids=["pinned", "translations"])
+def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64, pinned):
+    """Min-mode following with sparse solves lands on the dense P-RFO's saddle; with nothing pinned the block has
+    two exact translation zero modes, which the Levenberg shift of the factorisation keeps finite."""
+    pot0, _, saddle = disks64
+    pot = SoftDisks(pot0.radii, pot0.box, pinned=pinned)
     mode = verify(pot, saddle, 1).lowest_mode
     rng = np.random.default_rng(3)
     kick = rng.normal(size=pot.ndof)
@@ -106,6 +122,7 @@ def test_sparse_refine_saddle_reaches_the_dense_saddle(disks64):
     assert dense.converged and sp.converged, (dense.message, sp.message)
     assert np.linalg.norm(pot.displacement(sp.x, dense.x)) < 1e-9
     assert sp.iterations <= dense.iterations + 3
+    assert verify(pot, sp.x, 1, sparse=True).ok
 
 
 def test_sparse_refine_minimum_and_negative_curvature(disks64):
@@ -123,3 +140,31 @@ def test_sparse_refine_minimum_and_negative_curvature(disks64):
         ref = refine_minimum(pot, saddle, 1e-14, trust=0.1 * FAST.dist_ext, sparse=use)
         assert not ref.converged and ref.message == "negative curvature"
         assert ref.mode.shape == (pot.ndof,) and abs(ref.mode @ ver.lowest_mode) == pytest.approx(1.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("boundary", ["periodic", "walls"])
+def test_sparse_verify_equals_dense_in_3d_with_many_negative_modes(boundary):
+    """An unrelaxed random sphere packing: many negative modes, all counted by the inertia and found. In the
+    walled box a cluster touching no wall along some axes floats: 3 zero modes (its translations) that no
+    rattler explains, which both paths report as ZERO_MODES."""
+    system = get_system("disks", n=60, phi=0.8, dim=3, boundary=boundary, alpha=2.5, seed=2)
+    pot, x = system.potential, np.asarray(system.start, dtype=np.float64).ravel()
+    n_neg = verify(pot, x, 0, sparse=False).n_negative
+    assert n_neg >= 2
+    dense, sp = _agree(pot, x, n_neg, ok=boundary == "periodic")
+    if boundary == "walls":
+        assert sp.status == ZERO_MODES and sp.n_zero == 3
+    assert sp.unstable_eig == pytest.approx(dense.unstable_eig, rel=1e-10)
+
+
+def test_refine_saddle_stops_at_too_many_negative_modes(disks64):
+    """max_negative: a hand-off point with more negative modes than allowed stops at once, dense and sparse."""
+    system = get_system("disks", n=64, phi=0.9, seed=1)
+    pot, x = system.potential, np.asarray(system.start, dtype=np.float64).ravel()  # unrelaxed: many negative
+    n_neg = verify(pot, x, 1).n_negative
+    assert n_neg > 3
+    tangent = np.ones(pot.ndof)
+    for use in (False, True):
+        ref = refine_saddle(pot, x, tangent, 1e-10, 0.01, 0.02, sparse=use, max_negative=3)
+        assert not ref.converged and ref.iterations == 0
+        assert ref.message == f"{n_neg} negative Hessian modes > max_negative = 3"
