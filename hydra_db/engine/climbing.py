@@ -55,6 +55,9 @@ H_CAP_STIFF = 261.0
 # flow time -- the paper's effective step dt * paper_grad_scale = 5e-4 on paper24 is 0.13 / lambda_max there
 STOP_TIME_STIFF = 0.13
 RUNAWAY_LENGTH = 50.0  # both methods: a string longer than this many dist_ext is a runaway
+# a hand-off point with more negative modes than this is not near an index-1 saddle: the refinement stops at
+# once (at N = 4096 the first hand-offs met 8-12 negative modes, and 1-2 s per sparse iteration there)
+HANDOFF_MAX_NEGATIVE = 3
 REFINE_MAX_ITER = 30  # a hand-off that has not converged after this many P-RFO steps started too far away
 # fast: a climb has at most this many integrator steps (or n_step_max if smaller). Every converged fast climb
 # measured took <= 1633 steps (440 climbs of a paper24 exploration, disks 64/256, Hertzian walls); a string
@@ -467,7 +470,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         start = string.X[-1].copy()
         tau = potential.displacement(string.X[-1], string.X[-2])
         ref = refine_saddle(potential, start, tau, refine_gtol, trust=0.05 * params.dist_ext,
-                            max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER)
+                            max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER,
+                            max_negative=HANDOFF_MAX_NEGATIVE)
         iters += ref.iterations
         calls += ref.grad_calls
         t2 = time.perf_counter()

@@ -4,6 +4,9 @@ and sparse Hessians; and where the engine switches from dense to sparse linear a
 numba's ``np.linalg.eigh`` calls LAPACK through scipy's bundled OpenBLAS; numpy's own ``np.linalg.eigh`` goes
 through numpy's multi-threaded OpenBLAS, which on a 46x46 Hessian on this 2-core machine took 3-8x longer
 (600-1500 us against 170 us, measured), the threads contending with the caller for the cores.
+
+Every compiled wrapper here releases the GIL (nogil): a dense eigendecomposition at N = 1024 takes ~1.5 s, and
+the worker's heartbeat thread must keep its lease meanwhile.
 """
 
 from __future__ import annotations
@@ -21,12 +24,12 @@ from ..potentials.base import Potential
 SPARSE_MIN_FREE_DOF = 500
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _eigh(H):
     return np.linalg.eigh(H)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _eigvalsh(H):
     return np.linalg.eigvalsh(H)
 
@@ -46,7 +49,7 @@ def eigvalsh(H: np.ndarray) -> np.ndarray:
     return _eigvalsh(H)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _spectral_radius(H, iterations):
     n = H.shape[0]
     v = np.empty(n)
@@ -64,7 +67,7 @@ def _spectral_radius(H, iterations):
     return est
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _spectral_radius_csr(indptr, indices, data, iterations):
     """_spectral_radius on a CSR matrix: the same start vector and iterations, so dense and sparse agree to
     rounding; O(nnz) per iteration."""
@@ -124,7 +127,7 @@ def stiffness(potential, x) -> float:
     return spectral_radius(free_hessian(potential, x))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _newton_step(H, g):
     """-H^{-1} g on the DOF with a non-zero Hessian row (rattlers without contacts have zero rows and zero
     gradient: left alone), by Cholesky. Returns (step, ok); ok is False when H is not positive definite there."""

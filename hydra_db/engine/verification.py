@@ -30,7 +30,7 @@ from .spectral import Backbone, ShiftedFactor, SpectralError, backbone, lowest_e
 ZERO_REL = 1e-9
 # Status of a point whose number of (near-)zero Hessian modes differs from the rattler DOF plus rigid
 # translations it should have (a plain string until the lead adds it to results.Status).
-ZERO_MODES = "zero_modes"
+ZERO_MODES = Status.ZERO_MODES
 LOWEST_REPORTED = 6  # sparse: eigenvalues computed and reported at least (callers read eigenvalues[:6])
 
 

@@ -24,11 +24,12 @@ the energy difference is *third* order in their distance: writing ``E(b) - E(a)`
 which is far tighter than the ``g tol + 1/2 lambda_max tol^2`` bound for an arbitrary point within ``tol``
 (that one is 0.013 on paper24, so every stored minimum would be a candidate). We take
 
-    w = 1e-4 * tol + 10 * M3 * tol^3 / 12 + 1e-9 * max(1, |E_0|)
+    w = 2.3e-5 F * tol + 10 * M3 * tol^3 / 12 + 1e-9 * max(N epsilon, |E_0|)
 
 with ``M3`` estimated at the run's first minimum as the largest spectral norm of the finite-difference
 Hessian derivative ``(H(x + h u) - H(x - h u)) / 2h`` over 8 seeded random directions ``u`` (``h = tol/10``).
-``1e-4`` bounds the gradient of stored states (``fast`` refines to 1e-10; ``paper`` stops near
+with F = energy_scale / length_scale the force unit (4.37 on paper24, so 2.3e-5 F = 1e-4 there): it bounds the
+gradient of stored states (``fast`` refines to 1e-10 F; ``paper`` stops near
 ``tol_diff / (dt * paper_grad_scale) = 2e-5``), the factor 10 leaves room for states stiffer than the first
 minimum, and the last term is float rounding. On paper24 this gives w = 3.8e-4 (M3 about 450); on paper2d
 1.3e-5. Caveat: for harmonic contacts V''' is singular where a contact opens, so two *distinct* minima within
@@ -60,6 +61,8 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session
 
+from ..engine.linalg import free_hessian, spectral_radius
+from ..engine.scales import force_scale
 from ..identity import CriticalPoint, contact_hash, same_state, strict_identity
 from .arrays import from_bytes, to_bytes
 from .models import Minimum, Saddle
@@ -97,19 +100,22 @@ def third_derivative_bound(potential, x: np.ndarray, h: float, n_directions: int
         u = np.zeros(potential.ndof)
         u[potential.free_index] = rng.normal(size=potential.nfree)
         u /= np.linalg.norm(u)
-        dh = (potential.hessian(x + h * u) - potential.hessian(x - h * u)) / (2.0 * h)
-        best = max(best, float(np.linalg.norm(dh, 2)))
+        # sparse above the crossover (a dense N = 4096 Hessian is 537 MB); power iteration on the difference
+        dh = (free_hessian(potential, x + h * u) - free_hessian(potential, x - h * u)) / (2.0 * h)
+        best = max(best, spectral_radius(dh))
     return best
 
 
-GRADIENT_BOUND = 1e-4  # |grad V| of any stored state (see the module docstring)
+# |grad V| of any stored state, in force units (energy_scale / length_scale; 1e-4 on paper24, module docstring)
+GRADIENT_BOUND_REL = 2.3e-5
 M3_SAFETY = 10.0
 
 
 def energy_window(potential, x_ref: np.ndarray, energy_ref: float, tol: float) -> float:
     """Half-width of the dedup energy window for critical points within ``tol`` (module docstring)."""
     m3 = third_derivative_bound(potential, x_ref, tol / 10.0)
-    return GRADIENT_BOUND * tol + M3_SAFETY * m3 * tol**3 / 12.0 + 1e-9 * max(1.0, abs(float(energy_ref)))
+    rounding = 1e-9 * max(potential.n_particles * float(potential.energy_scale), abs(float(energy_ref)))
+    return GRADIENT_BOUND_REL * force_scale(potential) * tol + M3_SAFETY * m3 * tol**3 / 12.0 + rounding
 
 
 def content_key(coords: np.ndarray) -> int:
