@@ -1,25 +1,34 @@
-"""Side by side with pele (the closest peer) on paper24: cost per saddle that is linked to the start minimum.
+"""Side by side with pele (the closest peer): cost per verified saddle that is linked to the start minimum, on
+paper24 and on periodic harmonic disks at N = 64 and N = 256 (phi = 0.9, system seed 0).
 
-    /work/venv/bin/python -m benchmarks.bench_pele [--quick]      # finds a Python that can import pele
+    /work/venv/bin/python -m benchmarks.bench_pele [--quick] [--systems paper24,disks64,disks256]
 
 pele (``pip install pele``; ``bench`` extra of pyproject.toml) is never a dependency of hydra-db. It lives in
-its own environment (default ``/work/pele-venv``; set ``HYDRA_PELE_PYTHON`` to another interpreter), so this
-module starts that interpreter as a subprocess with this checkout on PYTHONPATH and runs ``--child`` there.
-When no interpreter can import pele, the result is ``{"status": "pele not installed"}``.
+its own environment (default ``/work/pele-venv``, which also needs numba; set ``HYDRA_PELE_PYTHON`` to another
+interpreter), so this module starts that interpreter as a subprocess per system, with this checkout on
+PYTHONPATH, and runs ``--child SYSTEM`` there. When no interpreter can import pele, the result is
+``{"status": "pele not installed"}``.
 
-In the child, for string i = 0..n-1 with seed ``string_seed(0, i)``:
+Per system: the start is descended to a verified minimum x_min; the parameters are Table 1 in the system's
+units (``HSMParams.for_system(potential, method="fast")``). For string i with seed ``string_seed(0, i)``:
 
-1. hydra-db: ``climb(paper24, x_min, HSMParams(method="fast"), seed)`` -- extension, climb, refinement, Hessian
-   verification and the link check (one descent from the saddle towards x_min).
-2. pele: ``pele.transition_states.findTransitionState`` (hybrid eigenvector following) from the *same* perturbed
-   minimum, the end of the string's initial extension (``hydra_db.engine.extension_end`` with the same seed),
-   on the same potential: a ``pele.potentials.BasePotential`` over the 46 free DOF whose ``getEnergyGradient``
-   calls hydra-db's numba kernel (so the kernels are identical and only the search differs). Then the Hessian
-   index of the TS (``hydra_db.engine.verify``), and pele's ``minima_from_ts`` (push off both ways along the TS
-   eigenvector, pele's L-BFGS quench); linked = one side comes back within tol_min (0.01) of x_min.
+1. hydra-db: ``climb(potential, x_min, params, seed)`` -- extension, climb, refinement, Hessian verification
+   and the link check (one descent from the saddle towards x_min).
+2. pele: ``pele.transition_states.findTransitionState`` (hybrid eigenvector following) from the *same*
+   perturbed minimum, the end of the string's initial extension (``hydra_db.engine.extension_end`` with the
+   same seed), on the same potential: a ``pele.potentials.BasePotential`` over the free DOF whose
+   ``getEnergyGradient`` calls hydra-db's numba kernel (the kernels are identical; only the search differs).
+   Then the Hessian index of the TS (``hydra_db.engine.verify``) and pele's ``minima_from_ts`` (push off both
+   ways along the TS eigenvector, pele's L-BFGS quench); linked = one side comes back within tol_min of x_min.
 
-Both are timed in the same process, interleaved string by string. Counted per method: wall seconds and
-gradient calls per verified (index 1) saddle that is linked to x_min; fraction found; distance of each linked
+pele's own defaults are lengths and gradients tuned for unit-sized particles; they are read in the system's
+units exactly as ``HSMParams.for_system`` reads Table 1 (lengths x length_scale / TABLE1_LENGTH_UNIT,
+gradients / that ratio, energies x energy_scale), so on paper24 they are pele's defaults unchanged.
+
+The strings run interleaved (hydra-db, pele, hydra-db, pele, ...) in one process, and the whole set is
+repeated; a repeat gives one time per linked saddle per method (its wall time over its linked saddles) and one
+pele/hydra-db ratio. Reported per system: the median and spread of those over repeats (``spread``,
+``ratio_spread``), the linked fraction, gradient calls per linked saddle, and the distance of each linked
 saddle to its Newton-polished twin.
 """
 
@@ -36,8 +45,18 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_PELE_PYTHON = "/work/pele-venv/bin/python"
-# pele's TS tolerance is an RMS gradient; 1e-4 is its default, 1e-8 is comparable to hydra-db's refine_tol
-PELE_SETTINGS = {"pele_default": {"tol": 1e-4, "nsteps": 1000}, "pele_tight": {"tol": 1e-8, "nsteps": 1000}}
+SEED = 0
+# label in benchmarks.common.SYSTEMS: (strings, repeats); one hydra-db string takes ~0.02 s, ~0.3 s, ~9 s here
+PLAN = {"paper24": (24, 3), "disks64": (12, 3), "disks256": (6, 2)}
+QUICK_PLAN = {"paper24": (4, 2), "disks64": (2, 1), "disks256": (1, 1)}
+# pele's findTransitionState tolerance is an RMS gradient: 1e-4 is its default; "tight" is hydra-db's own
+# refinement tolerance (HSMParams.refine_tol force units). Runs only on the systems listed (time budget).
+PELE_SETTINGS = {"pele_default": {"tol": 1e-4, "nsteps": 1000, "systems": ("paper24", "disks64", "disks256")},
+                 "pele_tight": {"tol": None, "nsteps": 1000, "systems": ("paper24",)}}
+# pele's defaults (findTransitionState, minima_from_ts, LBFGS) that carry units: length, gradient or energy
+PELE_LENGTHS = {"max_uphill_step": 0.5, "max_uphill_step_initial": 0.2, "stepmin": 0.01, "maxstep": 0.1}
+PELE_ENERGIES = {"maxErise": 1e-4}
+QUENCH_TOL = 1e-8  # RMS gradient of pele's quench from the TS, in force units: far below what decides the basin
 
 
 def pele_python() -> str | None:
@@ -55,9 +74,28 @@ def pele_python() -> str | None:
     return None
 
 
-def run(quick: bool = False, out_dir=None, timeout_s: float = 1800.0) -> dict:
-    """Run the comparison in pele's interpreter; write pele.json; return its result (or the reason it did not run)."""
-    from .common import ROOT, log, write_json
+def _run_child(exe: str, label: str, quick: bool, timeout_s: float) -> dict:
+    """One system in pele's interpreter (its own process); a failure is a status in the result."""
+    from .common import ROOT, log
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [exe, "-m", "benchmarks.bench_pele", "--child", label] + (["--quick"] if quick else [])
+    log(f"[pele] {' '.join(cmd)}")
+    try:
+        proc = subprocess.run(cmd, cwd=str(ROOT), env=env, stdout=subprocess.PIPE, stderr=None, text=True,
+                              timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"system": label, "status": "timeout", "message": f"child did not finish in {timeout_s:.0f} s"}
+    if proc.returncode != 0:
+        return {"system": label, "status": "failed", "message": f"child exited {proc.returncode}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run(quick: bool = False, out_dir=None, systems=None, timeout_s: float = 900.0) -> dict:
+    """Run the comparison in pele's interpreter, one child per system; write pele.json; return its result (or
+    the reason it did not run)."""
+    from .common import write_json
 
     exe = pele_python()
     if exe is None:
@@ -65,29 +103,40 @@ def run(quick: bool = False, out_dir=None, timeout_s: float = 1800.0) -> dict:
                   "message": "no Python that can import pele (set HYDRA_PELE_PYTHON or pip install pele in a venv)"}
         write_json(result, "pele.json", out_dir)
         return result
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [exe, "-m", "benchmarks.bench_pele", "--child"] + (["--quick"] if quick else [])
-    log(f"[pele] {' '.join(cmd)}")
-    try:
-        proc = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        result = {"benchmark": "pele", "status": "timeout", "message": f"child did not finish in {timeout_s:.0f} s"}
-        write_json(result, "pele.json", out_dir)
-        return result
-    if proc.returncode != 0:
-        result = {"benchmark": "pele", "status": "failed", "message": proc.stderr[-4000:]}
-        write_json(result, "pele.json", out_dir)
-        return result
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
-    result["pele_python"] = exe
+    labels = list(systems or PLAN)
+    per_system = {label: _run_child(exe, label, quick, timeout_s) for label in labels}
+    ok = all(r.get("status") == "ok" for r in per_system.values())
+    result = {"benchmark": "pele", "status": "ok" if ok else "partial", "quick": quick, "pele_python": exe,
+              "seed": SEED, "systems": per_system}
     write_json(result, "pele.json", out_dir)
     return result
 
 
 # -- the child: runs in pele's interpreter ----------------------------------------------------------------
+def _units(potential) -> dict:
+    """Factors that read pele's defaults in the system's units (as HSMParams.for_system reads Table 1)."""
+    from hydra_db.params import TABLE1_LENGTH_UNIT
+
+    length = float(potential.length_scale) / TABLE1_LENGTH_UNIT
+    energy = float(potential.energy_scale)
+    return {"length": length, "energy": energy, "force": energy / length}
+
+
+def _pele_options(potential, setting: dict, params) -> dict:
+    """findTransitionState / minima_from_ts / quench options of one pele setting, in the system's units."""
+    from hydra_db.engine.scales import force_scale, gradient_tolerance
+
+    u = _units(potential)
+    lengths = {k: v * u["length"] for k, v in PELE_LENGTHS.items()}
+    tol = setting["tol"] * u["force"] if setting["tol"] is not None else gradient_tolerance(potential, params)
+    return {"tol": tol, "nsteps": setting["nsteps"], "max_uphill_step": lengths["max_uphill_step"],
+            "max_uphill_step_initial": lengths["max_uphill_step_initial"], "stepmin": lengths["stepmin"],
+            "maxstep": lengths["maxstep"], "maxErise": PELE_ENERGIES["maxErise"] * u["energy"],
+            "quench_tol": QUENCH_TOL * force_scale(potential)}
+
+
 def _pele_potential(potential, x_min):
-    """paper24 for pele: a BasePotential over the free DOF calling hydra-db's numba kernel (counts its calls)."""
+    """The system for pele: a BasePotential over the free DOF calling hydra-db's numba kernel (counts its calls)."""
     from pele.potentials import BasePotential
 
     fn, args = potential.numba_kernel()
@@ -120,7 +169,7 @@ def _pele_potential(potential, x_min):
     return FreeDofPotential()
 
 
-def _pele_search(potential, pot, x_min, x_end, setting: dict, seed: int, tol_min: float) -> dict:
+def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: float):
     from pele.optimize import mylbfgs
     from pele.transition_states import findTransitionState
     from pele.transition_states._tstools import minima_from_ts
@@ -132,26 +181,33 @@ def _pele_search(potential, pot, x_min, x_end, setting: dict, seed: int, tol_min
     free = potential.free_index
     pot.calls = 0
     t0 = time.perf_counter()
-    ts = findTransitionState(np.array(x_end[free]), pot, tol=setting["tol"], nsteps=setting["nsteps"],
+    ts = findTransitionState(np.array(x_end[free]), pot, tol=opts["tol"], nsteps=opts["nsteps"],
+                             max_uphill_step=opts["max_uphill_step"],
+                             max_uphill_step_initial=opts["max_uphill_step_initial"],
+                             tangentSpaceQuenchParams={"maxstep": opts["maxstep"]},
                              orthogZeroEigs=None, verbosity=0, iprint=-1, index_seed=seed)
     x_ts = pot.full(ts.coords)
     ver = verify(potential, x_ts, 1)
     linked = False
     dist = None
     if ts.success and ver.ok:
-        m1, m2 = minima_from_ts(pot, ts.coords, n=ts.eigenvec, quench=lambda c: mylbfgs(c, pot, tol=1e-8, nsteps=10000))
+        def quench(c):
+            return mylbfgs(c, pot, tol=opts["quench_tol"], nsteps=10000, maxstep=opts["maxstep"],
+                           maxErise=opts["maxErise"])
+
+        m1, m2 = minima_from_ts(pot, ts.coords, n=ts.eigenvec, quench=quench, stepmin=opts["stepmin"])
         dist = min(state_gap(potential, pot.full(m.coords), x_min) for m in (m1, m2))
         linked = dist <= tol_min
     wall = time.perf_counter() - t0
-    row = {"seed": seed, "ts_success": bool(ts.success), "n_negative": ver.n_negative, "verified": bool(ts.success and ver.ok),
-           "linked": bool(linked), "link_distance": dist, "wall_s": wall, "grad_calls": pot.calls,
-           "energy": float(ts.energy), "grad_max": ver.grad_max}
+    row = {"seed": seed, "ts_success": bool(ts.success), "n_negative": ver.n_negative,
+           "verified": bool(ts.success and ver.ok), "linked": bool(linked), "link_distance": dist, "wall_s": wall,
+           "grad_calls": pot.calls, "energy": float(ts.energy), "grad_max": ver.grad_max}
     if linked:
         row["error"] = saddle_error(potential, x_ts, row["energy"], ver.grad_max)
     return row, (x_ts if linked else None)
 
 
-def _ours(potential, x_min, params, seed: int) -> tuple[dict, np.ndarray | None]:
+def _ours(potential, x_min, params, seed: int):
     from hydra_db.engine import climb
 
     from .common import saddle_error
@@ -159,114 +215,169 @@ def _ours(potential, x_min, params, seed: int) -> tuple[dict, np.ndarray | None]
     t0 = time.perf_counter()
     c = climb(potential, x_min, params, seed)
     wall = time.perf_counter() - t0
-    row = {"seed": seed, "status": c.status, "verified": c.n_negative == 1, "linked": bool(c.linked),
-           "success": bool(c.success), "wall_s": wall, "grad_calls": c.grad_calls, "energy": c.energy,
-           "grad_max": c.grad_max}
+    row = {"seed": seed, "status": c.status, "verified": c.n_negative == 1, "linked": bool(c.success),
+           "wall_s": wall, "grad_calls": c.grad_calls, "energy": c.energy, "grad_max": c.grad_max}
     if c.success:
         row["error"] = saddle_error(potential, c.saddle, c.energy, c.grad_max)
     return row, (c.saddle.copy() if c.success else None)
 
 
-def _summary(rows: list[dict], saddles: list, potential, tol: float) -> dict:
+def _per_repeat(rows: list[dict]) -> dict:
+    """One repeat of one method: wall seconds and gradient calls per verified linked saddle."""
+    n_linked = sum(r["linked"] and r["verified"] for r in rows)
+    wall = sum(r["wall_s"] for r in rows)
+    calls = sum(r["grad_calls"] for r in rows)
+    return {"n": len(rows), "n_verified": sum(r["verified"] for r in rows), "n_linked": n_linked, "wall_s": wall,
+            "s_per_linked_saddle": wall / n_linked if n_linked else None,
+            "grad_calls_per_linked_saddle": calls / n_linked if n_linked else None}
+
+
+def _summary(repeats: list[list[dict]], saddles: list, potential, tol: float) -> dict:
+    """A method over all repeats: per-repeat figures, their spread, and (first repeat) saddle quality."""
     from .common import spread, state_gap
 
-    ok = [r for r in rows if r["linked"] and r["verified"]]
+    per = [_per_repeat(rows) for rows in repeats]
+    first = repeats[0]
+    ok = [r for r in first if r["linked"] and r["verified"]]
     unique: list = []
     for s in saddles:
         if s is not None and not any(state_gap(potential, s, u) <= tol for u in unique):
             unique.append(s)
-    wall = sum(r["wall_s"] for r in rows)
-    calls = sum(r["grad_calls"] for r in rows)
-    succ_wall = [r["wall_s"] for r in ok]
-    fail_wall = [r["wall_s"] for r in rows if r not in ok]
     return {
-        "n": len(rows), "n_verified": sum(r["verified"] for r in rows), "n_linked": len(ok), "n_unique_linked": len(unique),
-        "s_per_linked_saddle": wall / len(ok) if ok else None,
-        "grad_calls_per_linked_saddle": calls / len(ok) if ok else None,
-        "s_per_search": spread([r["wall_s"] for r in rows]),
-        "s_success": spread(succ_wall), "s_failure": spread(fail_wall),
+        "per_repeat": per,
+        "n": per[0]["n"], "n_verified": per[0]["n_verified"], "n_linked": per[0]["n_linked"],
+        "linked_fraction": per[0]["n_linked"] / per[0]["n"] if per[0]["n"] else None,
+        "linked_counts_over_repeats": [p["n_linked"] for p in per],
+        "n_unique_linked": len(unique),
+        "s_per_linked_saddle": spread([p["s_per_linked_saddle"] for p in per]),
+        "grad_calls_per_linked_saddle": spread([p["grad_calls_per_linked_saddle"] for p in per]),
+        "s_per_search": spread([r["wall_s"] for rows in repeats for r in rows]),
+        "s_success": spread([r["wall_s"] for rows in repeats for r in rows if r["linked"] and r["verified"]]),
+        "s_failure": spread([r["wall_s"] for rows in repeats for r in rows if not (r["linked"] and r["verified"])]),
         "distance_to_polished": spread([r["error"]["distance"] for r in ok if r["error"]["distance"] is not None]),
         "grad_max": spread([r["grad_max"] for r in ok]),
     }
 
 
-def child(quick: bool) -> dict:
-    import pele
+def _prepared(label: str, params):
+    """The system of ``label`` with its start descended (``fast``, Table 1 in its units) to a verified minimum."""
+    from hydra_db.engine import descend
+    from hydra_db.systems import get_system
+
+    from .common import SYSTEMS
+
+    name, options = SYSTEMS[label]
+    system = get_system(name, **options)
+    m = descend(system.potential, system.start, params)
+    if not m.success:
+        raise RuntimeError(f"benchmark system {label}: descent of the start gave {m.status}: {m.message}")
+    return system, m.x
+
+
+def child(label: str, quick: bool) -> dict:
+    from importlib.metadata import version
 
     from hydra_db.engine import extension_end, string_seed
     from hydra_db.params import HSMParams
+    from hydra_db.systems import get_system
 
-    from .common import machine_info, prepared, ratio_spread
+    from .common import SYSTEMS, machine_info, ratio_spread
 
-    n = 6 if quick else 24
-    bench = prepared("paper24")
-    potential, x_min = bench.system.potential, bench.x_min
-    params = HSMParams(method="fast")
+    n_strings, n_repeats = (QUICK_PLAN if quick else PLAN)[label]
+    name, options = SYSTEMS[label]
+    params = HSMParams.for_system(get_system(name, **options).potential, method="fast")
+    system, x_min = _prepared(label, params)
+    potential = system.potential
     pot = _pele_potential(potential, x_min)
-    settings = {"pele_default": PELE_SETTINGS["pele_default"]} if quick else PELE_SETTINGS
-    # warm: numba loads, pele imports
-    _ours(potential, x_min, params, string_seed(0, 0))
-    _pele_search(potential, pot, x_min, extension_end(potential, x_min, params, np.random.default_rng(string_seed(0, 0))),
-                 {"tol": 1e-3, "nsteps": 20}, 0, params.tol_min)
-    rows = {"hydra_fast": [], **{k: [] for k in settings}}
-    saddles = {k: [] for k in rows}
-    for i in range(n):
-        seed = string_seed(0, i)
-        row, s = _ours(potential, x_min, params, seed)
-        rows["hydra_fast"].append(row)
-        saddles["hydra_fast"].append(s)
-        x_end = extension_end(potential, x_min, params, np.random.default_rng(seed))
-        for name, setting in settings.items():
-            row, s = _pele_search(potential, pot, x_min, x_end, setting, seed, params.tol_min)
-            rows[name].append(row)
-            saddles[name].append(s)
-        print(f"[pele child] string {i}", file=sys.stderr, flush=True)
-    summary = {k: _summary(rows[k], saddles[k], potential, params.tol_sad) for k in rows}
+    settings = {k: s for k, s in PELE_SETTINGS.items() if label in s["systems"]}
+    opts = {k: _pele_options(potential, s, params) for k, s in settings.items()}
+    seeds = [string_seed(SEED, i) for i in range(n_strings)]
+    # warm: numba loads the kernel's loops, pele imports
+    _ours(potential, x_min, params, seeds[0])
+    warm = dict(next(iter(opts.values())), nsteps=20)
+    _pele_search(potential, pot, x_min, extension_end(potential, x_min, params, np.random.default_rng(seeds[0])),
+                 warm, 0, params.tol_min)
+    methods = ["hydra_fast", *settings]
+    runs = {k: [] for k in methods}
+    saddles = {k: [] for k in methods}
+    for rep in range(n_repeats):
+        rows = {k: [] for k in methods}
+        for i, seed in enumerate(seeds):
+            x_end = extension_end(potential, x_min, params, np.random.default_rng(seed))
+            # alternate which goes first, so that a noisy neighbour does not favour one
+            for k in (methods if (rep + i) % 2 == 0 else reversed(methods)):
+                if k == "hydra_fast":
+                    row, s = _ours(potential, x_min, params, seed)
+                else:
+                    row, s = _pele_search(potential, pot, x_min, x_end, opts[k], seed, params.tol_min)
+                rows[k].append(row)
+                if rep == 0:
+                    saddles[k].append(s)
+        for k in methods:
+            runs[k].append(rows[k])
+        print(f"[pele child] {label} repeat {rep}: " + ", ".join(
+            f"{k} {sum(r['linked'] and r['verified'] for r in rows[k])}/{len(rows[k])} linked" for k in methods),
+            file=sys.stderr, flush=True)
+    summary = {k: _summary(runs[k], saddles[k], potential, params.tol_sad) for k in methods}
     ratios = {}
-    for name in settings:
-        ratios[name] = {
-            "per_linked_saddle_pele_over_fast": (summary[name]["s_per_linked_saddle"] / summary["hydra_fast"]["s_per_linked_saddle"]
-                                                 if summary[name]["s_per_linked_saddle"] and summary["hydra_fast"]["s_per_linked_saddle"] else None),
-            "grad_calls_per_linked_saddle_pele_over_fast": (
-                summary[name]["grad_calls_per_linked_saddle"] / summary["hydra_fast"]["grad_calls_per_linked_saddle"]
-                if summary[name]["grad_calls_per_linked_saddle"] and summary["hydra_fast"]["grad_calls_per_linked_saddle"] else None),
-            "per_search_pele_over_fast": ratio_spread([r["wall_s"] for r in rows[name]], [r["wall_s"] for r in rows["hydra_fast"]]),
+    for k in settings:
+        pele_rep, ours_rep = summary[k]["per_repeat"], summary["hydra_fast"]["per_repeat"]
+        ratios[k] = {
+            "per_linked_saddle_pele_over_hydra": ratio_spread([p["s_per_linked_saddle"] for p in pele_rep],
+                                                              [p["s_per_linked_saddle"] for p in ours_rep]),
+            "grad_calls_per_linked_saddle_pele_over_hydra": ratio_spread(
+                [p["grad_calls_per_linked_saddle"] for p in pele_rep],
+                [p["grad_calls_per_linked_saddle"] for p in ours_rep]),
+            "per_search_pele_over_hydra": ratio_spread([r["wall_s"] for rows in runs[k] for r in rows],
+                                                       [r["wall_s"] for rows in runs["hydra_fast"] for r in rows]),
         }
-    return {"benchmark": "pele", "status": "ok", "quick": quick, "pele_version": getattr(pele, "__version__", "unknown"),
-            "child_machine": machine_info(), "settings": settings, "summary": summary, "ratios": ratios, "rows": rows}
+    return {"system": label, "status": "ok", "quick": quick, "pele_version": version("pele"),
+            "n_particles": potential.n_particles, "n_free_dof": int(potential.free_index.size),
+            "strings": n_strings, "repeats": n_repeats, "params": params.to_dict(),
+            "pele_settings": opts, "child_machine": machine_info(), "summary": summary, "ratios": ratios,
+            "rows_first_repeat": {k: runs[k][0] for k in methods}}
 
 
 def table(result: dict) -> str:
     from .common import fmt, markdown_table
 
-    if result.get("status") != "ok":
+    if result.get("status") not in ("ok", "partial"):
         return f"pele: {result.get('status')} ({result.get('message', '')[:200]})"
-    head = ["method", "searches", "verified", "linked", "unique linked", "s per linked saddle", "grad calls per linked saddle",
-            "median s success", "median s failure", "dist to polished (med)"]
-    rows = [[k, s["n"], s["n_verified"], s["n_linked"], s["n_unique_linked"], s["s_per_linked_saddle"],
-             s["grad_calls_per_linked_saddle"], s["s_success"]["median"], s["s_failure"]["median"],
-             s["distance_to_polished"]["median"]] for k, s in result["summary"].items()]
-    text = markdown_table(head, rows)
-    for name, r in result["ratios"].items():
-        p = r["per_search_pele_over_fast"]
-        text += (f"\n\n{name} / hydra fast: per linked saddle {fmt(r['per_linked_saddle_pele_over_fast'])} (wall), "
-                 f"{fmt(r['grad_calls_per_linked_saddle_pele_over_fast'])} (gradient calls); per search, same start: median "
-                 f"{fmt(p['median'])}, IQR {fmt(p['q1'])}-{fmt(p['q3'])}, min-max {fmt(p['min'])}-{fmt(p['max'])}.")
-    return text
+    head = ["system", "method", "repeats", "linked", "unique linked", "s per linked saddle (median, min-max)",
+            "grad calls per linked saddle", "pele / hydra per linked saddle (median, min-max)"]
+    rows = []
+    notes = []
+    for label, res in result["systems"].items():
+        if res.get("status") != "ok":
+            notes.append(f"{label}: {res.get('status')} ({res.get('message', '')[:200]})")
+            continue
+        for k, s in res["summary"].items():
+            t = s["s_per_linked_saddle"]
+            r = res["ratios"].get(k, {}).get("per_linked_saddle_pele_over_hydra")
+            rows.append([label, k, res["repeats"], f"{s['n_linked']}/{s['n']}", s["n_unique_linked"],
+                         f"{fmt(t['median'])} ({fmt(t['min'])}-{fmt(t['max'])})",
+                         s["grad_calls_per_linked_saddle"]["median"],
+                         f"{fmt(r['median'])} ({fmt(r['min'])}-{fmt(r['max'])})" if r else "-"])
+    return "\n".join([markdown_table(head, rows), *notes])
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=None)
-    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--systems", default=None, help=f"comma-separated subset of {','.join(PLAN)}")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         from .common import _jsonable
 
-        print(json.dumps(_jsonable(child(args.quick)), allow_nan=False))
+        print(json.dumps(_jsonable(child(args.child, args.quick)), allow_nan=False))
         return 0
-    print(table(run(quick=args.quick, out_dir=args.out)))
+    systems = args.systems.split(",") if args.systems else None
+    unknown = sorted(set(systems or ()) - set(PLAN))
+    if unknown:
+        parser.error(f"unknown system(s) {unknown}; allowed: {sorted(PLAN)}")
+    print(table(run(quick=args.quick, out_dir=args.out, systems=systems)))
     return 0
 
 
