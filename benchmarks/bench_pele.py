@@ -18,8 +18,12 @@ units (``HSMParams.for_system(potential, method="fast")``). For string i with se
    perturbed minimum, the end of the string's initial extension (``hydra_db.engine.extension_end`` with the
    same seed), on the same potential: a ``pele.potentials.BasePotential`` over the free DOF whose
    ``getEnergyGradient`` calls hydra-db's numba kernel (the kernels are identical; only the search differs).
-   Then the Hessian index of the TS (``hydra_db.engine.verify``) and pele's ``minima_from_ts`` (push off both
-   ways along the TS eigenvector, pele's L-BFGS quench); linked = one side comes back within tol_min of x_min.
+   The TS is judged as hydra-db's saddles are: converged (RMS gradient <= pele's tol) and index 1 by the
+   Hessian (``hydra_db.engine.verify``). pele's own verdict, ``ts.success``, adds an iterative transverse
+   screen that at N = 256 gives up on most index-1 points ("could not complete transverse stability screen");
+   it is kept beside (``n_linked_and_pele_success``). Then pele's ``minima_from_ts`` (push off both ways along
+   the TS eigenvector, pele's L-BFGS quench); linked = one side comes back within tol_min of x_min. pele's
+   first eigenvector guess comes from numpy's global generator, seeded with the string's seed.
 
 pele's own defaults are lengths and gradients tuned for unit-sized particles; they are read in the system's
 units exactly as ``HSMParams.for_system`` reads Table 1 (lengths x length_scale / TABLE1_LENGTH_UNIT,
@@ -180,6 +184,7 @@ def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: f
 
     free = potential.free_index
     pot.calls = 0
+    np.random.seed(seed)  # pele draws its first eigenvector guess from numpy's global generator
     t0 = time.perf_counter()
     ts = findTransitionState(np.array(x_end[free]), pot, tol=opts["tol"], nsteps=opts["nsteps"],
                              max_uphill_step=opts["max_uphill_step"],
@@ -190,7 +195,10 @@ def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: f
     ver = verify(potential, x_ts, 1)
     linked = False
     dist = None
-    if ts.success and ver.ok:
+    # judged as hydra-db's saddles are: converged (pele's RMS tolerance) and index 1 by the Hessian; pele's own
+    # verdict (ts.success, which adds its iterative transverse screen) is kept beside it
+    converged = bool(ts.rms <= opts["tol"])
+    if converged and ver.ok:
         def quench(c):
             return mylbfgs(c, pot, tol=opts["quench_tol"], nsteps=10000, maxstep=opts["maxstep"],
                            maxErise=opts["maxErise"])
@@ -199,9 +207,10 @@ def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: f
         dist = min(state_gap(potential, pot.full(m.coords), x_min) for m in (m1, m2))
         linked = dist <= tol_min
     wall = time.perf_counter() - t0
-    row = {"seed": seed, "ts_success": bool(ts.success), "n_negative": ver.n_negative,
-           "verified": bool(ts.success and ver.ok), "linked": bool(linked), "link_distance": dist, "wall_s": wall,
-           "grad_calls": pot.calls, "energy": float(ts.energy), "grad_max": ver.grad_max}
+    row = {"seed": seed, "ts_success": bool(ts.success), "message": "; ".join(map(str, ts.message))[:160],
+           "rms": float(ts.rms), "n_negative": ver.n_negative, "verified": bool(converged and ver.ok),
+           "linked": bool(linked), "link_distance": dist, "wall_s": wall, "grad_calls": pot.calls,
+           "energy": float(ts.energy), "grad_max": ver.grad_max}
     if linked:
         row["error"] = saddle_error(potential, x_ts, row["energy"], ver.grad_max)
     return row, (x_ts if linked else None)
@@ -248,6 +257,9 @@ def _summary(repeats: list[list[dict]], saddles: list, potential, tol: float) ->
         "n": per[0]["n"], "n_verified": per[0]["n_verified"], "n_linked": per[0]["n_linked"],
         "linked_fraction": per[0]["n_linked"] / per[0]["n"] if per[0]["n"] else None,
         "linked_counts_over_repeats": [p["n_linked"] for p in per],
+        # pele only: linked saddles that pele itself also accepted (ts.success)
+        "n_linked_and_pele_success": sum(bool(r["linked"] and r["verified"] and r.get("ts_success", True))
+                                         for r in first),
         "n_unique_linked": len(unique),
         "s_per_linked_saddle": spread([p["s_per_linked_saddle"] for p in per]),
         "grad_calls_per_linked_saddle": spread([p["grad_calls_per_linked_saddle"] for p in per]),
@@ -354,7 +366,8 @@ def table(result: dict) -> str:
         for k, s in res["summary"].items():
             t = s["s_per_linked_saddle"]
             r = res["ratios"].get(k, {}).get("per_linked_saddle_pele_over_hydra")
-            rows.append([label, k, res["repeats"], f"{s['n_linked']}/{s['n']}", s["n_unique_linked"],
+            accepted = f" ({s['n_linked_and_pele_success']} pele-accepted)" if k != "hydra_fast" else ""
+            rows.append([label, k, res["repeats"], f"{s['n_linked']}/{s['n']}{accepted}", s["n_unique_linked"],
                          f"{fmt(t['median'])} ({fmt(t['min'])}-{fmt(t['max'])})",
                          s["grad_calls_per_linked_saddle"]["median"],
                          f"{fmt(r['median'])} ({fmt(r['min'])}-{fmt(r['max'])})" if r else "-"])
