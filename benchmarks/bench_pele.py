@@ -175,6 +175,7 @@ def _pele_potential(potential, x_min):
 
 def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: float):
     from pele.optimize import mylbfgs
+    from pele.optimize.optimization_exceptions import LineSearchError
     from pele.transition_states import findTransitionState
     from pele.transition_states._tstools import minima_from_ts
 
@@ -186,11 +187,17 @@ def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: f
     pot.calls = 0
     np.random.seed(seed)  # pele draws its first eigenvector guess from numpy's global generator
     t0 = time.perf_counter()
-    ts = findTransitionState(np.array(x_end[free]), pot, tol=opts["tol"], nsteps=opts["nsteps"],
-                             max_uphill_step=opts["max_uphill_step"],
-                             max_uphill_step_initial=opts["max_uphill_step_initial"],
-                             tangentSpaceQuenchParams={"maxstep": opts["maxstep"]},
-                             orthogZeroEigs=None, verbosity=0, iprint=-1, index_seed=seed)
+    try:
+        ts = findTransitionState(np.array(x_end[free]), pot, tol=opts["tol"], nsteps=opts["nsteps"],
+                                 max_uphill_step=opts["max_uphill_step"],
+                                 max_uphill_step_initial=opts["max_uphill_step_initial"],
+                                 tangentSpaceQuenchParams={"maxstep": opts["maxstep"]},
+                                 orthogZeroEigs=None, verbosity=0, iprint=-1, index_seed=seed)
+    except LineSearchError as exc:  # pele's L-BFGS (eigenvector or tangent-space search) gave up: a failed search
+        wall = time.perf_counter() - t0
+        return {"seed": seed, "ts_success": False, "message": f"LineSearchError: {exc}"[:160], "rms": None,
+                "n_negative": None, "verified": False, "linked": False, "link_distance": None, "wall_s": wall,
+                "grad_calls": pot.calls, "energy": None, "grad_max": None}, None
     x_ts = pot.full(ts.coords)
     ver = verify(potential, x_ts, 1)
     linked = False
