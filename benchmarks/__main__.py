@@ -103,11 +103,12 @@ def headline(name: str, entry: dict) -> str:
         if name == "pele":
             if r.get("status") != "ok":
                 return str(r.get("status"))
-            s = r["summary"]
-            rd = r["ratios"]["pele_default"]
-            return (f"linked: hydra fast {s['hydra_fast']['n_linked']}/{s['hydra_fast']['n']}, pele "
-                    f"{s['pele_default']['n_linked']}/{s['pele_default']['n']}; pele/fast per linked saddle "
-                    f"{fmt(rd['per_linked_saddle_pele_over_fast'])}")
+            parts = []
+            for label, sysr in r.get("systems", {}).items():
+                ratio = sysr.get("ratios", {}).get("pele_default", {}).get("per_linked_saddle_pele_over_hydra", {})
+                parts.append(f"{label}: pele/hydra per linked saddle {fmt(ratio.get('median'))} "
+                             f"(min-max {fmt(ratio.get('min'))}-{fmt(ratio.get('max'))})")
+            return "; ".join(parts) or "see pele.json"
         if name == "workers":
             sp, wr = r["speedup_2_over_1"], r.get("work_rate_2_over_1")
             work = f"; engine work rate {fmt(wr['median'])} (min-max {fmt(wr['min'])}-{fmt(wr['max'])})" if wr else ""
