@@ -86,13 +86,16 @@ def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0, lam_max=0.0, move_cap=0.0):
+def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0, lam_max=0.0, move_cap=0.0,
+          peak=None):
+    """loops.flow_loop on x in place; ``peak``: a (1,) array carrying the largest gradient across calls."""
     fn, args = kernel_of(potential)
     path = np.empty((PATH_BUFFER, potential.ndof))
     counters = np.zeros(3, dtype=np.int64)
+    peak = np.zeros(1) if peak is None else peak
     code = loops.compiled("flow", args)(fn, args, x, float(h), float(lam_max), float(move_cap), float(gtol),
                                         float(peak_frac), float(tol_move), int(n_step_max), float(record_ds), path,
-                                        counters)
+                                        counters, peak)
     return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
 
 
@@ -150,6 +153,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
         return x, True, 0, 1, x[None, :].copy(), loops.CODE_CONVERGED
     tighten = 1.0
     for _ in range(DESCENT_ROUNDS):
+        peak = np.zeros(1)  # one peak per round: a round starts where the last one met a saddle
         # the flow runs in chunks of FLOW_CHUNK steps, each with the stiffness of where it is now: a random
         # start's overlaps are far stiffer than the basin it falls into and would otherwise set the RKL stages,
         # the step cap and the hand-off for the whole descent
@@ -162,7 +166,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
                                  HANDOFF_FORCE_REL * force_scale(potential))
             chunk = min(FLOW_CHUNK, n_step_max - steps)
             code, s, c, traj = _flow(potential, x, FLOW_H_CAP_STIFF / lam_max, max(gtol, tol), 0.0, chunk,
-                                     record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap)
+                                     record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak)
             steps += s
             calls += c
             trajs.append(traj)

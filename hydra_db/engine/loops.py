@@ -248,7 +248,8 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
     return CODE_MAX_STEPS
 
 
-def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max, record_ds, path, counters):
+def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max, record_ds, path, counters,
+              peak_io):
     """Steepest descent x' = -grad V, in place on x (ndof,): explicit Euler with step h when lam_max <= 0, else
     RKL1 (see climb_rkl_loop) with time step min(h, move_cap / max|grad V|) and as many stages as stability at
     lam_max needs.
@@ -260,7 +261,9 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
     means the step was too large for the local curvature; after RECOVER_AFTER accepted steps the step and
     lam_max relax back (see climb_rkl_loop). Points at
     least ``record_ds`` apart (Euclidean, unwrapped trajectory) are recorded into ``path``; the number of rows
-    written is returned in counters[2] (the last row is always the final point).
+    written is returned in counters[2] (the last row is always the final point). ``peak_io`` (1,): the largest
+    max |grad V| met before this call (0 for a new descent), updated on return, so a descent run in chunks
+    keeps one peak.
     """
     ndof = x.shape[0]
     X = x.reshape((1, ndof))
@@ -281,7 +284,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
     n_rec = 1
     last = x.copy()
     cap = path.shape[0]
-    peak = 0.0
+    peak = peak_io[0]
     while True:
         if not (math.isfinite(E[0])):
             counters[2] = n_rec
@@ -352,6 +355,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
     path[n_rec, :] = x
     n_rec += 1
     counters[2] = n_rec
+    peak_io[0] = peak
     return code
 
 
@@ -370,7 +374,7 @@ def _signature(name, kt, at):
     if name == "descent_string":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _IV)
     if name == "flow":
-        return _I8(kt, at, _V, _F8, _F8, _F8, _F8, _F8, _F8, _I8, _F8, _M, _IV)
+        return _I8(kt, at, _V, _F8, _F8, _F8, _F8, _F8, _F8, _I8, _F8, _M, _IV, _V)
     raise KeyError(name)
 
 

@@ -112,9 +112,11 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
 class Backbone:
     """The free DOF on which the index is counted, and the zero modes expected there.
 
-    ``keep``: positions (into the free DOF) of the block. The free DOF of rattlers whose Hessian rows are ~0
-    (at most the zero tolerance: decoupled, true zero modes) are removed, DOF by DOF (a rattler touching one
-    wall has one live row). ``translation_axes``: the axes along which the block translates rigidly (periodic
+    ``keep``: positions (into the free DOF) of the block. Every free DOF of a rattler is removed: the index is
+    counted on the rigid backbone (the jamming convention). A rattler with no contact has zero rows; one with
+    a contact or two at a stationary point touches at zero force (r = sigma), so it keeps a finite radial
+    stiffness but has a zero mode across each contact -- counting its DOF one row at a time would leave that
+    zero mode unexplained (measured: disks N = 64, phi = 0.84, a one-contact rattler). ``translation_axes``: the axes along which the block translates rigidly (periodic
     box, and no non-rattler particle pinned along that axis). ``pinned_rattlers``: pinned particles that are
     rattlers (they hold nothing)."""
 
@@ -141,10 +143,9 @@ class Backbone:
         return text
 
 
-def backbone(potential, x, H, row_rel: float) -> Backbone:
-    """Zero-mode accounting at x for the free-DOF Hessian H (dense or sparse): a rattler's DOF is removed when
-    its row is at most ``row_rel`` times the Gershgorin bound of max |lambda| (with row_rel = ZERO_REL: rows
-    that small are zero modes to rounding)."""
+def backbone(potential, x) -> Backbone:
+    """Zero-mode accounting at x: the backbone block (every rattler DOF removed), the rigid translations
+    expected there, and the pinned rattlers."""
     dim, n = potential.dim, potential.n_particles
     free = np.asarray(potential.free_mask, dtype=bool).reshape(n, dim)
     rattler = np.asarray(potential.rattler_mask(x), dtype=bool)
@@ -153,10 +154,7 @@ def backbone(potential, x, H, row_rel: float) -> Backbone:
     keep = np.arange(potential.nfree)
     if rattler.any():  # else kept cheap: verification of paper24 runs thousands of times
         rattler_dof = np.repeat(rattler, dim)[potential.free_index]
-        absH = abs(H)
-        row_max = absH.max(axis=1).toarray().ravel() if sparse.issparse(H) else absH.max(axis=1)
-        row_tol = row_rel * float(np.asarray(absH.sum(axis=1)).max())
-        keep = np.flatnonzero(~(rattler_dof & (row_max <= row_tol)))
+        keep = np.flatnonzero(~rattler_dof)
         n_rattler_dof = int(np.count_nonzero(rattler_dof))
         pinned_rattlers = tuple(int(i) for i in np.flatnonzero(~free.any(axis=1) & rattler))
     axes: tuple[int, ...] = ()

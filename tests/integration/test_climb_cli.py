@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from hydra_db.cli import main
+from hydra_db.engine.scales import gradient_tolerance
+from hydra_db.params import HSMParams
 from hydra_db.systems import get_system
 
 
@@ -27,9 +29,10 @@ def test_climb_json_document(tmp_path, capsys):
     for s in doc["strings"]:
         assert set(s) == {"status", "saddle", "steps", "grad_calls", "wall_s"}
     assert doc["saddles"], "no saddle found"
+    tolerance = gradient_tolerance(get_system("paper24").potential, HSMParams())  # refine_tol in force units
     for s in doc["saddles"]:
         assert set(s) == {"energy", "coords", "n_negative", "grad_max", "linked", "minima"}
-        assert s["n_negative"] == 1 and s["linked"] is True and s["grad_max"] <= 1e-10
+        assert s["n_negative"] == 1 and s["linked"] is True and s["grad_max"] <= tolerance
         assert s["minima"][0] == 0 and 0 < s["minima"][1] < len(doc["minima"])
         assert np.array(s["coords"]).shape == (24, 2)  # full positions, pinned particle 0 included
     m0 = doc["minima"][0]
