@@ -28,6 +28,7 @@ from .errors import HydraInputError
 from .params import HSMParams
 from .store.db import Database, open_db
 from .store.dedup import StateRecord, energy_window
+from .store.outage import DEFAULT_DB_RETRY_S, RidingDatabase, check_db_retry_s
 from .store.queue import expire_dead_local_workers, run_finished
 from .store.read import run_status
 from .store.runs import KEEP, check_compatible, create_run, lock_run_creation, select_run, update_stop_rules
@@ -115,9 +116,10 @@ def prepare_run(db: Database, system, params: HSMParams, *, run_id: int | None =
     return existing.id
 
 
-def _worker_main(db_url: str, run_id: int, lease_s: float, batch_s: float, factory, out) -> None:
+def _worker_main(db_url: str, run_id: int, lease_s: float, batch_s: float, factory, out, db_retry_s: float) -> None:
     try:
-        summary = run_worker(db_url, run_id, lease_s=lease_s, batch_s=batch_s, executor_factory=factory)
+        summary = run_worker(db_url, run_id, lease_s=lease_s, batch_s=batch_s, executor_factory=factory,
+                             db_retry_s=db_retry_s)
         out.put(summary)
     except KeyboardInterrupt:
         pass
@@ -138,18 +140,20 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
             run_id: int | None = None, seed: int | None = None, order: Any = KEEP, max_minima: Any = KEEP,
             max_energy: Any = KEEP, max_depth: Any = KEEP, lease_s: float = DEFAULT_LEASE_S, max_attempts: int = 3,
             batch_s: float | None = None, progress: bool = False, poll_s: float = 0.5,
-            executor_factory: Callable | None = None) -> ExploreResult:
+            executor_factory: Callable | None = None, db_retry_s: float = DEFAULT_DB_RETRY_S) -> ExploreResult:
     """Explore ``system`` into the database at ``db_url`` with ``workers`` local processes (default: CPU
     count) until the run is finished; resumes an existing run. ``KEEP`` leaves a stored stop rule as it is;
-    ``None`` removes a limit. ``batch_s``: seconds of computation a worker claims at once (run_worker; None: the backend's default)."""
+    ``None`` removes a limit. ``batch_s``: seconds of computation a worker claims at once (run_worker; None: the backend's default).
+    ``db_retry_s``: how long explore and its workers ride out a database outage (store.outage)."""
     params = HSMParams() if params is None else params
     check_batch_s(batch_s, lease_s)  # before anything is written
+    check_db_retry_s(db_retry_s)
     if workers is None:
         workers = os.cpu_count() or 1
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise HydraInputError(f"--workers must be an integer >= 1, got {workers!r}")
     t0 = time.perf_counter()
-    db = open_db(db_url, create=True, write=True)
+    db = RidingDatabase(open_db(db_url, create=True, write=True), db_retry_s)
     host = socket.gethostname()
     ctx = mp.get_context("spawn")
     procs: list = []
@@ -163,7 +167,8 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
         rid = prepare_run(db, system, params, run_id=run_id, seed=seed, order=order, max_minima=max_minima,
                           max_energy=max_energy, max_depth=max_depth, max_attempts=max_attempts)
         _release_dead_workers(db, rid, host)
-        procs = [ctx.Process(target=_worker_main, args=(db_url, rid, lease_s, batch_s, executor_factory, out), daemon=False)
+        procs = [ctx.Process(target=_worker_main, args=(db_url, rid, lease_s, batch_s, executor_factory, out, db_retry_s),
+                             daemon=False)
                  for _ in range(workers)]
         for p in procs:
             p.start()

@@ -29,7 +29,7 @@ import threading
 import time
 import traceback
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol
 
 import numpy as np
@@ -39,8 +39,10 @@ from .params import HSMParams
 from .store.arrays import from_bytes
 from .store.db import Database, open_db
 from .store.dedup import StateRecord, prepare_state, unpack_mask
+from .store.outage import DEFAULT_DB_RETRY_S, DatabaseUnavailable, RidingDatabase, check_db_retry_s
 from .store.queue import (
     ClaimedTask,
+    adopt_orphans,
     claim_tasks,
     fail_task,
     heartbeat_many,
@@ -49,11 +51,14 @@ from .store.queue import (
     run_finished,
     worker_heartbeat,
 )
-from .store.results import ClimbRecord, DescentRecord, Finished, RunInfo, complete_tasks, path_columns
+from .store.results import ClimbRecord, Completed, DescentRecord, Finished, RunInfo, complete_tasks, path_columns
 from .store.runs import select_run
 from .store.statements import stmts
 
 DEFAULT_LEASE_S = 120.0
+# A lease longer than a week would leave a killed worker's task stuck for that long; it also keeps the
+# heartbeat's wait (a quarter lease) far below threading.TIMEOUT_MAX.
+MAX_LEASE_S = 7 * 86400.0
 # Seconds of computation claimed at once, per backend (``batch_s=None``): a paper24 string takes ~12 ms and a
 # claim plus commit ~1.5 ms on SQLite and ~8 ms on PostgreSQL over loopback here, so single tasks spend 10-30 %
 # of the time in the database. Batches of ~0.2 s bring SQLite to ~3.5 % and still leave a minimum's 24
@@ -234,23 +239,33 @@ def _load_inputs(session, tasks: list[ClaimedTask]) -> list[TaskInput]:
 
 
 def _commit_and_claim(session, potential, params: HSMParams, info: RunInfo, worker_id: str, finished: list[Finished],
-                      release: list[ClaimedTask], limit: int, lease_s: float, reap: bool, timings: dict):
+                      release: list[ClaimedTask], limit: int, lease_s: float, reap: bool, timings: dict,
+                      retried: bool = False):
     """One transaction: commit the finished tasks, release the unstarted ones, and claim (``limit`` > 0) the
-    next batch with its inputs. Returns ``(completed, released ids, inputs)``."""
+    next batch with its inputs. Returns ``(completed, released ids, inputs)``. ``retried``: an earlier
+    attempt failed in an outage and may have committed unacknowledged; the completion is idempotent
+    (results.Completed.already_done) and the tasks that attempt claimed are adopted into this batch."""
     t0 = time.perf_counter()
     completed = complete_tasks(session, potential, finished, worker_id=worker_id, run=info, tol_min=params.tol_min,
                                tol_sad=params.tol_sad) if finished else []
     released = release_tasks(session, release) if release else set()
     t1 = time.perf_counter()
-    inputs = _claim_batch(session, info.id, worker_id, lease_s, limit, reap) if limit > 0 else []
+    inputs = _claim_batch(session, info.id, worker_id, lease_s, limit, reap, adopt=retried) if limit > 0 else []
     timings["commit"], timings["claim"] = t1 - t0, time.perf_counter() - t1
     return completed, released, inputs
 
 
+def check_lease_s(lease_s: float) -> None:
+    """A lease is a finite number of seconds in (0, MAX_LEASE_S]."""
+    if isinstance(lease_s, bool) or not isinstance(lease_s, (int, float)) or not (0 < lease_s <= MAX_LEASE_S):
+        raise HydraInputError(f"--lease must be more than 0 and at most {MAX_LEASE_S:g} seconds (a week), "
+                              f"got {lease_s!r}")
+
+
 def check_batch_s(batch_s: float | None, lease_s: float) -> None:
-    """A batch must fit well inside a lease: 0 <= batch_s <= lease_s / 4 (and lease_s > 0); None: the default."""
-    if not (lease_s > 0):
-        raise HydraInputError(f"--lease must be > 0 seconds, got {lease_s!r}")
+    """A valid lease (:func:`check_lease_s`), and a batch that fits well inside it: 0 <= batch_s <= lease_s / 4;
+    None: the default."""
+    check_lease_s(lease_s)
     if batch_s is not None and not (0 <= batch_s <= lease_s / 4):
         raise HydraInputError(f"--batch-seconds must be between 0 and a quarter of the lease ({lease_s / 4:g} s), "
                               f"got {batch_s!r}")
@@ -303,19 +318,24 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                max_tasks: int | None = None, idle_timeout_s: float | None = None,
                executor_factory: Callable[[object, HSMParams], Executor] | None = None,
                stop: Callable[[], bool] | None = None, batch_s: float | None = None,
-               max_batch: int = MAX_BATCH) -> WorkerSummary:
+               max_batch: int = MAX_BATCH, db_retry_s: float = DEFAULT_DB_RETRY_S) -> WorkerSummary:
     """Work on one run until it is finished (a stop rule holds and nothing is in flight), ``max_tasks`` tasks
     are done, ``stop()`` returns True, or a signal arrives. Returns counters of what this worker did.
 
     Short tasks are claimed in batches of about ``batch_s`` seconds of computation (at most ``max_batch``
     tasks; :class:`BatchSizer`); each batch's results are committed in the same transaction that claims the
-    next batch. ``batch_s=0`` claims one task at a time; None takes the backend's default (DEFAULT_BATCH_S)."""
+    next batch. ``batch_s=0`` claims one task at a time; None takes the backend's default (DEFAULT_BATCH_S).
+
+    A database outage (store.outage) is ridden out for up to ``db_retry_s`` seconds, then the worker stops
+    with DatabaseUnavailable; its leases expire and other workers redo its tasks."""
     from .systems import system_from_spec
 
     check_batch_s(batch_s, lease_s)
+    check_db_retry_s(db_retry_s)
     if int(max_batch) != max_batch or max_batch < 1:
         raise HydraInputError(f"max_batch must be an integer >= 1, got {max_batch!r}")
-    db = open_db(db_url, create=False, write=True)
+    raw_db = open_db(db_url, create=False, write=True)
+    db = RidingDatabase(raw_db, db_retry_s)
     try:
         if batch_s is None:
             batch_s = DEFAULT_BATCH_S["sqlite" if db.is_sqlite else "postgresql"]
@@ -332,7 +352,7 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
         ctx = _WorkerContext(db, executor, potential, params, RunInfo.of(run), worker_id, lease_s, summary,
                              BatchSizer(batch_s, int(max_batch)))
         interval = heartbeat_s if heartbeat_s is not None else max(0.05, lease_s / 4.0)
-        beat = _Heartbeat(db, lease_s, interval, worker_id)
+        beat = _Heartbeat(raw_db, lease_s, interval, worker_id)  # a failed beat is simply skipped
         beat.start()
         idle_since, idle_polls = None, 0
         # re-queue expired leases every few seconds (a local timer for scheduling only; leases use the DB clock)
@@ -378,19 +398,19 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
             finally:
                 beat.stop()
         try:
-            db.write(worker_heartbeat, worker_id, state="stopped", done_delta=summary.done)
-        except Exception:
+            raw_db.write(worker_heartbeat, worker_id, state="stopped", done_delta=summary.done)
+        except Exception:  # best effort (the database may be gone): the row only informs `status`
             pass
         return summary
     finally:
-        db.dispose()
+        raw_db.dispose()
 
 
 @dataclass
 class _WorkerContext:
     """What one worker's batches share: the database, the executor and the run's constants."""
 
-    db: Database
+    db: RidingDatabase
     executor: Executor
     potential: object
     params: HSMParams
@@ -403,27 +423,22 @@ class _WorkerContext:
     def commit_and_claim(self, finished: list[Finished], release: list[ClaimedTask], limit: int,
                          reap: bool) -> list[TaskInput]:
         """Commit ``finished``, release ``release`` and claim up to ``limit`` tasks, in one transaction when
-        all goes well. A batch whose commit fails for another reason than a lost lease is committed again one
-        task at a time, and a task whose commit still fails is recorded as a failed attempt."""
+        all goes well; an outage is ridden out (RidingDatabase.write_retried). A batch whose commit fails for
+        another reason than a lost lease is committed again one task at a time (:meth:`_commit_one_by_one`)."""
         summary, timings = self.summary, {}
         t0 = time.perf_counter()
         try:
-            completed, released, inputs = self.db.write(
+            completed, released, inputs = self.db.write_retried(
                 _commit_and_claim, self.potential, self.params, self.info, self.worker_id, finished, release, limit,
                 self.lease_s, reap, timings)
             summary.commit_s += timings.get("commit", 0.0)
             summary.claim_s += timings.get("claim", 0.0)
+        except DatabaseUnavailable:
+            raise
         except Exception:
             if not finished and not release:
                 raise  # the claim itself failed: the database is unusable
-            completed, released = [], set()
-            for item in finished:
-                try:
-                    completed += self.db.write(_commit_and_claim, self.potential, self.params, self.info,
-                                               self.worker_id, [item], [], 0, self.lease_s, False, {})[0]
-                except Exception:
-                    summary.failed_attempts += 1
-                    self.db.write(fail_task, item.task, traceback.format_exc())
+            completed, released = self._commit_one_by_one(finished), set()
             if release:
                 released = self.db.write(lambda s: release_tasks(s, release))
             inputs = self.db.write(_claim_batch, self.info.id, self.worker_id, self.lease_s, limit, reap) \
@@ -445,6 +460,33 @@ class _WorkerContext:
                     summary.descents += 1
                     summary.new_minima += bool(c.is_new)
         return inputs
+
+    def _commit_one_by_one(self, finished: list[Finished]) -> list[Completed]:
+        """Commit a batch whose joint commit failed, task by task; a task whose commit still fails is recorded as
+        a failed attempt. A climb that stopped into the saddle of an earlier item (``same_as``) becomes a
+        duplicate of that saddle once it is stored, and goes back to the queue when it is not."""
+        out: list[Completed] = []
+        by_index: dict[int, Completed] = {}
+        for j, item in enumerate(finished):
+            if item.same_as is not None:
+                parent = by_index.get(item.same_as)
+                if parent is None or parent.state_id is None:  # its saddle was not stored: recompute it later
+                    ids = self.db.write(release_tasks, [item.task])
+                    out.append(Completed(task=item.task, committed=False, released=item.task.id in ids))
+                    continue
+                item = replace(item, record=replace(item.record, known_saddle_id=parent.state_id), same_as=None)
+            try:
+                (c,), _, _ = self.db.write(_commit_and_claim, self.potential, self.params, self.info, self.worker_id,
+                                           [item], [], 0, self.lease_s, False, {})
+            except DatabaseUnavailable:
+                raise
+            except Exception:
+                self.summary.failed_attempts += 1
+                self.db.write(fail_task, item.task, traceback.format_exc())
+                continue
+            by_index[j] = c
+            out.append(c)
+        return out
 
     def compute_batch(self, inputs: list[TaskInput], beat: _Heartbeat, stopping: Callable[[], bool]) -> list[Finished]:
         """Run the batch's tasks in order; returns what is ready to commit. A stop request releases the tasks
@@ -504,6 +546,12 @@ class _WorkerContext:
                         same_as=same_as, origin_depth=inp.minimum_depth)
 
 
-def _claim_batch(session, run_id: int, worker_id: str, lease_s: float, limit: int, reap: bool) -> list[TaskInput]:
-    """Claim up to ``limit`` tasks (queue.claim_tasks) and read their inputs, in the caller's transaction."""
-    return _load_inputs(session, claim_tasks(session, run_id, worker_id, lease_s, limit=limit, reap=reap))
+def _claim_batch(session, run_id: int, worker_id: str, lease_s: float, limit: int, reap: bool,
+                 adopt: bool = False) -> list[TaskInput]:
+    """Claim up to ``limit`` tasks (queue.claim_tasks) and read their inputs, in the caller's transaction.
+    ``adopt``: first take back the tasks still running under this worker (queue.adopt_orphans: claimed by an
+    attempt whose acknowledgement was lost); they count towards ``limit``."""
+    tasks = adopt_orphans(session, run_id, worker_id, lease_s) if adopt else []
+    if len(tasks) < limit:
+        tasks += claim_tasks(session, run_id, worker_id, lease_s, limit=limit - len(tasks), reap=reap)
+    return _load_inputs(session, tasks)

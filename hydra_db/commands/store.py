@@ -52,6 +52,14 @@ def _add_run_arg(p: argparse.ArgumentParser) -> None:
                    help="run id, needed when the database holds several runs")
 
 
+def _add_db_retry_arg(p: argparse.ArgumentParser) -> None:
+    from ..store.outage import DEFAULT_DB_RETRY_S
+
+    p.add_argument("--db-retry-s", type=float, default=DEFAULT_DB_RETRY_S, metavar="SECONDS", dest="db_retry_s",
+                   help=f"ride out a database outage (restart, dropped link, full disk) for this long, reconnecting "
+                        f"with backoff (default {DEFAULT_DB_RETRY_S:g} s)")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("init", help="create the hydra-db schema in a database")
     add_db_arg(p)
@@ -80,6 +88,7 @@ def register(subparsers) -> None:
                    help="claim short tasks in batches of about this much computation (default 0.2 s on SQLite, 0.5 s "
                         "on PostgreSQL; 0: one task at a time); larger batches cut database round trips, e.g. to "
                         "a PostgreSQL server across a network")
+    _add_db_retry_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_explore)
 
@@ -95,6 +104,7 @@ def register(subparsers) -> None:
                         "a PostgreSQL server across a network")
     p.add_argument("--max-tasks", type=_positive_int, default=None, help="stop after this many tasks")
     p.add_argument("--wait", action="store_true", help="keep polling when the run is finished (for new work)")
+    _add_db_retry_arg(p)
     p.set_defaults(func=cmd_worker)
 
     p = subparsers.add_parser("status", help="runs and their progress")
@@ -169,9 +179,11 @@ def cmd_explore(args) -> int:
     from ..explore import explore
     from ..store import open_db
     from ..store.runs import KEEP, select_run
+    from ..store.outage import check_db_retry_s
     from ..worker import DEFAULT_LEASE_S, check_batch_s
 
     check_batch_s(args.batch_s, args.lease or DEFAULT_LEASE_S)  # before the database is created
+    check_db_retry_s(args.db_retry_s)
     db = open_db(args.db, create=True, write=True)
     try:
         run = db.read(select_run, args.run)
@@ -183,7 +195,7 @@ def cmd_explore(args) -> int:
         stop["max_minima"] = NEW_RUN_MAX_MINIMA
     result = explore(args.db, system, params, workers=args.workers, run_id=args.run, seed=args.seed,
                      lease_s=args.lease or DEFAULT_LEASE_S, progress=not args.quiet,
-                     batch_s=args.batch_s, **stop)
+                     batch_s=args.batch_s, db_retry_s=args.db_retry_s, **stop)
     st = result.status
     state = "finished" if result.finished else "stopped (run `explore` again to resume)"
     print(f"run {result.run_id}: {state}; {st['minima']['total']} minima ({st['minima']['explored']} explored), "
@@ -203,7 +215,7 @@ def cmd_worker(args) -> int:
     system = system_from_args(args) if _system_given(args) else system_from_spec(run.system_spec)
     check_compatible(run, system, params_from_args(args, base=_params_of(run)))
     summary = run_worker(args.db, run.id, lease_s=args.lease or DEFAULT_LEASE_S, max_tasks=args.max_tasks,
-                         batch_s=args.batch_s,
+                         batch_s=args.batch_s, db_retry_s=args.db_retry_s,
                          exit_when_done=not args.wait)
     print(f"worker {summary.worker_id}: {summary.done} tasks done, {summary.failed_attempts} failed attempts, "
           f"{summary.abandoned} abandoned (lease lost), stopped: {summary.stopped_by}")

@@ -12,7 +12,9 @@ SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protoc
 * **Heartbeat** -- ``UPDATE ... SET lease_expires_at=<db now>+L WHERE id AND state='running' AND
   lease_token=?``; touching no row means the lease was lost.
 * **Completion** -- :func:`fence_done_many` marks tasks done with the same fence; a task whose row it does
-  not hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task).
+  not hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task) --
+  unless :func:`done_by_claim` finds it done under the same token: a retried commit whose first attempt
+  went through (its acknowledgement was lost), so completion is idempotent on the lease tokens.
 
 Lease times are float epoch seconds from the database clock.
 """
@@ -251,6 +253,25 @@ def fence_done_many(session: Session, tasks: list[ClaimedTask]) -> set[int]:
     if not tasks:
         return set()
     return set(_run_sql(session, stmts(session).fence_done, _fence_params(tasks)).scalars().all())
+
+
+def done_by_claim(session: Session, tasks: list[ClaimedTask]) -> set[int]:
+    """Ids of ``tasks`` already marked done under their lease tokens: an earlier attempt of this completion
+    committed but its acknowledgement was lost (outage.ride_out retried it). Their results are stored once
+    already; the caller writes nothing of them again."""
+    if not tasks:
+        return set()
+    return set(_run_sql(session, stmts(session).done_by_claim, _fence_params(tasks)).scalars().all())
+
+
+def adopt_orphans(session: Session, run_id: int, worker_id: str, lease_s: float) -> list[ClaimedTask]:
+    """The tasks of the run still running under ``worker_id``, their leases extended. Called when a worker
+    retries a commit-and-claim after an outage, before it claims: at that point it holds no task, so any it
+    owns were claimed by an earlier attempt whose acknowledgement was lost, and are taken back instead of
+    waiting out their leases."""
+    rows = _run_sql(session, stmts(session).adopt, {"b_run_id": run_id, "b_worker_id": worker_id,
+                                                    "lease_s": float(lease_s)}).all()
+    return sorted((ClaimedTask(*row) for row in rows), key=lambda t: (t.priority, t.id))
 
 
 def mark_climbs_finished(session: Session, counts: dict[int, int]) -> None:

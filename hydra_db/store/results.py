@@ -18,7 +18,8 @@ from sqlalchemy.orm import Session
 from .arrays import to_bytes
 from .dedup import PreparedState, StateRecord, minimum_values, prepare_state, saddle_values, store_unique
 from .models import Minimum, Run, Saddle
-from .queue import ClaimedTask, LeaseLost, descend_task_row, fence_done_many, mark_climbs_finished, release_tasks
+from .queue import (ClaimedTask, LeaseLost, descend_task_row, done_by_claim, fence_done_many, mark_climbs_finished,
+                    release_tasks)
 from .statements import stmts
 
 
@@ -104,11 +105,14 @@ class Completed:
     """What committing one task did. ``committed`` is False when its lease was lost (nothing was written).
     Climb: ``outcome`` (models.ATTEMPT_OUTCOMES) and ``state_id`` the saddle; descent: ``state_id`` the
     minimum (None when the descent failed). ``is_new``: that state was stored by this task. ``released``: not
-    committed but put back to the queue (a climb whose ``same_as`` item lost its lease)."""
+    committed but put back to the queue (a climb whose ``same_as`` item lost its lease). ``already_done``:
+    committed by an earlier attempt whose acknowledgement was lost (nothing written again; ``outcome`` and
+    ``state_id`` unknown)."""
 
     task: ClaimedTask
     committed: bool
     released: bool = False
+    already_done: bool = False
     outcome: str | None = None
     state_id: int | None = None
     is_new: bool = False
@@ -140,11 +144,14 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
     dependent = [it for it in items if it.same_as is not None]
     if dependent:
         fenced |= fence_done_many(session, [it.task for it in dependent if items[it.same_as].task.id in fenced])
-        released = release_tasks(session, [it.task for it in dependent if it.task.id not in fenced])
-    else:
-        released = set()
+    # a task the fence missed may have been committed by an earlier attempt of this very completion (its
+    # acknowledgement lost in an outage): done under our token, it is written no second time
+    missed = [it.task for it in items if it.task.id not in fenced]
+    already = done_by_claim(session, missed) if missed else set()
+    released = release_tasks(session, [it.task for it in dependent if it.task.id not in fenced]) if dependent else set()
     live = [it.task.id in fenced for it in items]
-    out = [Completed(task=it.task, committed=ok, released=it.task.id in released) for it, ok in zip(items, live)]
+    out = [Completed(task=it.task, committed=ok or it.task.id in already, released=it.task.id in released,
+                     already_done=it.task.id in already) for it, ok in zip(items, live)]
     todo = [(i, it) for i, it in enumerate(items) if live[i]]
     climbs = [(i, it) for i, it in todo if it.task.kind == "climb"]
     descents = [(i, it) for i, it in todo if it.task.kind == "descend"]

@@ -54,12 +54,14 @@ def build(dialect: str) -> SimpleNamespace:
         todo = todo.with_for_update(skip_locked=True)
     ns = SimpleNamespace()
     ns.now = now
+    # the columns of a queue.ClaimedTask, in its fields' order
+    claimed_columns = (T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id,
+                       T.c.string_index, T.c.seed, T.c.attempts, T.c.priority)
     ns.claim = (
         update(T).where(T.c.id.in_(todo.scalar_subquery()))
         .values(state="running", attempts=T.c.attempts + 1, lease_token=T.c.lease_token + 1,
                 lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
-        .returning(T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id, T.c.string_index,
-                   T.c.seed, T.c.attempts, T.c.priority)
+        .returning(*claimed_columns)
     )
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
@@ -92,6 +94,15 @@ def build(dialect: str) -> SimpleNamespace:
                          .returning(T.c.id))
     ns.fence_done = (update(T).where(*fenced_many).values(state="done", finished_at=now, lease_expires_at=None)
                      .returning(T.c.id))
+    # tasks marked done under these very lease tokens (a commit whose acknowledgement was lost; a token is
+    # used by one claim only, so this is our own earlier commit)
+    ns.done_by_claim = select(T.c.id).where(T.c.id.in_(bindparam("ids", expanding=True)), T.c.state == "done",
+                                            tuple_(T.c.id, T.c.lease_token).in_(bindparam("pairs", expanding=True)))
+    # the running tasks of one worker, leases extended: what a claim whose acknowledgement was lost took
+    ns.adopt = (update(T).where(T.c.run_id == bindparam("b_run_id"), T.c.worker_id == bindparam("b_worker_id"),
+                                T.c.state == "running")
+                .values(lease_expires_at=now + bindparam("lease_s", type_=Float))
+                .returning(*claimed_columns))
     ns.worker_beat = (update(W).where(W.c.id == bindparam("worker_id"))
                       .values(last_heartbeat=now, tasks_done=W.c.tasks_done + bindparam("done_delta")))
     # :n of the minimum's climb tasks finished (done or failed); the last one makes it explored
