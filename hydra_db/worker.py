@@ -156,6 +156,7 @@ class WorkerSummary:
     claim_s: float = 0.0  # of which claiming (with the task's inputs)
     commit_s: float = 0.0  # of which committing results
     stopped_by: str = ""
+    db_outages: int = 0  # failed database attempts ridden out (store.outage)
     events: list = field(default_factory=list)
 
 
@@ -397,6 +398,7 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                 summary.stopped_by = "signal"
             finally:
                 beat.stop()
+        summary.db_outages = db.outages
         try:
             raw_db.write(worker_heartbeat, worker_id, state="stopped", done_delta=summary.done)
         except Exception:  # best effort (the database may be gone): the row only informs `status`
