@@ -89,6 +89,11 @@ def build(dialect: str) -> SimpleNamespace:
             W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float)).scalar_subquery())
     ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
                                       T.c.lease_expires_at < select(now).scalar_subquery())
+    if dialect == "postgresql":
+        # an expired task whose row is locked (its late owner is committing or beating it, another worker is
+        # reaping it) is left for the next reap: waiting for it here, while this transaction holds the rows
+        # of its own completion, closed lock cycles under chaos (bench_chaos.py)
+        ns.expired = ns.expired.with_for_update(skip_locked=True)
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
     ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
                          .returning(T.c.id))

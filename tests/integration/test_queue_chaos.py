@@ -183,3 +183,22 @@ def test_crash_points(sqlite_url, point):
     assert all(t.state == "done" for t in tasks)
     t0 = next(t for t in tasks if t.string_index == 0)
     assert t0.attempts == (1 if committed else 2)  # re-executed only when its result was not committed
+
+
+# -- chaos with pauses past the lease (benchmarks/bench_chaos.py, scaled down) -----------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def test_chaos_with_pauses_past_the_lease(backend, sqlite_url, request):
+    """4 forked workers, 20 SIGKILLs and 4 SIGSTOP/SIGCONT pauses of 1.5-2.5 leases (the benchmark runs 8
+    workers, 100 kills, 12 pauses): nothing lost or duplicated, no stale commit, integrity ok, and at least one
+    paused worker's task was taken over while it was stopped."""
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    from benchmarks.bench_chaos import chaos_run, failures
+
+    url = sqlite_url if backend == "sqlite" else request.getfixturevalue("pg_url")
+    r = chaos_run(url, workers=4, kills=20, pauses=4, n_strings=100, time_limit_s=240.0)
+    print(f"\nchaos with pauses ({backend}): {r}")
+    assert failures(r, kills=20, pauses=4) == []
+    assert r["re_executions"] > 0  # the kills and pauses did cost work that was redone
