@@ -20,7 +20,7 @@ from .dedup import PreparedState, StateRecord, minimum_values, prepare_state, sa
 from .models import Minimum, Run, Saddle
 from .queue import (ClaimedTask, LeaseLost, descend_task_row, done_by_claim, fence_done_many, mark_climbs_finished,
                     release_tasks)
-from .statements import stmts
+from .statements import one_round_trip, stmts
 
 
 @dataclass(frozen=True)
@@ -228,11 +228,13 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
             link(mid, task.saddle_id, e_sad - e_min, "descent", path)
             descended.append({"b_id": task.saddle_id, "b_state": "done", "b_minimum_id": mid})
             c.state_id = mid
-    for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
-                       (sql.insert_attempt, attempts), (sql.saddle_descended, descended), (sql.lower_depth, lowered)):
-        if rows:
-            conn.execute(stmt, rows)
-    mark_climbs_finished(session, finished_climbs)
+    with one_round_trip(conn):  # independent writes: one round trip on PostgreSQL
+        for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
+                           (sql.insert_attempt, attempts), (sql.saddle_descended, descended),
+                           (sql.lower_depth, lowered)):
+            if rows:
+                conn.execute(stmt, rows)
+        mark_climbs_finished(session, finished_climbs)
     return out
 
 

@@ -8,6 +8,7 @@ memoized per dialect name; they hold no connection or configuration.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from types import SimpleNamespace
 
@@ -69,7 +70,10 @@ def build(dialect: str) -> SimpleNamespace:
     # minimum per order, with the optional stop rules as NULL-able bounds (ix_minima_open_bfs / _energy)
     run_row = select(R.c.id, R.c.state, R.c.n_opened, R.c.max_minima, R.c.max_energy, R.c.max_depth,
                      R.c.explore_order, R.c.params, R.c.seed, R.c.max_attempts).where(R.c.id == bindparam("id"))
-    ns.run_for_open = run_row.with_for_update() if dialect == "postgresql" else run_row
+    # FOR NO KEY UPDATE, not FOR UPDATE: every completion inserts rows whose foreign key takes FOR KEY SHARE
+    # on this row, which FOR UPDATE would wait for -- while the waiting claimer holds the row of the minimum
+    # those completions count their climbs on: a lock cycle per claim with 8 workers (bench_chaos.py)
+    ns.run_for_open = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
     max_e, max_d = bindparam("max_energy", type_=Float), bindparam("max_depth", type_=Integer)
     openable = select(M.c.id, M.c.content_key).where(
         M.c.run_id == bindparam("run_id"), M.c.explore_state == "new",
@@ -160,16 +164,39 @@ def build(dialect: str) -> SimpleNamespace:
                 compiled = stmt.compile(dialect=compiler())
                 ns.candidates_raw[name, keyed] = (compiled.string,
                                                   tuple(compiled.positiontup) if compiled.positional else None)
-    # executed with many rows at once (one round trip); a row whose key exists is skipped
-    ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"])
-    ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"])
-    ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"])
+    # executed with many rows at once (one round trip); a row whose key exists is skipped; inline: no new
+    # primary key is read back (a one-row INSERT would otherwise add RETURNING id, whose result a pipeline,
+    # statements.one_round_trip, cannot hand over before its end)
+    ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"]).inline()
+    ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"]).inline()
+    ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"]).inline()
     # PostgreSQL: transaction advisory locks on the given keys, taken in the array's order (dedup.py)
     ns.advisory_locks = (text("SELECT pg_advisory_xact_lock(k) FROM unnest(CAST(:keys AS BIGINT[])) AS k")
                          if dialect == "postgresql" else None)
-    ns.insert_attempt = insert(A)
+    ns.insert_attempt = insert(A).inline()
     return ns
 
 
 def stmts(session: Session) -> SimpleNamespace:
     return build(session.get_bind().dialect.name)
+
+
+@contextlib.contextmanager
+def one_round_trip(conn):
+    """PostgreSQL (psycopg 3): the statements executed on ``conn`` inside the block are sent in one pipeline
+    and their results read at its end, one network round trip instead of one per statement (psycopg's
+    executemany rides the open pipeline). They must not need each other's results; an error surfaces at
+    the end of the block, as SQLAlchemy's DBAPIError (so Database.write still retries deadlocks and dropped
+    connections). SQLite runs in-process: no-op."""
+    if conn.dialect.name != "postgresql" or conn.dialect.driver != "psycopg":
+        yield
+        return
+    import psycopg
+    from sqlalchemy.exc import DBAPIError
+
+    dbapi = conn.connection.dbapi_connection
+    try:
+        with dbapi.pipeline():
+            yield
+    except psycopg.Error as exc:
+        raise DBAPIError.instance(None, None, exc, psycopg.Error, connection_invalidated=dbapi.closed) from exc
