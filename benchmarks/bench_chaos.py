@@ -4,7 +4,7 @@
     (PostgreSQL: a fresh schema on HYDRA_TEST_PG_URL, as bench_store)
 
 A paper2d run (method fast, ``n_strings`` strings per minimum, so a few thousand short tasks) is explored by
-``workers`` worker processes (``run_worker``) while the driver, every 0.15-0.5 s (seeded), either SIGKILLs a
+``workers`` worker processes (``run_worker``) while the driver, every 0.1-0.4 s (seeded), either SIGKILLs a
 random working process or SIGSTOPs one for 1.5-2.5 leases and SIGCONTs it afterwards; dead workers are
 replaced at once so ``workers`` stay alive. Workers are forked from this process after the kernels are
 compiled (no database engine is open at a fork), so a replacement starts in milliseconds instead of the
@@ -100,7 +100,7 @@ def _foreign_key_orphans(db) -> int:
 
 
 def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12, lease_s: float = 2.0,
-              n_strings: int = 400, seed: int = 2026, time_limit_s: float = 300.0) -> dict:
+              n_strings: int = 600, seed: int = 2026, time_limit_s: float = 300.0) -> dict:
     """One chaos run on a fresh database at ``url``; returns the counts of the module docstring."""
     from sqlalchemy import select
 
@@ -138,7 +138,7 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
                 os.kill(pid, signal.SIGCONT)
                 del stopped[pid]
         if now >= next_action and (n_kills < kills or n_pauses < pauses):
-            next_action = now + rng.uniform(0.15, 0.5)
+            next_action = now + rng.uniform(0.1, 0.4)
             running = [p for p in procs if p.is_alive() and p.pid not in stopped]
             if running:
                 victim = running[rng.integers(len(running))]
@@ -161,7 +161,6 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
             procs.append(spawn())
             started += 1
         time.sleep(0.02)
-    wall = time.monotonic() - t0
     for pid in list(stopped):
         os.kill(pid, signal.SIGCONT)
     for p in procs:
@@ -169,6 +168,7 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
         if p.is_alive():
             p.kill()
             p.join()
+    wall = time.monotonic() - t0
     finished = db.read(run_finished, run_id)
 
     def facts(s):
@@ -236,7 +236,7 @@ def failures(r: dict, *, kills: int, pauses: int) -> list[str]:
 
 def run(quick: bool = False, out_dir=None, backends=("sqlite", "postgres")) -> dict:
     plan = dict(workers=4, kills=20, pauses=4, n_strings=100) if quick else dict(workers=8, kills=100, pauses=12,
-                                                                                n_strings=400)
+                                                                                n_strings=600)
     rows = []
     for backend in backends:
         if backend == "sqlite":

@@ -53,7 +53,7 @@ from .store.queue import (
 )
 from .store.results import ClimbRecord, Completed, DescentRecord, Finished, RunInfo, complete_tasks, path_columns
 from .store.runs import select_run
-from .store.statements import stmts
+from .store.statements import read_together
 
 DEFAULT_LEASE_S = 120.0
 # A lease longer than a week would leave a killed worker's task stuck for that long; it also keeps the
@@ -216,17 +216,17 @@ def _load_inputs(session, tasks: list[ClaimedTask]) -> list[TaskInput]:
     """The inputs of a claimed batch, one query per kind of input for all its tasks."""
     if not tasks:
         return []
-    sql, conn = stmts(session), session.connection()
-    minima = {mid: (from_bytes(x), float(e), int(depth)) for mid, x, e, depth
-              in conn.execute(sql.minimum_inputs, {"ids": sorted({t.minimum_id for t in tasks})})}
     saddle_ids = sorted({t.saddle_id for t in tasks if t.kind == "descend"})
-    saddles = {sid: (from_bytes(x), from_bytes(mode), float(e)) for sid, x, mode, e
-               in conn.execute(sql.saddle_inputs, {"ids": saddle_ids})} if saddle_ids else {}
     climb_minima = sorted({t.minimum_id for t in tasks if t.kind == "climb"})
+    queries = [("minimum_inputs", {"ids": sorted({t.minimum_id for t in tasks})})]
+    queries += [("saddle_inputs", {"ids": saddle_ids})] if saddle_ids else []
+    queries += [("known_saddles", {"ids": climb_minima})] if climb_minima else []
+    rows = dict(zip([name for name, _ in queries], read_together(session.connection(), queries)))
+    minima = {mid: (from_bytes(x), float(e), int(depth)) for mid, x, e, depth in rows["minimum_inputs"]}
+    saddles = {sid: (from_bytes(x), from_bytes(mode), float(e)) for sid, x, mode, e in rows.get("saddle_inputs", [])}
     known: dict[int, list] = {mid: [] for mid in climb_minima}
-    if climb_minima:
-        for mid, sid, coords, energy, rattlers, n_particles in conn.execute(sql.known_saddles, {"ids": climb_minima}):
-            known[mid].append((sid, from_bytes(coords), float(energy), unpack_mask(rattlers, n_particles)))
+    for mid, sid, coords, energy, rattlers, n_particles in rows.get("known_saddles", []):
+        known[mid].append((sid, from_bytes(coords), float(energy), unpack_mask(rattlers, n_particles)))
     out = []
     for task in tasks:
         inp = TaskInput(task=task)

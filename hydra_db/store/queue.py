@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import case, exists, func, select, update
+from sqlalchemy import case, exists, func, select, text, update
 from sqlalchemy.orm import Session
 
 from .models import Run, Saddle, StringAttempt, Task, Worker
@@ -362,7 +362,11 @@ def expire_dead_local_workers(session: Session, run_id: int, host: str, is_alive
 # -- progress ------------------------------------------------------------------------------------
 def run_finished(session: Session, run_id: int) -> bool:
     """No task todo or running and no minimum that may still be opened: a stop rule (or an empty queue)
-    holds."""
+    holds. Both read one snapshot: under PostgreSQL's READ COMMITTED each statement sees the commits made
+    since the previous one, so a descent committed in between (its task done, its new minimum stored) or a
+    first minimum opened in between looked like a finished run (bench_chaos.py saw it at a run's start)."""
+    if _is_pg(session):
+        session.execute(text("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ"))  # the transaction's first statement
     busy = session.execute(select(exists().where(Task.run_id == run_id, Task.state.in_(("todo", "running"))))).scalar()
     if busy:
         return False

@@ -12,7 +12,7 @@ import contextlib
 import functools
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, union_all, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, union_all, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -122,16 +122,24 @@ def build(dialect: str) -> SimpleNamespace:
                                                      else_=M.c.explore_state)))
     # a claimed batch's inputs, one query each for all its minima / saddles
     ids = bindparam("ids", expanding=True)
-    ns.minimum_inputs = select(M.c.id, M.c.coords, M.c.energy, M.c.depth).where(M.c.id.in_(ids))
-    ns.saddle_inputs = select(S.c.id, S.c.coords, S.c.unstable_mode, S.c.energy).where(S.c.id.in_(ids))
+    inputs = {"minimum_inputs": (select(M.c.id, M.c.coords, M.c.energy, M.c.depth), M.c.id),
+              "saddle_inputs": (select(S.c.id, S.c.coords, S.c.unstable_mode, S.c.energy), S.c.id),
+              # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it
+              # that heads into one of them stops early (engine.climb's known_saddles); ix_edges_minimum
+              "known_saddles": (select(E.c.minimum_id, S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
+                                .join(E, E.c.saddle_id == S.c.id).order_by(E.c.minimum_id, S.c.id), E.c.minimum_id)}
+    for name, (stmt, key) in inputs.items():
+        setattr(ns, name, stmt.where(key.in_(ids)))
+    # PostgreSQL: the same queries as DB-API SQL over an id array (= ANY), sent together by read_together: a
+    # claimed batch's inputs in one round trip instead of three
+    ns.inputs_raw = {}
+    if dialect == "postgresql":
+        id_array = bindparam("ids", type_=pg_dialect.ARRAY(Integer))
+        ns.inputs_raw = {name: stmt.where(key == any_(id_array)).compile(dialect=pg_psycopg_dialect()).string
+                         for name, (stmt, key) in inputs.items()}
     ns.minimum_energies = select(M.c.id, M.c.energy).where(M.c.id.in_(ids))
     ns.minimum_depths = select(M.c.id, M.c.depth).where(M.c.id.in_(ids))
     ns.saddle_energies = select(S.c.id, S.c.energy).where(S.c.id.in_(ids))
-    # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it that heads
-    # into one of them stops early (engine.climb's known_saddles); ix_edges_minimum serves it
-    ns.known_saddles = (select(E.c.minimum_id, S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
-                        .join(E, E.c.saddle_id == S.c.id)
-                        .where(E.c.minimum_id.in_(ids)).order_by(E.c.minimum_id, S.c.id))
     ns.lower_depth = (update(M).where(M.c.id == bindparam("b_id"), M.c.depth > bindparam("b_depth"))
                       .values(depth=bindparam("b_depth")))
     ns.saddle_descended = update(S).where(S.c.id == bindparam("b_id")).values(
@@ -181,6 +189,39 @@ def stmts(session: Session) -> SimpleNamespace:
     return build(session.get_bind().dialect.name)
 
 
+def read_together(conn, queries: list[tuple[str, dict]]) -> list[list]:
+    """The rows of several prebuilt read statements (``(name, params)``, a name of ``build``'s namespace),
+    each list in order. PostgreSQL (psycopg 3): sent in one pipeline over the raw connection with binary
+    results (``inputs_raw``), one round trip for all; elsewhere one SQLAlchemy execution each."""
+    sql = build(conn.dialect.name)
+    if conn.dialect.driver != "psycopg" or not all(name in sql.inputs_raw for name, _ in queries):
+        return [conn.execute(getattr(sql, name), params).all() for name, params in queries]
+    dbapi = conn.connection.dbapi_connection  # the session's own connection and transaction
+    cursors = [dbapi.cursor(binary=True) for _ in queries]
+    try:
+        with _pipeline(dbapi):
+            for cursor, (name, params) in zip(cursors, queries):
+                cursor.execute(sql.inputs_raw[name], params)
+            return [cursor.fetchall() for cursor in cursors]
+    finally:
+        for cursor in cursors:
+            cursor.close()
+
+
+@contextlib.contextmanager
+def _pipeline(dbapi):
+    """A psycopg pipeline on the raw connection whose errors come out as SQLAlchemy's DBAPIError (so
+    Database.write still retries deadlocks and dropped connections)."""
+    import psycopg
+    from sqlalchemy.exc import DBAPIError
+
+    try:
+        with dbapi.pipeline():
+            yield
+    except psycopg.Error as exc:
+        raise DBAPIError.instance(None, None, exc, psycopg.Error, connection_invalidated=dbapi.closed) from exc
+
+
 @contextlib.contextmanager
 def one_round_trip(conn):
     """PostgreSQL (psycopg 3): the statements executed on ``conn`` inside the block are sent in one pipeline
@@ -191,12 +232,5 @@ def one_round_trip(conn):
     if conn.dialect.name != "postgresql" or conn.dialect.driver != "psycopg":
         yield
         return
-    import psycopg
-    from sqlalchemy.exc import DBAPIError
-
-    dbapi = conn.connection.dbapi_connection
-    try:
-        with dbapi.pipeline():
-            yield
-    except psycopg.Error as exc:
-        raise DBAPIError.instance(None, None, exc, psycopg.Error, connection_invalidated=dbapi.closed) from exc
+    with _pipeline(conn.connection.dbapi_connection):
+        yield

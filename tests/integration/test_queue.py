@@ -234,3 +234,26 @@ def test_sigterm_finishes_current_task_second_releases(sqlite_url):
     assert db.read(task_counts, run_id) == {"todo": 2, "running": 0, "done": 1, "failed": 0}
     assert db.read(lambda s: s.execute(select(Task.attempts).where(Task.state == "todo")).scalars().all()) == [0, 0]
     db.dispose()
+
+
+@pytest.mark.postgres
+def test_run_finished_reads_one_snapshot(pg_url, monkeypatch):
+    """Another worker opens the run's only minimum between run_finished's two reads (no task yet, then no
+    minimum left to open): under READ COMMITTED that looked like a finished run."""
+    import hydra_db.store.queue as queue
+
+    db = open_db(pg_url, create=True)
+    run_id = make_run(db, n_strings=2)
+    original = queue.next_openable_minimum
+    meanwhile = [True]
+
+    def opened_meanwhile(session, run):
+        if meanwhile.pop() if meanwhile else False:  # once, not in the claim's own opening of the minimum
+            assert db.write(claim_task, run_id, "other", 30.0) is not None  # opens the minimum, claims a climb
+        return original(session, run)
+
+    monkeypatch.setattr(queue, "next_openable_minimum", opened_meanwhile)
+    assert not db.read(queue.run_finished, run_id)
+    monkeypatch.setattr(queue, "next_openable_minimum", original)
+    assert not db.read(queue.run_finished, run_id)  # and afterwards: the claimed climbs are running
+    db.dispose()
