@@ -19,7 +19,9 @@ Checked at the end (the figures go into README.md):
 * **integrity**: SQLite ``PRAGMA integrity_check`` and ``foreign_key_check``; on both databases every
   foreign key of the schema resolves;
 * **taken over**: tasks a paused worker held when it was stopped that had another lease (or were done by
-  another worker) when it was continued -- the pauses really outlived the lease.
+  another worker) when it was continued: the pauses outlive the lease, but a worker stopped inside a
+  transaction keeps its rows locked (PostgreSQL) and nobody can take them over, so this is reported, not
+  required.
 """
 
 from __future__ import annotations
@@ -229,8 +231,6 @@ def failures(r: dict, *, kills: int, pauses: int) -> list[str]:
         bad.append(f"integrity {r['integrity']}")
     if r["kills"] < kills or r["pauses"] < pauses:
         bad.append(f"only {r['kills']} kills / {r['pauses']} pauses (the run ended first)")
-    if pauses and r["taken_over_during_pauses"] == 0:
-        bad.append("no paused worker's task was taken over (pauses shorter than the lease?)")
     return bad
 
 

@@ -1,6 +1,6 @@
 """Store benchmarks: database overhead of exploring workers, dedup lookups in a large table, 1 vs 2 workers.
 
-    /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres]
+    /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres] [--overhead-only N]
 
 1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
    minima opened, with the default task batching (``--batch-seconds`` 0.2 s on SQLite, 0.5 s on PostgreSQL)
@@ -233,6 +233,38 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
     return result
 
 
+def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None) -> dict:
+    """Only measurement 1, batched (the defaults), SQLite and PostgreSQL interleaved (S, P, S, P, ...) on fresh
+    databases, ``repeats`` times: the median and spread of each backend's database share of worker time, and
+    of the per-pair ratio PostgreSQL / SQLite. Written to ``<out>/store_overhead.json``."""
+    from .common import ratio_spread
+
+    _warm_numba_cache()
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            pg, cleanup = _pg_schema_url()
+            try:
+                for url in [f"sqlite:///{Path(tmp) / f'overhead-{r}.db'}"] + ([pg] if pg else []):
+                    o = overhead(url, max_minima, None)
+                    o["repeat"] = r
+                    runs.append(o)
+                    log(f"overhead {o['backend']} (repeat {r}): {100 * o['overhead_fraction']:.1f} %")
+            finally:
+                if cleanup:
+                    cleanup()
+    by = {b: [o for o in runs if o["backend"].startswith(b)] for b in ("sqlite", "postgresql")}
+    result = {"benchmark": "store_overhead", "max_minima": max_minima, "repeats": repeats, "runs": runs,
+              "overhead_fraction": {b: spread([o["overhead_fraction"] for o in rows]) for b, rows in by.items()},
+              "db_ms_per_task": {b: spread([o["claim_ms_per_task"] + o["commit_ms_per_task"] for o in rows])
+                                 for b, rows in by.items()},
+              "postgresql_over_sqlite": ratio_spread([o["overhead_fraction"] for o in by["postgresql"]],
+                                                     [o["overhead_fraction"] for o in by["sqlite"]]),
+              "loadavg_after": os.getloadavg()[0]}
+    write_json(result, "store_overhead.json", out_dir)
+    return result
+
+
 def table(result: dict) -> str:
     lines = ["| measurement | backend | value | target |", "|---|---|---|---|"]
     for o in result.get("overhead", []):
@@ -257,7 +289,14 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="smaller runs (3 minima, 2e4 stored, one scaling pair)")
     parser.add_argument("--out", default=None, help="output directory (default benchmarks/results)")
     parser.add_argument("--no-postgres", action="store_true", help="SQLite only")
+    parser.add_argument("--overhead-only", type=int, default=0, metavar="REPEATS",
+                        help="only the database share of worker time, SQLite and PostgreSQL interleaved REPEATS times")
     args = parser.parse_args(argv)
+    if args.overhead_only:
+        result = overhead_side_by_side(args.overhead_only, out_dir=args.out)
+        result["overhead"] = result["runs"]
+        print(table(result))
+        return 0
     result = run(quick=args.quick, out_dir=args.out, postgres=not args.no_postgres)
     print(table(result))
     return 0
