@@ -128,7 +128,7 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
         return p
 
     procs = [spawn() for _ in range(workers)]
-    started, n_kills, n_pauses, taken_over = workers, 0, 0, 0
+    started, n_kills, n_pauses, taken_over, held_when_paused = workers, 0, 0, 0, 0
     stopped: dict[int, tuple[float, set]] = {}  # pid -> (continue at, tasks held when stopped)
     t0 = time.monotonic()
     next_action, next_check, finished = t0 + 0.5, t0, False
@@ -146,6 +146,7 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
                 victim = running[rng.integers(len(running))]
                 if rng.uniform() * (kills - n_kills + pauses - n_pauses) < pauses - n_pauses:
                     held = _held_tasks(db, victim.pid)
+                    held_when_paused += len(held)
                     os.kill(victim.pid, signal.SIGSTOP)
                     stopped[victim.pid] = (now + rng.uniform(1.5, 2.5) * lease_s, held)
                     n_pauses += 1
@@ -201,7 +202,7 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
         "lost": sum(1 for _, st, _ in tasks if st != "done") + len(minima) * n_strings - len(pairs),
         "duplicated_attempts": len(attempts) - len(pairs),
         "stale_commits": sum(1 for _, _, by, holder in attempts if by != holder),
-        "taken_over_during_pauses": taken_over,
+        "held_when_paused": held_when_paused, "taken_over_during_pauses": taken_over,
         "minima": len(minima), "saddles": len(saddles),
         "minima_closer_than_tol": _n_close([np.frombuffer(c) for _, c in minima], params.tol_min),
         "saddles_closer_than_tol": _n_close([np.frombuffer(c) for _, c in saddles], params.tol_sad),
@@ -261,9 +262,10 @@ def run(quick: bool = False, out_dir=None, backends=("sqlite", "postgres")) -> d
 
 
 def table(result: dict) -> str:
-    head = ["backend", "workers", "kills", "pauses", "taken over", "tasks", "re-executions", "lost", "duplicated",
+    head = ["backend", "workers", "kills", "pauses", "tasks held / taken over", "tasks", "re-executions", "lost", "duplicated",
             "stale commits", "integrity", "minima/saddles", "wall s"]
-    rows = [[r["backend"], r["workers"], r["kills"], r["pauses"], r["taken_over_during_pauses"], r["tasks"],
+    rows = [[r["backend"], r["workers"], r["kills"], r["pauses"],
+             f"{r['held_when_paused']} / {r['taken_over_during_pauses']}", r["tasks"],
              r["re_executions"], r["lost"], r["duplicated_attempts"] + r["minima_closer_than_tol"]
              + r["saddles_closer_than_tol"], r["stale_commits"],
              r["integrity"] if not r["foreign_key_orphans"] else f"{r['foreign_key_orphans']} orphans",

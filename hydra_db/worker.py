@@ -11,7 +11,9 @@ loop (RELIABILITY.md):
 3. commit the batch's results in the transaction that claims the next batch: each task is marked done
    ``WHERE id AND state='running' AND lease_token=?``, and a task whose fence fails writes nothing
    (``store.results.complete_tasks``);
-4. an exception is recorded (``last_error``) and the task retried until ``max_attempts``, then ``failed``.
+4. an exception is recorded (``last_error``) and the task retried until ``max_attempts``, then ``failed``;
+5. a database outage is ridden out for up to ``db_retry_s`` (store.outage): a retried commit-and-claim is
+   idempotent on the lease tokens and adopts the batch an unacknowledged attempt claimed.
 
 SIGTERM (or SIGINT): the first one lets the current task finish, releases the batch's unstarted tasks and
 stops; a second one interrupts the computation, releases the current task too and stops.
