@@ -329,8 +329,10 @@ def release_tasks(session: Session, tasks: list[ClaimedTask]) -> set[int]:
 # -- workers -------------------------------------------------------------------------------------
 def register_worker(session: Session, worker_id: str, run_id: int | None, host: str, pid: int) -> None:
     now = now_expr(session)
-    session.execute(Worker.__table__.insert().values(id=worker_id, run_id=run_id, host=host, pid=pid,
-                                                     started_at=now, last_heartbeat=now, state="running", tasks_done=0))
+    # (ON CONFLICT DO NOTHING: a registration retried after its acknowledgement was lost, store.outage)
+    session.execute(stmts(session).insert_worker.values(id=worker_id, run_id=run_id, host=host, pid=pid,
+                                                        started_at=now, last_heartbeat=now, state="running",
+                                                        tasks_done=0))
 
 
 def worker_heartbeat(session: Session, worker_id: str, *, done_delta: int = 0, state: str | None = None) -> None:

@@ -178,6 +178,7 @@ def build(dialect: str) -> SimpleNamespace:
     ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"]).inline()
     ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"]).inline()
     ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"]).inline()
+    ns.insert_worker = _insert_ignore(dialect, W, ["id"])
     # PostgreSQL: transaction advisory locks on the given keys, taken in the array's order (dedup.py)
     ns.advisory_locks = (text("SELECT pg_advisory_xact_lock(k) FROM unnest(CAST(:keys AS BIGINT[])) AS k")
                          if dialect == "postgresql" else None)

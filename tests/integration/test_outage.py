@@ -327,3 +327,15 @@ def test_explore_rides_out_a_30_s_cut_of_every_connection(pg_url):
     assert (len(minima), len(saddles)) == (4, 4)
     assert _pairwise_min([np.frombuffer(c) for _, c in minima]) > params.tol_min
     assert _pairwise_min([np.frombuffer(c) for _, c in saddles]) > params.tol_sad
+
+
+def test_a_worker_registration_retried_after_a_lost_acknowledgement_is_a_no_op(db_url):
+    from hydra_db.store.models import Worker
+    from hydra_db.store.queue import register_worker
+
+    db = open_db(db_url, create=True)
+    run_id = make_run(db)
+    for _ in range(2):
+        db.write(register_worker, "w-1", run_id, "host", 123)
+    assert db.read(lambda s: s.execute(select(Worker.id, Worker.pid)).all()) == [("w-1", 123)]
+    db.dispose()
