@@ -4,7 +4,7 @@
     (PostgreSQL: a fresh schema on HYDRA_TEST_PG_URL, as bench_store)
 
 A paper2d run (method fast, ``n_strings`` strings per minimum, so a few thousand short tasks) is explored by
-``workers`` worker processes (``run_worker``) while the driver, every 0.1-0.4 s (seeded), either SIGKILLs a
+``workers`` worker processes (``run_worker``) while the driver, every 0.05-0.2 s (seeded), either SIGKILLs a
 random working process or SIGSTOPs one for 1.5-2.5 leases and SIGCONTs it afterwards; dead workers are
 replaced at once so ``workers`` stay alive. Workers are forked from this process after the kernels are
 compiled (no database engine is open at a fork), so a replacement starts in milliseconds instead of the
@@ -102,7 +102,7 @@ def _foreign_key_orphans(db) -> int:
 
 
 def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12, lease_s: float = 2.0,
-              n_strings: int = 600, seed: int = 2026, time_limit_s: float = 300.0) -> dict:
+              n_strings: int = 1000, seed: int = 2026, time_limit_s: float = 300.0) -> dict:
     """One chaos run on a fresh database at ``url``; returns the counts of the module docstring."""
     from sqlalchemy import select
 
@@ -140,7 +140,7 @@ def chaos_run(url: str, *, workers: int = 8, kills: int = 100, pauses: int = 12,
                 os.kill(pid, signal.SIGCONT)
                 del stopped[pid]
         if now >= next_action and (n_kills < kills or n_pauses < pauses):
-            next_action = now + rng.uniform(0.1, 0.4)
+            next_action = now + rng.uniform(0.05, 0.2)
             running = [p for p in procs if p.is_alive() and p.pid not in stopped]
             if running:
                 victim = running[rng.integers(len(running))]
@@ -237,7 +237,7 @@ def failures(r: dict, *, kills: int, pauses: int) -> list[str]:
 
 def run(quick: bool = False, out_dir=None, backends=("sqlite", "postgres")) -> dict:
     plan = dict(workers=4, kills=20, pauses=4, n_strings=100) if quick else dict(workers=8, kills=100, pauses=12,
-                                                                                n_strings=600)
+                                                                                n_strings=1000)
     rows = []
     for backend in backends:
         if backend == "sqlite":
