@@ -12,7 +12,9 @@ SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protoc
 * **Heartbeat** -- ``UPDATE ... SET lease_expires_at=<db now>+L WHERE id AND state='running' AND
   lease_token=?``; touching no row means the lease was lost.
 * **Completion** -- :func:`fence_done_many` marks tasks done with the same fence; a task whose row it does
-  not hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task).
+  not hit lost its lease, and none of its results are written (:class:`LeaseLost` for a single task) --
+  unless :func:`done_by_claim` finds it done under the same token: a retried commit whose first attempt
+  went through (its acknowledgement was lost), so completion is idempotent on the lease tokens.
 
 Lease times are float epoch seconds from the database clock.
 """
@@ -22,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import case, exists, func, select, update
+from sqlalchemy import case, exists, func, select, text, update
 from sqlalchemy.orm import Session
 
 from .models import Run, Saddle, StringAttempt, Task, Worker
@@ -253,6 +255,25 @@ def fence_done_many(session: Session, tasks: list[ClaimedTask]) -> set[int]:
     return set(_run_sql(session, stmts(session).fence_done, _fence_params(tasks)).scalars().all())
 
 
+def done_by_claim(session: Session, tasks: list[ClaimedTask]) -> set[int]:
+    """Ids of ``tasks`` already marked done under their lease tokens: an earlier attempt of this completion
+    committed but its acknowledgement was lost (outage.ride_out retried it). Their results are stored once
+    already; the caller writes nothing of them again."""
+    if not tasks:
+        return set()
+    return set(_run_sql(session, stmts(session).done_by_claim, _fence_params(tasks)).scalars().all())
+
+
+def adopt_orphans(session: Session, run_id: int, worker_id: str, lease_s: float) -> list[ClaimedTask]:
+    """The tasks of the run still running under ``worker_id``, their leases extended. Called when a worker
+    retries a commit-and-claim after an outage, before it claims: at that point it holds no task, so any it
+    owns were claimed by an earlier attempt whose acknowledgement was lost, and are taken back instead of
+    waiting out their leases."""
+    rows = _run_sql(session, stmts(session).adopt, {"b_run_id": run_id, "b_worker_id": worker_id,
+                                                    "lease_s": float(lease_s)}).all()
+    return sorted((ClaimedTask(*row) for row in rows), key=lambda t: (t.priority, t.id))
+
+
 def mark_climbs_finished(session: Session, counts: dict[int, int]) -> None:
     """``counts[minimum_id]`` of the minimum's climb tasks finished (done or failed); the last one makes it
     explored."""
@@ -308,8 +329,10 @@ def release_tasks(session: Session, tasks: list[ClaimedTask]) -> set[int]:
 # -- workers -------------------------------------------------------------------------------------
 def register_worker(session: Session, worker_id: str, run_id: int | None, host: str, pid: int) -> None:
     now = now_expr(session)
-    session.execute(Worker.__table__.insert().values(id=worker_id, run_id=run_id, host=host, pid=pid,
-                                                     started_at=now, last_heartbeat=now, state="running", tasks_done=0))
+    # (ON CONFLICT DO NOTHING: a registration retried after its acknowledgement was lost, store.outage)
+    session.execute(stmts(session).insert_worker.values(id=worker_id, run_id=run_id, host=host, pid=pid,
+                                                        started_at=now, last_heartbeat=now, state="running",
+                                                        tasks_done=0))
 
 
 def worker_heartbeat(session: Session, worker_id: str, *, done_delta: int = 0, state: str | None = None) -> None:
@@ -341,7 +364,11 @@ def expire_dead_local_workers(session: Session, run_id: int, host: str, is_alive
 # -- progress ------------------------------------------------------------------------------------
 def run_finished(session: Session, run_id: int) -> bool:
     """No task todo or running and no minimum that may still be opened: a stop rule (or an empty queue)
-    holds."""
+    holds. Both read one snapshot: under PostgreSQL's READ COMMITTED each statement sees the commits made
+    since the previous one, so a descent committed in between (its task done, its new minimum stored) or a
+    first minimum opened in between looked like a finished run (bench_chaos.py saw it at a run's start)."""
+    if _is_pg(session):
+        session.execute(text("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ"))  # the transaction's first statement
     busy = session.execute(select(exists().where(Task.run_id == run_id, Task.state.in_(("todo", "running"))))).scalar()
     if busy:
         return False

@@ -8,10 +8,11 @@ memoized per dialect name; they hold no connection or configuration.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, union_all, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, union_all, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -54,12 +55,14 @@ def build(dialect: str) -> SimpleNamespace:
         todo = todo.with_for_update(skip_locked=True)
     ns = SimpleNamespace()
     ns.now = now
+    # the columns of a queue.ClaimedTask, in its fields' order
+    claimed_columns = (T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id,
+                       T.c.string_index, T.c.seed, T.c.attempts, T.c.priority)
     ns.claim = (
         update(T).where(T.c.id.in_(todo.scalar_subquery()))
         .values(state="running", attempts=T.c.attempts + 1, lease_token=T.c.lease_token + 1,
                 lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
-        .returning(T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id, T.c.string_index,
-                   T.c.seed, T.c.attempts, T.c.priority)
+        .returning(*claimed_columns)
     )
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
@@ -67,7 +70,10 @@ def build(dialect: str) -> SimpleNamespace:
     # minimum per order, with the optional stop rules as NULL-able bounds (ix_minima_open_bfs / _energy)
     run_row = select(R.c.id, R.c.state, R.c.n_opened, R.c.max_minima, R.c.max_energy, R.c.max_depth,
                      R.c.explore_order, R.c.params, R.c.seed, R.c.max_attempts).where(R.c.id == bindparam("id"))
-    ns.run_for_open = run_row.with_for_update() if dialect == "postgresql" else run_row
+    # FOR NO KEY UPDATE, not FOR UPDATE: every completion inserts rows whose foreign key takes FOR KEY SHARE
+    # on this row, which FOR UPDATE would wait for -- while the waiting claimer holds the row of the minimum
+    # those completions count their climbs on: a lock cycle per claim with 8 workers (bench_chaos.py)
+    ns.run_for_open = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
     max_e, max_d = bindparam("max_energy", type_=Float), bindparam("max_depth", type_=Integer)
     openable = select(M.c.id, M.c.content_key).where(
         M.c.run_id == bindparam("run_id"), M.c.explore_state == "new",
@@ -87,11 +93,25 @@ def build(dialect: str) -> SimpleNamespace:
             W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float)).scalar_subquery())
     ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
                                       T.c.lease_expires_at < select(now).scalar_subquery())
+    if dialect == "postgresql":
+        # an expired task whose row is locked (its late owner is committing or beating it, another worker is
+        # reaping it) is left for the next reap: waiting for it here, while this transaction holds the rows
+        # of its own completion, closed lock cycles under chaos (bench_chaos.py)
+        ns.expired = ns.expired.with_for_update(skip_locked=True)
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
     ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
                          .returning(T.c.id))
     ns.fence_done = (update(T).where(*fenced_many).values(state="done", finished_at=now, lease_expires_at=None)
                      .returning(T.c.id))
+    # tasks marked done under these very lease tokens (a commit whose acknowledgement was lost; a token is
+    # used by one claim only, so this is our own earlier commit)
+    ns.done_by_claim = select(T.c.id).where(T.c.id.in_(bindparam("ids", expanding=True)), T.c.state == "done",
+                                            tuple_(T.c.id, T.c.lease_token).in_(bindparam("pairs", expanding=True)))
+    # the running tasks of one worker, leases extended: what a claim whose acknowledgement was lost took
+    ns.adopt = (update(T).where(T.c.run_id == bindparam("b_run_id"), T.c.worker_id == bindparam("b_worker_id"),
+                                T.c.state == "running")
+                .values(lease_expires_at=now + bindparam("lease_s", type_=Float))
+                .returning(*claimed_columns))
     ns.worker_beat = (update(W).where(W.c.id == bindparam("worker_id"))
                       .values(last_heartbeat=now, tasks_done=W.c.tasks_done + bindparam("done_delta")))
     # :n of the minimum's climb tasks finished (done or failed); the last one makes it explored
@@ -102,16 +122,24 @@ def build(dialect: str) -> SimpleNamespace:
                                                      else_=M.c.explore_state)))
     # a claimed batch's inputs, one query each for all its minima / saddles
     ids = bindparam("ids", expanding=True)
-    ns.minimum_inputs = select(M.c.id, M.c.coords, M.c.energy, M.c.depth).where(M.c.id.in_(ids))
-    ns.saddle_inputs = select(S.c.id, S.c.coords, S.c.unstable_mode, S.c.energy).where(S.c.id.in_(ids))
+    inputs = {"minimum_inputs": (select(M.c.id, M.c.coords, M.c.energy, M.c.depth), M.c.id),
+              "saddle_inputs": (select(S.c.id, S.c.coords, S.c.unstable_mode, S.c.energy), S.c.id),
+              # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it
+              # that heads into one of them stops early (engine.climb's known_saddles); ix_edges_minimum
+              "known_saddles": (select(E.c.minimum_id, S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
+                                .join(E, E.c.saddle_id == S.c.id).order_by(E.c.minimum_id, S.c.id), E.c.minimum_id)}
+    for name, (stmt, key) in inputs.items():
+        setattr(ns, name, stmt.where(key.in_(ids)))
+    # PostgreSQL: the same queries as DB-API SQL over an id array (= ANY), sent together by read_together: a
+    # claimed batch's inputs in one round trip instead of three
+    ns.inputs_raw = {}
+    if dialect == "postgresql":
+        id_array = bindparam("ids", type_=pg_dialect.ARRAY(Integer))
+        ns.inputs_raw = {name: stmt.where(key == any_(id_array)).compile(dialect=pg_psycopg_dialect()).string
+                         for name, (stmt, key) in inputs.items()}
     ns.minimum_energies = select(M.c.id, M.c.energy).where(M.c.id.in_(ids))
     ns.minimum_depths = select(M.c.id, M.c.depth).where(M.c.id.in_(ids))
     ns.saddle_energies = select(S.c.id, S.c.energy).where(S.c.id.in_(ids))
-    # the saddles already linked to a minimum (either half of their MEP ends there): a climb from it that heads
-    # into one of them stops early (engine.climb's known_saddles); ix_edges_minimum serves it
-    ns.known_saddles = (select(E.c.minimum_id, S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
-                        .join(E, E.c.saddle_id == S.c.id)
-                        .where(E.c.minimum_id.in_(ids)).order_by(E.c.minimum_id, S.c.id))
     ns.lower_depth = (update(M).where(M.c.id == bindparam("b_id"), M.c.depth > bindparam("b_depth"))
                       .values(depth=bindparam("b_depth")))
     ns.saddle_descended = update(S).where(S.c.id == bindparam("b_id")).values(
@@ -152,16 +180,66 @@ def build(dialect: str) -> SimpleNamespace:
                 compiled = stmt.compile(dialect=compiler())
                 ns.candidates_raw[name, keyed] = (compiled.string,
                                                   tuple(compiled.positiontup) if compiled.positional else None)
-    # executed with many rows at once (one round trip); a row whose key exists is skipped
-    ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"])
-    ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"])
-    ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"])
+    # executed with many rows at once (one round trip); a row whose key exists is skipped; inline: no new
+    # primary key is read back (a one-row INSERT would otherwise add RETURNING id, whose result a pipeline,
+    # statements.one_round_trip, cannot hand over before its end)
+    ns.insert_edge = _insert_ignore(dialect, E, ["saddle_id", "minimum_id"]).inline()
+    ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"]).inline()
+    ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"]).inline()
+    ns.insert_worker = _insert_ignore(dialect, W, ["id"])
     # PostgreSQL: transaction advisory locks on the given keys, taken in the array's order (dedup.py)
     ns.advisory_locks = (text("SELECT pg_advisory_xact_lock(k) FROM unnest(CAST(:keys AS BIGINT[])) AS k")
                          if dialect == "postgresql" else None)
-    ns.insert_attempt = insert(A)
+    ns.insert_attempt = insert(A).inline()
     return ns
 
 
 def stmts(session: Session) -> SimpleNamespace:
     return build(session.get_bind().dialect.name)
+
+
+def read_together(conn, queries: list[tuple[str, dict]]) -> list[list]:
+    """The rows of several prebuilt read statements (``(name, params)``, a name of ``build``'s namespace),
+    each list in order. PostgreSQL (psycopg 3): sent in one pipeline over the raw connection with binary
+    results (``inputs_raw``), one round trip for all; elsewhere one SQLAlchemy execution each."""
+    sql = build(conn.dialect.name)
+    if conn.dialect.driver != "psycopg" or not all(name in sql.inputs_raw for name, _ in queries):
+        return [conn.execute(getattr(sql, name), params).all() for name, params in queries]
+    dbapi = conn.connection.dbapi_connection  # the session's own connection and transaction
+    cursors = [dbapi.cursor(binary=True) for _ in queries]
+    try:
+        with _pipeline(dbapi):
+            for cursor, (name, params) in zip(cursors, queries):
+                cursor.execute(sql.inputs_raw[name], params)
+            return [cursor.fetchall() for cursor in cursors]
+    finally:
+        for cursor in cursors:
+            cursor.close()
+
+
+@contextlib.contextmanager
+def _pipeline(dbapi):
+    """A psycopg pipeline on the raw connection whose errors come out as SQLAlchemy's DBAPIError (so
+    Database.write still retries deadlocks and dropped connections)."""
+    import psycopg
+    from sqlalchemy.exc import DBAPIError
+
+    try:
+        with dbapi.pipeline():
+            yield
+    except psycopg.Error as exc:
+        raise DBAPIError.instance(None, None, exc, psycopg.Error, connection_invalidated=dbapi.closed) from exc
+
+
+@contextlib.contextmanager
+def one_round_trip(conn):
+    """PostgreSQL (psycopg 3): the statements executed on ``conn`` inside the block are sent in one pipeline
+    and their results read at its end, one network round trip instead of one per statement (psycopg's
+    executemany rides the open pipeline). They must not need each other's results; an error surfaces at
+    the end of the block, as SQLAlchemy's DBAPIError (so Database.write still retries deadlocks and dropped
+    connections). SQLite runs in-process: no-op."""
+    if conn.dialect.name != "postgresql" or conn.dialect.driver != "psycopg":
+        yield
+        return
+    with _pipeline(conn.connection.dbapi_connection):
+        yield
