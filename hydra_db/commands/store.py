@@ -201,7 +201,7 @@ def cmd_explore(args) -> int:
     from ..worker import DEFAULT_LEASE_S, check_batch_s
 
     # everything is validated before explore() creates the database
-    check_batch_s(args.batch_s, args.lease or DEFAULT_LEASE_S)
+    check_batch_s(args.batch_s, DEFAULT_LEASE_S if args.lease is None else args.lease)
     check_db_retry_s(args.db_retry_s)
     run = _existing_run(args)
     system, params = _system_and_params(args, run)
@@ -210,7 +210,7 @@ def cmd_explore(args) -> int:
     if run is None and stop["max_minima"] is KEEP:
         stop["max_minima"] = NEW_RUN_MAX_MINIMA
     result = explore(args.db, system, params, workers=args.workers, run_id=args.run, seed=args.seed,
-                     lease_s=args.lease or DEFAULT_LEASE_S, progress=not args.quiet,
+                     lease_s=DEFAULT_LEASE_S if args.lease is None else args.lease, progress=not args.quiet,
                      batch_s=args.batch_s, db_retry_s=args.db_retry_s, **stop)
     st = result.status
     state = "finished" if result.finished else "stopped (run `explore` again to resume)"
@@ -230,7 +230,7 @@ def cmd_worker(args) -> int:
     # HSM flags are optional for a worker; given ones must agree with the run's parameters
     system = system_from_args(args) if _system_given(args) else system_from_spec(run.system_spec)
     check_compatible(run, system, params_from_args(args, base=_params_of(run)))
-    summary = run_worker(args.db, run.id, lease_s=args.lease or DEFAULT_LEASE_S, max_tasks=args.max_tasks,
+    summary = run_worker(args.db, run.id, lease_s=DEFAULT_LEASE_S if args.lease is None else args.lease, max_tasks=args.max_tasks,
                          batch_s=args.batch_s, db_retry_s=args.db_retry_s,
                          exit_when_done=not args.wait)
     print(f"worker {summary.worker_id}: {summary.done} tasks done, {summary.failed_attempts} failed attempts, "
