@@ -108,6 +108,9 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
     raise SpectralError(f"no shift below the lowest eigenvalue found (last {sigma:.3g})")
 
 
+ZERO_ROW_REL = 1e-9  # a Hessian row at most this fraction of the Gershgorin bound of max |lambda| is zero (rounding)
+
+
 @dataclass(frozen=True)
 class Backbone:
     """The free DOF on which the index is counted, and the zero modes expected there.
@@ -143,9 +146,11 @@ class Backbone:
         return text
 
 
-def backbone(potential, x) -> Backbone:
-    """Zero-mode accounting at x: the backbone block (every rattler DOF removed), the rigid translations
-    expected there, and the pinned rattlers."""
+def backbone(potential, x, H=None) -> Backbone:
+    """Zero-mode accounting at x: the backbone block, the rigid translations expected there, and the pinned
+    rattlers. Without ``H`` every rattler DOF is removed (verification: the index is the backbone's). With the
+    free-DOF Hessian ``H`` (dense or sparse) only the rattler DOF whose rows are zero to rounding are (Newton
+    steps: a rattler that touches at a small force still has a gradient to remove)."""
     dim, n = potential.dim, potential.n_particles
     free = np.asarray(potential.free_mask, dtype=bool).reshape(n, dim)
     rattler = np.asarray(potential.rattler_mask(x), dtype=bool)
@@ -154,7 +159,13 @@ def backbone(potential, x) -> Backbone:
     keep = np.arange(potential.nfree)
     if rattler.any():  # else kept cheap: verification of paper24 runs thousands of times
         rattler_dof = np.repeat(rattler, dim)[potential.free_index]
-        keep = np.flatnonzero(~rattler_dof)
+        if H is None:
+            keep = np.flatnonzero(~rattler_dof)
+        else:
+            absH = abs(H)
+            row_max = absH.max(axis=1).toarray().ravel() if sparse.issparse(H) else absH.max(axis=1)
+            row_tol = ZERO_ROW_REL * float(np.asarray(absH.sum(axis=1)).max())
+            keep = np.flatnonzero(~(rattler_dof & (row_max <= row_tol)))
         n_rattler_dof = int(np.count_nonzero(rattler_dof))
         pinned_rattlers = tuple(int(i) for i in np.flatnonzero(~free.any(axis=1) & rattler))
     axes: tuple[int, ...] = ()
