@@ -17,6 +17,7 @@ from hydra_db.store.dedup import (
     gershgorin_bound,
     insert_unique_minimum,
     insert_unique_saddle,
+    GRADIENT_BOUND_REL,
     third_derivative_bound,
 )
 from hydra_db.store.models import Minimum
@@ -35,7 +36,8 @@ def _run(run_id, window=1e-3):
 
 
 def test_energy_window_formula_and_cubic_bound():
-    """w = 1e-4 tol + 10 M3 tol^3 / 12 + 1e-9 max(1, |E0|); on paper2d the trapezoid remainder
+    """w = 2.3e-5 F tol + 10 M3 tol^3 / 12 + 1e-9 max(N epsilon, |E0|) (F the force unit, 1 on paper2d); on
+    paper2d the trapezoid remainder
     |E(x) - E(a) - 1/2 grad E(x).(x - a)| for x within tol of the minimum a stays below the cubic term."""
     system = get_system("paper2d")
     pot, a = system.potential, system.start
@@ -44,7 +46,7 @@ def test_energy_window_formula_and_cubic_bound():
     m3 = third_derivative_bound(pot, a, TOL / 10)
     # paper2d: the third derivative is diagonal, entries -pi^3 cos(pi x) and pi^3 sin(pi y): M3 <= pi^3
     assert 0.2 * np.pi**3 < m3 <= np.pi**3 + 1e-6
-    assert w == pytest.approx(1e-4 * TOL + 10 * m3 * TOL**3 / 12 + 1e-9 * max(1.0, abs(e0)))
+    assert w == pytest.approx(GRADIENT_BOUND_REL * TOL + 10 * m3 * TOL**3 / 12 + 1e-9 * max(1.0, abs(e0)))
     rng = np.random.default_rng(0)
     cubic = 10 * m3 * TOL**3 / 12
     for _ in range(500):

@@ -41,10 +41,12 @@ CTX = mp.get_context("spawn")
 
 def _state(r: int, g: int, p: int) -> StateRecord:
     """Group g of round r, as process p finds it: states 1e-4 apart (distance << TOL) around (3 k, 0), k = r
-    GROUPS + g; energies straddle the bin edge 100 k delta (offsets of +-3.5e-5 << WINDOW)."""
+    GROUPS + g; energies straddle the bin edge 100 k delta (offsets of +-3.5e-5 << WINDOW). Their stored
+    gradient, 1e-2, makes that energy spread within the states' accuracy (identity rule: nfree g^2 / (2 |lambda|)
+    = 1e-4 with the softest |lambda| = 1), so each group is one state."""
     k = r * GROUPS + g
     return StateRecord(coords=np.array([3.0 * k + 1e-4 * p, 0.0]), energy=(100 * k) * WINDOW + (p - 3.5) * 1e-5,
-                       eigenvalues=np.array([-1.0, 2.0]), n_negative=1, n_zero=0, grad_max=0.0,
+                       eigenvalues=np.array([-1.0, 2.0]), n_negative=1, n_zero=0, grad_max=1e-2,
                        unstable_mode=np.array([1.0, 0.0]))
 
 
