@@ -64,8 +64,8 @@ def _racer(url, run_id, rounds, barrier, p, broken, out):
     elif broken == "check_before_lock":  # candidates read from a snapshot taken before the write lock
         import hydra_db.store.dedup as dedup
 
-        closest, snapshot = dedup._closest_stored, {}
-        dedup._closest_stored = lambda session, *args: closest(snapshot["session"], *args)
+        within, snapshot = dedup._stored_within, {}
+        dedup._stored_within = lambda session, *args, **kwargs: within(snapshot["session"], *args, **kwargs)
     info = db.read(lambda s: RunInfo.of(s.get(Run, run_id)))
     worker = f"racer-{p}"
     tasks = []
@@ -103,7 +103,7 @@ def _race(url, rounds, broken=None):
     procs = [CTX.Process(target=_racer, args=(url, run_id, rounds, barrier, p, broken, out)) for p in range(N_PROCS)]
     for pr in procs:
         pr.start()
-    results = [out.get(timeout=900) for _ in procs]
+    results = [out.get(timeout=300) for _ in procs]  # a racer that raised never reports: fail, do not hang
     for pr in procs:
         pr.join(60)
         assert pr.exitcode == 0
