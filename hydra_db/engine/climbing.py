@@ -222,9 +222,10 @@ def _no_nan(values: np.ndarray) -> np.ndarray:
 
 # ``paper``: a stopped string's climbing image is a saddle only if it lies within PAPER_STATIONARY_REL * dist_ext
 # of the stationary point, estimated by Newton as max |grad V| / (the softest non-zero |lambda|). The paper's
-# stopping rule leaves 2e-5 / 1.0 ~ 1e-4 dist_ext on paper24 and ~4e-5 dist_ext on Mueller-Brown; with
-# tol_diff = 1e-6 it stops 2e-3 / 1.0 ~ 1e-2 dist_ext away on paper24, which is not a saddle yet.
-PAPER_STATIONARY_REL = 1e-3
+# stopping rule leaves 2e-5 / 1.0 ~ 1e-4 dist_ext on paper24, ~4e-5 dist_ext on Mueller-Brown and ~1.2e-3
+# dist_ext on disks N = 64 (Table 1 in its units); with tol_diff = 1e-6 it stops 2e-3 / 1.0 ~ 1.2e-2 dist_ext
+# away on paper24, which is not a saddle yet.
+PAPER_STATIONARY_REL = 5e-3
 
 
 def _stationarity(potential, x, ver, params) -> SaddleCheck | None:

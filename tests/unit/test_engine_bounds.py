@@ -69,3 +69,19 @@ def test_every_free_particle_a_rattler_is_refused_by_climb():
     x = np.array([0.1, 0.1, 0.5, 0.5, 0.8, 0.2])
     r = climb(pot, x, HSMParams(), 0)
     assert r.status == Status.UNJAMMED  # zero energy: refused before any string is built
+
+
+def test_paper_strings_stopped_short_of_a_saddle_are_not_stationary():
+    # issue 10's review: with tol_diff = 1e-6 the paper method came back "converged, linked" at |grad V| = 2e-3
+    system = get_system("paper24")
+    pot = system.potential
+    m = descend(pot, system.start, HSMParams())
+    loose = HSMParams(method="paper", tol_diff=1e-6)
+    results = [climb(pot, m.x, loose, string_seed(7, i)) for i in range(3)]
+    assert any(r.status == Status.NOT_STATIONARY for r in results), [r.message for r in results]
+    for r in results:
+        if r.status == Status.NOT_STATIONARY:
+            assert not r.success and "tighten tol_diff" in r.message
+    # the paper's own tol_diff passes the same check on the same strings
+    strict = [climb(pot, m.x, HSMParams(method="paper"), string_seed(7, i)) for i in range(1)]
+    assert strict[0].status != Status.NOT_STATIONARY, strict[0].message
