@@ -198,7 +198,7 @@ def test_chaos_with_pauses_past_the_lease(backend, sqlite_url, request):
     from benchmarks.bench_chaos import chaos_run, failures
 
     url = sqlite_url if backend == "sqlite" else request.getfixturevalue("pg_url")
-    r = chaos_run(url, workers=4, kills=20, pauses=4, n_strings=100, time_limit_s=240.0)
+    r = chaos_run(url, workers=4, kills=20, pauses=4, n_strings=250, time_limit_s=240.0)  # long enough on a loaded host
     print(f"\nchaos with pauses ({backend}): {r}")
     assert failures(r, kills=20, pauses=4) == []
     assert r["re_executions"] > 0  # the kills and pauses did cost work that was redone
