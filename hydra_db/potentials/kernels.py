@@ -330,54 +330,11 @@ def _contacts_cells(x, radii, box, periodic, n_cells, offsets):
 
 
 @numba.njit(cache=True)
-def _hessian_full(x, pairs, radii, box, periodic, walls, alpha, epsilon):
-    """Dense Hessian over all ndof for the given contact pairs (plus walls). Shape (ndof, ndof)."""
-    n = radii.shape[0]
-    dim = box.shape[0]
-    ndof = n * dim
-    inv_box = 1.0 / box
-    H = np.zeros((ndof, ndof))
-    u = np.empty(dim)
-    for p in range(pairs.shape[0]):
-        i = pairs[p, 0]
-        j = pairs[p, 1]
-        sigma = radii[i] + radii[j]
-        r2 = 0.0
-        for a in range(dim):
-            d = x[i * dim + a] - x[j * dim + a]
-            if periodic:
-                d = _min_image(d, box[a], inv_box[a])
-            u[a] = d
-            r2 += d * d
-        if r2 >= sigma * sigma or r2 == 0.0:
-            continue
-        r = math.sqrt(r2)
-        for a in range(dim):
-            u[a] /= r
-        overlap = 1.0 - r / sigma
-        dphi = -epsilon * alpha * overlap ** (alpha - 1.0) / sigma
-        d2phi = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (sigma * sigma)
-        # K = phi'' u u^T + phi'/r (I - u u^T): the pair block; H_ii += K, H_jj += K, H_ij = H_ji -= K
-        for a in range(dim):
-            for b in range(dim):
-                k = (d2phi - dphi / r) * u[a] * u[b]
-                if a == b:
-                    k += dphi / r
-                H[i * dim + a, i * dim + b] += k
-                H[j * dim + a, j * dim + b] += k
-                H[i * dim + a, j * dim + b] -= k
-                H[j * dim + a, i * dim + b] -= k
-    if walls:
-        for i in range(n):
-            R = radii[i]
-            for a in range(dim):
-                q = x[i * dim + a]
-                for wall in range(2):
-                    D = q if wall == 0 else box[a] - q
-                    if D < R:
-                        overlap = 1.0 - D / R
-                        # (dD/dq)^2 = 1 for both walls
-                        H[i * dim + a, i * dim + a] += epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (R * R)
+def _dense_from_coo(rows, cols, vals, n):
+    """The (n, n) matrix of COO triplets (duplicates summed): the dense Hessian is the sparse one's entries."""
+    H = np.zeros((n, n))
+    for k in range(rows.shape[0]):
+        H[rows[k], cols[k]] += vals[k]
     return H
 
 
@@ -455,8 +412,9 @@ def soft_disks_kernel(X, E, G, args):
 def _hessian_coo(x, pairs, radii, box, periodic, walls, alpha, epsilon, free_pos):
     """The free-DOF Hessian as COO triplets (rows, cols, values; duplicates to be summed), O(pairs) memory.
 
-    ``free_pos[q]`` is the row of DOF q among the free DOF, -1 for a pinned DOF. Same pair and wall terms as
-    _hessian_full: each pair gives the blocks +K at (i,i), (j,j) and -K at (i,j), (j,i)."""
+    ``free_pos[q]`` is the row of DOF q among the free DOF, -1 for a pinned DOF. Each pair gives the blocks +K
+    at (i,i), (j,j) and -K at (i,j), (j,i) with K = phi'' u u^T + phi'/r (I - u u^T); each wall overlap adds
+    phi'' on its particle's diagonal. The dense Hessian is built from the same triplets (_dense_from_coo)."""
     n = radii.shape[0]
     dim = box.shape[0]
     inv_box = 1.0 / box

@@ -234,20 +234,19 @@ class SoftDisks(Potential):
 
     def hessian(self, x) -> np.ndarray:
         """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
+        return kernels._dense_from_coo(*self._hessian_triplets(x), self.nfree)
+
+    def _hessian_triplets(self, x):
         x = self._flat(x)
-        H = kernels._hessian_full(x, self.contact_pairs(x), self.radii, self.box, self.periodic, not self.periodic,
-                                  self.alpha, self.epsilon)
-        idx = self.free_index
-        return H[np.ix_(idx, idx)]
+        return kernels._hessian_coo(x, self.contact_pairs(x), self.radii, self.box, self.periodic, not self.periodic,
+                                    self.alpha, self.epsilon, self._free_pos)
 
     def hessian_sparse(self, x):
         """The free-DOF Hessian as scipy.sparse CSR (nfree, nfree), built from the contact list in O(N) memory:
         no ndof x ndof array (the dense one is 537 MB at N = 4096)."""
         from scipy import sparse
 
-        x = self._flat(x)
-        rows, cols, vals = kernels._hessian_coo(x, self.contact_pairs(x), self.radii, self.box, self.periodic,
-                                                not self.periodic, self.alpha, self.epsilon, self._free_pos)
+        rows, cols, vals = self._hessian_triplets(x)
         return sparse.csr_matrix((vals, (rows, cols)), shape=(self.nfree, self.nfree))
 
     # -- geometry ------------------------------------------------------------------------------
