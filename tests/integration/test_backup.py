@@ -15,7 +15,6 @@ import pytest
 from sqlalchemy import text
 
 from hydra_db.cli import main
-from hydra_db.params import HSMParams
 from hydra_db.store import open_db
 from hydra_db.store.maintenance import backup_database
 
@@ -67,12 +66,18 @@ def _live_done(path) -> int:
         con.close()
 
 
+LIVE_STRINGS = 240
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_backups_of_a_live_exploration_are_consistent_and_open_with_every_command(tmp_path, capsys):
     url = f"sqlite:///{tmp_path / 'live.db'}"
+    # 4 x 240 strings claimed one at a time: a run long enough, with enough commits, for several mid-run
+    # snapshots even when the engine is warm and fast (with 24 strings and batched claims a warm run took ~1 s)
     proc = subprocess.Popen(HYDRA + ["explore", "--db", url, "--system", "paper2d", "--max-minima", "none",
-                                     "--workers", "2", "--quiet"],
+                                     "--workers", "2", "--quiet", "--n-strings", str(LIVE_STRINGS),
+                                     "--batch-seconds", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     mid_run, taken = [], 0
     try:
@@ -126,7 +131,7 @@ def test_backups_of_a_live_exploration_are_consistent_and_open_with_every_comman
     db = open_db(snap_url, write=False)
     per_minimum = db.read(lambda s: s.execute(text("SELECT count(*) FROM string_attempts GROUP BY minimum_id")).scalars().all())
     db.dispose()
-    assert sorted(per_minimum) == [HSMParams().n_strings] * 4
+    assert sorted(per_minimum) == [LIVE_STRINGS] * 4
 
 
 @pytest.fixture
