@@ -194,7 +194,10 @@ def _cli(*args, **kw):
 
 def test_resume_after_daemon_killed(tmp_path, full_run):
     url = f"sqlite:///{tmp_path / 'r.db'}"
-    cmd = HYDRA + ["explore", "--db", url, "--system", "paper2d", "--workers", "2", "--quiet", "--lease", "30"]
+    # one task per claim, so commits come one string at a time: a warm engine explores all of paper2d in well
+    # under a second, and batched claims could commit the last strings before the poll below sees 20
+    cmd = HYDRA + ["explore", "--db", url, "--system", "paper2d", "--workers", "2", "--quiet", "--lease", "30",
+                   "--batch-seconds", "0"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     db = open_db(url, create=True)
     # kill the whole process group (explore + its workers) once some climbs are committed
@@ -203,7 +206,7 @@ def test_resume_after_daemon_killed(tmp_path, full_run):
         n = db.read(lambda s: s.execute(select(func.count()).select_from(StringAttempt)).scalar())
         if n >= 20:
             break
-        time.sleep(0.1)
+        time.sleep(0.002)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     before = db.read(lambda s: s.execute(select(func.count()).select_from(StringAttempt)).scalar())
