@@ -31,8 +31,8 @@ from ..errors import HydraInputError
 from ..identity import CriticalPoint, rattler_mask, same_state, state_distance
 from . import loops
 from .adapter import kernel_of, period_of
-from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_path, stiffness,
-                      unjammed_energy_scale)
+from .descent import UNJAMMED_ENERGY, check_positions, descend_along, resample_path, unjammed_energy_scale
+from .linalg import stiffness
 from .refine import refine_saddle
 from .results import ClimbResult, Status
 from .scales import gradient_tolerance
@@ -391,7 +391,7 @@ def _known_saddles(potential, known_saddles) -> list[tuple[np.ndarray, float, np
     return out
 
 
-def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> int:
+def match_known_saddle(potential, x, known, tol_sad: float) -> int:
     """Index of the known saddle that the refined point ``x`` is, or -1.
 
     The match is the identity rule of the store's dedup (``identity.identity_verdict``, ``fast``: the state
@@ -399,8 +399,7 @@ def match_known_saddle(potential, x, known, tol_sad: float, lam_max: float) -> i
     different), so a climb stops early only into a saddle the store would call the same state. The caller
     checks only a converged refinement (|grad V| <= refine_tol), so a string merely passing near a known saddle
     does not stop. The softest curvature at ``x`` is measured only when a known saddle lies within ``tol_sad``;
-    a known saddle's own is not (a copy shares it: identity.pair_curvatures). ``lam_max`` is not needed by the
-    rule (kept for the caller)."""
+    a known saddle's own is not (a copy shares it: identity.pair_curvatures)."""
     if not known:
         return -1
     point = CriticalPoint(np.asarray(x, dtype=np.float64), float(potential.energy(x)), measure=True)
@@ -478,7 +477,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         t2 = time.perf_counter()
         timings["refine_s"] += t2 - t1
         if ref.converged:
-            hit = match_known_saddle(potential, ref.x, known, params.tol_sad, lam_max)
+            hit = match_known_saddle(potential, ref.x, known, params.tol_sad)
             if hit >= 0:
                 return loops.CODE_CONVERGED, ref.x, iters, calls, SaddleCheck(
                     Status.KNOWN_SADDLE, f"stopped after the refinement: known saddle {hit}", known=hit)

@@ -19,7 +19,7 @@ from ..potentials.softdisks import SoftDisks
 from ..potentials.softdisks import check_positions as check_configuration
 from . import loops
 from .adapter import kernel_of, period_of
-from .linalg import stiffness  # noqa: F401  (re-exported: climbing, benchmarks)
+from .linalg import stiffness
 from .refine import refine_minimum
 from .results import DescentResult, MinimizeResult, Status
 from .scales import force_scale, gradient_tolerance
@@ -197,13 +197,21 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
     return x, False, steps, calls, np.concatenate(trajs), code
 
 
+def _downhill_step(potential, x, direction, energy: float, delta: float, halvings: int = 30):
+    """x + (delta / 2^k) direction for the first k < ``halvings`` whose energy is below ``energy``: a step that
+    stays in the quadratic region of the stationary point x. Returns (point, energy evaluations, found); when
+    none is lower, the last (shortest) trial with found False."""
+    for k in range(halvings):
+        trial = x + delta * direction
+        if potential.energy(trial) < energy:
+            return trial, k + 1, True
+        delta *= 0.5
+    return trial, halvings, False
+
+
 def _step_off_negative_mode(potential, x, mode, params):
-    """A point below x along its lowest (negative) Hessian mode, on the side where the energy falls first, or
-    None; (point, grad_calls). The step starts at a tenth of the string spacing and is halved until the
-    energy is lower (at most 30 halvings)."""
-    if mode is None:
-        ver = verify(potential, x, 1)
-        mode = ver.lowest_mode
+    """A point below x along the negative Hessian ``mode`` at x, on the side where the energy falls first, or
+    None; (point, grad_calls). The step starts at a tenth of the string spacing (_downhill_step)."""
     direction = np.asarray(mode, dtype=np.float64).copy()
     direction[~potential.free_mask] = 0.0
     norm = float(np.linalg.norm(direction))
@@ -213,13 +221,9 @@ def _step_off_negative_mode(potential, x, mode, params):
     e0, g = potential.energy_gradient(x)
     if float(g @ direction) > 0.0:
         direction = -direction
-    delta = 0.1 * params.dist_ext / (params.n_images - 1)
-    for k in range(30):
-        trial = x + delta * direction
-        if potential.energy(trial) < e0:
-            return trial, k + 2
-        delta *= 0.5
-    return None, 31
+    point, evaluations, found = _downhill_step(potential, x, direction, e0,
+                                               0.1 * params.dist_ext / (params.n_images - 1))
+    return (point if found else None), evaluations + 1
 
 
 def descend(potential, x0, params) -> MinimizeResult:
@@ -281,13 +285,8 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         # stay in the saddle's quadratic region: a step that does not lower the energy is halved
         if step_off is None:
             delta = 0.1 * delta
-        x_start = saddle + delta * direction
-        for _ in range(30):
-            if potential.energy(x_start) < e_sad:
-                break
-            delta *= 0.5
-            x_start = saddle + delta * direction
-        calls += 30
+        x_start, evaluations, _ = _downhill_step(potential, saddle, direction, e_sad, delta)
+        calls += evaluations
         x_end = x_start.copy()
         record_ds = params.dist_ext / 200.0
         x_end, converged, steps, c, traj, code = _descend_point(potential, x_end, params, record_ds=record_ds,

@@ -47,10 +47,10 @@ def test_unrelated_known_saddles_change_nothing(paper24_first_saddle):
 def test_the_energy_must_fit_as_well_as_the_distance(paper24_first_saddle):
     pot, x_min, full = paper24_first_saddle
     known = [(full.saddle, full.energy, np.zeros(pot.n_particles, bool))]
-    assert match_known_saddle(pot, full.saddle, known, FAST.tol_sad, 261.0) == 0
+    assert match_known_saddle(pot, full.saddle, known, FAST.tol_sad) == 0
     shifted = [(full.saddle, full.energy + 1e-3, np.zeros(pot.n_particles, bool))]
     # the same coordinates but an energy no point within d = 0 of a stationary point can have
-    assert match_known_saddle(pot, full.saddle, shifted, FAST.tol_sad, 261.0) == -1
+    assert match_known_saddle(pot, full.saddle, shifted, FAST.tol_sad) == -1
 
 
 def test_paper_method_ignores_known_saddles():

@@ -251,12 +251,12 @@ def test_a_climb_does_not_stop_into_the_nearby_other_saddle(twin_saddles):
 
     pot, _, (a, b) = twin_saddles
     none = np.zeros(pot.n_particles, dtype=bool)
-    assert match_known_saddle(pot, a.coords, [(b.coords, b.energy, none)], TOL_SAD, 725.0) == -1
+    assert match_known_saddle(pot, a.coords, [(b.coords, b.energy, none)], TOL_SAD) == -1
     rng = np.random.default_rng(8)
     u = rng.normal(size=pot.ndof) * pot.free_mask
     refined_again = a.coords + 1e-9 * u / np.linalg.norm(u)
     known = [(b.coords, b.energy, none), (a.coords, a.energy, none)]
-    assert match_known_saddle(pot, refined_again, known, TOL_SAD, 725.0) == 1
+    assert match_known_saddle(pot, refined_again, known, TOL_SAD) == 1
 
 
 @pytest.mark.parametrize("energy_unit, length_unit", [(1e-9, 1.0), (1e6, 1.0), (1.0, 0.01), (1.0, 100.0)])
