@@ -62,6 +62,17 @@ def _evaluate_moving(fn, args, X, E, G, counters):
 CODE_CONTINUE = -1
 
 
+@numba.njit(cache=True, inline="always")
+def _after_accepted_step(accepted_run, lam, lam_max, h_local, h_cap):
+    """Step control of both RKL loops after an accepted step: after RECOVER_AFTER in a row, the stiffness
+    estimate halves back towards lam_max and the step doubles back towards h_cap (a rejection halved the one
+    and doubled the other). Returns (accepted_run, lam, h_local). lam = lam_max = 0 (Euler) stays 0."""
+    accepted_run += 1
+    if accepted_run >= RECOVER_AFTER:
+        return 0, max(lam_max, 0.5 * lam), min(h_cap, 2.0 * h_local)
+    return accepted_run, lam, h_local
+
+
 @numba.njit(cache=True)
 def _evaluate_images(fn, args, X, E, G, all_images, counters):
     if all_images:
@@ -209,11 +220,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             if lam > 1e300 or h_local < MIN_STEP_FRACTION * h_cap:
                 return CODE_RUNAWAY
             continue
-        accepted_run += 1
-        if accepted_run >= RECOVER_AFTER:
-            accepted_run = 0
-            lam = max(lam_max, 0.5 * lam)
-            h_local = min(h_cap, 2.0 * h_local)
+        accepted_run, lam, h_local = _after_accepted_step(accepted_run, lam, lam_max, h_local, h_cap)
         code = _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_length, max_length,
                             tol_diff * h / stop_time, handoff_gtol, False, counters)
         if code != CODE_CONTINUE:
@@ -329,12 +336,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
                 counters[2] = n_rec
                 return CODE_RUNAWAY
             continue
-        accepted_run += 1
-        if accepted_run >= RECOVER_AFTER:
-            accepted_run = 0
-            if lam > 0.0:
-                lam = max(lam_max, 0.5 * lam)
-            h_local = min(h, 2.0 * h_local)
+        accepted_run, lam, h_local = _after_accepted_step(accepted_run, lam, lam_max, h_local, h)
         counters[0] += 1
         moved = hs * gmax
         X[0, :] = Xt[0]
