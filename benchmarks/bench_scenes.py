@@ -70,14 +70,14 @@ QUICK = ("paper24", "disks64-phi0.9", "disks256-phi0.9", "disks1024-phi0.9", "he
 def _string(potential, x_min, params, seed):
     from hydra_db.engine import climb, descend_from_saddle
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     c = climb(potential, x_min, params, seed)
     d = descend_from_saddle(potential, c.saddle, x_min, params, c.unstable_mode) if c.success else None
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"status": c.status, "message": c.message[:160], "linked": bool(c.success and d is not None
                                                                            and d.status == "converged"),
             "index_one_linked": bool(c.success), "energy": c.energy, "grad_max": c.grad_max, "saddle": c.saddle,
-            "wall_s": wall, "link_s": float(c.timings.get("link_s", 0.0)), "climb_steps": c.climb_steps,
+            "wall_s": wall, "cpu_s": cpu, "link_s": float(c.timings.get("link_s", 0.0)), "climb_steps": c.climb_steps,
             "grad_calls": c.grad_calls + (0 if d is None else d.grad_calls),
             "descent_status": None if d is None else d.status}
 
@@ -86,9 +86,14 @@ def _per_saddle(records):
     n = sum(r["linked"] for r in records)
     total = sum(r["wall_s"] for r in records)
     link = sum(r["link_s"] for r in records)
+    cpu = sum(r["cpu_s"] for r in records)
+    # the link check's CPU share is taken as its wall share (it runs in this one thread)
+    cpu_link = link * cpu / total if total > 0 else 0.0
     return {"n_linked": n, "n_strings": len(records),
             "wall_s_per_saddle": total / n if n else None,
-            "wall_s_per_saddle_without_link": (total - link) / n if n else None}
+            "wall_s_per_saddle_without_link": (total - link) / n if n else None,
+            "cpu_s_per_saddle": cpu / n if n else None,
+            "cpu_s_per_saddle_without_link": (cpu - cpu_link) / n if n else None}
 
 
 def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dict:
@@ -133,7 +138,8 @@ def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dic
     for name, st in stats.items():
         per = st["per_repeat"]
         st["linked_fraction"] = per[0]["n_linked"] / per[0]["n_strings"]
-        for key in ("wall_s_per_saddle", "wall_s_per_saddle_without_link"):
+        for key in ("wall_s_per_saddle", "wall_s_per_saddle_without_link", "cpu_s_per_saddle",
+                    "cpu_s_per_saddle_without_link"):
             vals = [p[key] for p in per if p[key] is not None]
             st[key] = float(np.median(vals)) if vals else None
     out["methods"] = stats
@@ -151,6 +157,10 @@ def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dic
         if p_["wall_s_per_saddle"] and f_["wall_s_per_saddle"]:
             out["speedup"] = p_["wall_s_per_saddle"] / f_["wall_s_per_saddle"]
             out["speedup_without_link"] = p_["wall_s_per_saddle_without_link"] / f_["wall_s_per_saddle_without_link"]
+        if p_["cpu_s_per_saddle"] and f_["cpu_s_per_saddle"]:
+            out["cpu_speedup"] = p_["cpu_s_per_saddle"] / f_["cpu_s_per_saddle"]
+            out["cpu_speedup_without_link"] = (p_["cpu_s_per_saddle_without_link"]
+                                               / f_["cpu_s_per_saddle_without_link"])
     out["strings"] = [{name: {k: v for k, v in rec.items() if k != "saddle"} for name, rec in
                        zip(methods, recs)} for recs in zip(*(first[name] for name in methods))]
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -178,7 +188,7 @@ def _child(scene_name: str, repeats: int, timeout: float, strings: int | None, p
 
 def _row(r):
     if "error" in r and "methods" not in r:
-        return [r["scene"], "-", "-", "-", "-", "-", "-", r["error"][:60]]
+        return [r["scene"], "-", "-", "-", "-", "-", "-", "-", "-", r["error"][:60]]
     f = r["methods"]["fast"]
     p = r["methods"].get("paper")
     agree = r.get("agreement")
@@ -187,11 +197,13 @@ def _row(r):
             f"{agree['same_saddle']}/{agree['compared']}" if agree else "-",
             fmt(f["wall_s_per_saddle"]), fmt(p["wall_s_per_saddle"]) if p else "-",
             fmt(r.get("speedup")) + " / " + fmt(r.get("speedup_without_link")) if r.get("speedup") else "-",
-            fmt(r.get("peak_rss_mb"))]
+            fmt(r.get("cpu_speedup")) + " / " + fmt(r.get("cpu_speedup_without_link")) if r.get("cpu_speedup") else "-",
+            fmt(f.get("cpu_s_per_saddle")), fmt(r.get("peak_rss_mb"))]
 
 
 HEADER = ["scene", "fast linked", "paper linked", "same saddle", "fast s/saddle", "paper s/saddle",
-          "speed-up (with / without link check)", "peak RSS MB"]
+          "speed-up, wall (with / without link check)", "speed-up, CPU (with / without)", "fast CPU s/saddle",
+          "peak RSS MB"]
 
 
 def table(result: dict) -> str:
@@ -199,9 +211,10 @@ def table(result: dict) -> str:
 
 
 def _summary(results, args) -> dict:
-    growth = [(r["n_particles"], r["methods"]["fast"]["wall_s_per_saddle"]) for r in results
+    # CPU time: on a shared machine wall time measures the neighbours as much as the engine
+    growth = [(r["n_particles"], r["methods"]["fast"]["cpu_s_per_saddle"]) for r in results
               if r["scene"].startswith("disks") and "-phi0.9" in r["scene"] and "methods" in r
-              and r["methods"]["fast"]["wall_s_per_saddle"]]
+              and r["methods"]["fast"].get("cpu_s_per_saddle")]
     return {"scenes": results, "seed": SEED, "repeats": args.repeats, "paper_steps": args.paper_steps,
             "growth_phi0.9": {"points": growth,
                               "exponent": loglog_slope([g[0] for g in growth], [g[1] for g in growth])
@@ -242,7 +255,7 @@ def main(argv=None) -> int:
         summary = _summary(results, args)
         path = write_json(summary, "scenes.json", args.out)  # after every scene: a cut-short run keeps its part
     print(table(summary))
-    print(f"growth exponent of fast s/saddle with N (phi 0.9): {fmt(summary['growth_phi0.9']['exponent'])}")
+    print(f"growth exponent of fast CPU s/saddle with N (phi 0.9): {fmt(summary['growth_phi0.9']['exponent'])}")
     print(f"wrote {path}")
     return 0
 

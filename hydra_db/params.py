@@ -23,6 +23,7 @@ TABLE1_LENGTH_UNIT = 0.22903317
 LENGTH_PARAMS = ("dist_ext", "tol", "tol_min", "tol_sad", "tol_diff")
 EXTENSIONS = ("random", "particle")
 INTERPOLATIONS = ("linear", "spline")
+FAST_INTEGRATORS = ("rkl", "euler")
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,52 @@ class HSMParams:
     mep_images: int | None = None
     # A string whose energy exceeds E_min + energy_cap is a runaway. None: no cap beyond NaN/inf.
     energy_cap: float | None = None
+    # --- The engine's knobs beyond Table 1. Each changes what a climb finds, so each lives here and is stored with
+    # the run. Defaults were measured on paper24 (benchmarks/bench_engine.py) and are relative to the system's
+    # scales (dist_ext, lambda_max, force units), so they mean the same for any epsilon and length.
+    # Both methods: a string longer than this many dist_ext is a runaway.
+    runaway_length: float = field(default=50.0, metadata={"help": "both methods: a string longer than this many "
+                                                                  "dist_ext is a runaway"})
+    # paper: a stopped string is a saddle only within this many dist_ext of the stationary point (Newton
+    # estimate max|grad V| / softest |lambda|); Table 1's stopping rule leaves ~1e-4 on paper24.
+    paper_stationary_rel: float = field(default=5e-3, metadata={
+        "help": "paper: the stationarity check's distance bound, in dist_ext"})
+    # fast: RKL1 integrator ("rkl") or explicit Euler at 1/lambda_max ("euler", kept for comparison).
+    fast_integrator: str = field(default="rkl", metadata={"help": "fast: climbing integrator, rkl or euler"})
+    # fast: no image moves more than move_cap * dist_ext / (n_images - 1) in one RKL step.
+    move_cap: float = field(default=0.5, metadata={"help": "fast: largest image move per step, in image spacings"})
+    # fast: largest RKL time step, in units of 1 / lambda_max (at most ~sqrt(1.25 * h_cap_stiff) stages a step).
+    h_cap_stiff: float = field(default=261.0, metadata={"help": "fast: largest RKL step, in units of 1/lambda_max"})
+    # fast: "the string has stopped" when no image moves more than tol_diff per stop_time_stiff / lambda_max of
+    # flow time (the paper's effective step dt * paper_grad_scale is 0.13 / lambda_max on paper24).
+    stop_time_stiff: float = field(default=0.13, metadata={
+        "help": "fast: flow time, in 1/lambda_max, over which tol_diff judges a stopped string"})
+    # fast: at most this many integrator steps per climb (or n_step_max if smaller): every converged fast climb
+    # measured took <= 1633 steps; one still moving after 5000 creeps along flat or marginal directions.
+    fast_max_steps: int = field(default=5000, metadata={"help": "fast: step budget of one climb"})
+    # fast: first hand-off to the saddle refinement when the climbing image's max |grad V| <= handoff_rel *
+    # lambda_max * dist_ext (1.04e-2 on paper24); each failed hand-off tightens it 10x, at most handoff_attempts
+    # times.
+    handoff_rel: float = field(default=2.5e-4, metadata={
+        "help": "fast: first hand-off at max|grad V| <= handoff_rel * lambda_max * dist_ext"})
+    handoff_attempts: int = field(default=4, metadata={"help": "fast: hand-offs tried, each 10x tighter"})
+    # fast: the refined saddle must stay within handoff_radius * dist_ext of the climbing image.
+    handoff_radius: float = field(default=0.25, metadata={
+        "help": "fast: the refined saddle stays within this many dist_ext of the climbing image"})
+    # fast: a hand-off point with more negative Hessian modes than this is not near an index-1 saddle.
+    handoff_max_negative: int = field(default=3, metadata={
+        "help": "fast: most negative Hessian modes at a hand-off point"})
+    # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
+    refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
+    refine_trust: float = field(default=0.05, metadata={"help": "fast: refinement's first trust radius, in dist_ext"})
+    refine_max_trust: float = field(default=0.1, metadata={
+        "help": "fast: refinement's largest trust radius, in dist_ext"})
+    # fast descents: the flow hands over to Newton once max |grad V| <= min(descent_handoff_rel * lambda_max *
+    # length_scale, descent_handoff_force_rel force units) (4.4e-3 on paper24).
+    descent_handoff_rel: float = field(default=4.4e-5, metadata={
+        "help": "fast descents: Newton hand-off at max|grad V| <= this * lambda_max * length_scale"})
+    descent_handoff_force_rel: float = field(default=1e-3, metadata={
+        "help": "fast descents: ... and at most this many force units"})
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -85,8 +132,19 @@ class HSMParams:
 
         if not isinstance(self.nu, (int, float)) or not math.isfinite(self.nu) or self.nu <= 1:
             raise HydraInputError(f"nu must be a finite number > 1 (the climbing image must climb), got {self.nu!r}")
-        for name in ("dt", "tol_diff", "dist_ext", "tol", "tol_min", "tol_sad", "paper_grad_scale", "refine_tol"):
+        for name in ("dt", "tol_diff", "dist_ext", "tol", "tol_min", "tol_sad", "paper_grad_scale", "refine_tol",
+                     "runaway_length", "paper_stationary_rel", "move_cap", "h_cap_stiff", "stop_time_stiff",
+                     "handoff_rel", "handoff_radius", "refine_trust", "refine_max_trust", "descent_handoff_rel",
+                     "descent_handoff_force_rel"):
             positive(name)
+        integer_at_least("fast_max_steps", 1)
+        integer_at_least("handoff_attempts", 0)
+        integer_at_least("handoff_max_negative", 1)
+        integer_at_least("refine_max_iter", 1)
+        choice("fast_integrator", FAST_INTEGRATORS)
+        if self.refine_max_trust < self.refine_trust:
+            raise HydraInputError(f"refine_max_trust must be >= refine_trust ({self.refine_trust!r}), "
+                                  f"got {self.refine_max_trust!r}")
         integer_at_least("n_images", 3)
         integer_at_least("mep_images", 2)
         integer_at_least("n_strings", 1)

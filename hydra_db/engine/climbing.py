@@ -7,17 +7,18 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
 ``fast`` follows the same climbing flow from the same initial string, with three changes (ENGINE-NOTES):
 
 1. the flow is integrated by RKL1, a stiffness-stabilised explicit Runge-Kutta scheme (loops.climb_rkl_loop):
-   the time step is set by accuracy (no image moves more than MOVE_CAP * dist_ext / (n_images - 1) per step)
+   the time step is set by accuracy (no image moves more than move_cap * dist_ext / (n_images - 1) per step)
    and the number of stages by stability at lambda_max (analytic Hessian at the two ends of the initial
    string), instead of the paper's step ~15x below the explicit stability limit; re-interpolation, the
    monotonicity cut and the stopping tests follow every step as in ``paper``;
-2. once the climbing image's max |grad V| is below the hand-off threshold (HANDOFF_REL * lambda_max * dist_ext,
+2. once the climbing image's max |grad V| is below the hand-off threshold (handoff_rel * lambda_max * dist_ext,
    ~1e-2 on paper24), a P-RFO refinement with mode following and a trust radius takes it to ``refine_tol``.
-   The hand-off is guarded: the refined point must stay within HANDOFF_RADIUS * dist_ext of the climbing image,
+   The hand-off is guarded: the refined point must stay within handoff_radius * dist_ext of the climbing image,
    have Hessian index 1 and be linked to x_min; otherwise the climb resumes with a 10x tighter threshold;
 3. the descents (link check, next minimum) are compiled RKL flows finished by Newton steps (descent.py).
 
-``FAST_INTEGRATOR = "euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
+``fast_integrator="euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
+Every knob named here is an HSMParams field (hydra_db.params), stored with the run.
 """
 
 from __future__ import annotations
@@ -33,37 +34,15 @@ from . import loops
 from .adapter import kernel_of, period_of
 from .descent import UNJAMMED_ENERGY, check_positions, descend_along, resample_path, unjammed_energy_scale
 from .linalg import stiffness
-from .refine import refine_saddle
+from .refine import Stop, refine_saddle
 from .results import ClimbResult, Status
 from .scales import gradient_tolerance
 from .strings import INTERP_CODES
 from .verification import free_grad_max, verify
 
-# fast-method settings (measured on paper24, see benchmarks/bench_engine.py)
-FAST_STEP = 1.0  # Euler variant: step in units of 1/lambda_max (non-oscillatory limit; stability limit is 2)
-# first hand-off when the climbing image's max |grad V| <= HANDOFF_REL * lambda_max * dist_ext (a gradient scale
-# of the basin: 1.04e-2 on paper24, where lambda_max = 261 and dist_ext = 0.16)
-HANDOFF_REL = 2.5e-4
-HANDOFF_ATTEMPTS = 4  # each failed hand-off tightens the threshold 10x
-HANDOFF_RADIUS = 0.25
-FAST_INTEGRATOR = "rkl"  # "rkl" (Runge-Kutta-Legendre, stiffness-stabilised) or "euler"
-MOVE_CAP = 0.5  # RKL: no image moves more than MOVE_CAP * (dist_ext / (n_images - 1)) in one step
-# RKL: largest time step, in units of 1/lambda_max (so at most ~sqrt(1.25 * H_CAP_STIFF) = 18 stages a step);
-# 261 keeps the step of 1.0 measured best on paper24 (lambda_max = 261) and scales with epsilon and lengths
-H_CAP_STIFF = 261.0
-# fast's "the string has stopped moving": no image moves more than tol_diff per STOP_TIME_STIFF / lambda_max of
-# flow time -- the paper's effective step dt * paper_grad_scale = 5e-4 on paper24 is 0.13 / lambda_max there
-STOP_TIME_STIFF = 0.13
-RUNAWAY_LENGTH = 50.0  # both methods: a string longer than this many dist_ext is a runaway
-# a hand-off point with more negative modes than this is not near an index-1 saddle: the refinement stops at
-# once (at N = 4096 the first hand-offs met 8-12 negative modes, and 1-2 s per sparse iteration there)
-HANDOFF_MAX_NEGATIVE = 3
-REFINE_MAX_ITER = 30  # a hand-off that has not converged after this many P-RFO steps started too far away
-# fast: a climb has at most this many integrator steps (or n_step_max if smaller). Every converged fast climb
-# measured took <= 1633 steps (440 climbs of a paper24 exploration, disks 64/256, Hertzian walls); a string
-# still moving after 5000 is creeping along flat or marginal directions (rattlers touching, near-unjammed
-# contacts) and ran to n_step_max = 1e5 without converging, 6 s of a 10 s paper24 exploration (two workers).
-FAST_MAX_STEPS = 5000
+# The fast method's knobs (hand-off threshold and attempts, RKL step caps, the stop rule's time, the step
+# budget, the refinement's trust radius, ...) are HSMParams fields, stored with every run: see hydra_db.params.
+FAST_STEP = 1.0  # fast_integrator="euler" only: step in units of 1/lambda_max (non-oscillatory limit; stable < 2)
 
 
 def as_rng(seed) -> tuple[np.random.Generator, int | None]:
@@ -134,7 +113,7 @@ class ClimbingString:
         self.interp = INTERP_CODES[params.interp]
         self.min_length = 1e-12 * params.dist_ext
         # a string this long climbs towards infinity (the paper's basins are ~dist_ext across)
-        self.max_length = RUNAWAY_LENGTH * params.dist_ext
+        self.max_length = params.runaway_length * params.dist_ext
 
     def run(self, n_step_max: int, handoff_gtol: float = 0.0, tol_diff: float | None = None) -> int:
         """Advance until a stopping rule fires; returns a loops.CODE_* value."""
@@ -220,12 +199,11 @@ def _no_nan(values: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(values), np.inf, values)
 
 
-# ``paper``: a stopped string's climbing image is a saddle only if it lies within PAPER_STATIONARY_REL * dist_ext
-# of the stationary point, estimated by Newton as max |grad V| / (the softest non-zero |lambda|). The paper's
+# ``paper``: a stopped string's climbing image is a saddle only if it lies within paper_stationary_rel * dist_ext
+# (an HSMParams field, default 5e-3) of the stationary point, estimated by Newton as max |grad V| / (the softest non-zero |lambda|). The paper's
 # stopping rule leaves 2e-5 / 1.0 ~ 1e-4 dist_ext on paper24, ~4e-5 dist_ext on Mueller-Brown and ~1.2e-3
 # dist_ext on disks N = 64 (Table 1 in its units); with tol_diff = 1e-6 it stops 2e-3 / 1.0 ~ 1.2e-2 dist_ext
 # away on paper24, which is not a saddle yet.
-PAPER_STATIONARY_REL = 5e-3
 
 
 def _stationarity(potential, x, ver, params) -> SaddleCheck | None:
@@ -235,17 +213,17 @@ def _stationarity(potential, x, ver, params) -> SaddleCheck | None:
     if soft.size == 0:
         return None  # no curvature to judge by: the index check has already spoken
     distance = ver.grad_max / float(soft.min())
-    limit = PAPER_STATIONARY_REL * params.dist_ext
+    limit = params.paper_stationary_rel * params.dist_ext
     if distance <= limit:
         return None
     return SaddleCheck(Status.NOT_STATIONARY, f"the string stopped ~{distance:.3g} from the stationary point "
                        f"(max |grad V| {ver.grad_max:.3g} / softest |lambda| {float(soft.min()):.3g}) > "
-                       f"{PAPER_STATIONARY_REL:g} dist_ext: not a saddle yet (tighten tol_diff)", ver)
+                       f"{params.paper_stationary_rel:g} dist_ext: not a saddle yet (tighten tol_diff)", ver)
 
 
 _CODE_STATUS = {
     loops.CODE_RUNAWAY: (Status.RUNAWAY, "the string produced NaN/inf, passed the energy cap, or grew longer than "
-                                         f"{RUNAWAY_LENGTH:g} dist_ext"),
+                                         "runaway_length dist_ext"),
     loops.CODE_COLLAPSED: (Status.COLLAPSED, "the string shrank to zero length"),
     loops.CODE_MAX_STEPS: (Status.NOT_CONVERGED, "n_step_max reached before the string stopped moving"),
 }
@@ -316,8 +294,9 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
 
     if code in _CODE_STATUS:
         status, message = _CODE_STATUS[code]
-        if code == loops.CODE_MAX_STEPS and params.method == "fast" and FAST_MAX_STEPS < params.n_step_max:
-            message = (f"the fast climb's step budget ({FAST_MAX_STEPS} steps, below n_step_max) ran out before the "
+        if code == loops.CODE_MAX_STEPS and params.method == "fast" and params.fast_max_steps < params.n_step_max:
+            message = (f"the fast climb's step budget (fast_max_steps = {params.fast_max_steps}, below n_step_max) "
+                       "ran out before the "
                        "string stopped moving: it creeps along flat or marginal directions")
         return result(status, f"{message} (after {string.steps} steps)")
     if check is None:  # paper: verify and link-check the string's stopping point
@@ -443,23 +422,23 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
 
 def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings, known=()):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
-    HANDOFF_RADIUS * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
+    handoff_radius * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
     resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
-    gtol = HANDOFF_REL * lam_max * params.dist_ext
+    gtol = params.handoff_rel * lam_max * params.dist_ext
     iters = calls = 0
-    radius = HANDOFF_RADIUS * params.dist_ext
-    h_cap = H_CAP_STIFF / lam_max
-    stop_time = STOP_TIME_STIFF / lam_max
+    radius = params.handoff_radius * params.dist_ext
+    h_cap = params.h_cap_stiff / lam_max
+    stop_time = params.stop_time_stiff / lam_max
     refine_gtol = gradient_tolerance(potential, params)
     failure = None
-    budget = min(params.n_step_max, FAST_MAX_STEPS)
+    budget = min(params.n_step_max, params.fast_max_steps)
     for key in ("integrate_s", "refine_s", "link_s"):
         timings[key] = 0.0
-    for attempt in range(HANDOFF_ATTEMPTS + 1):
-        final = attempt == HANDOFF_ATTEMPTS
+    for attempt in range(params.handoff_attempts + 1):
+        final = attempt == params.handoff_attempts
         t0 = time.perf_counter()
-        if FAST_INTEGRATOR == "rkl":
-            code = string.run_rkl(budget, lam_max, MOVE_CAP * params.dist_ext / (params.n_images - 1),
+        if params.fast_integrator == "rkl":
+            code = string.run_rkl(budget, lam_max, params.move_cap * params.dist_ext / (params.n_images - 1),
                                   h_cap, handoff_gtol=0.0 if final else gtol, stop_time=stop_time)
         else:
             code = string.run(budget, handoff_gtol=0.0 if final else gtol)
@@ -469,9 +448,9 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
         tau = potential.displacement(string.X[-1], string.X[-2])
-        ref = refine_saddle(potential, start, tau, refine_gtol, trust=0.05 * params.dist_ext,
-                            max_trust=0.1 * params.dist_ext, max_distance=radius, max_iter=REFINE_MAX_ITER,
-                            max_negative=HANDOFF_MAX_NEGATIVE)
+        ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
+                            max_trust=params.refine_max_trust * params.dist_ext, max_distance=radius,
+                            max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative)
         iters += ref.iterations
         calls += ref.grad_calls
         t2 = time.perf_counter()
@@ -492,8 +471,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             if repeated and check.status == Status.NOT_LINKED:
                 break  # the string keeps handing off into the same verified saddle: its verdict is final
         elif failure is None or failure[1].status == Status.LEFT_BASIN:
-            status = Status.LEFT_BASIN if "max_distance" in ref.message else Status.NOT_CONVERGED
-            message = (f"refined saddle moved beyond {HANDOFF_RADIUS} dist_ext from the climbing image"
+            status = Status.LEFT_BASIN if ref.stop == Stop.MAX_DISTANCE else Status.NOT_CONVERGED
+            message = (f"refined saddle moved beyond {params.handoff_radius:g} dist_ext from the climbing image"
                        if status == Status.LEFT_BASIN else f"saddle refinement: {ref.message}")
             failure = (start, SaddleCheck(status, message))
         if code == loops.CODE_CONVERGED:

@@ -32,21 +32,17 @@ from .verification import free_grad_max, verify
 # with overlaps ~1e-6 whose tension terms give tiny negative curvature): there is no isolated minimum.
 UNJAMMED_ENERGY = 1e-14
 NEAR_UNJAMMED_ENERGY = 1e-10
-# Fast descents hand the flow over to Newton once max |grad V| <= HANDOFF_REL * lambda_max * length_scale (a
-# gradient: stiffness times length; 2.6e-3 on paper24, where lambda_max = 261 and the length unit is 0.229),
-# and at most HANDOFF_FORCE_REL force units (energy / length; 4.4e-3 on paper24): lambda_max of a random
-# start's overlaps is orders above the basin's, and Newton far from a minimum only finds negative curvature,
-# at the price of a factorisation and an eigensolve (N = 4096: a minute).
-HANDOFF_REL = 4.4e-5
-HANDOFF_FORCE_REL = 1e-3
+# Fast descents hand the flow over to Newton once max |grad V| <= params.descent_handoff_rel * lambda_max *
+# length_scale (a gradient: stiffness times length; 2.6e-3 on paper24, where lambda_max = 261 and the length unit
+# is 0.229), and at most params.descent_handoff_force_rel force units (energy / length; 4.4e-3 on paper24):
+# lambda_max of a random start's overlaps is orders above the basin's, and Newton far from a minimum only finds
+# negative curvature, at the price of a factorisation and an eigensolve (N = 4096: a minute).
 # ... and once it is at most PEAK_FRAC of the largest gradient met on the way (a descent from next to a saddle
 # starts with a tiny gradient and must first fall off the saddle)
 PEAK_FRAC = 0.1
-# Fast descents integrate the flow with RKL1 (see loops.climb_rkl_loop): no step moves the point more than
-# FLOW_MOVE_CAP * dist_ext / (n_images - 1), and no time step exceeds FLOW_H_CAP_STIFF / lambda_max (1.0 on
-# paper24, as measured best there; ~18 stages at most).
-FLOW_MOVE_CAP = 0.5
-FLOW_H_CAP_STIFF = 261.0
+# Fast descents integrate the flow with RKL1 (see loops.climb_rkl_loop) under the climb's step controls: no step
+# moves the point more than params.move_cap * dist_ext / (n_images - 1), and no time step exceeds
+# params.h_cap_stiff / lambda_max (1.0 on paper24, as measured best there; ~18 stages at most).
 # Flow + Newton rounds of a fast descent. A round ends when Newton meets negative curvature (the flow slowed down
 # next to a saddle of the landscape: high-dimensional descents pass close to many); the next round starts with
 # a step off along the negative mode, downhill, so at most this many saddles are passed.
@@ -145,7 +141,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
     tol = gradient_tolerance(potential, params)
-    move_cap = FLOW_MOVE_CAP * params.dist_ext / (params.n_images - 1)
+    move_cap = params.move_cap * params.dist_ext / (params.n_images - 1)
     steps = calls = 0
     trajs = []
     code = loops.CODE_MAX_STEPS
@@ -162,10 +158,10 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
                 lam_max = stiffness(potential, x)
             if not (np.isfinite(lam_max) and lam_max > 0.0):  # no curvature here (flat): the system's unit
                 lam_max = force_scale(potential) / potential.length_scale
-            gtol = tighten * min(HANDOFF_REL * lam_max * potential.length_scale,
-                                 HANDOFF_FORCE_REL * force_scale(potential))
+            gtol = tighten * min(params.descent_handoff_rel * lam_max * potential.length_scale,
+                                 params.descent_handoff_force_rel * force_scale(potential))
             chunk = min(FLOW_CHUNK, n_step_max - steps)
-            code, s, c, traj = _flow(potential, x, FLOW_H_CAP_STIFF / lam_max, max(gtol, tol), 0.0, chunk,
+            code, s, c, traj = _flow(potential, x, params.h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk,
                                      record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak)
             steps += s
             calls += c
@@ -175,7 +171,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
                 break
         if code == loops.CODE_RUNAWAY:
             return x, False, steps, calls, np.concatenate(trajs), code
-        ref = refine_minimum(potential, x, tol, trust=0.1 * params.dist_ext)
+        ref = refine_minimum(potential, x, tol, trust=params.refine_max_trust * params.dist_ext)
         calls += ref.grad_calls
         steps += ref.iterations
         if ref.converged:

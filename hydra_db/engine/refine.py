@@ -14,6 +14,7 @@ Banerjee, Adams, Simons & Shepard, J. Phys. Chem. 89, 52 (1985).
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 
@@ -37,6 +38,19 @@ FOLLOW_MODES = 4
 MODE_REL_TOL = 1e-6
 
 
+class Stop(str, enum.Enum):
+    """Why a refinement ended: callers branch on this, never on the message text."""
+    CONVERGED = "converged"
+    NON_FINITE = "non_finite"  # a non-finite gradient
+    SPECTRUM = "spectrum"  # the sparse eigensolver failed
+    MAX_NEGATIVE = "max_negative"  # more negative modes than the caller allows
+    TRUST_COLLAPSED = "trust_collapsed"
+    MAX_DISTANCE = "max_distance"  # moved beyond the caller's max_distance
+    MAX_ITER = "max_iter"
+    NEGATIVE_CURVATURE = "negative_curvature"  # refine_minimum at a point with a negative mode (see ``mode``)
+    NO_DESCENT_STEP = "no_descent_step"  # refine_minimum: no backtracked Newton step lowered the gradient
+
+
 @dataclass(frozen=True)
 class Refinement:
     converged: bool
@@ -49,6 +63,7 @@ class Refinement:
     # at "negative curvature" (refine_minimum): the unit lowest Hessian mode (ndof, 0 on pinned DOF), so the
     # caller can step off along it; None otherwise
     mode: np.ndarray | None = None
+    stop: Stop = Stop.CONVERGED
 
 
 @numba.njit(cache=True)
@@ -116,10 +131,17 @@ def _free_state(potential, x):
 def _stop(x, energy, gmax, it, calls, tol) -> Refinement | None:
     """The result when an iteration has nothing left to do (converged, or a non-finite gradient), else None."""
     if not np.isfinite(gmax):
-        return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient")
+        return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient", stop=Stop.NON_FINITE)
     if gmax <= tol:
-        return Refinement(True, x, energy, gmax, it, calls, "converged")
+        return Refinement(True, x, energy, gmax, it, calls, "converged", stop=Stop.CONVERGED)
     return None
+
+
+def _after_max_iter(x, energy, gmax, max_iter, calls, tol) -> Refinement:
+    if gmax <= tol:
+        return Refinement(True, x, energy, gmax, max_iter, calls, "converged", stop=Stop.CONVERGED)
+    return Refinement(False, x, energy, gmax, max_iter, calls, f"max_iter reached, max |grad V| = {gmax:.3g}",
+                      stop=Stop.MAX_ITER)
 
 
 class _PRFOStep:
@@ -252,10 +274,11 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         try:
             step, follow = propose(x, gf, gmax, follow)
         except SpectralError as exc:
-            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}")
+            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}", stop=Stop.SPECTRUM)
         if step is None:
             return Refinement(False, x, energy, gmax, it, calls,
-                              f"{propose.n_negative} negative Hessian modes > max_negative = {max_negative}")
+                              f"{propose.n_negative} negative Hessian modes > max_negative = {max_negative}",
+                              stop=Stop.MAX_NEGATIVE)
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length
@@ -271,16 +294,16 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
             step *= 0.25
             length *= 0.25
             if length < TRUST_COLLAPSE_REL * trust0:
-                return Refinement(False, x, energy, gmax, it, calls, "trust radius collapsed")
+                return Refinement(False, x, energy, gmax, it, calls, "trust radius collapsed", stop=Stop.TRUST_COLLAPSED)
         if gmax_try < gmax and length >= 0.99 * trust:
             trust = min(2.0 * trust, max_trust)
         elif gmax_try >= gmax:
             trust = max(0.5 * length, TRUST_FLOOR_REL * trust0)
         x, energy, gf, gmax = x_try, e_try, g_try, gmax_try
         if max_distance is not None and np.linalg.norm(potential.displacement(x, x0)) > max_distance:
-            return Refinement(False, x, energy, gmax, it + 1, calls, "refinement moved beyond max_distance")
-    return Refinement(gmax <= tol, x, energy, gmax, max_iter, calls,
-                      "converged" if gmax <= tol else f"max_iter reached, max |grad V| = {gmax:.3g}")
+            return Refinement(False, x, energy, gmax, it + 1, calls, "refinement moved beyond max_distance",
+                              stop=Stop.MAX_DISTANCE)
+    return _after_max_iter(x, energy, gmax, max_iter, calls, tol)
 
 
 def _dense_newton(potential, x, gf):
@@ -314,7 +337,7 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
                    sparse: bool | None = None) -> Refinement:
     """Newton steps on the free-DOF Hessian (zero modes left alone) with a trust radius and backtracking, until
     max |grad V| <= tol; dense (Cholesky) below the sparse crossover, a sparse factorisation above it. At a
-    negative curvature it stops, not converged, with message "negative curvature" and the lowest mode in
+    negative curvature it stops, not converged, with ``stop`` = Stop.NEGATIVE_CURVATURE and the lowest mode in
     ``mode``, so the caller can step off along it."""
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
@@ -328,11 +351,12 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
         try:
             step, low = (_sparse_newton if use else _dense_newton)(potential, x, gf)
         except SpectralError as exc:
-            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}")
+            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}", stop=Stop.SPECTRUM)
         if step is None:
             mode = np.zeros(potential.ndof)
             mode[free] = low / np.linalg.norm(low)
-            return Refinement(False, x, energy, gmax, it, calls, "negative curvature", mode)
+            return Refinement(False, x, energy, gmax, it, calls, "negative curvature", mode,
+                              stop=Stop.NEGATIVE_CURVATURE)
         length = float(np.linalg.norm(step))
         if length > trust:
             step *= trust / length
@@ -346,7 +370,7 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
                 break
             step *= 0.5
         else:
-            return Refinement(False, x, energy, gmax, it, calls, "no Newton step reduced the gradient")
+            return Refinement(False, x, energy, gmax, it, calls, "no Newton step reduced the gradient",
+                              stop=Stop.NO_DESCENT_STEP)
         x, energy, gf, gmax = x_try, e_try, g_try, gmax_try
-    return Refinement(gmax <= tol, x, energy, gmax, max_iter, calls,
-                      "converged" if gmax <= tol else f"max_iter reached, max |grad V| = {gmax:.3g}")
+    return _after_max_iter(x, energy, gmax, max_iter, calls, tol)

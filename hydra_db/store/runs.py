@@ -48,9 +48,11 @@ def check_compatible(run: Run, system, params, seed: int | None = None) -> None:
             "Nothing was written. Use the same system, or a new --db / a new run"
         )
     given = _normal(params.to_dict())
-    if given != run.params:
-        diff = {k: (run.params.get(k), given.get(k)) for k in sorted(set(given) | set(run.params))
-                if given.get(k) != run.params.get(k)}
+    # a run stored before a parameter existed ran with its default: compare with the stored values read back
+    stored = _normal(type(params).from_dict(run.params).to_dict())
+    if given != stored:
+        diff = {k: (stored.get(k), given.get(k)) for k in sorted(set(given) | set(stored))
+                if given.get(k) != stored.get(k)}
         shown = ", ".join(f"{k}: stored {a!r}, given {b!r}" for k, (a, b) in diff.items())
         raise HydraInputError(f"HSM parameters differ from run {run.id} ({shown}). Nothing was written")
     if seed is not None and int(seed) != run.seed:
