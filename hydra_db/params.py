@@ -92,6 +92,11 @@ class HSMParams:
     # fast: a hand-off point with more negative Hessian modes than this is not near an index-1 saddle.
     handoff_max_negative: int = field(default=3, metadata={
         "help": "fast: most negative Hessian modes at a hand-off point"})
+    # fast: a hand-off point with too many negative modes sits on ridges the flow leaves only slowly (rate |lambda|
+    # of soft unstable modes, common at large N): step it downhill off every negative mode but the one along the
+    # string before the climb resumes (descent's step off a saddle). False: the climb just resumes.
+    handoff_kick: bool = field(default=True, metadata={
+        "help": "fast: step a hand-off point with too many negative modes off its extra ones"})
     # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
     refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
     refine_trust: float = field(default=0.05, metadata={"help": "fast: refinement's first trust radius, in dist_ext"})
@@ -142,6 +147,8 @@ class HSMParams:
         integer_at_least("handoff_max_negative", 1)
         integer_at_least("refine_max_iter", 1)
         choice("fast_integrator", FAST_INTEGRATORS)
+        if not isinstance(self.handoff_kick, bool):
+            raise HydraInputError(f"handoff_kick must be true or false, got {self.handoff_kick!r}")
         if self.refine_max_trust < self.refine_trust:
             raise HydraInputError(f"refine_max_trust must be >= refine_trust ({self.refine_trust!r}), "
                                   f"got {self.refine_max_trust!r}")

@@ -32,9 +32,10 @@ from ..errors import HydraInputError
 from ..identity import CriticalPoint, rattler_mask, same_state, state_distance
 from . import loops
 from .adapter import kernel_of, period_of
-from .descent import UNJAMMED_ENERGY, check_positions, descend_along, resample_path, unjammed_energy_scale
+from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_path, step_off_negative_mode,
+                      unjammed_energy_scale)
 from .linalg import stiffness
-from .refine import Stop, refine_saddle
+from .refine import Stop, negative_modes, refine_saddle
 from .results import ClimbResult, Status
 from .scales import gradient_tolerance
 from .strings import INTERP_CODES
@@ -420,6 +421,31 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
                        back.grad_calls)
 
 
+def _kick_off_ridges(potential, string: ClimbingString, tau) -> int:
+    """Step the climbing image downhill off every negative Hessian mode but the one most along the string's
+    tangent ``tau`` (descent.step_off_negative_mode, a tenth of an image spacing or less), and refresh the
+    string's energies and gradients. Returns the gradient calls spent."""
+    x = string.X[-1].copy()
+    lam, V = negative_modes(potential, x)
+    if lam.size < 2:
+        return 0
+    free = potential.free_index
+    along = int(np.argmax(np.abs(V.T @ tau[free])))
+    calls = 0
+    for k in range(lam.size):
+        if k == along:
+            continue
+        mode = np.zeros(potential.ndof)
+        mode[free] = V[:, k]
+        point, c = step_off_negative_mode(potential, x, mode, string.params)
+        calls += c
+        if point is not None:
+            x = point
+    string.X[-1] = x
+    string.E, string.G = potential.energy_gradient_batch(string.X)
+    return calls + string.X.shape[0]
+
+
 def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings, known=()):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     handoff_radius * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
@@ -470,11 +496,18 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             failure = (ref.x, check)
             if repeated and check.status == Status.NOT_LINKED:
                 break  # the string keeps handing off into the same verified saddle: its verdict is final
-        elif failure is None or failure[1].status == Status.LEFT_BASIN:
-            status = Status.LEFT_BASIN if ref.stop == Stop.MAX_DISTANCE else Status.NOT_CONVERGED
-            message = (f"refined saddle moved beyond {params.handoff_radius:g} dist_ext from the climbing image"
-                       if status == Status.LEFT_BASIN else f"saddle refinement: {ref.message}")
-            failure = (start, SaddleCheck(status, message))
+        else:
+            if failure is None or failure[1].status == Status.LEFT_BASIN:
+                status = Status.LEFT_BASIN if ref.stop == Stop.MAX_DISTANCE else Status.NOT_CONVERGED
+                message = (f"refined saddle moved beyond {params.handoff_radius:g} dist_ext from the climbing image"
+                           if status == Status.LEFT_BASIN else f"saddle refinement: {ref.message}")
+                failure = (start, SaddleCheck(status, message))
+            if ref.stop == Stop.MAX_NEGATIVE and params.handoff_kick and not final:
+                kick_calls = _kick_off_ridges(potential, string, tau)
+                calls += kick_calls
+                if kick_calls:
+                    gtol *= 0.1
+                    continue  # the kicked string moves again, even if it had stopped
         if code == loops.CODE_CONVERGED:
             break  # the string itself has stopped moving: no closer hand-off point will come
         gtol *= 0.1

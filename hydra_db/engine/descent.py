@@ -184,7 +184,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
         # saddle of the landscape (negative curvature), leave it downhill along its negative mode first
         tighten *= 1e-2
         if ref.mode is not None:
-            kicked, c = _step_off_negative_mode(potential, ref.x, ref.mode, params)
+            kicked, c = step_off_negative_mode(potential, ref.x, ref.mode, params)
             calls += c
             if kicked is None:
                 break
@@ -205,7 +205,7 @@ def _downhill_step(potential, x, direction, energy: float, delta: float, halving
     return trial, halvings, False
 
 
-def _step_off_negative_mode(potential, x, mode, params):
+def step_off_negative_mode(potential, x, mode, params):
     """A point below x along the negative Hessian ``mode`` at x, on the side where the energy falls first, or
     None; (point, grad_calls). The step starts at a tenth of the string spacing (_downhill_step)."""
     direction = np.asarray(mode, dtype=np.float64).copy()

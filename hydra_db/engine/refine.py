@@ -248,6 +248,23 @@ class _MinModeStep:
         return b.to_free(step, nfree), b.to_free(v, nfree)
 
 
+def negative_modes(potential, x, sparse: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(eigenvalues, unit modes over the free DOF as columns) of every Hessian mode below the zero threshold at x,
+    ascending: dense below the sparse crossover, else the backbone block's inertia and shift-invert Lanczos."""
+    use = use_sparse(potential) if sparse is None else bool(sparse)
+    if not use:
+        lam, V = eigh(potential.hessian(x))
+        neg = lam < -zero_threshold(lam)
+        return lam[neg], V[:, neg]
+    block = _SparseBlock(potential, x)
+    n_neg = block.shifted.n_below
+    if n_neg == 0:
+        return np.empty(0), np.empty((potential.nfree, 0))
+    lam, V = block.lowest(n_neg)
+    keep = lam < -block.zero_tol
+    return lam[keep], np.stack([block.to_free(v, potential.nfree) for v in V[:, keep].T], axis=1)
+
+
 def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
                   max_distance: float | None = None, sparse: bool | None = None,
                   max_negative: int | None = None) -> Refinement:

@@ -79,3 +79,55 @@ def test_a_run_stored_before_the_knobs_existed_continues_with_their_defaults():
     check_compatible(run, system, params, 0)  # no error: the missing knobs ran at their defaults
     with pytest.raises(HydraInputError, match="h_cap_stiff: stored 261.0, given 100.0"):
         check_compatible(run, system, params.replace(h_cap_stiff=100.0), 0)
+
+
+def test_negative_modes_dense_and_sparse_agree_at_a_saddle(paper24_minimum):
+    from hydra_db.engine.refine import negative_modes
+
+    pot, x_min = paper24_minimum
+    c = climb(pot, x_min, HSMParams(), string_seed(1, 0))
+    assert c.success
+    lam_d, V_d = negative_modes(pot, c.saddle, sparse=False)
+    lam_s, V_s = negative_modes(pot, c.saddle, sparse=True)
+    assert lam_d.size == lam_s.size == 1  # an index-1 saddle (verified by climb)
+    assert lam_s[0] == pytest.approx(lam_d[0], rel=1e-8)
+    assert abs(float(V_d[:, 0] @ V_s[:, 0])) == pytest.approx(1.0, abs=1e-8)
+
+
+def test_a_hand_off_point_on_ridges_is_kicked_downhill_and_the_string_stays_consistent(monkeypatch):
+    """disks N = 256: early hand-off points there have 4-6 negative modes (measured); each kick must lower the
+    climbing image's energy, move it by at most a tenth of an image spacing per extra mode, and leave the
+    string's energies and gradients those of its images."""
+    from hydra_db.engine import climbing
+
+    system = get_system("disks", n=256, phi=0.9, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot)
+    x_min = descend(pot, system.start, params).x
+    kicks = []
+    real = climbing._kick_off_ridges
+
+    def watched(potential, string, tau):
+        before = string.X[-1].copy()
+        e_before = float(potential.energy(before))
+        calls = real(potential, string, tau)
+        kicks.append((before, e_before, string.X[-1].copy(), string.E.copy(), string.G.copy(), string.X.copy(),
+                      calls))
+        return calls
+
+    monkeypatch.setattr(climbing, "_kick_off_ridges", watched)
+    for i in range(4):
+        climb(pot, x_min, params, string_seed(1, i))
+        if kicks:
+            break
+    assert kicks, "no hand-off met more than handoff_max_negative negative modes in 4 strings"
+    spacing = params.dist_ext / (params.n_images - 1)
+    for before, e_before, after, E, G, X, calls in kicks:
+        if calls == 0:
+            continue  # fewer than two negative modes: nothing to kick
+        assert float(pot.energy(after)) < e_before
+        n_extra = pot.nfree  # bound: a tenth of a spacing per mode stepped along
+        assert np.linalg.norm(pot.displacement(after, before)) <= 0.1 * spacing * np.sqrt(n_extra) + 1e-15
+        E_ref, G_ref = pot.energy_gradient_batch(X)
+        np.testing.assert_allclose(E, E_ref, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(G, G_ref, rtol=1e-10, atol=1e-14)
