@@ -181,7 +181,9 @@ def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: f
 
     from hydra_db.engine import verify
 
-    from .common import saddle_error, state_gap
+    from hydra_db.identity import identity_distance
+
+    from .common import saddle_error
 
     free = potential.free_index
     pot.calls = 0
@@ -211,7 +213,7 @@ def _pele_search(potential, pot, x_min, x_end, opts: dict, seed: int, tol_min: f
                            maxErise=opts["maxErise"])
 
         m1, m2 = minima_from_ts(pot, ts.coords, n=ts.eigenvec, quench=quench, stepmin=opts["stepmin"])
-        dist = min(state_gap(potential, pot.full(m.coords), x_min) for m in (m1, m2))
+        dist = min(identity_distance(potential, pot.full(m.coords), x_min) for m in (m1, m2))
         linked = dist <= tol_min
     wall = time.perf_counter() - t0
     row = {"seed": seed, "ts_success": bool(ts.success), "message": "; ".join(map(str, ts.message))[:160],
@@ -250,14 +252,16 @@ def _per_repeat(rows: list[dict]) -> dict:
 
 def _summary(repeats: list[list[dict]], saddles: list, potential, tol: float) -> dict:
     """A method over all repeats: per-repeat figures, their spread, and (first repeat) saddle quality."""
-    from .common import spread, state_gap
+    from hydra_db.identity import identity_distance
+
+    from .common import spread
 
     per = [_per_repeat(rows) for rows in repeats]
     first = repeats[0]
     ok = [r for r in first if r["linked"] and r["verified"]]
     unique: list = []
     for s in saddles:
-        if s is not None and not any(state_gap(potential, s, u) <= tol for u in unique):
+        if s is not None and not any(identity_distance(potential, s, u) <= tol for u in unique):
             unique.append(s)
     return {
         "per_repeat": per,

@@ -121,7 +121,7 @@ def early_stop_known_saddle(quick: bool) -> dict:
     climbs, refines and link-checks), once with the saddles found so far passed as ``known_saddles``. Both
     passes must assign every string to the same unique saddle."""
     from hydra_db.engine import Status, climb, string_seed
-    from hydra_db.engine.climbing import state_gap
+    from hydra_db.identity import identity_distance
     from hydra_db.params import HSMParams
 
     bench = prepared("paper24")
@@ -130,7 +130,7 @@ def early_stop_known_saddle(quick: bool) -> dict:
 
     def unique_index(found: list, x) -> int:
         for k, (y, _) in enumerate(found):
-            if state_gap(p, x, y) <= params.tol_sad:
+            if identity_distance(p, x, y) <= params.tol_sad:
                 return k
         return -1
 

@@ -28,8 +28,9 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
+from hydra_db.identity import identity_distance
 
-from .common import (RESULTS_DIR, fmt, log, markdown_table, prepared, ratio_spread, saddle_error, spread, state_gap,
+from .common import (RESULTS_DIR, fmt, log, markdown_table, prepared, ratio_spread, saddle_error, spread,
                      write_json)
 
 
@@ -107,7 +108,7 @@ def _duplicate_rate(potential, saddles: list, tol: float) -> tuple[float | None,
     unique: list = []
     dups = 0
     for s in saddles:
-        if any(state_gap(potential, s, u) <= tol for u in unique):
+        if any(identity_distance(potential, s, u) <= tol for u in unique):
             dups += 1
         else:
             unique.append(s)

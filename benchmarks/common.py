@@ -206,14 +206,6 @@ def saddle_error(potential, saddle: np.ndarray, energy: float, grad_max: float) 
     }
 
 
-def state_gap(potential, a: np.ndarray, b: np.ndarray) -> float:
-    """Minimum-image distance between two states with either state's rattlers excluded (as the engine and the
-    store compare saddles and minima)."""
-    from hydra_db.identity import rattler_mask, state_distance
-
-    return float(state_distance(potential, a, b, exclude=rattler_mask(potential, a) | rattler_mask(potential, b)))
-
-
 # -- benchmark systems -------------------------------------------------------------------------------------
 SYSTEMS = {
     # label: (get_system name, options)

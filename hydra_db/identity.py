@@ -101,13 +101,49 @@ def state_distance(potential: Potential, a: np.ndarray, b: np.ndarray, exclude=N
     if a.shape != (potential.ndof,) or b.shape != (potential.ndof,):
         raise HydraInputError(f"state_distance needs two configurations of shape ({potential.ndof},), got {a.shape} and {b.shape}")
     mask = _exclude_mask(potential, exclude)
-    d = potential.displacement(a, b).reshape(potential.n_particles, potential.dim)
     if not permutation_invariant:
-        return float(np.sqrt(np.sum(d[~mask] ** 2)))
+        return float(state_distances(potential, a, b[None, :], mask)[0])
     radii = getattr(potential, "radii", None)
     if radii is None:
         raise HydraInputError("permutation_invariant=True needs a particle system with radii (soft_disks)")
     return _matched_distance(potential, a, b, mask, np.asarray(radii))
+
+
+def state_distances(potential: Potential, a: np.ndarray, others: np.ndarray, exclude=None,
+                    exclude_others=None) -> np.ndarray:
+    """(k,) Euclidean norms of the minimum-image displacements ``a - others[i]``: the batched kernel every
+    identity distance is computed by (engine, store dedup, analyses).
+
+    ``a`` (ndof,), ``others`` (k, ndof). A particle is left out of pair i when ``exclude`` (n_particles,) bool
+    or ``exclude_others[i]`` ((k, n_particles) bool) marks it: pass both states' rattler masks to get the
+    identity distance of each pair."""
+    a = np.asarray(a, dtype=np.float64)
+    others = np.asarray(others, dtype=np.float64)
+    n, dim = potential.n_particles, potential.dim
+    if a.shape != (potential.ndof,) or others.ndim != 2 or others.shape[1] != potential.ndof:
+        raise HydraInputError(f"state_distances needs a configuration of shape ({potential.ndof},) and a stack of "
+                              f"shape (k, {potential.ndof}), got {a.shape} and {others.shape}")
+    d = potential.displacement(a[None, :], others).reshape(len(others), n, dim)
+    sq = np.einsum("kpd,kpd->kp", d, d)  # (pairs, particles) squared per-particle distances
+    left_out = _exclude_mask(potential, exclude)[None, :]
+    if exclude_others is not None:
+        theirs = np.asarray(exclude_others)
+        if theirs.dtype != bool or theirs.shape != (len(others), n):
+            raise HydraInputError(f"exclude_others must be a bool mask of shape ({len(others)}, {n}) (one row per "
+                                  f"configuration), got dtype {theirs.dtype} shape {theirs.shape}")
+        left_out = left_out | theirs
+    if left_out.any():
+        sq = np.where(left_out, 0.0, sq)
+    return np.sqrt(sq.sum(axis=1))
+
+
+def identity_distance(potential: Potential, a: np.ndarray, b: np.ndarray, rattlers_a=None, rattlers_b=None) -> float:
+    """The identity distance of two states: :func:`state_distance` with the rattlers of either state excluded
+    (computed here unless given as (n_particles,) bool masks). On surfaces without contacts (analytic
+    surfaces) nothing is excluded and this is the minimum-image Euclidean distance."""
+    ra = rattler_mask(potential, a) if rattlers_a is None else np.asarray(rattlers_a, dtype=bool)
+    rb = rattler_mask(potential, b) if rattlers_b is None else np.asarray(rattlers_b, dtype=bool)
+    return state_distance(potential, a, b, exclude=ra | rb)
 
 
 def _matched_distance(potential, a, b, mask, radii) -> float:
@@ -345,8 +381,7 @@ def identity_verdict(potential, p: CriticalPoint, q: CriticalPoint, tol: float, 
     contacts); False is ``paper``'s (distance only). ``distance``: their state distance when the caller has it
     already (the store computes all candidates' at once)."""
     if distance is None:
-        exclude = p.rattler_mask(potential) | q.rattler_mask(potential)
-        distance = state_distance(potential, p.coords, q.coords, exclude=exclude)
+        distance = identity_distance(potential, p.coords, q.coords, p.rattler_mask(potential), q.rattler_mask(potential))
     if not distance <= tol:
         return FAR
     if not strict:

@@ -89,7 +89,7 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
                      seed: int | np.random.SeedSequence | np.random.Generator,
                      descend: Callable | None = None) -> BasinCurve:
     """Fraction of ``x_min + delta u`` (``n_directions`` random unit ``u``) that descend back to ``x_min``."""
-    from .distances import identity_distance
+    from ..identity import identity_distance
 
     deltas = check_grid(deltas, "perturbation grid (--deltas)")
     if int(n_directions) < 1:
@@ -110,7 +110,7 @@ def return_fractions(potential, x_min: np.ndarray, deltas: Sequence[float], n_di
                 failed[i] += 1
                 continue
             ends.append(np.asarray(res.x, dtype=np.float64))
-            back += identity_distance(potential, res.x, x_min, (potential.rattler_mask(res.x), rattlers)) <= params.tol_min
+            back += identity_distance(potential, res.x, x_min, rattlers_b=rattlers) <= params.tol_min
         frac[i] = back / u.shape[0]
     endpoints = np.array(ends).reshape(len(ends), potential.ndof)
     return BasinCurve(frac, failed, int(n_directions), endpoints)

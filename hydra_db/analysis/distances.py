@@ -58,34 +58,19 @@ def pairwise_distances(points: Sequence[np.ndarray] | np.ndarray, distance: Call
     return condensed(len(pts), lambda i, j: distance(pts[i], pts[j]), progress)
 
 
-def identity_distance(potential, a: np.ndarray, b: np.ndarray, masks: tuple | None = None) -> float:
-    """:func:`hydra_db.identity.state_distance` with the union of both states' rattlers excluded.
-
-    ``masks`` may carry precomputed ``(rattler_mask(a), rattler_mask(b))``. On surfaces without particles in
-    contact (analytic surfaces) nothing is excluded and this is the minimum-image Euclidean distance.
-    """
-    from ..identity import state_distance
-
-    ma, mb = masks if masks is not None else (potential.rattler_mask(a), potential.rattler_mask(b))
-    exclude = np.asarray(ma, dtype=bool) | np.asarray(mb, dtype=bool)
-    return state_distance(potential, a, b, exclude=exclude if exclude.any() else None)
-
-
 def state_pairwise_distances(potential, points, progress: Progress | None = None) -> np.ndarray:
-    """Pairwise :func:`identity_distance` (per-particle minimum image, rattlers of either state excluded),
-    condensed order, one vectorised row at a time (equal to the per-pair function; tested)."""
+    """Pairwise :func:`hydra_db.identity.identity_distance` (per-particle minimum image, rattlers of either
+    state excluded), condensed order, one batched row at a time (``identity.state_distances``)."""
+    from ..identity import state_distances
+
     X = np.array([np.asarray(p, dtype=np.float64) for p in points]).reshape(len(points), potential.ndof)
     n = X.shape[0]
     masks = np.array([np.asarray(potential.rattler_mask(x), dtype=bool) for x in X]).reshape(n, potential.n_particles)
     out = np.empty(n * (n - 1) // 2)
     k = 0
     for i in range(n - 1):
-        rest = X[i + 1:]
-        d = potential.displacement(np.broadcast_to(X[i], rest.shape), rest)
-        per_particle = np.sum(d.reshape(rest.shape[0], potential.n_particles, potential.dim) ** 2, axis=2)
-        keep = ~(masks[i] | masks[i + 1:])
-        out[k:k + rest.shape[0]] = np.sqrt(np.sum(per_particle * keep, axis=1))
-        k += rest.shape[0]
+        out[k:k + n - 1 - i] = state_distances(potential, X[i], X[i + 1:], masks[i], masks[i + 1:])
+        k += n - 1 - i
         if progress is not None:
             progress.advance()
     if progress is not None and n:

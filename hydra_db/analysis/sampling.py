@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import HydraInputError
 from ..params import HSMParams
 from .basin import resolve_processes, run_pool
-from .distances import identity_distance
+from ..identity import identity_distance
 from .progress import Progress
 from .saddle_counts import MinimumAttempts
 

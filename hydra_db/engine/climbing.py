@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import HydraInputError
 from ..identity import CriticalPoint, rattler_mask, same_state, state_distance
+from ..identity import identity_distance as state_gap  # rattlers of either state excluded
 from . import loops
 from .adapter import kernel_of, period_of
 from .descent import UNJAMMED_ENERGY, check_positions, descend_along, resample_path, unjammed_energy_scale
@@ -107,12 +108,6 @@ def initial_string(potential, x_min, x_end, m: int) -> np.ndarray:
     """m images on the straight line from x_min to x_end (minimum-image difference)."""
     step = potential.displacement(x_end, x_min)
     return np.ascontiguousarray(x_min[None, :] + np.linspace(0.0, 1.0, m)[:, None] * step[None, :])
-
-
-def state_gap(potential, a, b) -> float:
-    """Minimum-image distance between two states, rattlers of either state excluded (hydra_db.identity)."""
-    exclude = rattler_mask(potential, a) | rattler_mask(potential, b)
-    return float(state_distance(potential, a, b, exclude=exclude))
 
 
 class ClimbingString:

@@ -63,7 +63,7 @@ from sqlalchemy.orm import Session
 
 from ..engine.linalg import free_hessian, spectral_radius
 from ..engine.scales import force_scale
-from ..identity import CriticalPoint, contact_hash, same_state, strict_identity
+from ..identity import CriticalPoint, contact_hash, same_state, state_distances, strict_identity
 from .arrays import from_bytes, to_bytes
 from .models import Minimum, Saddle
 from .statements import stmts
@@ -235,7 +235,7 @@ def _stored_within(session: Session, model, run_id: int, potential, coords, ener
     stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
     none = bytes(n)
     theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
-    dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
+    dist = state_distances(potential, coords, stored, mine, theirs.astype(bool))
     near = np.flatnonzero(dist <= tol)
     if not near.size:
         return [], None
@@ -267,17 +267,6 @@ def run_is_strict(session: Session, run_id: int) -> bool:
     return strict_identity(session.connection().execute(stmts(session).run_method, {"run_id": run_id}).scalar())
 
 
-def _distances(potential, coords: np.ndarray, mine: np.ndarray, stored: np.ndarray, theirs: np.ndarray) -> np.ndarray:
-    """identity.state_distance from ``coords`` to each row of ``stored`` (k, ndof): per-particle minimum image,
-    the rattlers of either state (``mine`` (n,), ``theirs`` (k, n)) excluded."""
-    n, dim = potential.n_particles, potential.dim
-    d = potential.displacement(np.asarray(coords, dtype=np.float64)[None, :], stored).reshape(len(stored), n, dim)
-    sq = np.einsum("kpd,kpd->kp", d, d)  # (candidates, particles) squared per-particle distances
-    if mine.any() or theirs.any():
-        sq = np.where(mine[None, :] | theirs, 0.0, sq)
-    return np.sqrt(sq.sum(axis=1))
-
-
 def store_unique(session: Session, model, run_id: int, potential, states: list["PreparedState"], *, tol: float,
                  window: float, values: list[dict], strict: bool | None = None) -> list[tuple[int, bool, float]]:
     """Dedup-insert several states of one kind in the caller's write transaction, which holds their bin locks
@@ -298,8 +287,8 @@ def store_unique(session: Session, model, run_id: int, potential, states: list["
             strict = strict_identity(method)
         batch = [i for i in new if abs(states[i].energy - st.energy) <= window]
         if batch:
-            dist = _distances(potential, st.coords, st.rattlers, np.array([states[i].coords for i in batch]),
-                              np.array([states[i].rattlers for i in batch]))
+            dist = state_distances(potential, st.coords, np.array([states[i].coords for i in batch]), st.rattlers,
+                                   np.array([states[i].rattlers for i in batch]))
             batch = [(float(d), i) for d, i in sorted(zip(dist, batch)) if d <= tol]
         if batch and strict is None:  # (rare: within tol of an earlier new state, no stored one in the window)
             strict = run_is_strict(session, run_id)

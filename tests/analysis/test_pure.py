@@ -258,7 +258,8 @@ def test_disconnectivity_bad_levels():
 
 # ---------------------------------------------------------------- vectorised identity distances
 def test_vectorised_pairwise_distances_equal_the_identity_distance_with_rattlers():
-    from hydra_db.analysis.distances import identity_distance, state_pairwise_distances
+    from hydra_db.analysis.distances import state_pairwise_distances
+    from hydra_db.identity import identity_distance
     from hydra_db.systems import get_system
 
     # a loose periodic packing: some disks have too few contacts (rattlers), and disks cross the boundary

@@ -9,8 +9,8 @@ import pytest
 
 from hydra_db.errors import HydraInputError
 from hydra_db.identity import (CONTACTS, ENERGY, FAR, SAME, CriticalPoint, clear_contact_change, contact_band,
-                               contact_hash, energy_tolerance, identity_verdict, rattler_mask, softest_curvature,
-                               state_distance)
+                               contact_hash, energy_tolerance, identity_distance, identity_verdict, rattler_mask,
+                               softest_curvature, state_distance, state_distances)
 from hydra_db.potentials.softdisks import SoftDisks
 from hydra_db.systems import get_system
 
@@ -37,6 +37,39 @@ def test_exclude_drops_particles_and_is_validated():
         state_distance(p, a, b, exclude=np.array([0, 0, 1]))
     with pytest.raises(HydraInputError, match="shape"):
         state_distance(p, a[:4], b)
+
+
+def test_batched_distances_are_the_per_pair_distance_with_each_pairs_exclusions():
+    """state_distances (the one kernel behind the engine's, the store's and the analyses' identity distance)
+    row by row equals state_distance with the union of the two masks; a bad mask or stack names its shape."""
+    p = SoftDisks([0.1, 0.1, 0.1], [1.0, 1.0])
+    rng = np.random.default_rng(7)
+    a = rng.uniform(0, 1, 6)
+    others = rng.uniform(0, 1, (5, 6))
+    mine = np.array([False, True, False])
+    theirs = rng.uniform(size=(5, 3)) < 0.4
+    got = state_distances(p, a, others, mine, theirs)
+    expected = [state_distance(p, a, b, exclude=mine | t) for b, t in zip(others, theirs)]
+    assert got == pytest.approx(expected, rel=1e-14, abs=1e-15)
+    assert state_distances(p, a, others) == pytest.approx([state_distance(p, a, b) for b in others], rel=1e-14)
+    with pytest.raises(HydraInputError, match=r"exclude_others .*\(5, 3\)"):
+        state_distances(p, a, others, mine, theirs[:4])
+    with pytest.raises(HydraInputError, match=r"\(k, 6\)"):
+        state_distances(p, a, others[:, :4])
+
+
+def test_identity_distance_leaves_out_the_rattlers_of_either_state():
+    # a lone disk (3) far from a jammed corner cluster rattles: moving it in its cage keeps the state
+    p = SoftDisks([0.1] * 4, [0.5, 0.5], boundary="walls")
+    x = np.array([0.25, 0.09, 0.09, 0.09, 0.41, 0.09, 0.25, 0.45])
+    moved = x.copy()
+    moved[6] = 0.3
+    assert rattler_mask(p, x).tolist() == [False, False, False, True]
+    assert identity_distance(p, x, moved) == 0.0
+    assert state_distance(p, x, moved) == pytest.approx(0.05)
+    # masks given are used as they are (none: the plain minimum-image distance)
+    none = np.zeros(4, dtype=bool)
+    assert identity_distance(p, x, moved, none, none) == pytest.approx(0.05)
 
 
 def test_permutation_invariant_distance_matches_swapped_identical_disks():
