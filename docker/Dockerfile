@@ -10,6 +10,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY hydra_db ./hydra_db
+# the folder service/ installs as the import package hydra_db_service (pyproject package-dir)
 COPY service ./service
 RUN pip install --no-cache-dir ".[postgres]" \
     && useradd --create-home --uid 1000 hydra

@@ -70,7 +70,7 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     if settings.writable:
         app.include_router(actions.router)
 
-    static_dir = resources.files("service") / "static"
+    static_dir = resources.files(__package__) / "static"
     app.mount("/static", StaticFiles(directory=str(static_dir)), name="static")
 
     @app.get("/", include_in_schema=False)

@@ -30,7 +30,7 @@ def register(subparsers) -> None:
 
 
 def settings_from_args(args: argparse.Namespace):
-    from service.settings import ServiceSettings
+    from hydra_db_service.settings import ServiceSettings
 
     if not 0 < args.port < 65536:
         raise HydraInputError(f"--port must be in 1..65535, got {args.port}")
@@ -42,7 +42,7 @@ def settings_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service import create_app
+    from hydra_db_service import create_app
 
     settings = settings_from_args(args)
     app = create_app(settings)

@@ -37,7 +37,7 @@ def runs(explored):
 
 @pytest.fixture(scope="session")
 def app(db_url):
-    from service import ServiceSettings, create_app
+    from hydra_db_service import ServiceSettings, create_app
 
     return create_app(ServiceSettings(db_url=db_url))
 

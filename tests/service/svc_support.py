@@ -1,6 +1,6 @@
 """Support of the service tests: row counts straight from the tables; uvicorn in a thread; headless Chromium.
 
-(Not a package: a tests/service/__init__.py would make this directory import as `service`, shadowing the app.)
+(Not a package: tests/service/ is a folder of test modules, not an importable `service` package.)
 """
 
 from __future__ import annotations

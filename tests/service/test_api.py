@@ -329,7 +329,7 @@ def test_openapi_documents_the_read_endpoints(client):
 def test_dropped_basins_lie_on_the_vertical_line_they_are_drawn_as(store_db, runs):
     """drop_pass_through keeps the picture: every dropped basin sits at its child's x, below the bend."""
     from hydra_db.analysis.disconnectivity import disconnectivity_tree
-    from service.routes.runs import drop_pass_through
+    from hydra_db_service.routes.runs import drop_pass_through
 
     for rid in runs.values():
         full = disconnectivity_tree(stored_graph(store_db, rid), levels=20).nodes

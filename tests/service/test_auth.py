@@ -13,7 +13,7 @@ from sqlalchemy import select
 from hydra_db.errors import HydraInputError
 from hydra_db.store import open_db
 from hydra_db.store.models import Minimum, Run, Task
-from service import ServiceSettings, create_app
+from hydra_db_service import ServiceSettings, create_app
 
 TOKEN = "s3cret-token-for-tests"
 ACTIONS = ["/runs/{rid}/pause", "/runs/{rid}/resume", "/runs/{rid}/minima/{mid}/enqueue", "/runs"]

@@ -117,7 +117,7 @@ def test_counts_refresh_while_the_run_grows(dashboard, runs, db_copy):
     from hydra_db.store import open_db
     from hydra_db.store.arrays import to_bytes
     from hydra_db.store.models import Minimum
-    from service import ServiceSettings, create_app
+    from hydra_db_service import ServiceSettings, create_app
 
     base_unused, d = dashboard
     rid = runs["paper2d"]
@@ -152,7 +152,7 @@ def test_api_docs_page_works_offline(dashboard):
 def test_actions_with_the_token_from_the_dashboard(dashboard, runs, db_copy):
     from selenium.webdriver.common.by import By
 
-    from service import ServiceSettings, create_app
+    from hydra_db_service import ServiceSettings, create_app
 
     _, d = dashboard
     rid = runs["paper24"]
@@ -196,7 +196,7 @@ def test_configuration_view_draws_a_sphere_packing(dashboard, tmp_path):
     from hydra_db.store.dedup import energy_window
     from hydra_db.store.runs import create_run
     from hydra_db.systems import get_system
-    from service import ServiceSettings, create_app
+    from hydra_db_service import ServiceSettings, create_app
 
     system, params = get_system("spheres", n=32, phi=0.7, seed=1), HSMParams()
     first = first_minimum(system, params)

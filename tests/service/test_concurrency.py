@@ -15,8 +15,8 @@ from fastapi.testclient import TestClient
 from hydra_db.store import open_db
 from hydra_db.store.arrays import to_bytes
 from hydra_db.store.models import Minimum
-from service import ServiceSettings, create_app
-from service import export_stream
+from hydra_db_service import ServiceSettings, create_app
+from hydra_db_service import export_stream
 from svc_support import serve_in_thread
 
 

@@ -14,7 +14,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from hydra_db.store.models import Edge, Minimum, Saddle
-from service import ServiceSettings, create_app
+from hydra_db_service import ServiceSettings, create_app
 from svc_support import count, explore_paper2d
 
 pytestmark = pytest.mark.postgres

@@ -7,7 +7,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 
-from service import ServiceSettings, create_app
+from hydra_db_service import ServiceSettings, create_app
 
 TOKEN = "schemathesis-token"
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
