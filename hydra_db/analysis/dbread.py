@@ -1,12 +1,12 @@
 """Reading one run out of the store for the analyses: minima, saddles, edges, string attempts, paths.
 
-Everything is read in short read transactions (paged by id), turned into plain arrays and dicts, and the
-session is closed before any numerical work starts.
+The network comes through the store's one graph reader (``hydra_db.store.read.iter_graph``: short read
+transactions paged by id, node ids ``"m<id>"`` / ``"s<id>"`` as in the export and the service); it is turned
+into plain arrays and dicts, and the database is closed before any numerical work starts.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import networkx as nx
@@ -40,23 +40,17 @@ class RunData:
         return self.system.potential
 
     def graph(self) -> nx.Graph:
-        return landscape_graph(self.minima, self.saddles, self.edges)
+        """The minimum-saddle graph, undirected: the reader's node ids (``"m<id>"`` / ``"s<id>"``) with kind,
+        energy and db_id; one edge per stored edge (minimum - saddle)."""
+        from ..store.read import graph_from_records, node_id
+
+        nodes = [("node", {"id": node_id(kind, r.id), "kind": kind, "energy": r.energy, "db_id": r.id})
+                 for kind, rows in (("minimum", self.minima), ("saddle", self.saddles)) for r in rows]
+        links = [("edge", {"source": node_id("minimum", m), "target": node_id("saddle", s)}) for m, s in self.edges]
+        return graph_from_records(nodes + links, directed=False)
 
 
-def landscape_graph(minima: Sequence[StateRow], saddles: Sequence[StateRow], edges: Sequence[tuple[int, int]]) -> nx.Graph:
-    """The minimum-saddle graph: nodes ``("m", id)`` / ``("s", id)`` with kind, energy and id; edges from ``edges``."""
-    g = nx.Graph()
-    for m in minima:
-        g.add_node(("m", m.id), kind="minimum", energy=m.energy, id=m.id)
-    for s in saddles:
-        g.add_node(("s", s.id), kind="saddle", energy=s.energy, id=s.id)
-    for mid, sid in edges:
-        if ("m", mid) in g and ("s", sid) in g:
-            g.add_edge(("m", mid), ("s", sid))
-    return g
-
-
-def _paged(session, model, run_id: int, columns):
+def _paged(session, model, run_id: int, columns):  # (string attempts: not part of the graph)
     from sqlalchemy import select
 
     last = 0
@@ -74,9 +68,9 @@ def load_run(db_url: str, run_id: int | None = None, *, states: bool = True, att
 
     Raises HydraInputError for an unknown run, or a database without runs.
     """
-    from ..store.arrays import from_bytes
     from ..store.db import open_db
-    from ..store.models import Edge, Minimum, Saddle, StringAttempt
+    from ..store.models import StringAttempt
+    from ..store.read import iter_graph
     from ..store.runs import select_run
     from ..systems import system_from_spec
 
@@ -91,15 +85,15 @@ def load_run(db_url: str, run_id: int | None = None, *, states: bool = True, att
         rid, spec, params = db.read(header)
         data = RunData(run_id=rid, system=system_from_spec(spec), params=HSMParams.from_dict(params))
 
-        def read_states(session, model):
-            cols = [model.id, model.energy] + ([model.coords] if states else [])
-            return [StateRow(int(r[0]), float(r[1]), from_bytes(r[2]) if states else np.empty(0))
-                    for r in _paged(session, model, rid, cols)]
-
-        data.minima = db.read(read_states, Minimum)
-        data.saddles = db.read(read_states, Saddle)
-        data.edges = db.read(lambda s: [(int(r[1]), int(r[2])) for r in
-                                        _paged(s, Edge, rid, [Edge.id, Edge.minimum_id, Edge.saddle_id])])
+        db_ids: dict[str, int] = {}
+        for what, attrs in iter_graph(db, rid, PAGE, coords=states, paths=False):
+            if what == "node":
+                coords = np.asarray(attrs["coords"], dtype=np.float64).ravel() if states else np.empty(0)
+                row = StateRow(attrs["db_id"], float(attrs["energy"]), coords)
+                (data.minima if attrs["kind"] == "minimum" else data.saddles).append(row)
+                db_ids[attrs["id"]] = attrs["db_id"]
+            else:
+                data.edges.append((db_ids[attrs["source"]], db_ids[attrs["target"]]))
         if attempts:
             rows = db.read(lambda s: list(_paged(s, StringAttempt, rid, [
                 StringAttempt.id, StringAttempt.minimum_id, StringAttempt.string_index, StringAttempt.saddle_id,

@@ -41,40 +41,22 @@ def _minima_and_transitions(graph: nx.Graph):
     return minima, transitions
 
 
-class _UnionFind:
-    def __init__(self, items: Iterable[Hashable]) -> None:
-        self.parent = {i: i for i in items}
-
-    def find(self, i):
-        while self.parent[i] != i:
-            self.parent[i] = self.parent[self.parent[i]]
-            i = self.parent[i]
-        return i
-
-    def union(self, a, b) -> bool:
-        ra, rb = self.find(a), self.find(b)
-        if ra == rb:
-            return False
-        self.parent[rb] = ra
-        return True
-
-
 def merge_energies(graph: nx.Graph) -> dict[frozenset, float]:
     """For every pair of connected minima, the lowest energy at which they share a superbasin (the
     minimax saddle energy along paths joining them). Pairs never joined are absent."""
     minima, transitions = _minima_and_transitions(graph)
-    uf = _UnionFind(minima)
+    uf = nx.utils.UnionFind(minima)  # (networkx's, as service/routing.py uses)
     members = {m: {m} for m in minima}
     out: dict[frozenset, float] = {}
     for e, a, b, _ in transitions:
-        ra, rb = uf.find(a), uf.find(b)
+        ra, rb = uf[a], uf[b]
         if ra == rb:
             continue
         for p in members[ra]:
             for q in members[rb]:
                 out[frozenset((p, q))] = e
         uf.union(ra, rb)
-        members[ra] |= members.pop(rb)
+        members[uf[ra]] = members.pop(ra) | members.pop(rb)
     return out
 
 
@@ -131,7 +113,7 @@ def disconnectivity_tree(graph: nx.Graph, levels: int | Iterable[float] = 20) ->
             raise HydraInputError(f"levels must be a non-empty, strictly increasing list of energies, got {lv.tolist()}")
 
     # Sweep the levels upwards, adding minima and transitions below each level to a union-find.
-    uf = _UnionFind(minima)
+    uf = nx.utils.UnionFind(minima)
     order = sorted(minima, key=lambda m: minima[m])
     present: set = set()
     t_next = m_next = 0
@@ -145,7 +127,7 @@ def disconnectivity_tree(graph: nx.Graph, levels: int | Iterable[float] = 20) ->
             t_next += 1
         groups: dict = {}
         for m in present:
-            groups.setdefault(uf.find(m), set()).add(m)
+            groups.setdefault(uf[m], set()).add(m)
         basins_by_level.append(sorted((frozenset(g) for g in groups.values()), key=lambda g: min(minima[m] for m in g)))
 
     # Node ids: leaves first, then basins level by level.

@@ -34,9 +34,9 @@ def _graph(args):
     run = load_run(args.db, args.run, states=False, attempts=False)
     if not run.minima:
         raise HydraInputError(f"run {run.run_id} holds no minima yet")
-    # minima keyed by their bare id (what the JSON shows); saddles stay ("s", id)
+    # minima keyed by their bare database id (what the figures' JSON shows); saddles keep the reader's "s<id>"
     graph = run.graph()
-    return run, nx.relabel_nodes(graph, {n: n[1] for n in graph if n[0] == "m"})
+    return run, nx.relabel_nodes(graph, {n: d["db_id"] for n, d in graph.nodes(data=True) if d["kind"] == "minimum"})
 
 
 def cmd_disconnectivity(args) -> int:

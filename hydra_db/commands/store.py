@@ -269,7 +269,7 @@ def cmd_status(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from ..store.read import export_graph
+    from ..store.export import export_graph
 
     db, run = _open_run(args, write=False)
     try:

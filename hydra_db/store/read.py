@@ -1,15 +1,16 @@
-"""Read-only queries for the CLI and the HTTP service: runs, status counts, keyset pages, graph export.
+"""Read-only queries for the CLI, the HTTP service and the analyses: runs, status counts, keyset pages, and the
+one graph reader.
 
 Every function takes a :class:`~hydra_db.store.db.Database` and reads in short transactions on its reader
-engine; :func:`iter_graph` pages by primary key (one short transaction per page) so an export of a large
-database never holds one snapshot for long (a long SQLite read pins the WAL).
+engine. :func:`iter_graph` is the graph reader every consumer goes through (the file export and the service's
+stream, store/export.py; :func:`read_graph`; the analyses, analysis/dbread.py): it pages by primary key (one
+short transaction per page), so reading a large database never holds one snapshot for long (a long SQLite read
+pins the WAL). Node ids are :func:`node_id`'s ``"m<id>"`` / ``"s<id>"`` everywhere.
 """
 
 from __future__ import annotations
 
-import csv
 import json
-import os
 from typing import Any, Iterator
 
 import numpy as np
@@ -20,9 +21,6 @@ from ..errors import HydraInputError
 from .arrays import from_bytes
 from .models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Worker
 from .queue import task_counts
-
-EXPORT_FORMATS = ("json", "graphml", "gexf", "csv")
-
 
 def run_summary(run: Run) -> dict[str, Any]:
     return {
@@ -129,15 +127,18 @@ def node_id(kind: str, row_id: int) -> str:
     return f"{'m' if kind == 'minimum' else 's'}{row_id}"
 
 
-def iter_graph(db, run_id: int, page: int = 500) -> Iterator[tuple[str, dict[str, Any]]]:
-    """Yield ``("node", attrs)`` for every minimum and saddle, then ``("edge", attrs)`` for every edge, each
-    page in its own short read transaction. Node attrs: id, kind, energy, coords (N x d lists) and the
-    verification fields; edge attrs: source (minimum), target (saddle), barrier, path (minimum -> saddle),
-    path_energies."""
+def iter_graph(db, run_id: int, page: int = 500, *, coords: bool = True,
+               paths: bool = True) -> Iterator[tuple[str, dict[str, Any]]]:
+    """The one graph reader: yield ``("node", attrs)`` for every minimum and saddle (ascending id), then
+    ``("edge", attrs)`` for every edge, each page in its own short read transaction.
+
+    Node attrs: id (:func:`node_id`), db_id, kind, energy, the verification fields and, with ``coords``, coords
+    (N x d lists); edge attrs: source (a minimum), target (a saddle), barrier, db_id and, with ``paths``, half,
+    path (minimum -> saddle) and path_energies. (Leave out coords and paths to read the network only.)"""
     for model, kind in ((Minimum, "minimum"), (Saddle, "saddle")):
         after = 0
         while True:
-            rows = _page(db, model, kind, run_id, after, page, True)
+            rows = _page(db, model, kind, run_id, after, page, coords)
             for d in rows:
                 d["db_id"] = d["id"]
                 d["id"] = node_id(kind, d["id"])
@@ -147,17 +148,21 @@ def iter_graph(db, run_id: int, page: int = 500) -> Iterator[tuple[str, dict[str
             after = rows[-1]["db_id"]
     after = 0
     while True:
-        rows = page_edges(db, run_id, after, page, with_paths=True)
+        rows = page_edges(db, run_id, after, page, with_paths=paths)
         for e in rows:
-            yield "edge", {"source": node_id("minimum", e["minimum_id"]), "target": node_id("saddle", e["saddle_id"]),
-                           "barrier": e["barrier"], "path": e["path"], "path_energies": e["path_energies"],
-                           "half": e["half"], "db_id": e["id"]}
+            attrs = {"source": node_id("minimum", e["minimum_id"]), "target": node_id("saddle", e["saddle_id"]),
+                     "barrier": e["barrier"]}
+            if paths:
+                attrs.update(path=e["path"], path_energies=e["path_energies"], half=e["half"])
+            attrs["db_id"] = e["id"]
+            yield "edge", attrs
         if len(rows) < page:
             break
         after = rows[-1]["id"]
 
 
-def _graph_header(db, run_id: int) -> dict[str, Any]:
+def graph_header(db, run_id: int) -> dict[str, Any]:
+    """The graph attributes of a run's graph (raises HydraInputError for an unknown run)."""
     run = db.read(lambda s: s.get(Run, run_id))
     if run is None:
         raise HydraInputError(f"--run: no run {run_id} in this database")
@@ -165,13 +170,14 @@ def _graph_header(db, run_id: int) -> dict[str, Any]:
             "edge_direction": "source is a minimum, target a saddle; path runs source -> target"}
 
 
-def build_graph(db, run_id: int, *, flat: bool = False):
-    """The run as a ``networkx.DiGraph`` (edges minimum -> saddle). ``flat`` JSON-encodes list attributes
-    (coords, path, eigenvalues) as strings, for GraphML/GEXF which only hold scalars."""
+def graph_from_records(records, header: dict[str, Any] | None = None, *, flat: bool = False, directed: bool = True):
+    """A networkx graph of :func:`iter_graph` records: a ``DiGraph`` (edges minimum -> saddle), or with
+    ``directed=False`` a ``Graph`` (what neighbourhood-based analyses walk). ``flat`` JSON-encodes list
+    attributes (coords, path, eigenvalues) and drops None, for GraphML/GEXF which only hold scalars."""
     import networkx as nx
 
-    g = nx.DiGraph(**_graph_header(db, run_id))
-    for what, attrs in iter_graph(db, run_id):
+    g = (nx.DiGraph if directed else nx.Graph)(**(header or {}))
+    for what, attrs in records:
         attrs = {k: (json.dumps(v) if flat and isinstance(v, (list, dict)) else v) for k, v in attrs.items()
                  if not (flat and v is None)}
         if what == "node":
@@ -181,67 +187,13 @@ def build_graph(db, run_id: int, *, flat: bool = False):
     return g
 
 
-def _write_json(db, run_id: int, path: str) -> dict[str, int]:
-    """Stream networkx node-link JSON (``edges="edges"``) without holding the graph in memory."""
-    counts = {"nodes": 0, "edges": 0}
-    header = {"directed": True, "multigraph": False, "graph": _graph_header(db, run_id)}
-    with open(path, "w") as fh:
-        fh.write(json.dumps(header)[:-1] + ', "nodes": [')
-        section = "nodes"
-        for what, attrs in iter_graph(db, run_id):
-            if what == "edge" and section == "nodes":
-                fh.write('], "edges": [')
-                section = "edges"
-            kind = "nodes" if what == "node" else "edges"
-            fh.write(("," if counts[kind] else "") + json.dumps(attrs))
-            counts[kind] += 1
-        if section == "nodes":
-            fh.write('], "edges": [')
-        fh.write("]}\n")
-    return counts
-
-
-def _write_csv(db, run_id: int, path: str) -> tuple[list[str], dict[str, int]]:
-    stem = path[:-4] if path.endswith(".csv") else path
-    nodes_path, edges_path = f"{stem}_nodes.csv", f"{stem}_edges.csv"
-    counts = {"nodes": 0, "edges": 0}
-    node_cols = ["id", "kind", "energy", "n_negative", "n_zero", "grad_max", "depth", "n_rattlers", "coords"]
-    edge_cols = ["source", "target", "barrier", "half", "path_energies", "path"]
-    with open(nodes_path, "w", newline="") as fn, open(edges_path, "w", newline="") as fe:
-        wn, we = csv.writer(fn), csv.writer(fe)
-        wn.writerow(node_cols)
-        we.writerow(edge_cols)
-        for what, a in iter_graph(db, run_id):
-            if what == "node":
-                wn.writerow([a.get("id"), a.get("kind"), repr(a.get("energy")), a.get("n_negative"), a.get("n_zero"),
-                             a.get("grad_max"), a.get("depth", ""), a.get("n_rattlers"), json.dumps(a.get("coords"))])
-                counts["nodes"] += 1
-            else:
-                we.writerow([a["source"], a["target"], repr(a["barrier"]), a["half"], json.dumps(a["path_energies"]),
-                             json.dumps(a["path"])])
-                counts["edges"] += 1
-    return [nodes_path, edges_path], counts
-
-
-def export_graph(db, run_id: int, fmt: str, path: str) -> dict[str, Any]:
-    """Write the run's graph as json (networkx node-link, edges="edges"), graphml, gexf or csv (two files:
-    ``<stem>_nodes.csv`` and ``<stem>_edges.csv``). Returns the files written and the counts."""
-    if fmt not in EXPORT_FORMATS:
-        raise HydraInputError(f"--format must be one of {', '.join(EXPORT_FORMATS)}; got {fmt!r}")
-    directory = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(directory):
-        raise HydraInputError(f"-o: directory {directory!r} does not exist")
-    if fmt == "json":
-        counts = _write_json(db, run_id, path)
-        return {"files": [path], **counts}
-    if fmt == "csv":
-        files, counts = _write_csv(db, run_id, path)
-        return {"files": files, **counts}
-    import networkx as nx
-
-    g = build_graph(db, run_id, flat=True)
-    (nx.write_graphml if fmt == "graphml" else nx.write_gexf)(g, path)
-    return {"files": [path], "nodes": g.number_of_nodes(), "edges": g.number_of_edges()}
+def read_graph(db, run_id: int, *, coords: bool = True, paths: bool = True, flat: bool = False,
+               directed: bool = True, page: int = 500):
+    """The run as a networkx graph with the export's node ids and attributes (:func:`iter_graph`,
+    :func:`graph_from_records`); it is held in memory, where the export streams."""
+    header = graph_header(db, run_id)
+    return graph_from_records(iter_graph(db, run_id, page, coords=coords, paths=paths), header, flat=flat,
+                              directed=directed)
 
 
 def state_coords(db, kind: str, row_id: int) -> np.ndarray:

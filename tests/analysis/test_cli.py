@@ -185,3 +185,43 @@ def test_bad_counts_are_refused_by_the_parser(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
         run_cli(*argv)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_the_analyses_read_the_network_through_the_store_reader(paper2d_db):
+    """load_run goes through store.read.iter_graph: the same minima, saddles (ids, energies, coordinates) and
+    edges as the tables hold, and a graph with the export's node ids ("m<id>" / "s<id>")."""
+    import networkx as nx
+    from sqlalchemy import select
+
+    from hydra_db.store.arrays import from_bytes
+    from hydra_db.store.db import open_db
+    from hydra_db.store.models import Edge, Minimum, Saddle
+    from hydra_db.store.read import read_graph
+
+    run = load_run(paper2d_db, attempts=False)
+    db = open_db(paper2d_db, write=False)
+    try:
+        tables = db.read(lambda s: {
+            "minima": [(r.id, r.energy, from_bytes(r.coords)) for r in
+                       s.execute(select(Minimum).where(Minimum.run_id == run.run_id).order_by(Minimum.id)).scalars()],
+            "saddles": [(r.id, r.energy, from_bytes(r.coords)) for r in
+                        s.execute(select(Saddle).where(Saddle.run_id == run.run_id).order_by(Saddle.id)).scalars()],
+            "edges": [(r.minimum_id, r.saddle_id) for r in
+                      s.execute(select(Edge).where(Edge.run_id == run.run_id).order_by(Edge.id)).scalars()]})
+        exported = read_graph(db, run.run_id, coords=False, paths=False, directed=False)
+    finally:
+        db.dispose()
+    assert len(tables["minima"]) >= 2 and tables["edges"]  # a real network to compare
+    for rows, stored in ((run.minima, tables["minima"]), (run.saddles, tables["saddles"])):
+        assert [(r.id, r.energy) for r in rows] == [(i, e) for i, e, _ in stored]
+        for r, (_, _, x) in zip(rows, stored):
+            np.testing.assert_array_equal(r.coords, x)
+    assert run.edges == tables["edges"]
+    g = run.graph()
+    assert set(g.nodes) == set(exported.nodes) == ({f"m{i}" for i, _, _ in tables["minima"]}
+                                                   | {f"s{i}" for i, _, _ in tables["saddles"]})
+    assert {frozenset(e) for e in g.edges} == {frozenset(e) for e in exported.edges} == {
+        frozenset((f"m{m}", f"s{s}")) for m, s in tables["edges"]}
+    for n, d in g.nodes(data=True):
+        assert (d["kind"], d["energy"], d["db_id"]) == tuple(exported.nodes[n][k] for k in ("kind", "energy", "db_id"))
+    assert not isinstance(g, nx.DiGraph)  # the analyses walk neighbours both ways

@@ -138,7 +138,7 @@ def test_climbs_heading_into_a_stored_saddle_stop_early_as_duplicates(full_run):
 
 
 def test_json_export_round_trips_through_networkx(full_run, tmp_path):
-    from hydra_db.store.read import export_graph
+    from hydra_db.store.export import export_graph
 
     url, result = full_run
     db = open_db(url, write=False)

@@ -173,7 +173,7 @@ def test_path_runs_minimum_saddle_minimum_on_the_normalised_arclength(client, ru
 
 
 def test_graph_json_is_byte_identical_to_the_file_export(client, runs, store_db, tmp_path):
-    from hydra_db.store.read import export_graph
+    from hydra_db.store.export import export_graph
 
     for rid in runs.values():
         export_graph(store_db, rid, "json", str(tmp_path / "g.json"))
@@ -183,18 +183,27 @@ def test_graph_json_is_byte_identical_to_the_file_export(client, runs, store_db,
 
 
 @pytest.mark.parametrize("fmt,reader", [("graphml", nx.read_graphml), ("gexf", nx.read_gexf)])
-def test_graph_xml_holds_the_same_graph_as_the_file_export(client, runs, store_db, tmp_path, fmt, reader):
-    from hydra_db.store.read import export_graph
+def test_graph_xml_is_the_file_export_and_holds_the_graph_networkx_writes(client, runs, store_db, tmp_path, fmt,
+                                                                           reader):
+    """The download is byte for byte the streamed file export, and both hold the graph networkx writes from
+    the in-memory read_graph(flat=True) (what `hydra-db export` wrote before it streamed)."""
+    from hydra_db.store.export import export_graph
+    from hydra_db.store.read import read_graph
 
     rid = runs["paper24"]
-    export_graph(store_db, rid, fmt, str(tmp_path / f"g.{fmt}"))
-    streamed = reader(io.BytesIO(client.get(f"/runs/{rid}/graph", params={"format": fmt}).content))
-    written = reader(str(tmp_path / f"g.{fmt}"))
+    info = export_graph(store_db, rid, fmt, str(tmp_path / f"g.{fmt}"))
+    body = client.get(f"/runs/{rid}/graph", params={"format": fmt}).content
+    assert body == (tmp_path / f"g.{fmt}").read_bytes()
+    in_memory = read_graph(store_db, rid, flat=True)
+    (nx.write_graphml if fmt == "graphml" else nx.write_gexf)(in_memory, str(tmp_path / f"nx.{fmt}"))
+    streamed = reader(io.BytesIO(body))
+    written = reader(str(tmp_path / f"nx.{fmt}"))
     assert dict(streamed.nodes(data=True)) == dict(written.nodes(data=True))
     strip = lambda g: sorted((u, v, {k: w for k, w in d.items() if k != "id"}) for u, v, d in g.edges(data=True))
     assert strip(streamed) == strip(written)  # GEXF edge ids are positional in networkx, database ids here
     assert streamed.graph == written.graph
     assert streamed.number_of_nodes() == count(store_db, Minimum, run_id=rid) + count(store_db, Saddle, run_id=rid)
+    assert (info["nodes"], info["edges"]) == (in_memory.number_of_nodes(), in_memory.number_of_edges())
 
 
 def test_route_is_the_minimax_path(client, runs, store_db):

@@ -72,7 +72,7 @@ def test_status_and_pages_over_postgres(pg_client, pg_explored):
 
 def test_detail_path_graph_and_route_over_postgres(pg_client, pg_explored, tmp_path):
     from hydra_db.store import open_db
-    from hydra_db.store.read import export_graph
+    from hydra_db.store.export import export_graph
 
     url, rid = pg_explored
     saddle = pg_client.get(f"/runs/{rid}/saddles", params={"limit": 1}).json()["items"][0]
