@@ -30,7 +30,7 @@ from .store.db import Database, open_db
 from .store.dedup import StateRecord, energy_window
 from .store.outage import DEFAULT_DB_RETRY_S, RidingDatabase, check_db_retry_s
 from .store.queue import expire_dead_local_workers, run_finished
-from .store.read import run_status
+from .store.status import run_status
 from .store.runs import KEEP, check_compatible, create_run, lock_run_creation, select_run, update_stop_rules
 from .worker import DEFAULT_LEASE_S, WorkerSummary, check_batch_s, run_worker
 
@@ -39,7 +39,7 @@ from .worker import DEFAULT_LEASE_S, WorkerSummary, check_batch_s, run_worker
 class ExploreResult:
     run_id: int
     finished: bool  # a stop rule holds and nothing is in flight
-    status: dict[str, Any]
+    status: dict[str, Any]  # store.status.StatusOut as JSON (what `hydra-db status --json` prints)
     wall_s: float
     workers: int
     summaries: list[WorkerSummary] = field(default_factory=list)
@@ -125,14 +125,14 @@ def _worker_main(db_url: str, run_id: int, lease_s: float, batch_s: float, facto
         pass
 
 
-def _progress_line(st: dict[str, Any], wall: float) -> str:
-    m, t, run = st["minima"], st["tasks"], st["run"]
-    cap = run["max_minima"]
-    explored = m["explored"]
+def _progress_line(st, cap: int | None, wall: float) -> str:
+    """One line of progress from a run's StatusOut; ``cap``: the run's max_minima (None: no limit)."""
+    m, t = st.minima, st.tasks
+    explored = m.explored
     frac = min(1.0, explored / cap) if cap else None
     bar = ("[" + "#" * int(20 * frac) + "." * (20 - int(20 * frac)) + "] ") if frac is not None else ""
     goal = f"/{cap}" if cap else ""
-    return (f"\r{bar}explored {explored}{goal} minima ({m['total']} found), {st['saddles']} saddles | "
+    return (f"\r{bar}explored {explored}{goal} minima ({m.total} found), {st.saddles} saddles | "
             f"tasks {t['todo']} todo {t['running']} running {t['done']} done {t['failed']} failed | {wall:.0f}s ")
 
 
@@ -168,6 +168,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
         rid = prepare_run(db, system, params, run_id=run_id, seed=seed, order=order, max_minima=max_minima,
                           max_energy=max_energy, max_depth=max_depth, max_attempts=max_attempts)
         _release_dead_workers(db, rid, host)
+        cap = db.read(lambda s: select_run(s, rid).max_minima) if progress else None
         procs = [ctx.Process(target=_worker_main, args=(db_url, rid, lease_s, batch_s, executor_factory, out, db_retry_s),
                              daemon=False)
                  for _ in range(workers)]
@@ -182,7 +183,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
                 _release_dead_workers(db, rid, host)
             if progress and time.perf_counter() - last_draw > 1.0:
                 last_draw = time.perf_counter()
-                print(_progress_line(run_status(db, rid), last_draw - t0), end="", file=sys.stderr, flush=True)
+                print(_progress_line(run_status(db, rid), cap, last_draw - t0), end="", file=sys.stderr, flush=True)
         for p in procs:
             p.join()
         _drain(out, summaries)
@@ -191,8 +192,9 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
             db.write(lambda s: update_stop_rules(s, rid, state="done"))
         status = run_status(db, rid)
         if progress:
-            print(_progress_line(status, time.perf_counter() - t0), file=sys.stderr, flush=True)
-        return ExploreResult(run_id=rid, finished=finished, status=status, wall_s=time.perf_counter() - t0,
+            print(_progress_line(status, cap, time.perf_counter() - t0), file=sys.stderr, flush=True)
+        return ExploreResult(run_id=rid, finished=finished, status=status.model_dump(mode="json"),
+                             wall_s=time.perf_counter() - t0,
                              workers=workers, summaries=summaries)
     except KeyboardInterrupt:
         _stop_workers(procs)

@@ -7,7 +7,6 @@ only. Nothing scans a table in Python, and nothing holds a snapshot longer than 
 
 from __future__ import annotations
 
-import datetime as dt
 import heapq
 from collections import defaultdict
 from typing import Iterable, Sequence
@@ -17,14 +16,12 @@ from sqlalchemy import bindparam, func, select, tuple_
 from sqlalchemy.orm import Session
 
 from hydra_db.store.arrays import from_bytes
-from hydra_db.store.db import db_now
-from hydra_db.store.models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Task, Worker
+from hydra_db.store.models import Edge, Minimum, Path, Run, Saddle
+from hydra_db.store.status import utc
 
 from . import schemas
-from .routes.common import encode_cursor, utc
+from .routes.common import encode_cursor
 
-# Recent-activity figures read at most this many newest rows per table; above it the rates are lower bounds.
-RECENT_ROWS_CAP = 5_000
 ID_CHUNK = 500  # ids per IN (...) list
 SADDLE_OUTCOMES = ("new_saddle", "duplicate")
 
@@ -50,96 +47,6 @@ def run_out(run: Run) -> schemas.RunOut:
 
 def list_runs(session: Session) -> list[schemas.RunOut]:
     return [run_out(r) for r in session.execute(select(Run).order_by(Run.id)).scalars()]
-
-
-# -- status ------------------------------------------------------------------------------------------
-def _minute_expr(session: Session, column):
-    """created_at truncated to the minute as 'YYYY-MM-DD HH:MM' (UTC) on either backend."""
-    if session.get_bind().dialect.name == "sqlite":
-        return func.substr(column, 1, 16)  # SQLite stores CURRENT_TIMESTAMP as 'YYYY-MM-DD HH:MM:SS'
-    return func.to_char(func.date_trunc("minute", func.timezone("UTC", column)), "YYYY-MM-DD HH24:MI")
-
-
-def _per_minute(session: Session, model, run_id: int, since_utc: dt.datetime) -> tuple[dict[str, int], bool]:
-    """Rows of ``model`` created per minute since ``since_utc``, counted in SQL over the newest
-    RECENT_ROWS_CAP rows by id (an index walk, not a table scan); the flag says the cap was reached."""
-    recent = (select(model.created_at.label("t")).where(model.run_id == run_id).order_by(model.id.desc())
-              .limit(RECENT_ROWS_CAP).subquery())
-    since = since_utc.replace(tzinfo=None) if session.get_bind().dialect.name == "sqlite" else since_utc
-    minute = _minute_expr(session, recent.c.t)
-    rows = session.execute(select(minute, func.count()).where(recent.c.t >= since).group_by(minute)).all()
-    counts = {str(m): int(n) for m, n in rows}
-    return counts, sum(counts.values()) >= RECENT_ROWS_CAP
-
-
-def status(session: Session, run: Run, *, window_min: int, worker_stale_s: float) -> schemas.StatusOut:
-    rid = run.id
-    now = db_now(session)
-    now_utc = utc(now)
-
-    by_state = dict(session.execute(select(Minimum.explore_state, func.count()).where(Minimum.run_id == rid)
-                                    .group_by(Minimum.explore_state)).all())
-    minima = schemas.MinimaCounts(total=sum(by_state.values()), unexplored=by_state.get("new", 0),
-                                  in_progress=by_state.get("exploring", 0), explored=by_state.get("explored", 0))
-    n_saddles = session.execute(select(func.count()).select_from(Saddle).where(Saddle.run_id == rid)).scalar_one()
-    n_edges = session.execute(select(func.count()).select_from(Edge).where(Edge.run_id == rid)).scalar_one()
-    # A saddle links two distinct minima once its second edge exists; every saddle stores the edge to the
-    # minimum it was found from, so the second edges are the edges beyond one per saddle that has any.
-    n_with_edge = session.execute(select(func.count(func.distinct(Edge.saddle_id))).where(Edge.run_id == rid)).scalar_one()
-
-    tasks = {s: 0 for s in ("todo", "running", "done", "failed")}
-    tasks.update(dict(session.execute(select(Task.state, func.count()).where(Task.run_id == rid).group_by(Task.state)).all()))
-    by_kind: dict[str, dict[str, int]] = defaultdict(dict)
-    for kind, state, n in session.execute(select(Task.kind, Task.state, func.count())
-                                          .where(Task.run_id == rid, Task.state.in_(("todo", "running")))
-                                          .group_by(Task.kind, Task.state)):
-        by_kind[kind][state] = n
-
-    workers = []
-    for w in session.execute(select(Worker).where(Worker.run_id == rid).order_by(Worker.last_heartbeat.desc()).limit(200)).scalars():
-        alive = w.state == "running" and now - w.last_heartbeat <= worker_stale_s
-        workers.append(schemas.WorkerOut(id=w.id, name=f"{w.host}:{w.pid}", state=w.state, alive=alive,
-                                         last_heartbeat=utc(w.last_heartbeat), tasks_done=w.tasks_done))
-
-    outcomes = dict(session.execute(select(StringAttempt.outcome, func.count()).where(StringAttempt.run_id == rid)
-                                    .group_by(StringAttempt.outcome)).all())
-    n_strings = sum(outcomes.values())
-    recent_cost = session.execute(
-        select(func.avg(StringAttempt.wall_s), func.avg(StringAttempt.grad_calls)).where(
-            StringAttempt.id.in_(select(StringAttempt.id).where(StringAttempt.run_id == rid)
-                                 .order_by(StringAttempt.id.desc()).limit(1000)))).one()
-    strings = schemas.StringStats(
-        total=n_strings, outcomes=outcomes,
-        saddle_rate=sum(outcomes.get(o, 0) for o in SADDLE_OUTCOMES) / n_strings if n_strings else 0.0,
-        new_saddle_rate=outcomes.get("new_saddle", 0) / n_strings if n_strings else 0.0,
-        mean_wall_s=recent_cost[0], mean_grad_calls=recent_cost[1],
-    )
-
-    return schemas.StatusOut(
-        run_id=rid, state=run.state, minima=minima, saddles=n_saddles, edges=n_edges,
-        connections=max(0, n_edges - n_with_edge), tasks=tasks, tasks_by_kind=dict(by_kind), workers=workers,
-        workers_alive=sum(w.alive for w in workers), throughput=throughput(session, rid, now_utc, window_min),
-        strings=strings, generated_at=now_utc,
-    )
-
-
-def throughput(session: Session, run_id: int, now_utc: dt.datetime, window_min: int) -> schemas.Throughput:
-    start = (now_utc - dt.timedelta(minutes=window_min - 1)).replace(second=0, microsecond=0)
-    minutes = [start + dt.timedelta(minutes=k) for k in range(window_min)]
-    keys = [m.strftime("%Y-%m-%d %H:%M") for m in minutes]
-    series, capped = {}, False
-    for name, model in (("minima", Minimum), ("saddles", Saddle), ("strings", StringAttempt)):
-        counts, hit_cap = _per_minute(session, model, run_id, start)
-        capped |= hit_cap
-        series[name] = [counts.get(k, 0) for k in keys]
-    bins = [schemas.ThroughputBin(minute=m, minima=series["minima"][k], saddles=series["saddles"][k],
-                                  strings=series["strings"][k]) for k, m in enumerate(minutes)]
-    # rates over the completed minutes plus the running one, weighted by the time actually covered
-    covered = max(1e-9, (now_utc - start).total_seconds() / 60)
-    return schemas.Throughput(window_min=window_min, minutes=bins, capped=capped,
-                              minima_per_min=sum(series["minima"]) / covered,
-                              saddles_per_min=sum(series["saddles"]) / covered,
-                              strings_per_min=sum(series["strings"]) / covered)
 
 
 # -- minima ------------------------------------------------------------------------------------------
@@ -373,5 +280,5 @@ def network(session: Session, run: Run, max_minima: int, select_by: str = "basin
                               minima=minima, saddles=saddles)
 
 
-__all__ = ["list_runs", "run_out", "status", "minima_page", "minimum_detail", "saddles_page", "saddle_detail", "mep",
+__all__ = ["list_runs", "run_out", "minima_page", "minimum_detail", "saddles_page", "saddle_detail", "mep",
            "network"]

@@ -6,25 +6,16 @@ Floats that may be NaN/inf in the database are sent as null (JSON has neither); 
 from __future__ import annotations
 
 import datetime as dt
-import math
-from typing import Annotated, Any, Literal, Optional
+from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import Field
 
-
-def _finite_or_none(value: Any) -> Any:
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isfinite(value):
-        return None
-    return value
+# the status schema is the store's (one schema for `hydra-db status --json` and /status)
+from hydra_db.store.status import (Finite, MinimaCounts, Model, StatusOut, StringStats, Throughput,
+                                   ThroughputBin, WorkerOut)
 
 
-# A float that is null when the stored value is not finite.
-Finite = Annotated[Optional[float], BeforeValidator(_finite_or_none)]
 MinimumState = Literal["new", "exploring", "explored"]
-
-
-class Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
 
 
 class Error(Model):
@@ -52,65 +43,6 @@ class RunOut(Model):
     max_energy: Finite
     max_depth: Optional[int]
     created_at: dt.datetime
-
-
-class MinimaCounts(Model):
-    total: int
-    unexplored: int = Field(description="found, climbs not yet enqueued (state new)")
-    in_progress: int = Field(description="climbs enqueued, not all finished (state exploring)")
-    explored: int
-
-
-class WorkerOut(Model):
-    id: str
-    name: str = Field(description="host:pid")
-    state: str
-    alive: bool = Field(description="running and its last heartbeat is within the lease window")
-    last_heartbeat: dt.datetime
-    tasks_done: int
-
-
-class ThroughputBin(Model):
-    minute: dt.datetime = Field(description="start of the minute (UTC)")
-    minima: int
-    saddles: int
-    strings: int
-
-
-class Throughput(Model):
-    window_min: int
-    minutes: list[ThroughputBin]
-    minima_per_min: float
-    saddles_per_min: float
-    strings_per_min: float
-    capped: bool = Field(description="true when more rows arrived in the window than the service counts; rates are lower bounds")
-
-
-class StringStats(Model):
-    total: int
-    outcomes: dict[str, int]
-    saddle_rate: float = Field(description="share of strings that reached a verified saddle (new or duplicate)")
-    new_saddle_rate: float
-    mean_wall_s: Finite
-    mean_grad_calls: Finite
-
-
-class StatusOut(Model):
-    run_id: int
-    state: str
-    minima: MinimaCounts
-    saddles: int
-    edges: int = Field(description="minimum-saddle links")
-    connections: int = Field(description="saddles whose two descents reached two distinct minima")
-    tasks: dict[str, int] = Field(description="tasks by state (todo, running, done, failed)")
-    tasks_by_kind: dict[str, dict[str, int]]
-    workers: list[WorkerOut]
-    workers_alive: int
-    throughput: Throughput
-    strings: StringStats
-    generated_at: dt.datetime = Field(description="database clock when the counts were read")
-    age_s: float = Field(0.0, description="seconds since the counts were read (the service refreshes them in the background)")
-    compute_ms: float = Field(0.0, description="how long reading the counts took")
 
 
 class MinimumSummary(Model):
@@ -278,3 +210,7 @@ class ActionResult(Model):
     run_id: int
     state: str
     detail: str
+
+
+__all__ = ["Finite", "MinimumState", "MinimaCounts", "StatusOut", "StringStats", "Throughput", "ThroughputBin",
+           "WorkerOut", "Error", "Health", "RunOut", "MinimumSummary", "Page", "MinimaPage", "Neighbour", "MinimumDetail", "SaddleSummary", "SaddlesPage", "SaddleDetail", "PathOut", "NetworkMinimum", "NetworkSaddle", "NetworkOut", "TreeNode", "DisconnectivityOut", "SurfaceOut", "RouteStep", "RouteOut", "RunCreate", "ActionResult"]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Mapping
 
 from hydra_db.errors import HydraInputError
+from hydra_db.store.status import WINDOW_MIN, WORKER_STALE_S
 
 # anyio's default thread limiter runs at most 40 sync endpoints at once; the read pool matches it.
 DEFAULT_THREADS = 40
@@ -41,12 +42,12 @@ class ServiceSettings:
     token: str | None = None
     threads: int = DEFAULT_THREADS
     busy_timeout_ms: int = 5000
-    status_window_min: int = 15
+    status_window_min: int = WINDOW_MIN
     network_max_minima: int = 2000
     page_size: int = 2000
     status_refresh_s: float = 1.0
     view_cache_s: float = 5.0
-    worker_stale_s: float = 120.0  # the workers' default lease; an idle worker heartbeats less often
+    worker_stale_s: float = WORKER_STALE_S  # an idle worker heartbeats less often than its lease
     title: str = "hydra-db"
 
     def __post_init__(self) -> None:

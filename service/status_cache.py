@@ -19,7 +19,8 @@ import threading
 import time
 from dataclasses import dataclass
 
-from . import queries
+from hydra_db.store import status as store_status
+
 from .deps import load_run
 from .schemas import StatusOut
 
@@ -83,7 +84,7 @@ class StatusCache:
     def _compute(self, run_id: int) -> tuple[StatusOut, float]:
         t0 = time.perf_counter()
         s = self._settings
-        snapshot = self._db.read(lambda session: queries.status(session, load_run(session, run_id),
+        snapshot = self._db.read(lambda session: store_status.status(session, load_run(session, run_id),
                                                                 window_min=s.status_window_min,
                                                                 worker_stale_s=s.worker_stale_s))
         return snapshot, time.perf_counter() - t0

@@ -240,7 +240,8 @@ def cmd_worker(args) -> int:
 
 def cmd_status(args) -> int:
     from ..store import open_db
-    from ..store.read import list_runs, run_status
+    from ..store.read import list_runs
+    from ..store.status import run_status
 
     db = open_db(args.db, create=False, write=False)
     try:
@@ -251,20 +252,20 @@ def cmd_status(args) -> int:
         statuses = [run_status(db, r["id"]) for r in chosen]
     finally:
         db.dispose()
-    if args.json:
-        print(json.dumps(statuses, indent=2, default=str))
+    if args.json:  # the service's /runs/{run}/status schema (store.status.StatusOut), one object per run
+        print(json.dumps([st.model_dump(mode="json") for st in statuses], indent=2))
         return 0
     if not statuses:
         print("no runs yet")
-    for st in statuses:
-        r, m, t = st["run"], st["minima"], st["tasks"]
+    for r, st in zip(chosen, statuses):
+        m, t = st.minima, st.tasks
         limits = ", ".join(f"{k}={r[k]}" for k in ("max_minima", "max_energy", "max_depth") if r[k] is not None) or "none"
         print(f"run {r['id']}: {r['system_name']} method={r['method']} seed={r['seed']} order={r['order']} "
-              f"state={r['state']} stop rules: {limits}")
-        print(f"  minima {m['total']} (explored {m['explored']}, exploring {m['exploring']}, new {m['new']}); "
-              f"saddles {st['saddles']}; edges {st['edges']}; lowest energy {st['lowest_energy']}")
+              f"state={st.state} stop rules: {limits}")
+        print(f"  minima {m.total} (explored {m.explored}, in progress {m.in_progress}, unexplored {m.unexplored}); "
+              f"saddles {st.saddles}; edges {st.edges}; lowest energy {st.lowest_energy}")
         print(f"  tasks todo {t['todo']} running {t['running']} done {t['done']} failed {t['failed']}; "
-              f"strings {dict(sorted(st['strings'].items()))}; workers {st['workers']}")
+              f"strings {dict(sorted(st.strings.outcomes.items()))}; workers alive {st.workers_alive}")
     return 0
 
 

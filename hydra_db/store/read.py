@@ -1,5 +1,5 @@
-"""Read-only queries for the CLI, the HTTP service and the analyses: runs, status counts, keyset pages, and the
-one graph reader.
+"""Read-only queries for the CLI, the HTTP service and the analyses: runs, keyset pages, and the one graph
+reader (a run's status is store/status.py's).
 
 Every function takes a :class:`~hydra_db.store.db.Database` and reads in short transactions on its reader
 engine. :func:`iter_graph` is the graph reader every consumer goes through (the file export and the service's
@@ -14,13 +14,12 @@ import json
 from typing import Any, Iterator
 
 import numpy as np
-from sqlalchemy import and_, func, select
+from sqlalchemy import and_, select
 from sqlalchemy.orm import Session
 
 from ..errors import HydraInputError
 from .arrays import from_bytes
-from .models import Edge, Minimum, Path, Run, Saddle, StringAttempt, Worker
-from .queue import task_counts
+from .models import Edge, Minimum, Path, Run, Saddle
 
 def run_summary(run: Run) -> dict[str, Any]:
     return {
@@ -33,32 +32,6 @@ def run_summary(run: Run) -> dict[str, Any]:
 
 def list_runs(db) -> list[dict[str, Any]]:
     return db.read(lambda s: [run_summary(r) for r in s.execute(select(Run).order_by(Run.id)).scalars()])
-
-
-def _grouped(session: Session, column, where) -> dict[str, int]:
-    return {str(k): int(n) for k, n in session.execute(select(column, func.count()).where(where).group_by(column)).all()}
-
-
-def run_status(db, run_id: int) -> dict[str, Any]:
-    """Counts for one run: minima by explore state, saddles, edges, tasks by state, strings by outcome."""
-
-    def q(s: Session) -> dict[str, Any]:
-        run = s.get(Run, run_id)
-        if run is None:
-            raise HydraInputError(f"--run: no run {run_id} in this database")
-        minima = _grouped(s, Minimum.explore_state, Minimum.run_id == run_id)
-        return {
-            "run": run_summary(run),
-            "minima": {"total": sum(minima.values()), **{k: minima.get(k, 0) for k in ("new", "exploring", "explored")}},
-            "saddles": int(s.execute(select(func.count()).select_from(Saddle).where(Saddle.run_id == run_id)).scalar()),
-            "edges": int(s.execute(select(func.count()).select_from(Edge).where(Edge.run_id == run_id)).scalar()),
-            "tasks": task_counts(s, run_id),
-            "strings": _grouped(s, StringAttempt.outcome, StringAttempt.run_id == run_id),
-            "workers": _grouped(s, Worker.state, Worker.run_id == run_id),
-            "lowest_energy": s.execute(select(func.min(Minimum.energy)).where(Minimum.run_id == run_id)).scalar(),
-        }
-
-    return db.read(q)
 
 
 def _state_dict(row, kind: str, with_coords: bool) -> dict[str, Any]:

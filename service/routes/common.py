@@ -1,8 +1,7 @@
-"""Helpers shared by the routers: documented error responses, 404/422 helpers, keyset cursors, UTC times."""
+"""Helpers shared by the routers: documented error responses, 404/422 helpers, keyset cursors."""
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated, Literal
 
 from fastapi import HTTPException, Path, Query
@@ -54,12 +53,3 @@ def decode_cursor(after: str | None) -> tuple[float, int] | None:
     except ValueError:
         raise bad_param("query", "after", f"after must be a cursor <energy>:<id> as returned in next_after, got {after!r}") from None
     return energy, ident
-
-
-def utc(value: dt.datetime | float | None) -> dt.datetime | None:
-    """Stored times as aware UTC datetimes: SQLite hands back naive UTC, leases are epoch seconds."""
-    if value is None:
-        return None
-    if isinstance(value, (int, float)):
-        return dt.datetime.fromtimestamp(float(value), tz=dt.timezone.utc)
-    return value.replace(tzinfo=dt.timezone.utc) if value.tzinfo is None else value.astimezone(dt.timezone.utc)

@@ -183,7 +183,7 @@ def test_max_energy_stops_exploration(tmp_path):
     _match(_coords(sads), expected_saddles)
     explored = sorted(m["energy"] for m in mins if m["explore_state"] == "explored")
     assert len(explored) == 2 and max(explored) < 0
-    assert result.finished and result.status["run"]["state"] == "done"
+    assert result.finished and result.status["state"] == "done"
     db.dispose()
 
 

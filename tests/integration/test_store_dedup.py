@@ -22,7 +22,8 @@ from hydra_db.store.dedup import (
 )
 from hydra_db.store.models import Minimum
 from hydra_db.store.queue import claim_task, heartbeat, reap_expired, run_finished, task_counts
-from hydra_db.store.read import iter_graph, page_edges, page_minima, run_status
+from hydra_db.store.read import iter_graph, page_edges, page_minima
+from hydra_db.store.status import run_status
 from hydra_db.store.results import ClimbRecord, DescentRecord, complete_climb, complete_descend
 from hydra_db.systems import get_system
 
@@ -231,8 +232,9 @@ def test_status_and_pages_after_workflow(db_url):
     run_id = make_run(db, n_minima=1, n_strings=3)
     _workflow(db, run_id, pot)
     st = run_status(db, run_id)
-    assert st["minima"]["total"] == 2 and st["saddles"] == 1 and st["edges"] == 2
-    assert st["strings"] == {"new_saddle": 1, "duplicate": 1}
+    assert st.minima.total == 2 and st.saddles == 1 and st.edges == 2
+    assert st.strings.outcomes == {"new_saddle": 1, "duplicate": 1} and st.strings.total == 2
+    assert st.lowest_energy == min(m["energy"] for m in page_minima(db, run_id, 0, 10))
     edges = page_edges(db, run_id, 0, 10, with_paths=True)
     assert len(edges) == 2
     for e in edges:

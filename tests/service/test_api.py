@@ -4,6 +4,7 @@ the potential, or an independent computation."""
 from __future__ import annotations
 
 import io
+import json
 import math
 
 import networkx as nx
@@ -35,6 +36,24 @@ def test_runs_list_matches_the_store(client, runs, store_db):
     assert api[runs["paper24"]]["ndof"] == 48
     assert api[runs["paper24"]]["system_spec"]["kind"] == "soft_disks"
     assert "positions" not in api[runs["paper24"]]["system_spec"]
+
+
+def test_cli_status_json_is_the_service_status(client, runs, db_url, capsys):
+    """`hydra-db status --json` prints the /runs/{run}/status schema (store.status.StatusOut), one object per
+    run, with the same counts (the clock-dependent fields aside)."""
+    from hydra_db.cli import main
+
+    assert main(["status", "--db", db_url, "--json"]) == 0
+    printed = {st["run_id"]: st for st in json.loads(capsys.readouterr().out)}
+    assert set(printed) == set(runs.values())
+    clocked = {"generated_at", "age_s", "compute_ms", "throughput", "workers"}
+    for rid in runs.values():
+        served = client.get(f"/runs/{rid}/status").json()
+        assert set(printed[rid]) == set(served)
+        assert {k: v for k, v in printed[rid].items() if k not in clocked} == \
+            {k: v for k, v in served.items() if k not in clocked}
+        assert printed[rid]["lowest_energy"] == pytest.approx(min(m["energy"] for m in client.get(
+            f"/runs/{rid}/minima", params={"sort": "energy", "limit": 1}).json()["items"]))
 
 
 @pytest.mark.parametrize("system", ["paper2d", "paper24"])
