@@ -1,7 +1,7 @@
 """One queue worker: claim tasks, run the engine with no transaction open, commit the results fenced.
 
 ``run_worker(db_url, run_id)`` is what ``hydra-db worker`` and each process of ``hydra-db explore`` run. The
-loop (RELIABILITY.md):
+loop (docs/queue.md):
 
 1. claim a batch of tasks and read their inputs (one short write transaction, committed at once); the batch
    holds about ``batch_s`` seconds of computation (:class:`BatchSizer`), one task until a task has been timed;

@@ -4,7 +4,7 @@
 ``dt`` on ``paper_grad_scale * grad V``, Eq. 1 on the last image, re-interpolation every step, the
 monotonicity cut, and the ``tol_diff`` stopping rule.
 
-``fast`` follows the same climbing flow from the same initial string, with three changes (ENGINE-NOTES):
+``fast`` follows the same climbing flow from the same initial string, with three changes (docs/engine.md):
 
 1. the flow is integrated by RKL1, a stiffness-stabilised explicit Runge-Kutta scheme (loops.climb_rkl_loop):
    the time step is set by accuracy (no image moves more than MOVE_CAP * dist_ext / (n_images - 1) per step)

@@ -4,7 +4,7 @@ saddles, Newton for minima.
 Below linalg.SPARSE_MIN_FREE_DOF both work in the eigenbasis of the free-DOF Hessian (46x46 for paper24: an
 eigendecomposition is tens of microseconds), leave zero modes (rattlers, |lambda| below the scale-aware
 threshold) alone, and control the step with a trust radius, so a start outside the quadratic region takes
-short, safe steps instead of the bare Newton jumps that ENGINE-NOTES saw land on index-2 points. Above it nothing dense is built: one sparse
+short, safe steps instead of the bare Newton jumps that docs/engine.md records landing on index-2 points. Above it nothing dense is built: one sparse
 factorisation per Hessian gives the Newton solve and the inertia (negative curvature), shift-invert Lanczos the
 few lowest modes (spectral.py), under the same trust-radius control.
 

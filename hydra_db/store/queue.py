@@ -1,7 +1,7 @@
 """The work queue in the database: claim, heartbeat, fenced completion, failure, release.
 
 Every function here takes a ``Session`` inside a write transaction opened by ``Database.write`` (so on
-SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protocol (RELIABILITY.md):
+SQLite it runs under ``BEGIN IMMEDIATE``) and commits nothing itself. The protocol (docs/queue.md):
 
 * **Claim** -- one ``UPDATE tasks SET state='running', lease_token=lease_token+1, lease_expires_at=<db now>+L
   WHERE id IN (SELECT id ... WHERE state='todo' ORDER BY priority, id LIMIT n [FOR UPDATE SKIP LOCKED])

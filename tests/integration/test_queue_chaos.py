@@ -117,7 +117,7 @@ def test_chaos_postgres(pg_url):
     _chaos(pg_url)
 
 
-# -- targeted crash points (RELIABILITY.md: after claim, after compute, mid-commit, after commit) ---------
+# -- targeted crash points (docs/queue.md: after claim, after compute, mid-commit, after commit) ---------
 class CrashingExecutor:
     """The real engine, but the worker process SIGKILLs itself at ``point`` during its first climb task."""
 

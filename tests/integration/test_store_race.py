@@ -5,11 +5,11 @@ must be stored, and every process must agree which (SQLite and PostgreSQL).
 
 Each round every process commits one batch holding one state of each of ``GROUPS`` contested groups, in its
 own random order (so the bin locks are requested in different orders and the batch's candidate lookups run
-against different partial states). RELIABILITY.md: random chaos never hits this race; only a targeted
+against different partial states). docs/queue.md: random chaos never hits this race; only a targeted
 barrier test does. The last tests disable the locks and show that the same test then sees duplicates:
 PostgreSQL without its advisory bin locks; SQLite, whose lock is the write transaction itself (BEGIN
 IMMEDIATE, and the fence's UPDATE comes first anyway), with the candidate lookups read from a snapshot taken
-before the lock (RELIABILITY.md's "check in one read, insert later").
+before the lock (docs/queue.md: "check in one read, insert later").
 """
 
 from __future__ import annotations

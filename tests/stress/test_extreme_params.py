@@ -2,7 +2,7 @@
 saddle.
 
 Stability limit of explicit Euler on the full gradient: 2 / lambda_max, lambda_max = 261 at the paper24 minimum
-(ENGINE-NOTES; recomputed here from the analytic Hessian). The paper method steps ``dt * paper_grad_scale`` on
+(docs/engine.md; recomputed here from the analytic Hessian). The paper method steps ``dt * paper_grad_scale`` on
 grad V (its MATLAB dV is grad V / 2), so its limit is at dt = 4 / lambda_max = 1.53e-2.
 """
 
@@ -29,7 +29,7 @@ def lambda_max(potential, x) -> float:
 
 def test_stability_limit_matches_engine_notes(paper24_min):
     potential, x = paper24_min
-    # ENGINE-NOTES: lambda_max = 261 at the minimum, so 2 / lambda_max = 7.7e-3
+    # docs/engine.md: lambda_max = 261 at the minimum, so 2 / lambda_max = 7.7e-3
     assert lambda_max(potential, x) == pytest.approx(261, rel=0.01)
 
 

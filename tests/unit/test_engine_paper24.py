@@ -18,7 +18,7 @@ def start():
     system = get_system("paper24")
     res = descend(system.potential, system.start, HSMParams())
     assert res.status == Status.CONVERGED
-    # ENGINE-NOTES: descending the paper's configuration gives E = 0.3776258257
+    # docs/engine.md: descending the paper's configuration gives E = 0.3776258257
     assert res.energy == pytest.approx(0.3776258257, abs=1e-9)
     assert res.grad_max <= 1e-10 and res.verification.n_negative == 0
     return system.potential, res.x

@@ -18,12 +18,12 @@ def test_paper24_start_configuration():
     assert (p.n_particles, p.dim, p.nfree, p.pinned, p.boundary) == (24, 2, 46, (0,), "periodic")
     np.testing.assert_allclose(p.radii[:12], 0.13360268, atol=1e-8)  # paper: R_L = 0.1336
     np.testing.assert_allclose(p.radii[12:], 0.09543049, atol=1e-8)  # paper: R_S = 0.0954
-    # ENGINE-NOTES: the start is not a minimum, max|grad V| = 3.6e-3 there
+    # docs/engine.md: the start is not a minimum, max|grad V| = 3.6e-3 there
     assert np.abs(p.gradient(s.start)).max() == pytest.approx(3.6e-3, abs=5e-5)
 
 
 def test_paper24_minimum_energy_and_hessian():
-    """Acceptance: descending the start reaches E = 0.3776258257 (ENGINE-NOTES, measured), with Hessian
+    """Acceptance: descending the start reaches E = 0.3776258257 (docs/engine.md, measured), with Hessian
     eigenvalues 1.04 .. 261. The .mat file's erg_min_unique is 0.37764051, 1.5e-5 higher: the authors'
     descent stops early (their tolerance), so we test against the converged value."""
     s = get_system("paper24")
