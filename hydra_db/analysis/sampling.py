@@ -1,7 +1,8 @@
 """Fresh samples for the experiments when no stored run has them: a short exploration, and K strings per minimum.
 
-- :func:`explore_minima`: breadth-first Hydra steps (engine ``hydra_step``) from the system's start until
-  ``n_minima`` distinct minima are known (the paper's "short run with conservative parameters").
+- :func:`explore_minima`: the stored exploration (``hydra-db explore``'s loop, one in-process worker, a
+  temporary database) of ``n_minima`` minima from the system's start (the paper's "short run with
+  conservative parameters").
 - :func:`climb_from_minima`: ``k`` climbing strings from each minimum (engine ``climb``), returning every
   string's raw outcome: the saddle coordinates of *every* converged string, degenerate copies included, which
   is what the pairwise-distance experiment needs, and per-minimum attempt lists for the saddle-count
@@ -132,57 +133,41 @@ def climb_from_minima(potential, minima: list[np.ndarray], k: int, params: HSMPa
 class Exploration:
     minima: list[np.ndarray]
     energies: list[float]
-    saddles: list[np.ndarray]  # distinct saddles of the Hydra steps
+    saddles: list[np.ndarray]  # distinct saddles of the exploration
     saddle_energies: list[float]
     edges: list[tuple[int, int]]  # (minimum index, saddle index)
-    n_steps: int
+    n_steps: int  # minima explored (each: n_strings climbs and the descents of its new saddles)
 
 
-def explore_minima(system, params: HSMParams, n_minima: int, seed: int, max_steps: int | None = None,
-                   progress: bool = False) -> Exploration:
-    """Breadth-first Hydra steps from the system's start until ``n_minima`` distinct minima are known."""
-    from ..engine import descend, hydra_step
+def explore_minima(system, params: HSMParams, n_minima: int, seed: int, progress: bool = False) -> Exploration:
+    """A short exploration of ``n_minima`` minima, breadth first from the system's start: the stored Hydra loop
+    (``explore.prepare_run`` and one in-process queue worker, what ``hydra-db explore`` runs, with the store's
+    indexed dedup) into a temporary SQLite database, read back through the store's graph reader. Minima come
+    in discovery order, the start's descent first."""
+    import tempfile
 
-    if int(n_minima) < 1:
-        raise HydraInputError(f"n_minima must be >= 1, got {n_minima!r}")
-    potential = system.potential
-    first = descend(potential, system.start, params)
-    if not first.success:
-        raise HydraInputError(f"the system's start configuration does not descend to a minimum ({first.status}: "
-                              f"{first.message})")
-    ex = Exploration([first.x], [first.energy], [], [], [], 0)
-    max_steps = 4 * int(n_minima) if max_steps is None else int(max_steps)
-    queue = [0]
-    with Progress(int(n_minima), "exploring (minima found)", enabled=progress) as bar:
-        bar.advance()
-        while queue and len(ex.minima) < n_minima and ex.n_steps < max_steps:
-            j = queue.pop(0)
-            step = hydra_step(potential, ex.minima[j], params, int(np.random.SeedSequence([seed, j]).generate_state(1)[0]),
-                              processes=1)
-            ex.n_steps += 1
-            local_to_global = {0: j}
-            for li, m in enumerate(step.minima[1:], start=1):
-                for gi, x in enumerate(ex.minima):
-                    if _distance(potential, m["coords"], x) <= params.tol_min:
-                        local_to_global[li] = gi
-                        break
-                else:
-                    local_to_global[li] = len(ex.minima)
-                    ex.minima.append(np.asarray(m["coords"]))
-                    ex.energies.append(float(m["energy"]))
-                    queue.append(len(ex.minima) - 1)
-                    bar.advance()
-            for s in step.saddles:
-                si = None
-                for k, x in enumerate(ex.saddles):
-                    if _distance(potential, s["coords"], x) <= params.tol_sad:
-                        si = k
-                        break
-                if si is None:
-                    si = len(ex.saddles)
-                    ex.saddles.append(np.asarray(s["coords"]))
-                    ex.saddle_energies.append(float(s["energy"]))
-                for li in s["minima"]:
-                    if li is not None and (local_to_global[li], si) not in ex.edges:
-                        ex.edges.append((local_to_global[li], si))
-    return ex
+    from ..explore import prepare_run
+    from ..store.db import open_db
+    from ..worker import run_worker
+    from .dbread import load_run
+
+    if isinstance(n_minima, bool) or not isinstance(n_minima, (int, np.integer)) or int(n_minima) < 1:
+        raise HydraInputError(f"n_minima must be an integer >= 1, got {n_minima!r}")
+    with tempfile.TemporaryDirectory(prefix="hydra-sample-") as tmp:
+        url = f"sqlite:///{tmp}/sample.db"
+        db = open_db(url, create=True)
+        try:
+            run_id = prepare_run(db, system, params, seed=int(seed), order="bfs", max_minima=int(n_minima))
+        finally:
+            db.dispose()
+        with Progress(1, f"exploring {int(n_minima)} minima", enabled=progress) as bar:
+            summary = run_worker(url, run_id, poll_s=0.01)
+            bar.advance()
+        if summary.stopped_by == "signal":  # (Ctrl-C / SIGTERM: the worker released its task)
+            raise KeyboardInterrupt
+        run = load_run(url, run_id)
+    index_of_minimum = {m.id: i for i, m in enumerate(run.minima)}
+    index_of_saddle = {s.id: i for i, s in enumerate(run.saddles)}
+    return Exploration([m.coords for m in run.minima], [m.energy for m in run.minima],
+                       [s.coords for s in run.saddles], [s.energy for s in run.saddles],
+                       [(index_of_minimum[m], index_of_saddle[s]) for m, s in run.edges], len(run.attempts))

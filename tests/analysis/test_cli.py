@@ -225,3 +225,28 @@ def test_the_analyses_read_the_network_through_the_store_reader(paper2d_db):
     for n, d in g.nodes(data=True):
         assert (d["kind"], d["energy"], d["db_id"]) == tuple(exported.nodes[n][k] for k in ("kind", "energy", "db_id"))
     assert not isinstance(g, nx.DiGraph)  # the analyses walk neighbours both ways
+
+
+def test_the_short_exploration_is_the_stored_exploration_loop(tmp_path):
+    """explore_minima runs the loop `hydra-db explore` runs (prepare_run + a queue worker): on the same system,
+    parameters and seed it finds the same minima, saddles and edges as a stored run, and its minima are
+    pairwise distinct under the identity distance."""
+    from hydra_db.analysis.sampling import explore_minima
+    from hydra_db.identity import identity_distance
+    from hydra_db.systems import get_system
+
+    from .conftest import PAPER2D_PARAMS
+
+    system, params = get_system("paper2d"), HSMParams(**PAPER2D_PARAMS)
+    ex = explore_minima(system, params, 2, seed=5)
+    url = f"sqlite:///{tmp_path / 'stored.db'}"
+    stored = load_run(url, build_run(url, max_minima=2, seed=5), attempts=True)
+    assert len(ex.minima) >= 2 and ex.n_steps == 2 == len(stored.attempts)
+    assert ex.energies == [m.energy for m in stored.minima]
+    assert ex.saddle_energies == [s.energy for s in stored.saddles]
+    ids_m = [m.id for m in stored.minima]
+    ids_s = [s.id for s in stored.saddles]
+    assert ex.edges == [(ids_m.index(m), ids_s.index(s)) for m, s in stored.edges]
+    for i in range(len(ex.minima)):
+        for j in range(i + 1, len(ex.minima)):
+            assert identity_distance(system.potential, ex.minima[i], ex.minima[j]) > params.tol_min
