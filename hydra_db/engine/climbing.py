@@ -4,7 +4,7 @@
 ``dt`` on ``paper_grad_scale * grad V``, Eq. 1 on the last image, re-interpolation every step, the
 monotonicity cut, and the ``tol_diff`` stopping rule.
 
-``fast`` follows the same climbing flow from the same initial string, with three changes (ENGINE-NOTES):
+``fast`` follows the same climbing flow from the same initial string, with three changes (docs/engine.md):
 
 1. the flow is integrated by RKL1, a stiffness-stabilised explicit Runge-Kutta scheme (loops.climb_rkl_loop):
    the time step is set by accuracy (no image moves more than move_cap * dist_ext / (n_images - 1) per step)
@@ -30,6 +30,7 @@ import numpy as np
 
 from ..errors import HydraInputError
 from ..identity import CriticalPoint, rattler_mask, same_state, state_distance
+from ..identity import identity_distance as state_gap  # rattlers of either state excluded
 from . import loops
 from .adapter import kernel_of, period_of
 from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_path, step_off_negative_mode,
@@ -87,12 +88,6 @@ def initial_string(potential, x_min, x_end, m: int) -> np.ndarray:
     """m images on the straight line from x_min to x_end (minimum-image difference)."""
     step = potential.displacement(x_end, x_min)
     return np.ascontiguousarray(x_min[None, :] + np.linspace(0.0, 1.0, m)[:, None] * step[None, :])
-
-
-def state_gap(potential, a, b) -> float:
-    """Minimum-image distance between two states, rattlers of either state excluded (hydra_db.identity)."""
-    exclude = rattler_mask(potential, a) | rattler_mask(potential, b)
-    return float(state_distance(potential, a, b, exclude=exclude))
 
 
 class ClimbingString:

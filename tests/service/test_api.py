@@ -4,6 +4,7 @@ the potential, or an independent computation."""
 from __future__ import annotations
 
 import io
+import json
 import math
 
 import networkx as nx
@@ -35,6 +36,24 @@ def test_runs_list_matches_the_store(client, runs, store_db):
     assert api[runs["paper24"]]["ndof"] == 48
     assert api[runs["paper24"]]["system_spec"]["kind"] == "soft_disks"
     assert "positions" not in api[runs["paper24"]]["system_spec"]
+
+
+def test_cli_status_json_is_the_service_status(client, runs, db_url, capsys):
+    """`hydra-db status --json` prints the /runs/{run}/status schema (store.status.StatusOut), one object per
+    run, with the same counts (the clock-dependent fields aside)."""
+    from hydra_db.cli import main
+
+    assert main(["status", "--db", db_url, "--json"]) == 0
+    printed = {st["run_id"]: st for st in json.loads(capsys.readouterr().out)}
+    assert set(printed) == set(runs.values())
+    clocked = {"generated_at", "age_s", "compute_ms", "throughput", "workers"}
+    for rid in runs.values():
+        served = client.get(f"/runs/{rid}/status").json()
+        assert set(printed[rid]) == set(served)
+        assert {k: v for k, v in printed[rid].items() if k not in clocked} == \
+            {k: v for k, v in served.items() if k not in clocked}
+        assert printed[rid]["lowest_energy"] == pytest.approx(min(m["energy"] for m in client.get(
+            f"/runs/{rid}/minima", params={"sort": "energy", "limit": 1}).json()["items"]))
 
 
 @pytest.mark.parametrize("system", ["paper2d", "paper24"])
@@ -173,7 +192,7 @@ def test_path_runs_minimum_saddle_minimum_on_the_normalised_arclength(client, ru
 
 
 def test_graph_json_is_byte_identical_to_the_file_export(client, runs, store_db, tmp_path):
-    from hydra_db.store.read import export_graph
+    from hydra_db.store.export import export_graph
 
     for rid in runs.values():
         export_graph(store_db, rid, "json", str(tmp_path / "g.json"))
@@ -183,18 +202,27 @@ def test_graph_json_is_byte_identical_to_the_file_export(client, runs, store_db,
 
 
 @pytest.mark.parametrize("fmt,reader", [("graphml", nx.read_graphml), ("gexf", nx.read_gexf)])
-def test_graph_xml_holds_the_same_graph_as_the_file_export(client, runs, store_db, tmp_path, fmt, reader):
-    from hydra_db.store.read import export_graph
+def test_graph_xml_is_the_file_export_and_holds_the_graph_networkx_writes(client, runs, store_db, tmp_path, fmt,
+                                                                           reader):
+    """The download is byte for byte the streamed file export, and both hold the graph networkx writes from
+    the in-memory read_graph(flat=True) (what `hydra-db export` wrote before it streamed)."""
+    from hydra_db.store.export import export_graph
+    from hydra_db.store.read import read_graph
 
     rid = runs["paper24"]
-    export_graph(store_db, rid, fmt, str(tmp_path / f"g.{fmt}"))
-    streamed = reader(io.BytesIO(client.get(f"/runs/{rid}/graph", params={"format": fmt}).content))
-    written = reader(str(tmp_path / f"g.{fmt}"))
+    info = export_graph(store_db, rid, fmt, str(tmp_path / f"g.{fmt}"))
+    body = client.get(f"/runs/{rid}/graph", params={"format": fmt}).content
+    assert body == (tmp_path / f"g.{fmt}").read_bytes()
+    in_memory = read_graph(store_db, rid, flat=True)
+    (nx.write_graphml if fmt == "graphml" else nx.write_gexf)(in_memory, str(tmp_path / f"nx.{fmt}"))
+    streamed = reader(io.BytesIO(body))
+    written = reader(str(tmp_path / f"nx.{fmt}"))
     assert dict(streamed.nodes(data=True)) == dict(written.nodes(data=True))
     strip = lambda g: sorted((u, v, {k: w for k, w in d.items() if k != "id"}) for u, v, d in g.edges(data=True))
     assert strip(streamed) == strip(written)  # GEXF edge ids are positional in networkx, database ids here
     assert streamed.graph == written.graph
     assert streamed.number_of_nodes() == count(store_db, Minimum, run_id=rid) + count(store_db, Saddle, run_id=rid)
+    assert (info["nodes"], info["edges"]) == (in_memory.number_of_nodes(), in_memory.number_of_edges())
 
 
 def test_route_is_the_minimax_path(client, runs, store_db):
@@ -329,7 +357,7 @@ def test_openapi_documents_the_read_endpoints(client):
 def test_dropped_basins_lie_on_the_vertical_line_they_are_drawn_as(store_db, runs):
     """drop_pass_through keeps the picture: every dropped basin sits at its child's x, below the bend."""
     from hydra_db.analysis.disconnectivity import disconnectivity_tree
-    from service.routes.runs import drop_pass_through
+    from hydra_db_service.routes.runs import drop_pass_through
 
     for rid in runs.values():
         full = disconnectivity_tree(stored_graph(store_db, rid), levels=20).nodes

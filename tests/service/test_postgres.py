@@ -14,7 +14,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from hydra_db.store.models import Edge, Minimum, Saddle
-from service import ServiceSettings, create_app
+from hydra_db_service import ServiceSettings, create_app
 from svc_support import count, explore_paper2d
 
 pytestmark = pytest.mark.postgres
@@ -72,7 +72,7 @@ def test_status_and_pages_over_postgres(pg_client, pg_explored):
 
 def test_detail_path_graph_and_route_over_postgres(pg_client, pg_explored, tmp_path):
     from hydra_db.store import open_db
-    from hydra_db.store.read import export_graph
+    from hydra_db.store.export import export_graph
 
     url, rid = pg_explored
     saddle = pg_client.get(f"/runs/{rid}/saddles", params={"limit": 1}).json()["items"][0]
