@@ -86,8 +86,10 @@ class HSMParams:
     handoff_rel: float = field(default=2.5e-4, metadata={
         "help": "fast: first hand-off at max|grad V| <= handoff_rel * lambda_max * dist_ext"})
     handoff_attempts: int = field(default=4, metadata={"help": "fast: hand-offs tried, each 10x tighter"})
-    # fast: the refined saddle must stay within handoff_radius * dist_ext of the climbing image.
-    handoff_radius: float = field(default=0.25, metadata={
+    # fast: the refined saddle must stay within handoff_radius * dist_ext of the climbing image. 0.1: on paper24
+    # a refinement that went further than that had jumped to another saddle than the string's (one of 24
+    # strings; same linked count and speed as 0.25 on paper24, disks 64/256, walls 19, spheres 64).
+    handoff_radius: float = field(default=0.1, metadata={
         "help": "fast: the refined saddle stays within this many dist_ext of the climbing image"})
     # fast: a hand-off point with more negative Hessian modes than this is not near an index-1 saddle.
     handoff_max_negative: int = field(default=3, metadata={
@@ -108,6 +110,14 @@ class HSMParams:
         "help": "fast descents: Newton hand-off at max|grad V| <= this * lambda_max * length_scale"})
     descent_handoff_force_rel: float = field(default=1e-3, metadata={
         "help": "fast descents: ... and at most this many force units"})
+    # fast descents: largest RKL time step, in units of 1 / lambda_max. A descent's trajectory needs no more
+    # accuracy than move_cap gives it (the basin it ends in), so it may take far longer steps than the climb:
+    # at N = 4096 (disks, phi 0.9) a saddle's descent took 3308 steps and 30 s CPU at 261, 115 steps and 6.3 s
+    # at 8000, to the same minimum (1.6e-10 apart); paper24, disks 64, Hertzian walls 19, spheres 64 and alpha
+    # 1.5 found the same linked saddles either way (2026-12-16). Surfaces with unbounded curvature (alpha < 2)
+    # keep the climb's h_cap_stiff: at alpha = 1.5, N = 32 the long steps sent one link descent to another basin.
+    descent_h_cap_stiff: float = field(default=8000.0, metadata={
+        "help": "fast descents: largest RKL step, in units of 1/lambda_max"})
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -140,7 +150,7 @@ class HSMParams:
         for name in ("dt", "tol_diff", "dist_ext", "tol", "tol_min", "tol_sad", "paper_grad_scale", "refine_tol",
                      "runaway_length", "paper_stationary_rel", "move_cap", "h_cap_stiff", "stop_time_stiff",
                      "handoff_rel", "handoff_radius", "refine_trust", "refine_max_trust", "descent_handoff_rel",
-                     "descent_handoff_force_rel"):
+                     "descent_handoff_force_rel", "descent_h_cap_stiff"):
             positive(name)
         integer_at_least("fast_max_steps", 1)
         integer_at_least("handoff_attempts", 0)

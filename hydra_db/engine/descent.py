@@ -40,9 +40,10 @@ NEAR_UNJAMMED_ENERGY = 1e-10
 # ... and once it is at most PEAK_FRAC of the largest gradient met on the way (a descent from next to a saddle
 # starts with a tiny gradient and must first fall off the saddle)
 PEAK_FRAC = 0.1
-# Fast descents integrate the flow with RKL1 (see loops.climb_rkl_loop) under the climb's step controls: no step
-# moves the point more than params.move_cap * dist_ext / (n_images - 1), and no time step exceeds
-# params.h_cap_stiff / lambda_max (1.0 on paper24, as measured best there; ~18 stages at most).
+# Fast descents integrate the flow with RKL1 (see loops.climb_rkl_loop): no step moves the point more than
+# params.move_cap * dist_ext / (n_images - 1) (the climb's accuracy control), and no time step exceeds
+# params.descent_h_cap_stiff / lambda_max (params.h_cap_stiff, the climb's, on surfaces whose curvature is unbounded:
+# Potential.bounded_curvature).
 # Flow + Newton rounds of a fast descent. A round ends when Newton meets negative curvature (the flow slowed down
 # next to a saddle of the landscape: high-dimensional descents pass close to many); the next round starts with
 # a step off along the negative mode, downhill, so at most this many saddles are passed.
@@ -148,6 +149,8 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
     if free_grad_max(potential, potential.gradient(x)) <= tol:
         return x, True, 0, 1, x[None, :].copy(), loops.CODE_CONVERGED
     tighten = 1.0
+    # long descent steps only where the stiffness measured here bounds the curvature a step away (alpha >= 2)
+    h_cap_stiff = params.descent_h_cap_stiff if potential.bounded_curvature else params.h_cap_stiff
     for _ in range(DESCENT_ROUNDS):
         peak = np.zeros(1)  # one peak per round: a round starts where the last one met a saddle
         # the flow runs in chunks of FLOW_CHUNK steps, each with the stiffness of where it is now: a random
@@ -161,7 +164,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
             gtol = tighten * min(params.descent_handoff_rel * lam_max * potential.length_scale,
                                  params.descent_handoff_force_rel * force_scale(potential))
             chunk = min(FLOW_CHUNK, n_step_max - steps)
-            code, s, c, traj = _flow(potential, x, params.h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk,
+            code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk,
                                      record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak)
             steps += s
             calls += c

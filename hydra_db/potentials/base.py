@@ -49,6 +49,13 @@ class Potential:
         return 1.0
 
     @property
+    def bounded_curvature(self) -> bool:
+        """Whether the Hessian stays bounded near every configuration (True for smooth surfaces). The engine's
+        long descent steps rely on it: where it is False, a stiffness measured at one point does not bound the
+        curvature a step away (soft contacts with alpha < 2, whose curvature diverges as a contact opens)."""
+        return True
+
+    @property
     def ndof(self) -> int:
         return self.n_particles * self.dim
 

@@ -187,6 +187,11 @@ class SoftDisks(Potential):
         return self.epsilon
 
     @property
+    def bounded_curvature(self) -> bool:
+        # phi'' ~ overlap**(alpha - 2): bounded for alpha >= 2 (harmonic: a jump at contact), divergent below
+        return self.alpha >= 2.0
+
+    @property
     def length_scale(self) -> float:
         """Mean contact distance sigma_ij = R_i + R_j over all pairs (2 * mean radius): a property of the system
         alone, so every configuration and every worker of a run uses the same unit."""
