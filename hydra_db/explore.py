@@ -82,7 +82,8 @@ def first_minimum(system, params: HSMParams) -> StateRecord:
     ver = r.verification
     return StateRecord(coords=r.x, energy=r.energy, grad_max=r.grad_max,
                        eigenvalues=None if ver is None else ver.eigenvalues[:6].copy(),
-                       n_negative=None if ver is None else ver.n_negative, n_zero=None if ver is None else ver.n_zero)
+                       n_negative=None if ver is None else ver.n_negative, n_zero=None if ver is None else ver.n_zero,
+                       ln_prod_eig=None if ver is None else ver.ln_prod_eig)
 
 
 def prepare_run(db: Database, system, params: HSMParams, *, run_id: int | None = None, seed: int | None = None,

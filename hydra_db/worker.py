@@ -125,7 +125,8 @@ class EngineExecutor:
         if r.success:
             rec.saddle = StateRecord(coords=r.saddle, energy=r.energy, eigenvalues=r.eigenvalues,
                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max,
-                                     unstable_mode=r.unstable_mode)
+                                     unstable_mode=r.unstable_mode, ln_prod_eig=r.ln_prod_eig,
+                                     unstable_eig=r.unstable_eig)
             rec.path_images, rec.path_energies = r.path, r.path_energies
         return rec
 
@@ -136,7 +137,8 @@ class EngineExecutor:
         rec = DescentRecord(status=r.status, message=r.message)
         if r.success:
             rec.minimum = StateRecord(coords=r.minimum, energy=r.energy, eigenvalues=r.eigenvalues,
-                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max)
+                                      n_negative=r.n_negative, n_zero=r.n_zero, grad_max=r.grad_max,
+                                      ln_prod_eig=r.ln_prod_eig)
             rec.path_images, rec.path_energies = r.path, r.path_energies
         return rec
 

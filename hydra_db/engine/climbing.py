@@ -312,6 +312,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
             eigenvalues=np.empty(0) if ver is None else ver.eigenvalues[:6].copy(),
             linked=linked, link_distance=link_distance, refine_steps=refine_iter, climb_steps=steps_climb,
             link_grad_calls=link_calls, timings=dict(timings), known_saddle=known_index,
+            ln_prod_eig=None if ver is None else ver.ln_prod_eig, unstable_eig=None if ver is None else ver.unstable_eig,
         )
 
     if code in _CODE_STATUS:

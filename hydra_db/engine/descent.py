@@ -306,7 +306,8 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
     path[-1] = x_end
     path_e = potential.energy_batch(path)
     return DescentResult(status, message, x_end, float(energy), free_grad_max(potential, g), path, path_e, steps, calls,
-                         time.perf_counter() - t0, ver.n_negative, ver.n_zero, ver.eigenvalues[:6].copy())
+                         time.perf_counter() - t0, ver.n_negative, ver.n_zero, ver.eigenvalues[:6].copy(),
+                         ver.ln_prod_eig)
 
 
 def descend_from_saddle(potential, saddle, origin, params, unstable_mode=None) -> DescentResult:

@@ -145,6 +145,7 @@ class DescentResult(_ResultMixin):
     n_negative: int
     n_zero: int
     eigenvalues: np.ndarray  # lowest few free-DOF eigenvalues at the minimum
+    ln_prod_eig: float | None = None  # harmonic data of the minimum's verification (Verification.ln_prod_eig)
 
 
 @dataclass(frozen=True)
@@ -178,6 +179,9 @@ class ClimbResult(_ResultMixin):
     timings: dict = field(default_factory=dict)
     # status known_saddle: the index into ``known_saddles`` of the saddle the string was heading into
     known_saddle: int = -1
+    # harmonic data of the saddle's verification (Verification.ln_prod_eig / unstable_eig); None without one
+    ln_prod_eig: float | None = None
+    unstable_eig: float | None = None
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,9 @@ class StateRecord:
     n_zero: int | None = None
     grad_max: float | None = None
     unstable_mode: np.ndarray | None = None
+    # harmonic data from the verification (models.Minimum/Saddle): None when not computed
+    ln_prod_eig: float | None = None
+    unstable_eig: float | None = None
 
 
 def gershgorin_bound(hessian: np.ndarray) -> float:
@@ -315,7 +318,7 @@ def store_unique(session: Session, model, run_id: int, potential, states: list["
             new.append(j)
     ids = {}
     if new:
-        columns = set(table.c.keys())  # (content_key is a minimum's column, unstable_mode a saddle's)
+        columns = set(table.c.keys())  # (content_key is a minimum's column, unstable_mode/unstable_eig a saddle's)
         rows = [{**{k: v for k, v in states[j].columns.items() if k in columns}, **values[j]} for j in new]
         inserted = session.connection().execute(stmts(session).insert_states[table.name], rows).scalars().all()
         ids = dict(zip(new, inserted))
@@ -376,6 +379,8 @@ def prepare_state(potential, rec: StateRecord | PreparedState) -> PreparedState:
         "dedup_key": dedup_key(potential, coords, mask),
         "content_key": content_key(coords),
         "unstable_mode": None if rec.unstable_mode is None else to_bytes(rec.unstable_mode),
+        "ln_prod_eig": None if rec.ln_prod_eig is None else float(rec.ln_prod_eig),
+        "unstable_eig": None if rec.unstable_eig is None else float(rec.unstable_eig),
     }
     return PreparedState(coords=coords, energy=float(rec.energy), rattlers=mask, columns=columns)
 
