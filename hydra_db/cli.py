@@ -9,7 +9,7 @@ import sys
 from .errors import HydraInputError
 
 # Modules under hydra_db.commands; each defines register(subparsers) and sets `func` on its parser.
-COMMAND_MODULES = ("climb", "store", "db", "analyze", "plot", "serve", "bench")
+COMMAND_MODULES = ("climb", "store", "db", "analyze", "plot", "serve", "bench", "kinetics")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,4 +1,5 @@
-"""`hydra-db db upgrade | current | backup`: schema upgrades in place, the schema version, online backups."""
+"""`hydra-db db upgrade | current | backup | harmonic`: schema upgrades in place, the schema version, online
+backups, and the backfill of harmonic data."""
 
 from __future__ import annotations
 
@@ -34,6 +35,16 @@ def register(subparsers) -> None:
     p.add_argument("--force", action="store_true", help="replace FILE if it exists")
     p.set_defaults(func=cmd_backup, command="db backup")
 
+    p = sub.add_parser("harmonic", help="fill in the harmonic data (for `hydra-db kinetics`) of states stored without",
+                       description="Recompute ln_prod_eig, unstable_eig and n_zero of every minimum and saddle stored "
+                                   "without them, from the stored coordinates with the run's own system, by the "
+                                   "verification the workers run. Safe while workers run; states that already have "
+                                   "them are left alone.")
+    add_db_arg(p)
+    p.add_argument("--run", type=int, default=None, metavar="ID", help="run id (default: the database's only run)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_harmonic, command="db harmonic")
+
 
 def cmd_upgrade(args: argparse.Namespace) -> int:
     from ..store.maintenance import upgrade_database
@@ -65,4 +76,30 @@ def cmd_backup(args: argparse.Namespace) -> int:
     info = backup_database(args.db, args.output, force=args.force)
     print(f"snapshot of schema version {info['schema_version']} written to {info['output']} "
           f"({info['bytes'] / 1e6:.1f} MB, {info['seconds']:.1f} s)")
+    return 0
+
+
+def cmd_harmonic(args: argparse.Namespace) -> int:
+    from ..errors import HydraInputError
+    from ..store import open_db
+    from ..store.harmonic import fill_harmonic
+    from ..store.runs import select_run
+
+    db = open_db(args.db, create=False, write=True)
+    try:
+        run = db.read(select_run, args.run)
+        if run is None:
+            raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")
+        report = fill_harmonic(db, run.id)
+    finally:
+        db.dispose()
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"run {run.id}: harmonic data filled in for {report['minima_filled']} minima and {report['saddles_filled']} "
+          "saddles")
+    for kind in ("minima", "saddles"):
+        if report[f"{kind}_failed"]:
+            print(f"  {kind} {report[f'{kind}_failed'][:20]}: the verification did not give harmonic data (index or "
+                  "zero modes not the expected ones); they stay without")
     return 0

@@ -118,9 +118,10 @@ def register(subparsers) -> None:
     add_db_arg(p)
     add_system_args(p, default=None)
     _add_run_arg(p)
-    p.add_argument("--format", choices=("json", "graphml", "gexf", "csv"), default="json",
-                   help="json: networkx node-link data (edges='edges'); csv writes <stem>_nodes.csv and <stem>_edges.csv")
-    p.add_argument("-o", "--output", required=True, metavar="FILE")
+    p.add_argument("--format", choices=("json", "graphml", "gexf", "csv", "pathsample"), default="json",
+                   help="json: networkx node-link data (edges='edges'); csv writes <stem>_nodes.csv and <stem>_edges.csv; "
+                        "pathsample writes min.data, ts.data, points.min, points.ts into the directory -o DIR")
+    p.add_argument("-o", "--output", required=True, metavar="FILE|DIR")
     p.set_defaults(func=cmd_export)
 
 
@@ -273,6 +274,13 @@ def cmd_export(args) -> int:
 
     db, run = _open_run(args, write=False)
     try:
+        if args.format == "pathsample":
+            from ..store.harmonic import export_pathsample
+
+            info = export_pathsample(db, run.id, args.output)
+            print(f"run {run.id}: wrote {info['minima']} minima and {info['transition_states']} transition states "
+                  f"({info['ndof']} coordinates each) to {', '.join(info['files'])}", file=sys.stderr)
+            return 0
         info = export_graph(db, run.id, args.format, args.output)
     finally:
         db.dispose()
