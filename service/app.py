@@ -23,7 +23,7 @@ from hydra_db import __version__
 from hydra_db.errors import HydraInputError
 
 from .deps import PotentialCache, TTLCache, open_database
-from .routes import actions, graph, health, minima, paths, runs, saddles
+from .routes import actions, graph, health, kinetics, minima, paths, runs, saddles
 from .settings import ServiceSettings
 from .status_cache import StatusCache
 
@@ -62,10 +62,11 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
     app.state.potentials = PotentialCache()
     app.state.status = StatusCache(db, settings)
     app.state.views = TTLCache(settings.view_cache_s)
+    app.state.kinetics = kinetics.KineticsCache()
 
     _install_error_handlers(app)
 
-    for module in (health, runs, minima, saddles, paths, graph):
+    for module in (health, runs, minima, saddles, paths, graph, kinetics):
         app.include_router(module.router)
     if settings.writable:
         app.include_router(actions.router)

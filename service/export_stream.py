@@ -33,7 +33,7 @@ CHUNK_CHARS = 1 << 16
 KNOWN_TYPES: dict[tuple[str, str], type] = {
     **{("node", k): int for k in ("db_id", "n_particles", "dim", "n_rattlers", "n_negative", "n_zero", "depth",
                                    "found_by_saddle_id", "found_from_minimum_id", "descent_minimum_id")},
-    **{("node", k): float for k in ("energy", "grad_max")},
+    **{("node", k): float for k in ("energy", "grad_max", "ln_prod_eig", "unstable_eig")},
     **{("node", k): str for k in ("kind", "contact_hash", "eigenvalues", "coords", "explore_state", "descent_state")},
     ("edge", "db_id"): int, ("edge", "barrier"): float,
     **{("edge", k): str for k in ("path", "path_energies", "half")},

@@ -67,14 +67,14 @@ def _state_dict(row, kind: str, with_coords: bool) -> dict[str, Any]:
     d = {
         "id": row.id, "kind": kind, "energy": row.energy, "n_particles": row.n_particles, "dim": row.dim,
         "contact_hash": row.contact_hash, "n_rattlers": row.n_rattlers, "n_negative": row.n_negative,
-        "n_zero": row.n_zero, "grad_max": row.grad_max,
+        "n_zero": row.n_zero, "grad_max": row.grad_max, "ln_prod_eig": row.ln_prod_eig,
         "eigenvalues": None if row.eigenvalues is None else from_bytes(row.eigenvalues).tolist(),
     }
     if kind == "minimum":
         d.update(depth=row.depth, explore_state=row.explore_state, found_by_saddle_id=row.found_by_saddle_id)
     else:
         d.update(found_from_minimum_id=row.found_from_minimum_id, descent_state=row.descent_state,
-                 descent_minimum_id=row.descent_minimum_id)
+                 descent_minimum_id=row.descent_minimum_id, unstable_eig=row.unstable_eig)
     if with_coords:
         d["coords"] = from_bytes(row.coords, (row.n_particles, row.dim)).tolist()
     return d
@@ -205,7 +205,8 @@ def _write_csv(db, run_id: int, path: str) -> tuple[list[str], dict[str, int]]:
     stem = path[:-4] if path.endswith(".csv") else path
     nodes_path, edges_path = f"{stem}_nodes.csv", f"{stem}_edges.csv"
     counts = {"nodes": 0, "edges": 0}
-    node_cols = ["id", "kind", "energy", "n_negative", "n_zero", "grad_max", "depth", "n_rattlers", "coords"]
+    node_cols = ["id", "kind", "energy", "n_negative", "n_zero", "grad_max", "depth", "n_rattlers", "coords",
+                 "ln_prod_eig", "unstable_eig"]
     edge_cols = ["source", "target", "barrier", "half", "path_energies", "path"]
     with open(nodes_path, "w", newline="") as fn, open(edges_path, "w", newline="") as fe:
         wn, we = csv.writer(fn), csv.writer(fe)
@@ -214,13 +215,19 @@ def _write_csv(db, run_id: int, path: str) -> tuple[list[str], dict[str, int]]:
         for what, a in iter_graph(db, run_id):
             if what == "node":
                 wn.writerow([a.get("id"), a.get("kind"), repr(a.get("energy")), a.get("n_negative"), a.get("n_zero"),
-                             a.get("grad_max"), a.get("depth", ""), a.get("n_rattlers"), json.dumps(a.get("coords"))])
+                             a.get("grad_max"), a.get("depth", ""), a.get("n_rattlers"), json.dumps(a.get("coords")),
+                             _csv_float(a.get("ln_prod_eig")), _csv_float(a.get("unstable_eig"))])
                 counts["nodes"] += 1
             else:
                 we.writerow([a["source"], a["target"], repr(a["barrier"]), a["half"], json.dumps(a["path_energies"]),
                              json.dumps(a["path"])])
                 counts["edges"] += 1
     return [nodes_path, edges_path], counts
+
+
+def _csv_float(value) -> str:
+    """A float column of the CSV export: repr (exact round trip), empty when not computed."""
+    return "" if value is None else repr(value)
 
 
 def export_graph(db, run_id: int, fmt: str, path: str) -> dict[str, Any]:
