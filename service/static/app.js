@@ -8,6 +8,7 @@ const NETWORK_EVERY_MS = 10000;    // network + disconnectivity graph, only when
 const ui = {
   runId: null, run: null, layout: null, network: null, positions: new Map(),
   selected: null, lastCounts: "", drawnCounts: "", writable: false, statusTimer: null, networkTimer: null, surface: null,
+  committor: null, kineticsFor: null,  // committor: Map(minimum id -> q) of the last kinetics answer, or null
 };
 
 // ---------------------------------------------------------------- helpers
@@ -143,6 +144,7 @@ function shade(hex, t) {
 }
 
 function selectRun(run) {
+  ui.committor = null; ui.kineticsFor = null; clear($("arrhenius")); $("kin-info").textContent = ""; $("kin-legend").textContent = "";
   ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null; ui.view = null;
   $("run-info").textContent = run.system + " · " + run.method + " · " + run.ndof + " DOF";
   const buttons = document.querySelectorAll("#layout-choice button");
@@ -251,6 +253,7 @@ async function refreshNetwork() {
       try { ui.surface = await api("runs/" + runId + "/surface"); } catch (e) { ui.surface = false; }
     }
     drawNetwork();
+    if (ui.kineticsFor !== runId) { ui.kineticsFor = runId; kineticsDefaults(net); if ($("kin-from").value) runKinetics(); }
     const dg = await api("runs/" + runId + "/disconnectivity");
     if (runId === ui.runId) drawDisconnectivity(dg);
   } catch (err) { showError(err); }
@@ -377,16 +380,19 @@ function drawNetwork() {
       el("title", {}, line).textContent = "saddle " + s.id + "  E = " + fmt(s.energy);
     }
   }
+  const q = m => (ui.committor && ui.committor.has(m.id) ? ui.committor.get(m.id) : null);
   for (const m of minima) {
-    const c = el("circle", {class: "node " + m.state + (ui.selected && ui.selected.kind === "minimum" && ui.selected.id === m.id ? " selected" : ""),
-      cx: px(m), cy: py(m), r: radius, fill: colour(t(m.energy)), "data-minimum": m.id}, gNodes);
+    const attrs = {class: "node " + m.state + (ui.selected && ui.selected.kind === "minimum" && ui.selected.id === m.id ? " selected" : ""),
+      cx: px(m), cy: py(m), r: radius, fill: ui.committor ? (q(m) === null ? "#c9ced6" : colour(q(m))) : colour(t(m.energy)), "data-minimum": m.id};
+    if (q(m) !== null) attrs["data-committor"] = q(m);
+    const c = el("circle", attrs, gNodes);
     c.onclick = () => selectMinimum(m.id);
-    el("title", {}, c).textContent = "minimum " + m.id + "  E = " + fmt(m.energy) + "  (" + m.state + ")";
+    el("title", {}, c).textContent = "minimum " + m.id + "  E = " + fmt(m.energy) + "  (" + m.state + ")" + (q(m) === null ? "" : "  committor " + fmt(q(m), 3));
   }
   const shown = minima.length + " minima, " + links.length + " saddles drawn";
   $("network-info").textContent = net.truncated ? shown + " (of " + net.total_minima + ": the basin grown from the lowest minimum over the lowest saddles)" : shown;
-  $("network-legend").innerHTML = 'E <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> ' +
-    fmt(emin) + " … " + fmt(emax) + ' <span class="spacer"></span> dashed ring: not explored yet · wheel: zoom · drag: pan · double-click: reset';
+  $("network-legend").innerHTML = (ui.committor ? 'committor (A 0 … 1 B; grey: outside their part) <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> '
+    : 'E <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> ' + fmt(emin) + " … " + fmt(emax)) + ' <span class="spacer"></span> dashed ring: not explored yet · wheel: zoom · drag: pan · double-click: reset';
 }
 
 // Colours by rank (histogram equalisation): a surface whose corners climb steeply still shows its valleys.
@@ -637,6 +643,67 @@ function drawDisconnectivity(dg) {
     el("title", {}, c).textContent = "minimum " + n.minimum_id + "  E = " + fmt(n.energy);
   }
 }
+
+// ---------------------------------------------------------------- kinetics
+// Defaults from the drawn network: A = the lowest minimum, B = the highest one joined to the rest by a saddle,
+// temperatures from a tenth to a half of the median barrier of the drawn saddles.
+const KIN_TEMPERATURES = 6;
+function kineticsDefaults(net) {
+  const byId = new Map(net.minima.map(m => [m.id, m]));
+  const links = net.saddles.filter(s => byId.has(s.minima[0]) && byId.has(s.minima[1]) && s.minima[0] !== s.minima[1]);
+  if (!links.length) return;
+  const joined = [...new Set(links.flatMap(s => s.minima))].map(id => byId.get(id)).sort((a, b) => a.energy - b.energy || a.id - b.id);
+  const barriers = links.map(s => s.energy - Math.min(byId.get(s.minima[0]).energy, byId.get(s.minima[1]).energy)).sort((a, b) => a - b);
+  const median = barriers[Math.floor(barriers.length / 2)] || 1;
+  $("kin-from").value = joined[0].id;
+  $("kin-to").value = joined[joined.length - 1].id;
+  $("kin-tmin").value = +(median / 10).toPrecision(3);
+  $("kin-tmax").value = +(median / 2).toPrecision(3);
+}
+
+// One request per temperature (evenly spaced in 1/T): ln MFPT and ln rate against 1/T; the network is coloured
+// by the committor at the highest temperature.
+async function runKinetics() {
+  const runId = ui.runId, info = $("kin-info");
+  const tmin = parseFloat($("kin-tmin").value), tmax = parseFloat($("kin-tmax").value);
+  if (!(tmin > 0 && tmax >= tmin)) { info.textContent = "temperatures: 0 < T_low <= T_high"; return; }
+  const inv = Array.from({length: KIN_TEMPERATURES}, (_, k) => 1 / tmax + (1 / tmin - 1 / tmax) * k / (KIN_TEMPERATURES - 1));
+  const query = T => "runs/" + runId + "/kinetics?temperature=" + T + "&from=" + encodeURIComponent($("kin-from").value) +
+    "&to=" + encodeURIComponent($("kin-to").value) + "&model=" + $("kin-model").value;
+  info.textContent = "computing…";
+  try {
+    const answers = [];
+    for (const b of inv) answers.push(await api(query(1 / b)));
+    if (runId !== ui.runId) return;
+    drawArrhenius(inv, answers);
+    ui.committor = new Map(Object.entries(answers[0].committor).map(([k, v]) => [Number(k), v]));
+    const hot = answers[0];
+    info.textContent = hot.model + " · " + hot.n_minima + " minima, " + hot.n_saddles + " saddles · dominant path at T = " +
+      fmt(hot.temperature, 3) + ": " + hot.dominant_path.minima.join(" → ");
+    drawNetwork();
+  } catch (err) { info.textContent = err.message; }
+}
+
+function drawArrhenius(inv, answers) {
+  const svg = $("arrhenius"); clear(svg);
+  const W = svg.clientWidth || 600, H = svg.clientHeight || 260, box = {l: 56, r: W - 12, t: 12, b: H - 34};
+  svg.setAttribute("viewBox", "0 0 " + W + " " + H);
+  const lnMfpt = answers.map(a => a.ln_mfpt / Math.LN10), lnRate = lnMfpt.map(v => -v);
+  const all = lnMfpt.concat(lnRate), lo = Math.min(...all), hi = Math.max(...all), pad = 0.05 * ((hi - lo) || 1);
+  const x = linearScale(Math.min(...inv), Math.max(...inv), box.l, box.r), y = linearScale(lo - pad, hi + pad, box.b, box.t);
+  drawAxes(svg, x, y, box, "1 / T", "log10");
+  for (const [values, cls, label] of [[lnMfpt, "kin-mfpt", "MFPT"], [lnRate, "kin-rate", "rate"]]) {
+    el("path", {d: values.map((v, i) => (i ? "L" : "M") + x(inv[i]) + "," + y(v)).join(""), fill: "none", stroke: cls === "kin-mfpt" ? "#2a6fdb" : "#c8453b", "stroke-width": 1.5}, svg);
+    values.forEach((v, i) => {
+      const c = el("circle", {class: cls, cx: x(inv[i]), cy: y(v), r: 3.5, "data-temperature": answers[i].temperature, "data-value": v}, svg);
+      el("title", {}, c).textContent = label + " at T = " + fmt(answers[i].temperature, 4) + ": 10^" + fmt(v, 3);
+    });
+  }
+  $("kin-legend").innerHTML = '<span style="color:#2a6fdb">● log10 MFPT A → B</span> <span style="color:#c8453b">● log10 rate_ab = 1/MFPT</span>';
+}
+
+$("kin-form").addEventListener("submit", ev => { ev.preventDefault(); runKinetics(); });
+$("kin-clear").onclick = () => { ui.committor = null; drawNetwork(); };
 
 // ---------------------------------------------------------------- start
 window.addEventListener("resize", () => { ui.view = null; if (ui.network) drawNetwork(); });
