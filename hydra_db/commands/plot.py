@@ -1,4 +1,4 @@
-"""`hydra-db plot disconnectivity | network | path ID`: figures of a stored run (PNG plus the JSON behind it)."""
+"""`hydra-db plot disconnectivity | network | path ID | path --dominant FILE`: figures of a stored run (PNG plus the JSON behind it)."""
 
 from __future__ import annotations
 
@@ -68,11 +68,66 @@ def cmd_network(args) -> int:
     return 0
 
 
+def dominant_path_profile(db_url: str, run_id: int | None, minima: list[int], saddles: list[int]) -> dict:
+    """The energy profile along a chain of minima and saddles (``hydra-db kinetics``' dominant path): the
+    stored MEP through each saddle, oriented from minima[k] to minima[k + 1], joined end to end; arclength
+    normalised over the whole chain."""
+    import numpy as np
+
+    from ..analysis.dbread import load_mep
+
+    if len(minima) != len(saddles) + 1 or not saddles:
+        raise HydraInputError(f"--dominant: a path needs n + 1 minima for n >= 1 saddles, got {len(minima)} minima "
+                              f"and {len(saddles)} saddles")
+    s_all, e_all, marks = [], [], []
+    offset = 0.0
+    for k, sid in enumerate(saddles):
+        potential, images, energies, info = load_mep(db_url, saddle_id=sid, run_id=run_id)
+        ends = info["minimum_ids"]
+        if len(ends) != 2 or {ends[0], ends[-1]} != {minima[k], minima[k + 1]}:
+            raise HydraInputError(f"--dominant: saddle {sid} does not join minima {minima[k]} and {minima[k + 1]} "
+                                  f"in the stored paths (it joins {ends})")
+        if ends[0] != minima[k]:
+            images, energies = images[::-1], energies[::-1]
+        steps = np.linalg.norm(potential.displacement(images[1:], images[:-1]), axis=1)
+        s = offset + np.concatenate([[0.0], np.cumsum(steps)])
+        start = 1 if k else 0  # the joint minimum once
+        marks.append(len(s_all) - start + int(np.argmax(energies)))
+        s_all += s[start:].tolist()
+        e_all += np.asarray(energies)[start:].tolist()
+        offset = s[-1]
+    total = offset or 1.0
+    return {"s": [v / total for v in s_all], "energy": e_all, "length": offset, "saddle_positions": marks,
+            "saddle_index": marks[int(np.argmax([e_all[i] for i in marks]))], "minima": minima, "saddles": saddles,
+            "title": f"dominant path {' - '.join(f'm{m}' for m in minima)}"}
+
+
 def cmd_path(args) -> int:
     from ..analysis.dbread import load_mep
     from ..analysis.figures import draw_path_profile, new_figure
     from ..analysis.network import path_profile
 
+    if args.dominant:
+        import json
+
+        try:
+            with open(args.dominant) as fh:
+                path = json.load(fh)["dominant_path"]
+            minima, saddles = [int(m) for m in path["minima"]], [int(s) for s in path["saddles"]]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise HydraInputError(f"--dominant: {args.dominant!r} is not the output of `hydra-db kinetics --json` "
+                                  f"({type(exc).__name__}: {exc})") from None
+        data = dominant_path_profile(args.db, args.run, minima, saddles)
+        fig, axes = new_figure(size=(7.0, 4.0))
+        draw_path_profile(data, axes[0, 0])
+        axes[0, 0].plot([data["s"][i] for i in data["saddle_positions"]], [data["energy"][i] for i in data["saddle_positions"]],
+                        "r^", ms=6)
+        axes[0, 0].set_xlabel("normalised arclength along the dominant path")
+        print(f"dominant path: {len(minima)} minima, {len(saddles)} saddles, {len(data['s'])} images")
+        _write(fig, data, args)
+        return 0
+    if args.id is None:
+        raise HydraInputError("plot path: give a path id (or a saddle id with --saddle), or --dominant KINETICS.json")
     if args.saddle:
         potential, images, energies, info = load_mep(args.db, saddle_id=args.id, run_id=args.run)
     else:
@@ -101,8 +156,10 @@ def register(subparsers) -> None:
     n.add_argument("--seed", type=at_least(0), default=0, help="seed of the layout (default 0)")
     n.set_defaults(func=cmd_network)
 
-    pa = sub.add_parser("path", help="MEP energy against normalised arclength")
-    pa.add_argument("id", type=int, help="path id (or saddle id with --saddle)")
+    pa = sub.add_parser("path", help="MEP energy against normalised arclength (one saddle, or the dominant path)")
+    pa.add_argument("id", type=int, nargs="?", default=None, help="path id (or saddle id with --saddle)")
     pa.add_argument("--saddle", action="store_true", help="ID is a saddle id")
+    pa.add_argument("--dominant", default=None, metavar="KINETICS.json",
+                    help="draw the dominant path of `hydra-db kinetics --json` output: the MEPs of its saddles end to end")
     _common(pa, "path")
     pa.set_defaults(func=cmd_path)

@@ -181,3 +181,49 @@ def test_pathsample_export_round_trips(p24_db, tmp_path, capsys):
 def test_pathsample_export_needs_a_directory(p24_db, tmp_path, capsys):
     code, _, err = run_cli(capsys, "export", "--db", p24_db, "--format", "pathsample", "-o", str(tmp_path / "nope"))
     assert code == 2 and "is not a directory" in err
+
+
+def test_plot_path_draws_the_dominant_path(p24_db, tmp_path, capsys):
+    _, minima, _ = read(p24_db)
+    order = sorted(minima, key=lambda m: m.energy)
+    code, out, _ = run_cli(capsys, "kinetics", "--db", p24_db, "--temperature", "0.01", "--from", str(order[0].id),
+                           "--to", str(order[-1].id), "--json")
+    assert code == 0
+    kin = tmp_path / "k.json"
+    kin.write_text(out)
+    path = json.loads(out)["dominant_path"]
+    code, _, _ = run_cli(capsys, "plot", "path", "--dominant", str(kin), "--db", p24_db, "--out", str(tmp_path))
+    assert code == 0 and (tmp_path / "path.png").stat().st_size > 5000
+    data = json.loads((tmp_path / "path.json").read_text())
+    assert data["minima"] == path["minima"] and data["saddles"] == path["saddles"]
+    assert len(data["saddle_positions"]) == len(path["saddles"])
+    by_id = {m.id: m.energy for m in minima}
+    # the profile starts in A and ends in B, at their stored energies, with arclength rising from 0 to 1
+    assert data["energy"][0] == pytest.approx(by_id[path["minima"][0]], abs=1e-12)
+    assert data["energy"][-1] == pytest.approx(by_id[path["minima"][-1]], abs=1e-12)
+    assert data["s"][0] == 0.0 and data["s"][-1] == pytest.approx(1.0) and data["s"] == sorted(data["s"])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    code, _, err = run_cli(capsys, "plot", "path", "--dominant", str(bad), "--db", p24_db, "--out", str(tmp_path))
+    assert code == 2 and "is not the output of `hydra-db kinetics --json`" in err
+
+
+def test_exports_carry_the_harmonic_data_as_node_attributes(mb_db, tmp_path, capsys):
+    import csv
+
+    _, minima, saddles = read(mb_db)
+    code, _, _ = run_cli(capsys, "export", "--db", mb_db, "--format", "json", "-o", str(tmp_path / "g.json"))
+    assert code == 0
+    nodes = {n["id"]: n for n in json.loads((tmp_path / "g.json").read_text())["nodes"]}
+    for m in minima:
+        assert nodes[f"m{m.id}"]["ln_prod_eig"] == m.ln_prod_eig
+    for s in saddles:
+        assert (nodes[f"s{s.id}"]["ln_prod_eig"], nodes[f"s{s.id}"]["unstable_eig"]) == (s.ln_prod_eig, s.unstable_eig)
+    code, _, _ = run_cli(capsys, "export", "--db", mb_db, "--format", "csv", "-o", str(tmp_path / "g.csv"))
+    rows = {r["id"]: r for r in csv.DictReader(open(tmp_path / "g_nodes.csv"))}
+    assert code == 0 and all(float(rows[f"s{s.id}"]["unstable_eig"]) == s.unstable_eig for s in saddles)
+    code, _, _ = run_cli(capsys, "export", "--db", mb_db, "--format", "graphml", "-o", str(tmp_path / "g.graphml"))
+    import networkx as nx
+
+    g = nx.read_graphml(tmp_path / "g.graphml")
+    assert code == 0 and all(g.nodes[f"m{m.id}"]["ln_prod_eig"] == m.ln_prod_eig for m in minima)
