@@ -24,6 +24,15 @@ from scipy.sparse.csgraph import connected_components
 from ..errors import HydraInputError
 from .rates import MODELS, ln_population, ln_rate
 
+class NotInNetwork(HydraInputError):
+    """Minima that are not minima of the run, or a target not reachable from the start (HTTP: 404)."""
+
+
+class NetworkConflict(HydraInputError):
+    """A request the stored network cannot answer as it stands: overlapping sets, states without harmonic data,
+    rates beyond double precision (HTTP: 409)."""
+
+
 HARMONIC_FILL_COMMAND = "hydra-db db harmonic --db URL --run {run}"
 SHOWN_IDS = 12  # ids listed in an error message, at most
 # Largest ln(k_max / k_min) the linear solves are asked to handle: 700 keeps every scaled rate a normal double
@@ -138,11 +147,11 @@ def check_sets(source: Sequence[int], sink: Sequence[int], minima_ids: set[int])
         raise HydraInputError("--to needs at least one minimum id")
     both = set(source) & set(sink)
     if both:
-        raise HydraInputError(f"--from and --to overlap in minima {_shown(both)}: a state cannot be start and target")
+        raise NetworkConflict(f"--from and --to overlap in minima {_shown(both)}: a state cannot be start and target")
     for flag, ids in (("--from", source), ("--to", sink)):
         unknown = [i for i in ids if i not in minima_ids]
         if unknown:
-            raise HydraInputError(f"{flag}: {_shown(unknown)} {'is not a minimum' if len(unknown) == 1 else 'are not minima'} "
+            raise NotInNetwork(f"{flag}: {_shown(unknown)} {'is not a minimum' if len(unknown) == 1 else 'are not minima'} "
                                   f"of this run ({len(minima_ids)} minima stored)")
 
 
@@ -151,7 +160,7 @@ def missing_harmonic_error(minima_ids: Sequence[int], saddle_ids: Sequence[int],
     """The error for states without harmonic data: which ones, why, and the command that fills them in."""
     what = "; ".join(p for p in (f"minima {_shown(minima_ids)}" if minima_ids else "",
                                  f"saddles {_shown(saddle_ids)}" if saddle_ids else "") if p)
-    return HydraInputError(
+    return NetworkConflict(
         f"states without harmonic data (ln_prod_eig{', unstable_eig' if with_unstable else ''}): {what}. They were "
         "stored before the harmonic data were kept, or their zero modes were not the expected ones; fill them in "
         f"with `{HARMONIC_FILL_COMMAND.format(run=run_id if run_id is not None else 'ID')}`")
@@ -189,17 +198,17 @@ def build_network(minima: Sequence[MinimumData], saddles: Sequence[SaddleData], 
     for i in source:
         if int(label[index[i]]) not in sink_labels:
             members = ids_sorted[label == label[index[i]]].tolist()
-            raise HydraInputError(
+            raise NotInNetwork(
                 f"--to: no minimum of {_shown(sink)} is reachable from minimum {i}: it lies in a part of the stored "
                 f"network of {len(members)} minim{'um' if len(members) == 1 else 'a'} ({_shown(members)}) that no "
                 "stored saddle joins to the rest; explore further (hydra-db explore) or choose minima of one part")
         part = int(label[index[i]]) if part is None else part
         if int(label[index[i]]) != part:
-            raise HydraInputError(f"--from: minima {_shown(source)} lie in different parts of the network; give minima "
+            raise NotInNetwork(f"--from: minima {_shown(source)} lie in different parts of the network; give minima "
                                   "of one connected part")
     outside = [j for j in sink if int(label[index[j]]) != part]
     if outside:
-        raise HydraInputError(f"--to: minima {_shown(outside)} are not reachable from --from {_shown(source)} (no chain "
+        raise NotInNetwork(f"--to: minima {_shown(outside)} are not reachable from --from {_shown(source)} (no chain "
                               "of stored saddles joins them); leave them out or explore further")
     keep_ids = ids_sorted[label == part]
     used = [s for s in links if int(label[index[s.minima[0]]]) == part]
@@ -227,7 +236,7 @@ def build_network(minima: Sequence[MinimumData], saddles: Sequence[SaddleData], 
     ln_k = np.array(vals, dtype=np.float64)
     ln_scale = float(ln_k.max())
     if ln_scale - float(ln_k.min()) > MAX_LN_RATE_SPAN:
-        raise HydraInputError(
+        raise NetworkConflict(
             f"--temperature {temperature:g} is too low for this network: its rates span a factor e^"
             f"{ln_scale - float(ln_k.min()):.0f}, beyond double precision (e^{MAX_LN_RATE_SPAN:.0f}); raise the "
             "temperature or choose minima of a smaller part")

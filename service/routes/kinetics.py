@@ -6,19 +6,27 @@ import threading
 from collections import OrderedDict
 from typing import Annotated, Any, Callable, Literal
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from pydantic import BaseModel, Field
 
 from hydra_db.errors import HydraInputError
 from hydra_db.kinetics import compute_kinetics, parse_ids
+from hydra_db.kinetics.network import NetworkConflict, NotInNetwork
 from hydra_db.store.harmonic import network_version, read_network
 
 from ..deps import ReadDep, RunId, load_run
+from ..schemas import Error
 from .common import READ_RESPONSES, bad_param
 
-router = APIRouter(tags=["kinetics"], responses=READ_RESPONSES)
+router = APIRouter(tags=["kinetics"], responses={
+    **READ_RESPONSES,
+    404: {"model": Error, "description": "no such run; ids that are not minima of the run; B not reachable from A"},
+    409: {"model": Error, "description": "A and B overlap, states without harmonic data (fill them in with "
+                                         "`hydra-db db harmonic`), or rates beyond double precision at this T"}})
 
-IdList = Annotated[str, Query(min_length=1, max_length=2000, pattern=r"^[0-9 ,]+$",
+# Comma-separated integers, exactly: a request the schema admits is one the service parses.
+ID_LIST = r"^[0-9]{1,18}( *, *[0-9]{1,18}){0,199}$"
+IdList = Annotated[str, Query(max_length=4000, pattern=ID_LIST,
                               description="minimum ids, comma-separated (the number in the export's node id m<ID>)")]
 
 
@@ -77,16 +85,25 @@ class KineticsCache:
         return value
 
 
-def _query_error(exc: HydraInputError):
+def _http_error(exc: HydraInputError) -> HTTPException:
+    """The CLI's message with its flags named as query parameters: 404 / 409 for what the stored network
+    cannot answer (network.NotInNetwork / NetworkConflict), 422 for a bad parameter."""
     text = str(exc)
-    name = next((n for n in ("temperature", "from", "to", "model") if text.startswith(f"--{n}")), "kinetics")
-    return bad_param("query", name, text.replace(f"--{name}", name, 1) if name != "kinetics" else text)
+    for name in ("temperature", "from", "to", "model"):
+        text = text.replace(f"--{name}", name)
+    if isinstance(exc, NotInNetwork):
+        return HTTPException(status_code=404, detail=text)
+    if isinstance(exc, NetworkConflict):
+        return HTTPException(status_code=409, detail=text)
+    name = next((n for n in ("temperature", "from", "to", "model") if text.startswith(n)), "kinetics")
+    return bad_param("query", name, text)
 
 
 @router.get("/runs/{run}/kinetics", response_model=KineticsOut)
 def get_kinetics(request: Request, read: ReadDep, run: RunId,
-                 temperature: Annotated[float, Query(description="temperature in units of epsilon (k_B = 1), > 0")],
-                 source: Annotated[str, Query(alias="from", min_length=1, max_length=2000, pattern=r"^[0-9 ,]+$",
+                 temperature: Annotated[float, Query(gt=0, allow_inf_nan=False,
+                                                     description="temperature in units of epsilon (k_B = 1), > 0")],
+                 source: Annotated[str, Query(alias="from", max_length=4000, pattern=ID_LIST,
                                               description="start minima: ids, comma-separated")],
                  to: IdList,
                  model: Annotated[Literal["htst", "overdamped"], Query(description="rate model")] = "htst") -> dict:
@@ -96,7 +113,7 @@ def get_kinetics(request: Request, read: ReadDep, run: RunId,
     try:
         a, b = parse_ids(source, "--from"), parse_ids(to, "--to")
     except HydraInputError as exc:
-        raise _query_error(exc) from None
+        raise _http_error(exc) from None
     run_id, version = read(lambda s: (load_run(s, run).id, network_version(s, run)))
     cache: KineticsCache = request.app.state.kinetics
 
@@ -105,7 +122,7 @@ def get_kinetics(request: Request, read: ReadDep, run: RunId,
         try:
             out = compute_kinetics(minima, saddles, temperature=temperature, source=a, sink=b, model=model, run_id=run_id)
         except HydraInputError as exc:
-            raise _query_error(exc) from None
+            raise _http_error(exc) from None
         return {**out, "network_version": list(version)}
 
     return cache.get_or_compute((run_id, float(temperature), tuple(a), tuple(b), model, version), compute)

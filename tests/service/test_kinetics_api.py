@@ -31,27 +31,25 @@ def test_kinetics_route_gives_the_cli_numbers(client, runs, store_db, db_url, ca
     assert version[0] == cli["n_minima_stored"]
 
 
-@pytest.mark.parametrize("params, name, text", [
-    ({"temperature": 0}, "temperature", "temperature must be a finite number > 0"),
-    ({"temperature": -2}, "temperature", "temperature must be a finite number > 0"),
-    ({"from": ","}, "from", "from needs at least one minimum id"),
-    ({"to": "999999"}, "to", "999999 is not a minimum of this run"),
+@pytest.mark.parametrize("params, name", [
+    ({"temperature": 0}, "temperature"), ({"temperature": -2}, "temperature"), ({"temperature": "nan"}, "temperature"),
+    ({"from": ","}, "from"), ({"to": "1,x"}, "to"), ({"model": "fast"}, "model"),
 ])
-def test_bad_kinetics_requests_are_422_naming_the_parameter(client, runs, store_db, params, name, text):
+def test_malformed_kinetics_requests_are_422_naming_the_parameter(client, runs, store_db, params, name):
+    """Refused by the schema itself (so a request the schema admits is one the service parses)."""
     rid = runs["paper2d"]
     a, b = _ends(store_db, rid)
-    query = {"temperature": 0.5, "from": str(a), "to": str(b), **params}
-    r = client.get(f"/runs/{rid}/kinetics", params=query)
-    assert r.status_code == 422
-    detail = r.json()["detail"][0]
-    assert detail["loc"] == ["query", name] and text in detail["msg"]
+    r = client.get(f"/runs/{rid}/kinetics", params={"temperature": 0.5, "from": str(a), "to": str(b), **params})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", name]
 
 
-def test_overlapping_sets_and_unknown_run(client, runs, store_db):
+def test_what_the_network_cannot_answer_is_404_or_409_with_the_cli_message(client, runs, store_db):
     rid = runs["paper2d"]
-    a, _ = _ends(store_db, rid)
-    r = client.get(f"/runs/{rid}/kinetics", params={"temperature": 1, "from": str(a), "to": str(a)})
-    assert r.status_code == 422 and "overlap" in r.json()["detail"][0]["msg"]
+    a, b = _ends(store_db, rid)
+    r = client.get(f"/runs/{rid}/kinetics", params={"temperature": 0.5, "from": str(a), "to": "999999"})
+    assert r.status_code == 404 and r.json()["detail"].startswith("to: 999999 is not a minimum of this run")
+    r = client.get(f"/runs/{rid}/kinetics", params={"temperature": 1, "from": f"{a}, {b}", "to": str(a)})
+    assert r.status_code == 409 and "overlap" in r.json()["detail"]
     assert client.get("/runs/9999/kinetics", params={"temperature": 1, "from": "1", "to": "2"}).status_code == 404
 
 
