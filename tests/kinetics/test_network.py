@@ -108,3 +108,11 @@ def test_kmc_is_seeded_and_bounded():
     assert first == again and run_kmc(net, 50, seed=4).mfpt != first.mfpt
     short = run_kmc(net, 50, seed=3, max_hops=20)  # the budget runs out: reported, not hidden
     assert short.completed < 50
+
+
+def test_a_saddle_with_other_zero_modes_than_its_minimum_is_flagged():
+    """A rattler caged in the saddle but not in a minimum: the rate mixes dimensions and says so."""
+    minima = [MinimumData(1, 0.0, 1.0, 2), MinimumData(2, 0.1, 1.0, 2), MinimumData(3, 0.2, 1.0, 2)]
+    saddles = [SaddleData(7, 0.5, 0.5, -1.0, 4, (1, 2)), SaddleData(8, 0.6, 0.5, -1.0, 2, (2, 3))]
+    out = compute_kinetics(minima, saddles, temperature=0.1, source=[1], sink=[3])
+    assert out["dimension_mismatch"] == [7]
