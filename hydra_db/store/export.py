@@ -38,7 +38,7 @@ PAGE = 500  # rows per read transaction of a file export
 KNOWN_TYPES: dict[tuple[str, str], type] = {
     **{("node", k): int for k in ("db_id", "n_particles", "dim", "n_rattlers", "n_negative", "n_zero", "depth",
                                    "found_by_saddle_id", "found_from_minimum_id", "descent_minimum_id")},
-    **{("node", k): float for k in ("energy", "grad_max")},
+    **{("node", k): float for k in ("energy", "grad_max", "ln_prod_eig", "unstable_eig")},
     **{("node", k): str for k in ("kind", "contact_hash", "eigenvalues", "coords", "explore_state", "descent_state")},
     ("edge", "db_id"): int, ("edge", "barrier"): float,
     **{("edge", k): str for k in ("path", "path_energies", "half")},
@@ -218,7 +218,8 @@ def _write_csv(db, run_id: int, path: str) -> tuple[list[str], dict[str, int]]:
     stem = path[:-4] if path.endswith(".csv") else path
     nodes_path, edges_path = f"{stem}_nodes.csv", f"{stem}_edges.csv"
     counts = {"nodes": 0, "edges": 0}
-    node_cols = ["id", "kind", "energy", "n_negative", "n_zero", "grad_max", "depth", "n_rattlers", "coords"]
+    node_cols = ["id", "kind", "energy", "n_negative", "n_zero", "grad_max", "depth", "n_rattlers", "coords",
+                 "ln_prod_eig", "unstable_eig"]
     edge_cols = ["source", "target", "barrier", "half", "path_energies", "path"]
     with open(nodes_path, "w", newline="") as fn, open(edges_path, "w", newline="") as fe:
         wn, we = csv.writer(fn), csv.writer(fe)
@@ -227,13 +228,19 @@ def _write_csv(db, run_id: int, path: str) -> tuple[list[str], dict[str, int]]:
         for what, a in store_read.iter_graph(db, run_id, page=PAGE):
             if what == "node":
                 wn.writerow([a.get("id"), a.get("kind"), repr(a.get("energy")), a.get("n_negative"), a.get("n_zero"),
-                             a.get("grad_max"), a.get("depth", ""), a.get("n_rattlers"), json.dumps(a.get("coords"))])
+                             a.get("grad_max"), a.get("depth", ""), a.get("n_rattlers"), json.dumps(a.get("coords")),
+                             _csv_float(a.get("ln_prod_eig")), _csv_float(a.get("unstable_eig"))])
                 counts["nodes"] += 1
             else:
                 we.writerow([a["source"], a["target"], repr(a["barrier"]), a["half"], json.dumps(a["path_energies"]),
                              json.dumps(a["path"])])
                 counts["edges"] += 1
     return [nodes_path, edges_path], counts
+
+
+def _csv_float(value) -> str:
+    """A float column of the CSV export: repr (exact round trip), empty when not computed."""
+    return "" if value is None else repr(value)
 
 
 def export_graph(db, run_id: int, fmt: str, path: str) -> dict[str, Any]:

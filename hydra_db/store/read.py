@@ -38,14 +38,14 @@ def _state_dict(row, kind: str, with_coords: bool) -> dict[str, Any]:
     d = {
         "id": row.id, "kind": kind, "energy": row.energy, "n_particles": row.n_particles, "dim": row.dim,
         "contact_hash": row.contact_hash, "n_rattlers": row.n_rattlers, "n_negative": row.n_negative,
-        "n_zero": row.n_zero, "grad_max": row.grad_max,
+        "n_zero": row.n_zero, "grad_max": row.grad_max, "ln_prod_eig": row.ln_prod_eig,
         "eigenvalues": None if row.eigenvalues is None else from_bytes(row.eigenvalues).tolist(),
     }
     if kind == "minimum":
         d.update(depth=row.depth, explore_state=row.explore_state, found_by_saddle_id=row.found_by_saddle_id)
     else:
         d.update(found_from_minimum_id=row.found_from_minimum_id, descent_state=row.descent_state,
-                 descent_minimum_id=row.descent_minimum_id)
+                 descent_minimum_id=row.descent_minimum_id, unstable_eig=row.unstable_eig)
     if with_coords:
         d["coords"] = from_bytes(row.coords, (row.n_particles, row.dim)).tolist()
     return d
