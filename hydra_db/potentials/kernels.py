@@ -164,169 +164,331 @@ def half_shell_offsets(dim: int) -> np.ndarray:
     return np.array(positive, dtype=np.int64)
 
 
-@numba.njit(cache=True)
-def _cell_coords(x, i, dim, box, n_cells, periodic, cell):
-    """Integer cell coordinates of particle i (wrapped for periodic, clamped for walls)."""
-    for a in range(dim):
-        q = x[i * dim + a]
-        if periodic:
-            q = q - box[a] * math.floor(q / box[a])
-        c = int(q / box[a] * n_cells[a])
-        if c < 0:
-            c = 0
-        elif c >= n_cells[a]:
-            c = n_cells[a] - 1
-        cell[a] = c
+def row_major_strides(n_cells: np.ndarray) -> np.ndarray:
+    """Flat cell index = sum(cell[a] * strides[a]) over the grid ``n_cells`` (last axis fastest)."""
+    n_cells = np.asarray(n_cells, dtype=np.int64)
+    return np.array([int(np.prod(n_cells[a + 1:])) for a in range(n_cells.size)], dtype=np.int64)
+
+
+def neighbour_cell_table(n_cells: np.ndarray, periodic: bool) -> np.ndarray:
+    """(cells, 3**dim // 2) flat indices of each cell's half-shell neighbours (half_shell_offsets), -1 where a
+    neighbour lies outside a walled box. Built once per potential, so the pair loops never convert between flat
+    and integer cell coordinates. A single cell has no neighbours (shape (1, 0)): the search is all pairs."""
+    n_cells = np.asarray(n_cells, dtype=np.int64)
+    dim = n_cells.size
+    if int(np.prod(n_cells)) == 1:
+        return np.empty((1, 0), dtype=np.int64)
+    coords = np.array(np.unravel_index(np.arange(int(np.prod(n_cells))), tuple(n_cells))).T  # row-major
+    shifted = coords[:, None, :] + half_shell_offsets(dim)[None, :, :]
+    outside = np.any((shifted < 0) | (shifted >= n_cells), axis=2)
+    flat = np.ravel_multi_index(tuple(shifted[..., a] for a in range(dim)), tuple(n_cells), mode="wrap")
+    if not periodic:
+        flat[outside] = -1
+    return np.ascontiguousarray(flat, dtype=np.int64)
 
 
 @numba.njit(cache=True)
-def _build_cells(x, dim, box, n_cells, strides, periodic, head, nxt, cell):
-    head[:] = -1
-    for i in range(nxt.shape[0]):
-        _cell_coords(x, i, dim, box, n_cells, periodic, cell)
+def _bin_into_cells(w, dim, box, n_cells, strides, cell_of, start, order):
+    """Counting sort of the particles by cell: afterwards cell c holds particles order[start[c]:start[c+1]], in
+    ascending index. ``w``: positions wrapped into the box (periodic) or as they are (walls: centres beyond a
+    wall go to the edge cell, which keeps every contact within adjacent cells)."""
+    n = cell_of.shape[0]
+    total = start.shape[0] - 1
+    start[:] = 0
+    for i in range(n):
         flat = 0
         for a in range(dim):
-            flat += cell[a] * strides[a]
-        nxt[i] = head[flat]
-        head[flat] = i
+            c = int(w[i * dim + a] / box[a] * n_cells[a])
+            if c < 0:
+                c = 0
+            elif c >= n_cells[a]:
+                c = n_cells[a] - 1
+            flat += c * strides[a]
+        cell_of[i] = flat
+        start[flat + 1] += 1
+    for c in range(total):
+        start[c + 1] += start[c]
+    # place each particle at its cell's cursor; the cursors end at the next cell's start, so shift them back
+    for i in range(n):
+        p = start[cell_of[i]]
+        order[p] = i
+        start[cell_of[i]] = p + 1
+    for c in range(total, 0, -1):
+        start[c] = start[c - 1]
+    start[0] = 0
 
 
 @numba.njit(cache=True)
-def _cell_workspace(n, dim, n_cells):
-    """Row-major strides, cell count, and the linked-list arrays (head per cell, next per particle), plus two cell
-    coordinate vectors. Kernels hold one per potential (kernel_scratch); contact searches make their own."""
-    strides = np.empty(dim, dtype=np.int64)
-    total = 1
-    for a in range(dim - 1, -1, -1):
-        strides[a] = total
-        total *= n_cells[a]
-    return (strides, total, np.empty(total, dtype=np.int64), np.empty(n, dtype=np.int64),
-            np.empty(dim, dtype=np.int64), np.empty(dim, dtype=np.int64))
-
-
-@numba.njit(cache=True)
-def _unflatten(flat, strides, c):
-    for a in range(strides.shape[0]):
-        c[a] = flat // strides[a]
-        flat -= c[a] * strides[a]
-
-
-@numba.njit(cache=True)
-def _neighbour_cell(c, off, dim, n_cells, strides, periodic):
-    """Flat index of cell c + off, or -1 when it lies outside a walled box."""
-    flat = 0
-    for a in range(dim):
-        q = c[a] + off[a]
-        if q < 0 or q >= n_cells[a]:
-            if not periodic:
-                return -1
-            q = q % n_cells[a]
-        flat += q * strides[a]
-    return flat
-
-
-@numba.njit(cache=True)
-def _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets,
-                           scratch):
-    """Fill E and G with a linked-cell list rebuilt for each image. Cell side >= max sigma."""
-    if box.shape[0] == 2:
-        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, 2, scratch)
-    else:
-        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, 3, scratch)
-
-
-@numba.njit(cache=True, inline="always")
-def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets, dim, scratch):
-    three = dim == 3
-    Lx, Ly = box[0], box[1]
-    Lz = box[2] if three else 1.0
-    hx, hy, hz = 0.5 * Lx, 0.5 * Ly, 0.5 * Lz
-    w, strides, total, head, nxt, cell, c = scratch
-    for k in range(X.shape[0]):
-        g = G[k]
-        g[:] = 0.0
-        e = 0.0
-        _wrap_into(X[k], w, box, periodic)
-        _build_cells(w, dim, box, n_cells, strides, periodic, head, nxt, cell)
-        for flat in range(total):
-            if head[flat] < 0:
-                continue
-            _unflatten(flat, strides, c)
-            # o = -1: pairs inside this cell; o >= 0: pairs with one cell of the half shell
-            for o in range(-1, offsets.shape[0]):
-                other = flat if o < 0 else _neighbour_cell(c, offsets[o], dim, n_cells, strides, periodic)
-                if other < 0:
-                    continue
-                i = head[flat]
-                while i >= 0:
-                    xi, yi = w[i * dim], w[i * dim + 1]
-                    zi = w[i * dim + 2] if three else 0.0
-                    Ri = radii[i]
-                    j = nxt[i] if o < 0 else head[other]
-                    while j >= 0:
-                        dx = _near_image(xi - w[j * dim], Lx, hx, periodic)
-                        dy = _near_image(yi - w[j * dim + 1], Ly, hy, periodic)
-                        dz = _near_image(zi - w[j * dim + 2], Lz, hz, periodic) if three else 0.0
-                        sigma = Ri + radii[j]
-                        r2 = dx * dx + dy * dy + dz * dz
-                        if r2 < sigma * sigma:
-                            pe, cf = _pair_law(r2, sigma, alpha, epsilon)
-                            e += pe
-                            g[i * dim] += cf * dx
-                            g[i * dim + 1] += cf * dy
-                            g[j * dim] -= cf * dx
-                            g[j * dim + 1] -= cf * dy
-                            if three:
-                                g[i * dim + 2] += cf * dz
-                                g[j * dim + 2] -= cf * dz
-                        j = nxt[j]
-                    i = nxt[i]
-        E[k] = _finish(X[k], g, radii, box, walls, alpha, epsilon, free_mask, e)
-
-
-@numba.njit(cache=True)
-def _contacts_cells(x, radii, box, periodic, n_cells, offsets):
-    """(k, 2) contact pairs (i < j, r < sigma), unsorted, through a cell list. One cell (n_cells all 1) and
-    no offsets is the all-pairs search; contacts are not a hot path, so one routine serves both."""
-    n = radii.shape[0]
+def _pairs_within(x, w, radii, box, periodic, n_cells, strides, table, extra, cell_of, start, order, out_i, out_j):
+    """Pairs i < j with r_ij < sigma_ij + extra (minimum image, distances from ``x``; ``w`` is x wrapped, for the
+    binning), found through the cell grid, written unsorted to out_i / out_j. Returns their count, or -1 when
+    more than out_i.shape[0] were found. Cell side >= max sigma + extra."""
     dim = box.shape[0]
-    inv_box = 1.0 / box
-    strides, total, head, nxt, cell, c = _cell_workspace(n, dim, n_cells)
-    _build_cells(x, dim, box, n_cells, strides, periodic, head, nxt, cell)
-    cap = 4 * n + 16
-    pairs = np.empty((cap, 2), dtype=np.int64)
+    _bin_into_cells(w, dim, box, n_cells, strides, cell_of, start, order)
+    cap = out_i.shape[0]
     count = 0
-    for flat in range(total):
-        if head[flat] < 0:
+    for c in range(table.shape[0]):
+        s0 = start[c]
+        s1 = start[c + 1]
+        if s0 == s1:
             continue
-        _unflatten(flat, strides, c)
-        for o in range(-1, offsets.shape[0]):
-            other = flat if o < 0 else _neighbour_cell(c, offsets[o], dim, n_cells, strides, periodic)
+        # o = -1: pairs inside this cell; o >= 0: pairs with one cell of the half shell
+        for o in range(-1, table.shape[1]):
+            other = c if o < 0 else table[c, o]
             if other < 0:
                 continue
-            i = head[flat]
-            while i >= 0:
-                j = nxt[i] if o < 0 else head[other]
-                while j >= 0:
-                    sigma = radii[i] + radii[j]
+            for p in range(s0, s1):
+                i = order[p]
+                for q in range(p + 1 if o < 0 else start[other], start[other + 1]):
+                    j = order[q]
+                    reach = radii[i] + radii[j] + extra
                     r2 = 0.0
                     for a in range(dim):
                         d = x[i * dim + a] - x[j * dim + a]
                         if periodic:
-                            d = _min_image(d, box[a], inv_box[a])
+                            d = _min_image(d, box[a], 1.0 / box[a])
                         r2 += d * d
-                    if r2 < sigma * sigma:
+                    if r2 < reach * reach:
                         if count == cap:
-                            grown = np.empty((2 * cap, 2), dtype=np.int64)
-                            grown[:cap] = pairs
-                            pairs = grown
-                            cap *= 2
-                        pairs[count, 0] = min(i, j)
-                        pairs[count, 1] = max(i, j)
+                            return -1
+                        out_i[count] = min(i, j)
+                        out_j[count] = max(i, j)
                         count += 1
-                    j = nxt[j]
-                i = nxt[i]
-    return pairs[:count].copy()
+    return count
+
+
+@numba.njit(cache=True, inline="always")
+def _cells_row(w, g, radii, box, periodic, alpha, epsilon, n_cells, strides, table, cells, dim):
+    """Pair energy of one wrapped image ``w``; its pair gradient into ``g`` (zeroed here). The particles are
+    binned by a counting sort and copied in cell order (ws, rs, gs), so the pair loop streams contiguous memory;
+    the gradient is scattered back to particle order at the end."""
+    cell_of, start, order, ws, rs, gs = cells
+    three = dim == 3
+    Lx, Ly = box[0], box[1]
+    Lz = box[2] if three else 1.0
+    hx, hy, hz = 0.5 * Lx, 0.5 * Ly, 0.5 * Lz
+    _bin_into_cells(w, dim, box, n_cells, strides, cell_of, start, order)
+    n = order.shape[0]
+    for p in range(n):
+        i = order[p]
+        rs[p] = radii[i]
+        for a in range(dim):
+            ws[p * dim + a] = w[i * dim + a]
+    gs[:] = 0.0
+    e = 0.0
+    for c in range(table.shape[0]):
+        s0 = start[c]
+        s1 = start[c + 1]
+        if s0 == s1:
+            continue
+        for o in range(-1, table.shape[1]):
+            other = c if o < 0 else table[c, o]
+            if other < 0:
+                continue
+            t1 = start[other + 1]
+            for p in range(s0, s1):
+                xi, yi = ws[p * dim], ws[p * dim + 1]
+                zi = ws[p * dim + 2] if three else 0.0
+                Ri = rs[p]
+                gxi = 0.0
+                gyi = 0.0
+                gzi = 0.0
+                for q in range(p + 1 if o < 0 else start[other], t1):
+                    dx = _near_image(xi - ws[q * dim], Lx, hx, periodic)
+                    dy = _near_image(yi - ws[q * dim + 1], Ly, hy, periodic)
+                    dz = _near_image(zi - ws[q * dim + 2], Lz, hz, periodic) if three else 0.0
+                    sigma = Ri + rs[q]
+                    r2 = dx * dx + dy * dy + dz * dz
+                    if r2 < sigma * sigma:
+                        pe, cf = _pair_law(r2, sigma, alpha, epsilon)
+                        e += pe
+                        gxi += cf * dx
+                        gyi += cf * dy
+                        gs[q * dim] -= cf * dx
+                        gs[q * dim + 1] -= cf * dy
+                        if three:
+                            gzi += cf * dz
+                            gs[q * dim + 2] -= cf * dz
+                gs[p * dim] += gxi
+                gs[p * dim + 1] += gyi
+                if three:
+                    gs[p * dim + 2] += gzi
+    for p in range(n):
+        i = order[p]
+        for a in range(dim):
+            g[i * dim + a] = gs[p * dim + a]
+    return e
+
+
+@numba.njit(cache=True)
+def _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table,
+                           w, cells):
+    """Fill E and G through a cell list rebuilt for each image. Cell side >= max sigma."""
+    if box.shape[0] == 2:
+        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table, w,
+                    cells, 2)
+    else:
+        _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table, w,
+                    cells, 3)
+
+
+@numba.njit(cache=True, inline="always")
+def _cells_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table, w, cells,
+                dim):
+    for k in range(X.shape[0]):
+        _wrap_into(X[k], w, box, periodic)
+        e = _cells_row(w, G[k], radii, box, periodic, alpha, epsilon, n_cells, strides, table, cells, dim)
+        E[k] = _finish(X[k], G[k], radii, box, walls, alpha, epsilon, free_mask, e)
+
+
+@numba.njit(cache=True)
+def _contacts_cells(x, radii, box, periodic, n_cells, strides, table):
+    """(k, 2) contact pairs (i < j, r < sigma), unsorted, through the cell grid (one cell: all pairs). Not a hot
+    path: allocates its own work arrays."""
+    n = radii.shape[0]
+    w = np.empty(x.shape[0])
+    _wrap_into(x, w, box, periodic)
+    cell_of = np.empty(n, dtype=np.int64)
+    start = np.empty(table.shape[0] + 1, dtype=np.int64)
+    order = np.empty(n, dtype=np.int64)
+    cap = 4 * n + 16
+    count = -1
+    while count < 0:  # bounded: once cap >= n(n-1)/2 every pair fits
+        cap = min(cap, n * (n - 1) // 2 + 1)
+        pairs_i = np.empty(cap, dtype=np.int64)
+        pairs_j = np.empty(cap, dtype=np.int64)
+        count = _pairs_within(x, w, radii, box, periodic, n_cells, strides, table, 0.0, cell_of, start, order,
+                              pairs_i, pairs_j)
+        cap *= 2
+    pairs = np.empty((count, 2), dtype=np.int64)
+    pairs[:, 0] = pairs_i[:count]
+    pairs[:, 1] = pairs_j[:count]
+    return pairs
+
+
+# -- Verlet lists -------------------------------------------------------------------------------------------
+# One list per row of the kernel's X (slot = row % slots), kept between calls: the rows of a string move little
+# between calls (RKL stages, steps). A row's list holds every pair with r < sigma_ij + skin at its reference
+# positions; while no particle has moved more than skin/2 from them (minimum image) no pair outside the list can
+# be in contact, so the list is reused; otherwise it is rebuilt through the cell grid (cell side >= max sigma +
+# skin). Each list is stored by first index (CSR, i < j, j ascending), so the pair loop visits the contacts in
+# exactly the order of the all-pairs loop: the result is the all-pairs result bit for bit, whatever the history
+# of the list (a row's energy never depends on which calls came before).
+# Shared state: the lists live in the potential's scratch, so two kernels of one potential must not run at once
+# (the engine runs one kernel per potential at a time; a process pool gives each process its own potential).
+
+
+@numba.njit(cache=True)
+def _within_skin(w, ref, box, periodic, half_skin, dim):
+    """True if no particle of the wrapped image w is farther than half_skin from ref (minimum image)."""
+    limit2 = half_skin * half_skin
+    for i in range(w.shape[0] // dim):
+        d2 = 0.0
+        for a in range(dim):
+            d = _near_image(w[i * dim + a] - ref[i * dim + a], box[a], 0.5 * box[a], periodic)
+            d2 += d * d
+        if d2 > limit2:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _build_verlet_row(w, radii, box, periodic, n_cells, strides, table, skin, cells, verlet, slot):
+    """Rebuild slot's list from the wrapped image w. False (slot left invalid) if the pairs overflow its capacity."""
+    cell_of, start, order = cells[0], cells[1], cells[2]
+    ref, nb_start, nb_j, valid, pair_i, pair_j, stats = verlet
+    valid[slot] = 0
+    stats[0] += 1
+    count = _pairs_within(w, w, radii, box, periodic, n_cells, strides, table, skin, cell_of, start, order, pair_i,
+                          pair_j)
+    if count < 0:
+        stats[2] += 1
+        return False
+    ns = nb_start[slot]
+    nb = nb_j[slot]
+    ns[:] = 0
+    for p in range(count):
+        ns[pair_i[p] + 1] += 1
+    for i in range(ns.shape[0] - 1):
+        ns[i + 1] += ns[i]
+    for p in range(count):  # cursors, shifted back below (as in _bin_into_cells)
+        i = pair_i[p]
+        nb[ns[i]] = pair_j[p]
+        ns[i] += 1
+    for i in range(ns.shape[0] - 1, 0, -1):
+        ns[i] = ns[i - 1]
+    ns[0] = 0
+    for i in range(ns.shape[0] - 1):  # insertion sort of each (short) row: j ascending
+        for p in range(ns[i] + 1, ns[i + 1]):
+            v = nb[p]
+            q = p - 1
+            while q >= ns[i] and nb[q] > v:
+                nb[q + 1] = nb[q]
+                q -= 1
+            nb[q + 1] = v
+    ref[slot, :] = w
+    valid[slot] = 1
+    return True
+
+
+@numba.njit(cache=True)
+def _energy_gradient_verlet(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table,
+                            skin, w, cells, verlet):
+    if box.shape[0] == 2:
+        _verlet_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table, skin,
+                     w, cells, verlet, 2)
+    else:
+        _verlet_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table, skin,
+                     w, cells, verlet, 3)
+
+
+@numba.njit(cache=True, inline="always")
+def _verlet_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides, table, skin, w,
+                 cells, verlet, dim):
+    n = radii.shape[0]
+    three = dim == 3
+    Lx, Ly = box[0], box[1]
+    Lz = box[2] if three else 1.0
+    hx, hy, hz = 0.5 * Lx, 0.5 * Ly, 0.5 * Lz
+    ref, nb_start, nb_j, valid, stats = verlet[0], verlet[1], verlet[2], verlet[3], verlet[6]
+    slots = valid.shape[0]
+    for k in range(X.shape[0]):
+        g = G[k]
+        slot = k % slots
+        _wrap_into(X[k], w, box, periodic)
+        stats[1] += 1
+        if not (valid[slot] and _within_skin(w, ref[slot], box, periodic, 0.5 * skin, dim)):
+            if not _build_verlet_row(w, radii, box, periodic, n_cells, strides, table, skin, cells, verlet, slot):
+                # more pairs than the list holds (a far too dense configuration): this row through the cells
+                e = _cells_row(w, g, radii, box, periodic, alpha, epsilon, n_cells, strides, table, cells, dim)
+                E[k] = _finish(X[k], g, radii, box, walls, alpha, epsilon, free_mask, e)
+                continue
+        ns = nb_start[slot]
+        nb = nb_j[slot]
+        g[:] = 0.0
+        e = 0.0
+        for i in range(n):
+            xi, yi = w[i * dim], w[i * dim + 1]
+            zi = w[i * dim + 2] if three else 0.0
+            Ri = radii[i]
+            for p in range(ns[i], ns[i + 1]):
+                j = nb[p]
+                dx = _near_image(xi - w[j * dim], Lx, hx, periodic)
+                dy = _near_image(yi - w[j * dim + 1], Ly, hy, periodic)
+                dz = _near_image(zi - w[j * dim + 2], Lz, hz, periodic) if three else 0.0
+                sigma = Ri + radii[j]
+                r2 = dx * dx + dy * dy + dz * dz
+                if r2 < sigma * sigma:
+                    pe, c = _pair_law(r2, sigma, alpha, epsilon)
+                    e += pe
+                    g[i * dim] += c * dx
+                    g[i * dim + 1] += c * dy
+                    g[j * dim] -= c * dx
+                    g[j * dim + 1] -= c * dy
+                    if three:
+                        g[i * dim + 2] += c * dz
+                        g[j * dim + 2] -= c * dz
+        E[k] = _finish(X[k], g, radii, box, walls, alpha, epsilon, free_mask, e)
 
 
 @numba.njit(cache=True)
@@ -389,23 +551,40 @@ def _rattlers(n, dim, pairs, wall_particles):
     return rattler
 
 
-def kernel_scratch(n: int, dim: int, n_cells: np.ndarray) -> tuple:
-    """Work arrays of one potential's kernel, allocated once so that no kernel call allocates: the wrapped
-    image (ndof), then the cell list's strides, cell count, head per cell, next per particle, and two cell
-    coordinate vectors. Kernels run with the GIL held, so one potential never runs two kernels at once."""
-    return (np.empty(n * dim),) + tuple(_cell_workspace(n, dim, np.asarray(n_cells, dtype=np.int64)))
+def cell_scratch(n: int, dim: int, cells: int) -> tuple:
+    """Work arrays of a cell search, allocated once per potential: cell of each particle, start of each cell
+    (cells + 1), particles in cell order, and the positions, radii and gradient in that order."""
+    return (np.empty(n, dtype=np.int64), np.empty(cells + 1, dtype=np.int64), np.empty(n, dtype=np.int64),
+            np.empty(n * dim), np.empty(n), np.empty(n * dim))
+
+
+def verlet_state(n: int, dim: int, slots: int, capacity: int) -> tuple:
+    """Persistent Verlet lists of ``slots`` rows: reference positions (slots, ndof), CSR starts (slots, n + 1) and
+    partners (slots, capacity), a valid flag per slot, two pair buffers for rebuilding (capacity,), and counters
+    [lists built, rows evaluated, rows that overflowed to the cell path]."""
+    return (np.zeros((slots, n * dim)), np.zeros((slots, n + 1), dtype=np.int64),
+            np.zeros((slots, capacity), dtype=np.int64), np.zeros(slots, dtype=np.int64),
+            np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.int64), np.zeros(3, dtype=np.int64))
+
+
+ALL_PAIRS, CELLS, VERLET = 0, 1, 2  # the kernel's neighbour method codes
 
 
 @numba.njit(cache=True)
 def soft_disks_kernel(X, E, G, args):
     """The protocol's ``numba_kernel`` entry point: ``args`` is the tuple built by SoftDisks.numba_kernel,
-    (radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets, scratch)."""
-    radii, box, periodic, walls, alpha, epsilon, free_mask, use_cells, n_cells, offsets, scratch = args
-    if use_cells:
-        _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, offsets,
-                               scratch)
+    (radii, box, periodic, walls, alpha, epsilon, free_mask, method, n_cells, strides, table, skin, w, cells,
+    verlet): method is ALL_PAIRS, CELLS or VERLET; w (ndof,) the wrapped image; cells (cell_scratch) and verlet
+    (verlet_state) the work arrays and lists. Allocates nothing."""
+    radii, box, periodic, walls, alpha, epsilon, free_mask, method, n_cells, strides, table, skin, w, cells, verlet = args
+    if method == VERLET:
+        _energy_gradient_verlet(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides,
+                                table, skin, w, cells, verlet)
+    elif method == CELLS:
+        _energy_gradient_cells(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, n_cells, strides,
+                               table, w, cells)
     else:
-        _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, scratch[0])
+        _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, w)
 
 
 @numba.njit(cache=True)

@@ -30,10 +30,15 @@ from .base import Potential
 BOUNDARIES = ("periodic", "walls")
 # The smallest contact exponent the engine supports (issue 10: the hand-off works from alpha = 1.5 to 3).
 MIN_ALPHA = 1.5
-NEIGHBOR_METHODS = ("auto", "all_pairs", "cells")
-# Above this many particles "auto" uses the cell list: measured in 2-D at phi = 0.9, cells win from n = 64
-# (4.4 vs 5.7 us per image) and by 5x at n = 192.
+NEIGHBOR_METHODS = ("auto", "all_pairs", "cells", "verlet")
+# Above this many particles "auto" uses Verlet lists, at or below it all pairs (benchmarks/bench_kernels.py).
 CELL_LIST_MIN_PARTICLES = 64
+# Verlet skin as a fraction of the largest contact distance 2*max(R): a list holds the pairs within sigma_ij + skin
+# and is rebuilt once a particle has moved skin/2 (benchmarks/bench_kernels.py).
+VERLET_SKIN_FRACTION = 0.2
+# Verlet lists kept per potential, one per row of a batch (a climbing string has n_images - 1 moving rows); rows
+# beyond share slots (row % slots) and then rebuild more often, with the same result.
+VERLET_SLOTS = 16
 
 
 def _finite_positive(value: Any, name: str) -> float:
@@ -72,8 +77,10 @@ class SoftDisks(Potential):
     epsilon : energy scale > 0.
     pinned : indices of particles held fixed. Default: [0] for periodic boxes (removes the dim zero modes of
         rigid translation), none for walled boxes. Pass [] for none.
-    neighbor : "auto" (all pairs up to 64 particles, else cells), "all_pairs", or "cells". A periodic box
-        with fewer than 3 cells per side always uses all pairs.
+    neighbor : "auto" (all pairs up to 64 particles, else Verlet lists), "all_pairs", "cells" (a cell list per
+        image and call) or "verlet" (Verlet lists kept between calls, rebuilt through a cell list). A periodic
+        box with fewer than 3 cells per side has a single cell: "cells" is then all pairs, and "verlet" rebuilds
+        its lists by all pairs.
     """
 
     kind = "soft_disks"
@@ -134,15 +141,24 @@ class SoftDisks(Potential):
         self.periodic = boundary == "periodic"
         self.pinned = tuple(pinned_list)
         self.neighbor = neighbor
-        # cell side >= largest sigma, so every contact lies in the same or an adjacent cell
-        self._n_cells = np.maximum(np.floor(box_arr / diameter).astype(np.int64), 1)
-        self._offsets = kernels.half_shell_offsets(dim)
-        self.uses_cells = self._choose_cells(neighbor)
+        self.method = self._choose_method(neighbor)
+        # every pair the search must find lies within the largest sigma (plus the skin for Verlet lists), so with
+        # cells at least that wide it is in the same or an adjacent cell
+        self._skin = VERLET_SKIN_FRACTION * diameter if self.method == "verlet" else 0.0
+        self._n_cells = self._cell_grid(diameter + self._skin)
+        self.uses_cells = bool(np.prod(self._n_cells) > 1)
+        if self.method == "cells" and not self.uses_cells:
+            self.method = "all_pairs"
+        self._strides = kernels.row_major_strides(self._n_cells)
+        self._cell_table = kernels.neighbour_cell_table(self._n_cells, self.periodic)
         self._free_pos = np.full(self.ndof, -1, dtype=np.int64)  # row of each DOF among the free DOF (-1: pinned)
         self._free_pos[self.free_index] = np.arange(self.nfree)
+        slots, capacity = (VERLET_SLOTS, self._verlet_capacity(diameter + self._skin)) if self.method == "verlet" else (1, 1)
+        method_code = {"all_pairs": kernels.ALL_PAIRS, "cells": kernels.CELLS, "verlet": kernels.VERLET}[self.method]
         self._kernel_args = (self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon,
-                             self.free_mask, self.uses_cells, self._n_cells, self._offsets,
-                             kernels.kernel_scratch(n, dim, self._n_cells if self.uses_cells else np.ones(dim, np.int64)))
+                             self.free_mask, method_code, self._n_cells, self._strides, self._cell_table, self._skin,
+                             np.empty(self.ndof), kernels.cell_scratch(n, dim, self._cell_table.shape[0]),
+                             kernels.verlet_state(n, dim, slots, capacity))
 
     # -- validation ----------------------------------------------------------------------------
     @staticmethod
@@ -172,14 +188,27 @@ class SoftDisks(Potential):
             out.append(int(p))
         return sorted(out)
 
-    def _choose_cells(self, neighbor: str) -> bool:
-        if neighbor == "all_pairs":
-            return False
-        # a periodic half-shell search visits a neighbour cell twice when a side has fewer than 3 cells
-        cells_possible = not (self.periodic and np.any(self._n_cells < 3)) and np.prod(self._n_cells) > 1
-        if neighbor == "cells":
-            return bool(cells_possible)
-        return bool(cells_possible and self.n_particles > CELL_LIST_MIN_PARTICLES)
+    def _choose_method(self, neighbor: str) -> str:
+        if neighbor == "auto":
+            return "verlet" if self.n_particles > CELL_LIST_MIN_PARTICLES else "all_pairs"
+        return neighbor
+
+    def _cell_grid(self, reach: float) -> np.ndarray:
+        """Cells per side, each side >= reach; a single cell when a periodic side would have fewer than 3 (the
+        half-shell search would visit a neighbour cell twice) or for all pairs."""
+        n_cells = np.maximum(np.floor(self.box / reach).astype(np.int64), 1)
+        if self.method == "all_pairs" or (self.periodic and np.any(n_cells < 3)):
+            return np.ones(self.dim, dtype=np.int64)
+        return n_cells
+
+    def _verlet_capacity(self, reach: float) -> int:
+        """Pairs one Verlet list can hold: twice the count expected at the system's number density within the
+        largest reach (a uniform packing), at least 8 per particle, at most all pairs. A denser configuration
+        overflows and is evaluated through the cell path instead (same energy, to rounding)."""
+        n = self.n_particles
+        ball = math.pi * reach**2 if self.dim == 2 else 4.0 / 3.0 * math.pi * reach**3
+        per_particle = max(8.0, n / float(np.prod(self.box)) * ball)  # twice the expected n*rho*ball/2
+        return int(min(n * (n - 1) // 2 + 1, math.ceil(n * per_particle)))
 
     # -- scales --------------------------------------------------------------------------------
     @property
@@ -209,11 +238,8 @@ class SoftDisks(Potential):
     def contact_pairs(self, x) -> np.ndarray:
         """(k, 2) int array of pairs i < j with r_ij < sigma_ij, sorted lexicographically."""
         x = self._flat(x)
-        if self.uses_cells:
-            pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, self._n_cells, self._offsets)
-        else:  # one cell, no neighbour cells: all pairs
-            pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, np.ones(self.dim, dtype=np.int64),
-                                            np.empty((0, self.dim), dtype=np.int64))
+        pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, self._n_cells, self._strides,
+                                        self._cell_table)
         if pairs.shape[0]:
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
         return pairs
@@ -296,7 +322,7 @@ class SoftDisks(Potential):
 
     def __repr__(self) -> str:
         return (f"SoftDisks(n={self.n_particles}, dim={self.dim}, box={self.box.tolist()}, boundary={self.boundary!r}, "
-                f"alpha={self.alpha}, epsilon={self.epsilon}, pinned={list(self.pinned)}, cells={self.uses_cells})")
+                f"alpha={self.alpha}, epsilon={self.epsilon}, pinned={list(self.pinned)}, neighbor={self.method!r})")
 
 
 def check_positions(potential: Potential, x) -> np.ndarray:
