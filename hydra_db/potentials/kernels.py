@@ -72,9 +72,12 @@ def _wrap_into(x, w, box, periodic):
     if not periodic:
         w[:] = x
         return
-    for q in range(x.shape[0]):
-        side = box[q % dim]
-        w[q] = x[q] - side * math.floor(x[q] / side)
+    for i in range(x.shape[0] // dim):
+        for a in range(dim):
+            q = x[i * dim + a]
+            side = box[a]
+            # most coordinates are inside already: skip the division and floor (a quarter of a Verlet call)
+            w[i * dim + a] = q if 0.0 <= q < side else q - side * math.floor(q / side)
 
 
 @numba.njit(cache=True)
@@ -95,6 +98,16 @@ def _wall_energy_gradient(x, g, radii, box, alpha, epsilon):
                     dphi = -alpha * epsilon * overlap ** (alpha - 1.0) / R
                     g[i * dim + a] += dphi if wall == 0 else -dphi
     return e_total
+
+
+@numba.njit(cache=True, inline="always")
+def _add_own(g, i, dim, gx, gy, gz):
+    """g[i] += particle i's own pair sums, kept in registers over its row of partners. The all-pairs and Verlet
+    loops share this order (pairs (i, j > i) lexicographic), so their results agree bit for bit."""
+    g[i * dim] += gx
+    g[i * dim + 1] += gy
+    if dim == 3:
+        g[i * dim + 2] += gz
 
 
 @numba.njit(cache=True)
@@ -137,6 +150,7 @@ def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_m
             xi, yi = w[i * dim], w[i * dim + 1]
             zi = w[i * dim + 2] if three else 0.0
             Ri = radii[i]
+            gxi, gyi, gzi = 0.0, 0.0, 0.0
             for j in range(i + 1, n):
                 dx = _near_image(xi - w[j * dim], Lx, hx, periodic)
                 dy = _near_image(yi - w[j * dim + 1], Ly, hy, periodic)
@@ -146,13 +160,14 @@ def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_m
                 if r2 < sigma * sigma:
                     pe, c = _pair_law(r2, sigma, alpha, epsilon)
                     e += pe
-                    g[i * dim] += c * dx
-                    g[i * dim + 1] += c * dy
+                    gxi += c * dx
+                    gyi += c * dy
                     g[j * dim] -= c * dx
                     g[j * dim + 1] -= c * dy
                     if three:
-                        g[i * dim + 2] += c * dz
+                        gzi += c * dz
                         g[j * dim + 2] -= c * dz
+            _add_own(g, i, dim, gxi, gyi, gzi)
         E[k] = _finish(X[k], g, radii, box, walls, alpha, epsilon, free_mask, e)
 
 
@@ -290,9 +305,7 @@ def _cells_row(w, g, radii, box, periodic, alpha, epsilon, n_cells, strides, tab
                 xi, yi = ws[p * dim], ws[p * dim + 1]
                 zi = ws[p * dim + 2] if three else 0.0
                 Ri = rs[p]
-                gxi = 0.0
-                gyi = 0.0
-                gzi = 0.0
+                gxi, gyi, gzi = 0.0, 0.0, 0.0
                 for q in range(p + 1 if o < 0 else start[other], t1):
                     dx = _near_image(xi - ws[q * dim], Lx, hx, periodic)
                     dy = _near_image(yi - ws[q * dim + 1], Ly, hy, periodic)
@@ -309,10 +322,7 @@ def _cells_row(w, g, radii, box, periodic, alpha, epsilon, n_cells, strides, tab
                         if three:
                             gzi += cf * dz
                             gs[q * dim + 2] -= cf * dz
-                gs[p * dim] += gxi
-                gs[p * dim + 1] += gyi
-                if three:
-                    gs[p * dim + 2] += gzi
+                _add_own(gs, p, dim, gxi, gyi, gzi)
     for p in range(n):
         i = order[p]
         for a in range(dim):
@@ -471,6 +481,7 @@ def _verlet_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask
             xi, yi = w[i * dim], w[i * dim + 1]
             zi = w[i * dim + 2] if three else 0.0
             Ri = radii[i]
+            gxi, gyi, gzi = 0.0, 0.0, 0.0
             for p in range(ns[i], ns[i + 1]):
                 j = nb[p]
                 dx = _near_image(xi - w[j * dim], Lx, hx, periodic)
@@ -481,13 +492,14 @@ def _verlet_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask
                 if r2 < sigma * sigma:
                     pe, c = _pair_law(r2, sigma, alpha, epsilon)
                     e += pe
-                    g[i * dim] += c * dx
-                    g[i * dim + 1] += c * dy
+                    gxi += c * dx
+                    gyi += c * dy
                     g[j * dim] -= c * dx
                     g[j * dim + 1] -= c * dy
                     if three:
-                        g[i * dim + 2] += c * dz
+                        gzi += c * dz
                         g[j * dim + 2] -= c * dz
+            _add_own(g, i, dim, gxi, gyi, gzi)
         E[k] = _finish(X[k], g, radii, box, walls, alpha, epsilon, free_mask, e)
 
 
@@ -562,8 +574,9 @@ def verlet_state(n: int, dim: int, slots: int, capacity: int) -> tuple:
     """Persistent Verlet lists of ``slots`` rows: reference positions (slots, ndof), CSR starts (slots, n + 1) and
     partners (slots, capacity), a valid flag per slot, two pair buffers for rebuilding (capacity,), and counters
     [lists built, rows evaluated, rows that overflowed to the cell path]."""
-    return (np.zeros((slots, n * dim)), np.zeros((slots, n + 1), dtype=np.int64),
-            np.zeros((slots, capacity), dtype=np.int64), np.zeros(slots, dtype=np.int64),
+    # int32 partners and starts: half the memory traffic of the pair loop (a row's list is streamed once per call)
+    return (np.zeros((slots, n * dim)), np.zeros((slots, n + 1), dtype=np.int32),
+            np.zeros((slots, capacity), dtype=np.int32), np.zeros(slots, dtype=np.int64),
             np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.int64), np.zeros(3, dtype=np.int64))
 
 
