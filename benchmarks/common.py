@@ -58,10 +58,11 @@ def time_call(fn: Callable[[], Any], repeats: int, warmup: int = 1, inner: int =
 
 
 def side_by_side(fns: dict[str, Callable[[], Any]], repeats: int, warmup: int = 1, inner: int = 1,
-                 reference: str | None = None) -> dict[str, Any]:
+                 reference: str | None = None, timer: Callable[[], float] = time.perf_counter) -> dict[str, Any]:
     """Time several callables interleaved (one round calls each once, ``repeats`` rounds) and give each one's
     timing spread plus, against ``reference`` (default: the first), the spread of the per-round ratios
-    ``t(other) / t(reference)``. Interleaving makes a noisy neighbour hit every method alike."""
+    ``t(other) / t(reference)``. Interleaving makes a noisy neighbour hit every method alike. ``timer``:
+    wall clock by default; ``time.thread_time`` counts only this thread's CPU time (a loaded machine)."""
     names = list(fns)
     reference = names[0] if reference is None else reference
     for _ in range(warmup):
@@ -70,10 +71,10 @@ def side_by_side(fns: dict[str, Callable[[], Any]], repeats: int, warmup: int = 
     times: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(repeats):
         for name in names:
-            t0 = time.perf_counter()
+            t0 = timer()
             for _ in range(inner):
                 fns[name]()
-            times[name].append((time.perf_counter() - t0) / inner)
+            times[name].append((timer() - t0) / inner)
     return {
         "times_s": {name: spread(t) for name, t in times.items()},
         "ratios_vs_" + reference: {name: ratio_spread(times[name], times[reference]) for name in names if name != reference},
