@@ -4,7 +4,7 @@ as it was before the Verlet lists, side by side; and the CPU time of whole fast 
     /work/venv/bin/python -m benchmarks.bench_kernels [--quick]
 
 For each case the same radii, box and configuration are evaluated by ``SoftDisks`` that differ only in
-``neighbor`` ("all_pairs", "cells", "verlet"), through their nopython kernels (``numba_kernel()``, as the
+``neighbor`` ("all_pairs", "cells", "verlet_lists"), through their nopython kernels (``numba_kernel()``, as the
 engine's compiled loops call them), batched as a string of ``m`` images (the engine's call pattern), timed
 interleaved (one call of each method per round, median and quartiles over the rounds) in CPU time of this thread,
 so a loaded machine slows every method alike and preemption is not counted. "before" is the kernel of
@@ -97,12 +97,13 @@ def kernel_case(n: int, repeats: int, images: int = IMAGES, seed: int = 0, dim: 
     """ns per image-gradient for every method at one case, and the largest differences from all pairs."""
     system = _system(dim, n)
     base = system.potential
-    pots = {m: _with(base, m) for m in ("all_pairs", "cells", "verlet")}
+    pots = {m: _with(base, neighbor) for m, neighbor in (("all_pairs", "all_pairs"), ("cells", "cells"),
+                                                          ("verlet", "verlet_lists"))}
     rng = np.random.default_rng(seed)
     # a string-like batch: the start plus small random displacements (0.1 small radius)
     X = system.start[None, :] + 0.1 * float(base.radii.min()) * rng.standard_normal((images, base.ndof))
     kernels = {m: p.numba_kernel() for m, p in pots.items()}
-    kernels["verlet_rebuild"] = _with(base, "verlet").numba_kernel()  # its own lists, invalidated before each call
+    kernels["verlet_rebuild"] = _with(base, "verlet_lists").numba_kernel()  # its own lists, invalidated before each call
     kernels["before"] = baseline_kernel(base)
     outs = {m: (np.empty(images), np.empty_like(X)) for m in METHODS}
 
@@ -218,7 +219,7 @@ for i in range(strings):
     out["strings"].append({"cpu_s": time.process_time() - t0, "status": str(r.status), "linked": bool(r.linked),
                            "energy": float(r.energy), "grad_calls": int(r.grad_calls), "steps": int(r.steps)})
 out["climb_cpu_s"] = sum(s["cpu_s"] for s in out["strings"])
-if getattr(pot, "method", None) == "verlet":
+if getattr(pot, "method", None) == "verlet_lists":
     out["verlet_counters_built_rows_overflowed"] = pot._kernel_args[-1][6].tolist()
 print(json.dumps(out))
 """

@@ -30,7 +30,7 @@ from .base import Potential
 BOUNDARIES = ("periodic", "walls")
 # The smallest contact exponent the engine supports (issue 10: the hand-off works from alpha = 1.5 to 3).
 MIN_ALPHA = 1.5
-NEIGHBOR_METHODS = ("auto", "all_pairs", "cells", "verlet")
+NEIGHBOR_METHODS = ("auto", "all_pairs", "cells", "verlet_lists")
 # Above this many particles "auto" uses Verlet lists, at or below it all pairs (benchmarks/bench_kernels.py).
 CELL_LIST_MIN_PARTICLES = 64
 # Verlet skin as a fraction of the largest contact distance 2*max(R): a list holds the pairs within sigma_ij + skin
@@ -78,9 +78,9 @@ class SoftDisks(Potential):
     pinned : indices of particles held fixed. Default: [0] for periodic boxes (removes the dim zero modes of
         rigid translation), none for walled boxes. Pass [] for none.
     neighbor : "auto" (all pairs up to 64 particles, else Verlet lists), "all_pairs", "cells" (a cell list per
-        image and call) or "verlet" (Verlet lists kept between calls, rebuilt through a cell list). A periodic
-        box with fewer than 3 cells per side has a single cell: "cells" is then all pairs, and "verlet" rebuilds
-        its lists by all pairs.
+        image and call) or "verlet_lists" (Verlet lists kept between calls, rebuilt through a cell list). A
+        periodic box with fewer than 3 cells per side has a single cell: "cells" is then all pairs, and
+        "verlet_lists" rebuilds its lists by all pairs.
     """
 
     kind = "soft_disks"
@@ -144,7 +144,7 @@ class SoftDisks(Potential):
         self.method = self._choose_method(neighbor)
         # every pair the search must find lies within the largest sigma (plus the skin for Verlet lists), so with
         # cells at least that wide it is in the same or an adjacent cell
-        self._skin = VERLET_SKIN_FRACTION * diameter if self.method == "verlet" else 0.0
+        self._skin = VERLET_SKIN_FRACTION * diameter if self.method == "verlet_lists" else 0.0
         self._n_cells = self._cell_grid(diameter + self._skin)
         self.uses_cells = bool(np.prod(self._n_cells) > 1)
         if self.method == "cells" and not self.uses_cells:
@@ -153,8 +153,8 @@ class SoftDisks(Potential):
         self._cell_table = kernels.neighbour_cell_table(self._n_cells, self.periodic)
         self._free_pos = np.full(self.ndof, -1, dtype=np.int64)  # row of each DOF among the free DOF (-1: pinned)
         self._free_pos[self.free_index] = np.arange(self.nfree)
-        slots, capacity = (VERLET_SLOTS, self._verlet_capacity(diameter + self._skin)) if self.method == "verlet" else (1, 1)
-        method_code = {"all_pairs": kernels.ALL_PAIRS, "cells": kernels.CELLS, "verlet": kernels.VERLET}[self.method]
+        slots, capacity = (VERLET_SLOTS, self._verlet_capacity(diameter + self._skin)) if self.method == "verlet_lists" else (1, 1)
+        method_code = {"all_pairs": kernels.ALL_PAIRS, "cells": kernels.CELLS, "verlet_lists": kernels.VERLET}[self.method]
         self._kernel_args = (self.radii, self.box, self.periodic, not self.periodic, self.alpha, self.epsilon,
                              self.free_mask, method_code, self._n_cells, self._strides, self._cell_table, self._skin,
                              np.empty(self.ndof), kernels.cell_scratch(n, dim, self._cell_table.shape[0]),
@@ -190,7 +190,7 @@ class SoftDisks(Potential):
 
     def _choose_method(self, neighbor: str) -> str:
         if neighbor == "auto":
-            return "verlet" if self.n_particles > CELL_LIST_MIN_PARTICLES else "all_pairs"
+            return "verlet_lists" if self.n_particles > CELL_LIST_MIN_PARTICLES else "all_pairs"
         return neighbor
 
     def _cell_grid(self, reach: float) -> np.ndarray:

@@ -69,8 +69,8 @@ def test_cells_and_verlet_agree_with_all_pairs_on_edges_and_shifted_images(case)
                         dim=case["dim"], seed=4)
     reference = _with(system.potential, "all_pairs")
     X = _edge_string(system, 6, np.random.default_rng(0))
-    cells, verlet = _with(system.potential, "cells"), _with(system.potential, "verlet")
-    assert verlet.method == "verlet"
+    cells, verlet = _with(system.potential, "cells"), _with(system.potential, "verlet_lists")
+    assert verlet.method == "verlet_lists"
     _assert_close_to(reference, cells, X)
     E0, G0 = reference.energy_gradient_batch(X)
     E, G = verlet.energy_gradient_batch(X)
@@ -86,7 +86,7 @@ def test_verlet_lists_reused_and_rebuilt_stay_equal_to_all_pairs(boundary, dim):
     system = get_system("disks", n=400 if dim == 2 else 300, phi=0.95 if dim == 2 else 0.7, boundary=boundary,
                         dim=dim, seed=2)
     reference = _with(system.potential, "all_pairs")
-    verlet = _with(system.potential, "verlet")
+    verlet = _with(system.potential, "verlet_lists")
     rng = np.random.default_rng(1)
     X = system.start + np.zeros((5, system.potential.ndof))
     step = 0.05 * verlet._skin
@@ -107,7 +107,7 @@ def test_periodic_string_crossing_the_box_edge_is_continuous():
     # equals all pairs at every image, through list reuse across the crossing
     system = get_system("disks", n=256, phi=0.9, seed=0)
     p = system.potential
-    verlet, reference = _with(p, "verlet"), _with(p, "all_pairs")
+    verlet, reference = _with(p, "verlet_lists"), _with(p, "all_pairs")
     x = system.start.copy()
     x[2] = p.box[0] - 0.1 * verlet._skin  # particle 1 just inside the right edge
     X = np.repeat(x[None], 8, axis=0)
@@ -120,7 +120,7 @@ def test_periodic_string_crossing_the_box_edge_is_continuous():
 
 def test_more_rows_than_slots_share_lists_with_the_same_result():
     system = get_system("disks", n=200, phi=0.9, seed=3)
-    verlet = _with(system.potential, "verlet")
+    verlet = _with(system.potential, "verlet_lists")
     m = VERLET_SLOTS + 5
     X = system.start + 0.01 * system.potential.radii.min() * np.random.default_rng(2).standard_normal((m, 400))
     E, G = verlet.energy_gradient_batch(X)
@@ -134,7 +134,7 @@ def test_a_configuration_too_dense_for_the_lists_falls_back_to_the_cell_path():
     # every particle squeezed into one corner of the box: far more pairs within reach than a list holds
     system = get_system("disks", n=300, phi=0.9, seed=5)
     p = system.potential
-    verlet, reference = _with(p, "verlet"), _with(p, "all_pairs")
+    verlet, reference = _with(p, "verlet_lists"), _with(p, "all_pairs")
     x = (system.start.reshape(300, 2) * 0.25).ravel()
     _assert_close_to(reference, verlet, x[None])
     assert _verlet_counters(verlet)[2] == 1
@@ -145,7 +145,7 @@ def test_large_packing_agrees_with_all_pairs():
     reference = _with(system.potential, "all_pairs")
     X = system.start + 0.05 * system.potential.radii.min() * np.random.default_rng(3).standard_normal((2, 8192))
     E0, G0 = reference.energy_gradient_batch(X)
-    assert system.potential.method == "verlet"  # the auto choice at this size
+    assert system.potential.method == "verlet_lists"  # the auto choice at this size
     E, G = system.potential.energy_gradient_batch(X)
     np.testing.assert_array_equal(E, E0)
     np.testing.assert_array_equal(G, G0)
@@ -172,5 +172,5 @@ def test_neighbour_cell_table_lists_each_adjacent_pair_of_cells_once(n_cells, pe
 
 
 def test_neighbour_methods_are_named_in_the_error():
-    with pytest.raises(Exception, match="verlet"):
+    with pytest.raises(Exception, match="verlet_lists"):
         SoftDisks([0.1] * 4, [1.0, 1.0], neighbor="kd_tree")
