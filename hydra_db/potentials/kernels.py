@@ -17,11 +17,13 @@ Arrays: images ``X`` are ``(m, n*dim)`` rows of flat positions ``[x0, y0, x1, y1
 ``(n,)``; ``box`` is ``(dim,)``. Every kernel fills caller-owned outputs in place. ``periodic`` and the
 neighbour method are plain arguments, so one compiled kernel serves every system.
 
-Neighbour search: ``_energy_gradient_all_pairs`` loops over all n(n-1)/2 pairs (fastest for small n);
-``_energy_gradient_cells`` rebuilds a linked-cell list per image (cell side >= the largest sigma) and
-visits each cell's own pairs plus a half shell of neighbour cells, so each pair is seen once and the
-cost is O(n). A periodic cell list needs at least 3 cells per side (else a neighbour cell would be
-visited twice); the Python wrapper falls back to all pairs below that.
+Neighbour search (``method`` in the kernel args): ``_energy_gradient_all_pairs`` loops over all n(n-1)/2 pairs
+(fastest for small n). ``_energy_gradient_cells`` bins each image into cells (side >= the largest sigma) by a
+counting sort, copies positions and radii into cell order, and visits each cell's own pairs plus a half shell of
+neighbour cells from a table built once per potential (``neighbour_cell_table``), so each pair is seen once and
+the cost is O(n). ``_energy_gradient_verlet`` keeps a Verlet list per batch row between calls (see the section
+"Verlet lists" below) and is bitwise equal to all pairs. A periodic cell grid needs at least 3 cells per side
+(else a neighbour cell would be visited twice); below that the grid is a single cell, which is all pairs.
 """
 
 from __future__ import annotations
@@ -133,9 +135,9 @@ def _energy_gradient_all_pairs(X, E, G, radii, box, periodic, walls, alpha, epsi
 def _all_pairs_body(X, E, G, radii, box, periodic, walls, alpha, epsilon, free_mask, dim, w):
     """Fill E (m,) and G (m, ndof) by a double loop over all pairs.
 
-    The pair body is repeated in _cells_body on purpose: running all pairs through the cell kernel (one
-    cell) costs 20% at n = 24 (1.26 vs 1.03 us), and a helper taking the arrays costs 10x (reference
-    counting per call)."""
+    The pair body is repeated in _cells_row and _verlet_body on purpose: running all pairs through the cell kernel
+    (one cell) costs 20% at n = 24 (1.26 vs 1.03 us), and a helper taking the arrays costs 10x (reference
+    counting per call). _verlet_body keeps this loop's order of operations exactly (bitwise-equal results)."""
     n = radii.shape[0]
     three = dim == 3
     Lx, Ly = box[0], box[1]
