@@ -31,8 +31,11 @@ BOUNDARIES = ("periodic", "walls")
 # The smallest contact exponent the engine supports (issue 10: the hand-off works from alpha = 1.5 to 3).
 MIN_ALPHA = 1.5
 NEIGHBOR_METHODS = ("auto", "all_pairs", "cells", "verlet_lists")
-# Above this many particles "auto" uses Verlet lists, at or below it all pairs (benchmarks/bench_kernels.py).
-CELL_LIST_MIN_PARTICLES = 64
+# Above this many particles "auto" uses Verlet lists, at or below it all pairs. Measured (2026-12-16, CPU time,
+# benchmarks/bench_kernels.py and a fast descent + 4 climbs): N = 64 1.9 vs 6.1 us per image, 0.38 vs 0.60 s per
+# run; paper24 (24) 0.045 s either way. Verlet lists give the all-pairs result bit for bit, so the choice only
+# changes speed.
+VERLET_MIN_PARTICLES = 32
 # Verlet skin as a fraction of the largest contact distance 2*max(R): a list holds the pairs within sigma_ij + skin
 # and is rebuilt once a particle has moved skin/2 (benchmarks/bench_kernels.py).
 VERLET_SKIN_FRACTION = 0.2
@@ -77,7 +80,7 @@ class SoftDisks(Potential):
     epsilon : energy scale > 0.
     pinned : indices of particles held fixed. Default: [0] for periodic boxes (removes the dim zero modes of
         rigid translation), none for walled boxes. Pass [] for none.
-    neighbor : "auto" (all pairs up to 64 particles, else Verlet lists), "all_pairs", "cells" (a cell list per
+    neighbor : "auto" (all pairs up to 32 particles, else Verlet lists), "all_pairs", "cells" (a cell list per
         image and call) or "verlet_lists" (Verlet lists kept between calls, rebuilt through a cell list). A
         periodic box with fewer than 3 cells per side has a single cell: "cells" is then all pairs, and
         "verlet_lists" rebuilds its lists by all pairs.
@@ -190,7 +193,7 @@ class SoftDisks(Potential):
 
     def _choose_method(self, neighbor: str) -> str:
         if neighbor == "auto":
-            return "verlet_lists" if self.n_particles > CELL_LIST_MIN_PARTICLES else "all_pairs"
+            return "verlet_lists" if self.n_particles > VERLET_MIN_PARTICLES else "all_pairs"
         return neighbor
 
     def _cell_grid(self, reach: float) -> np.ndarray:
