@@ -110,13 +110,14 @@ class HSMParams:
         "help": "fast descents: Newton hand-off at max|grad V| <= this * lambda_max * length_scale"})
     descent_handoff_force_rel: float = field(default=1e-3, metadata={
         "help": "fast descents: ... and at most this many force units"})
-    # fast descents: largest RKL time step, in units of 1 / lambda_max. A descent's trajectory needs no more
-    # accuracy than move_cap gives it (the basin it ends in), so it may take far longer steps than the climb:
-    # at N = 4096 (disks, phi 0.9) a saddle's descent took 3308 steps and 30 s CPU at 261, 115 steps and 6.3 s
-    # at 8000, to the same minimum (1.6e-10 apart); paper24, disks 64, Hertzian walls 19, spheres 64 and alpha
-    # 1.5 found the same linked saddles either way (2026-12-16). Surfaces with unbounded curvature (alpha < 2)
-    # keep the climb's h_cap_stiff: at alpha = 1.5, N = 32 the long steps sent one link descent to another basin.
-    descent_h_cap_stiff: float = field(default=8000.0, metadata={
+    # fast descents: largest RKL time step, in units of 1 / lambda_max. A descent needs less trajectory accuracy
+    # than a climb (only the basin it ends in), so it may take longer steps: at N = 4096 (disks, phi 0.9) a
+    # saddle's descent took 3308 steps and 30 s CPU at 261, 435 steps and 11 s at 2000, to the same minimum;
+    # paper24, disks 64, Hertzian walls 19, spheres 64 and alpha 1.5 found the same linked saddles at 261 and
+    # 2000 (2026-12-16). 8000 was faster still (6.3 s) but sent one paper24 link descent (seed 0) into another
+    # basin. Surfaces with unbounded curvature (alpha < 2) keep the climb's h_cap_stiff: at alpha = 1.5, N = 32 the
+    # long steps sent one link descent to another basin.
+    descent_h_cap_stiff: float = field(default=2000.0, metadata={
         "help": "fast descents: largest RKL step, in units of 1/lambda_max"})
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
