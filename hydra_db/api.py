@@ -181,10 +181,9 @@ class Network:
         return self._listing("saddles", run, where, order_by, limit, with_coords)
 
     def _listing(self, kind: str, run, where, order_by, limit, with_coords) -> Records:
-        from .store.listing import check_limit, list_states, parse_sort, parse_where
+        from .store.listing import check_listing, list_states
 
-        # the arguments are checked before the run, so a bad filter is named even on an empty database
-        parse_where(where, kind), parse_sort(order_by, kind), check_limit(limit)
+        check_listing(kind, where, order_by, limit)  # before the run: a bad filter is named even on an empty database
         if not isinstance(with_coords, bool):
             raise HydraInputError(f"with_coords must be True or False, got {with_coords!r}")
         run_id = self.run_id(run)

@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 from .errors import HydraInputError
 from .params import HSMParams
+from .progress import progress_bar
 from .store.db import Database, open_db
 from .store.dedup import StateRecord, energy_window
 from .store.outage import DEFAULT_DB_RETRY_S, RidingDatabase, check_db_retry_s
@@ -125,15 +126,14 @@ def _worker_main(db_url: str, run_id: int, lease_s: float, batch_s: float, facto
         pass
 
 
-def _progress_line(st: dict[str, Any], wall: float) -> str:
-    m, t, run = st["minima"], st["tasks"], st["run"]
-    cap = run["max_minima"]
-    explored = m["explored"]
-    frac = min(1.0, explored / cap) if cap else None
-    bar = ("[" + "#" * int(20 * frac) + "." * (20 - int(20 * frac)) + "] ") if frac is not None else ""
-    goal = f"/{cap}" if cap else ""
-    return (f"\r{bar}explored {explored}{goal} minima ({m['total']} found), {st['saddles']} saddles | "
-            f"tasks {t['todo']} todo {t['running']} running {t['done']} done {t['failed']} failed | {wall:.0f}s ")
+def _show_progress(bar, st: dict[str, Any]) -> None:
+    """The bar counts explored minima against the run's max_minima (no end without one)."""
+    m, t = st["minima"], st["tasks"]
+    bar.total = st["run"]["max_minima"]
+    bar.n = m["explored"]
+    bar.set_postfix_str(f"{m['total']} found, {st['saddles']} saddles | tasks {t['todo']} todo {t['running']} running "
+                        f"{t['done']} done {t['failed']} failed", refresh=False)
+    bar.refresh()
 
 
 def explore(db_url: str, system, params: HSMParams | None = None, *, workers: int | None = None,
@@ -160,6 +160,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
     procs: list = []
     out = ctx.Queue()
     summaries: list[WorkerSummary] = []
+    bar = progress_bar(None, "explored minima", enabled=progress, unit="min")
     try:  # SIGTERM to explore stops it like Ctrl-C: workers finish (or release) their task
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     except ValueError:  # not the main thread
@@ -180,9 +181,9 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
             if time.perf_counter() - last_check > 2.0:
                 last_check = time.perf_counter()
                 _release_dead_workers(db, rid, host)
-            if progress and time.perf_counter() - last_draw > 1.0:
+            if not bar.disable and time.perf_counter() - last_draw > 1.0:
                 last_draw = time.perf_counter()
-                print(_progress_line(run_status(db, rid), last_draw - t0), end="", file=sys.stderr, flush=True)
+                _show_progress(bar, run_status(db, rid))
         for p in procs:
             p.join()
         _drain(out, summaries)
@@ -190,8 +191,8 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
         if finished:
             db.write(lambda s: update_stop_rules(s, rid, state="done"))
         status = run_status(db, rid)
-        if progress:
-            print(_progress_line(status, time.perf_counter() - t0), file=sys.stderr, flush=True)
+        if not bar.disable:
+            _show_progress(bar, status)
         return ExploreResult(run_id=rid, finished=finished, status=status, wall_s=time.perf_counter() - t0,
                              workers=workers, summaries=summaries)
     except KeyboardInterrupt:
@@ -201,6 +202,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
                   file=sys.stderr)
         raise
     finally:
+        bar.close()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
         db.dispose()

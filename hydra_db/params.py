@@ -33,29 +33,42 @@ class HSMParams:
     n_strings, tol). ``tol_min`` and ``tol_sad`` default to ``tol``.
     """
 
-    nu: float = 2.0
-    dt: float = 1e-3
-    tol_diff: float = 1e-8
-    n_step_max: int = 100_000
-    dist_ext: float = 0.16
-    n_images: int = 10
-    n_strings: int = 24
-    tol: float = 1e-2
-    tol_min: float | None = None
-    tol_sad: float | None = None
-    method: str = "fast"
-    extend: str = "particle"
-    interp: str = "linear"
+    nu: float = field(default=2.0, metadata={"help": "climbing strength of the last image (the paper's Eq. 1); > 1"})
+    dt: float = field(default=1e-3, metadata={"help": "time step of the string's flow (method paper; the fast "
+                                                      "integrator's first step)"})
+    tol_diff: float = field(default=1e-8, metadata={"help": "a string has stopped when no image moves more than this "
+                                                            "per step"})
+    n_step_max: int = field(default=100_000, metadata={"help": "steps at most per climbing string"})
+    dist_ext: float = field(default=0.16, metadata={"help": "length of each string's initial extension from the "
+                                                            "minimum (a length; see --system-units)"})
+    n_images: int = field(default=10, metadata={"help": "images per string (>= 3)"})
+    n_strings: int = field(default=24, metadata={"help": "climbing strings launched from each minimum"})
+    tol: float = field(default=1e-2, metadata={"help": "distance under which two states are the same; also sets "
+                                                       "tol_min and tol_sad unless they are given"})
+    tol_min: float | None = field(default=None, metadata={"help": "distance under which two minima are the same "
+                                                                  "(default: tol)"})
+    tol_sad: float | None = field(default=None, metadata={"help": "distance under which two saddles are the same "
+                                                                  "(default: tol)"})
+    method: str = field(default="fast", metadata={"help": "paper: the algorithm as published; fast: stabilised "
+                                                          "integrator and Newton refinement to the same saddle"})
+    extend: str = field(default="particle", metadata={"help": "direction of the initial extension: one random "
+                                                              "particle, or a random direction of all"})
+    interp: str = field(default="linear", metadata={"help": "re-interpolation of the string by arclength"})
     # The authors' MATLAB code descends half the gradient (its dV is grad(V)/2); `paper` keeps that.
-    paper_grad_scale: float = 0.5
+    paper_grad_scale: float = field(default=0.5, metadata={"help": "method paper: fraction of the gradient the "
+                                                                   "flow descends (the authors' code: 0.5)"})
     # `fast` refines the saddle and the minima until max|grad V| over free DOF is at most this many force units
     # (the system's energy_scale / length_scale, hydra_db.engine.scales): relative, so it means the same at any
     # epsilon and length scale.
-    refine_tol: float = 1e-10
+    refine_tol: float = field(default=1e-10, metadata={"help": "method fast: refine saddles and minima until "
+                                                               "max|grad V| is at most this many force units (ε / "
+                                                               "contact distance)"})
     # Number of images stored per half of each MEP (climb and descent); None means n_images.
-    mep_images: int | None = None
+    mep_images: int | None = field(default=None, metadata={"help": "images stored per half of each MEP (default: "
+                                                                   "n_images)"})
     # A string whose energy exceeds E_min + energy_cap is a runaway. None: no cap beyond NaN/inf.
-    energy_cap: float | None = None
+    energy_cap: float | None = field(default=None, metadata={"help": "a string more than this above its minimum's "
+                                                                     "energy is a runaway (default: no cap)"})
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:

@@ -27,12 +27,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
 from ..blas import engine_pool
 from ..errors import HydraInputError
 from ..params import HSMParams
+from ..progress import progress_bar
 from .knee import check_grid, find_knee
-from .progress import Progress
 
 # A mean over fewer than this many basins is not a characteristic radius.
 MIN_MINIMA_BASIN = 1
@@ -191,12 +192,12 @@ def basin_radius_analysis(potential, minima: Sequence[np.ndarray], deltas: Seque
     tasks = [(potential, np.asarray(x, dtype=np.float64), deltas, n_directions, params.to_dict(), s)
              for x, s in zip(minima, seeds)]
     processes = resolve_processes(processes, len(tasks))
-    with Progress(len(tasks), "basin radius (minima)", enabled=progress) as bar:
+    with progress_bar(len(tasks), "basin radius (minima)", enabled=progress) as bar:
         if processes == 1 or descend is not None:
             curves = []
             for t in tasks:
                 curves.append(return_fractions(t[0], t[1], t[2], t[3], params, t[5], descend))
-                bar.advance()
+                bar.update()
         else:
             curves = run_pool(_curve_task, tasks, processes, bar)
     out = analyze_basin_curves(deltas, np.array([c.fraction for c in curves]), np.array([c.n_failed for c in curves]),
@@ -215,7 +216,7 @@ def resolve_processes(processes: int | None, n_tasks: int) -> int:
     return max(1, min(int(processes), n_tasks))
 
 
-def run_pool(fn, tasks: list, processes: int, bar: Progress | None = None) -> list:
+def run_pool(fn, tasks: list, processes: int, bar: tqdm | None = None) -> list:
     """``[fn(t) for t in tasks]`` on a spawn process pool, results in task order."""
     results: list = [None] * len(tasks)
     with engine_pool(processes) as pool:
@@ -225,5 +226,5 @@ def run_pool(fn, tasks: list, processes: int, bar: Progress | None = None) -> li
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()
             if bar is not None:
-                bar.advance()
+                bar.update()
     return results

@@ -26,9 +26,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from ..errors import HydraInputError
-from .progress import Progress
 
 # Distances of exactly zero (bitwise copies) are shown at this floor on the log axis.
 LOG_FLOOR = 1e-16
@@ -38,7 +38,7 @@ MIN_POINTS_PAIRWISE = 4
 MAX_RAW_PAIRS_JSON = 20_000
 
 
-def condensed(n: int, pair: Callable[[int, int], float], progress: Progress | None = None) -> np.ndarray:
+def condensed(n: int, pair: Callable[[int, int], float], progress: tqdm | None = None) -> np.ndarray:
     """``pair(i, j)`` for i < j in scipy ``pdist`` order: (0,1), (0,2), ..., (1,2), ..."""
     out = np.empty(n * (n - 1) // 2)
     k = 0
@@ -47,12 +47,12 @@ def condensed(n: int, pair: Callable[[int, int], float], progress: Progress | No
             out[k] = pair(i, j)
             k += 1
         if progress is not None:
-            progress.advance()
+            progress.update()
     return out
 
 
 def pairwise_distances(points: Sequence[np.ndarray] | np.ndarray, distance: Callable[[np.ndarray, np.ndarray], float],
-                       progress: Progress | None = None) -> np.ndarray:
+                       progress: tqdm | None = None) -> np.ndarray:
     """Condensed pairwise distances (scipy ``pdist`` order) under ``distance(a, b)``."""
     pts = [np.asarray(p, dtype=np.float64) for p in points]
     return condensed(len(pts), lambda i, j: distance(pts[i], pts[j]), progress)
@@ -71,7 +71,7 @@ def identity_distance(potential, a: np.ndarray, b: np.ndarray, masks: tuple | No
     return state_distance(potential, a, b, exclude=exclude if exclude.any() else None)
 
 
-def state_pairwise_distances(potential, points, progress: Progress | None = None) -> np.ndarray:
+def state_pairwise_distances(potential, points, progress: tqdm | None = None) -> np.ndarray:
     """Pairwise :func:`identity_distance` (per-particle minimum image, rattlers of either state excluded),
     condensed order, one vectorised row at a time (equal to the per-pair function; tested)."""
     X = np.array([np.asarray(p, dtype=np.float64) for p in points]).reshape(len(points), potential.ndof)
@@ -87,9 +87,9 @@ def state_pairwise_distances(potential, points, progress: Progress | None = None
         out[k:k + rest.shape[0]] = np.sqrt(np.sum(per_particle * keep, axis=1))
         k += rest.shape[0]
         if progress is not None:
-            progress.advance()
+            progress.update()
     if progress is not None and n:
-        progress.advance()
+        progress.update()
     return out
 
 

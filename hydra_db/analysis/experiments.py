@@ -14,7 +14,7 @@ from ..errors import HydraInputError
 from ..params import HSMParams
 from .basin import basin_radius_analysis
 from .distances import MIN_POINTS_PAIRWISE, analyze_pairwise_set, combined_suggestion, state_pairwise_distances
-from .progress import Progress
+from ..progress import progress_bar
 from .saddle_counts import MinimumAttempts, analyze_saddle_counts
 
 
@@ -37,7 +37,7 @@ def pairwise_experiment(potential, minima: Sequence[np.ndarray], saddles: Sequen
             f"got {len(minima)} minima and {len(saddles)} saddles")
     sets = []
     for kind, pts in (("minima", minima), ("saddles", saddles)):
-        with Progress(len(pts), f"pairwise distances ({kind})", enabled=progress and len(pts) >= MIN_POINTS_PAIRWISE) as bar:
+        with progress_bar(len(pts), f"pairwise distances ({kind})", enabled=progress and len(pts) >= MIN_POINTS_PAIRWISE) as bar:
             sets.append(analyze_pairwise_set(kind, pts, lambda p: state_pairwise_distances(potential, p, bar),
                                              bin_width, noise_fraction, min_gap_decades))
     suggested = combined_suggestion(sets)

@@ -21,7 +21,7 @@ from ..errors import HydraInputError
 from ..params import HSMParams
 from .basin import resolve_processes, run_pool
 from .distances import identity_distance
-from .progress import Progress
+from ..progress import progress_bar
 from .saddle_counts import MinimumAttempts
 
 
@@ -103,12 +103,12 @@ def climb_from_minima(potential, minima: list[np.ndarray], k: int, params: HSMPa
             tasks.append((potential, np.asarray(x, dtype=np.float64), pd, seeds[start:start + chunk]))
             owners.append(j)
     nproc = resolve_processes(processes, len(tasks))
-    with Progress(len(tasks), f"climbing {k} strings x {len(minima)} minima (chunks)", enabled=progress) as bar:
+    with progress_bar(len(tasks), f"climbing {k} strings x {len(minima)} minima (chunks)", enabled=progress) as bar:
         if nproc == 1:
             results = []
             for t in tasks:
                 results.append(_climb_chunk(t))
-                bar.advance()
+                bar.update()
         else:
             results = run_pool(_climb_chunk, tasks, nproc, bar)
     climbs: list[list[RawClimb]] = [[] for _ in minima]
@@ -153,8 +153,8 @@ def explore_minima(system, params: HSMParams, n_minima: int, seed: int, max_step
     ex = Exploration([first.x], [first.energy], [], [], [], 0)
     max_steps = 4 * int(n_minima) if max_steps is None else int(max_steps)
     queue = [0]
-    with Progress(int(n_minima), "exploring (minima found)", enabled=progress) as bar:
-        bar.advance()
+    with progress_bar(int(n_minima), "exploring (minima found)", enabled=progress) as bar:
+        bar.update()
         while queue and len(ex.minima) < n_minima and ex.n_steps < max_steps:
             j = queue.pop(0)
             step = hydra_step(potential, ex.minima[j], params, int(np.random.SeedSequence([seed, j]).generate_state(1)[0]),
@@ -171,7 +171,7 @@ def explore_minima(system, params: HSMParams, n_minima: int, seed: int, max_step
                     ex.minima.append(np.asarray(m["coords"]))
                     ex.energies.append(float(m["energy"]))
                     queue.append(len(ex.minima) - 1)
-                    bar.advance()
+                    bar.update()
             for s in step.saddles:
                 si = None
                 for k, x in enumerate(ex.saddles):

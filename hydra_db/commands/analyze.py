@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from ..errors import HydraInputError
-from .common import add_db_arg, add_hsm_args, add_system_args, params_from_args, system_from_args
+from .common import add_db_arg, add_hsm_args, add_json_arg, add_system_args, emit, group_usage, params_from_args, system_from_args
 
 DEFAULT_DELTAS = "0.02:0.40:20"
 DEFAULT_GRID = "20,40,60,80,100"
@@ -73,7 +73,9 @@ def _common(p: argparse.ArgumentParser, default_out: str = "analysis") -> None:
     p.add_argument("--n-minima", type=at_least(1), default=None,
                    help=f"minima to analyse: a seeded sample of the stored ones (basin-radius and fresh saddle climbs "
                         f"default to {DB_SAMPLE_MINIMA}); from scratch: how many to find")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (there is none anyway when stdout is not a terminal)")
+    add_json_arg(p)
 
 
 def _progress(args) -> bool:
@@ -121,12 +123,13 @@ class Source:
 
 
 def _report(args, data: dict, written: list[str]) -> None:
-    print(f"{data['analysis']}: {data.get('source', '')}")
+    lines = [f"{data['analysis']}: {data.get('source', '')}"]
     if data.get("message"):
-        print(f"  {data['message']}")
-    print(f"  suggested: {json.dumps(data['suggested'])}")
-    for path in written:
-        print(f"  wrote {path}")
+        lines.append(f"  {data['message']}")
+    lines.append(f"  suggested: {json.dumps(data['suggested'])}")
+    lines += [f"  wrote {path}" for path in written]
+    emit(args, {"analysis": data["analysis"], "source": data.get("source"), "message": data.get("message"),
+                "suggested": data["suggested"], "files": written}, lines)
 
 
 # -------------------------------------------------------------------------------- pairwise
@@ -224,10 +227,9 @@ def cmd_tune(args) -> int:
     result = tune(system, params, out_dir=args.out, n_minima=args.n_minima or 4, grid=parse_grid(args.grid, "--grid", True),
                   deltas=parse_grid(args.deltas, "--deltas"), n_directions=args.n_directions, rounds=args.rounds,
                   seed=args.seed, processes=args.processes, progress=_progress(args))
-    for line in result["log"]:
-        print(line)
-    print(f"suggested parameters: {json.dumps(result['suggested'])}")
-    print(f"wrote {result['params_file']} (use: hydra-db explore --params {result['params_file']})")
+    emit(args, {"suggested": result["suggested"], "params_file": result["params_file"], "log": result["log"]},
+         [*result["log"], f"suggested parameters: {json.dumps(result['suggested'])}",
+          f"wrote {result['params_file']} (use: hydra-db explore --params {result['params_file']})"])
     return 0
 
 
@@ -235,7 +237,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("analyze", help="the paper's parameter-selection experiments (Figs. 4-8)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="analysis", metavar="ANALYSIS")
-    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+    p.set_defaults(func=lambda a: group_usage(p))
 
     pw = sub.add_parser("pairwise", help="histogram of log10 pairwise distances of minima and saddles; suggests tol",
                         description="Fig. 4: stored minima and saddles (--db), or from scratch (--system) the distinct "
@@ -268,12 +270,14 @@ def register(subparsers) -> None:
     add_system_args(t, default="paper24")
     add_hsm_args(t)
     t.add_argument("--out", default="tune", metavar="DIR", help="output directory (default tune)")
-    t.add_argument("--seed", type=at_least(0), default=0)
+    t.add_argument("--seed", type=at_least(0), default=0, help="seed of every random draw (default 0)")
     t.add_argument("--processes", type=at_least(1), default=None, help="worker processes (default: all cores)")
     t.add_argument("--n-minima", type=at_least(2), default=4, help="minima found by the short run and analysed (default 4)")
     t.add_argument("--grid", default="10,20,30,40", help="numbers of strings K for the saddle counts (default 10,20,30,40)")
     t.add_argument("--deltas", default=DEFAULT_DELTAS, help=f"basin-radius grid (default {DEFAULT_DELTAS})")
     t.add_argument("--n-directions", type=at_least(1), default=16, help="basin-radius directions per minimum (default 16)")
     t.add_argument("--rounds", type=at_least(1), default=1, help="repeat with the suggested parameters this many times (default 1)")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (there is none anyway when stdout is not a terminal)")
+    add_json_arg(t)
     t.set_defaults(func=cmd_tune)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from ..errors import HydraInputError
+from .common import add_json_arg, emit
 
 
 def benchmarks_root() -> Path:
@@ -28,7 +29,12 @@ def run(args: argparse.Namespace) -> int:
             cmd += [f"--{flag}", *getattr(args, flag)]
     if args.out:
         cmd += ["--out", str(Path(args.out).resolve())]
-    return subprocess.run(cmd, cwd=str(benchmarks_root())).returncode
+    root = benchmarks_root()
+    # with --json the suite's own report goes to stderr, so stdout holds the one JSON document
+    code = subprocess.run(cmd, cwd=str(root), stdout=sys.stderr if args.json else None).returncode
+    out = Path(args.out).resolve() if args.out else root / "benchmarks" / "results"
+    emit(args, {"returncode": code, "results": str(out), "summary": str(out / "SUMMARY.md")})
+    return code
 
 
 def register(subparsers) -> None:
@@ -40,4 +46,5 @@ def register(subparsers) -> None:
                    help="only these: kernels sweep skips pele workers engine store service")
     p.add_argument("--skip", nargs="+", metavar="NAME", default=None, help="leave these out")
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (default benchmarks/results)")
+    add_json_arg(p)
     p.set_defaults(func=run)

@@ -2,12 +2,13 @@
 
     hydra-db climb (--system NAME | --system-file FILE) [--start FILE] [--method fast|paper] [--n-strings K]
                    [--seed S] [--extend random|particle] [--dist-ext D] [--n-images M] [--dt ...] [--tol-diff ...]
-                   [--processes P] [--json OUT]
+                   [--processes P] [--json] [-o FILE]
 
 The start (``--start``: a JSON list of positions, N x d; default the system's start configuration) is first
 descended to its minimum; then n_strings climbing strings go out from it, unique saddles are descended from,
-and a summary table is printed. ``--json`` writes minima (minima[0] = the start minimum), saddles with their
-links, and one record per string, all with full positions (pinned particles included).
+and a summary table is printed. ``--json`` prints, instead of the table, and ``-o FILE`` writes a JSON
+document: minima (minima[0] = the start minimum), saddles with their links, and one record per string, all
+with full positions (pinned particles included).
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the string extensions (default 0)")
     parser.add_argument("--processes", type=int, default=None,
                         help="worker processes for the strings (default: a pool only when the work pays for it)")
-    parser.add_argument("--json", default=None, metavar="OUT", help="write the result as JSON to OUT ('-' for stdout)")
+    parser.add_argument("--json", action="store_true",
+                        help="print the result as one JSON document on stdout instead of the table")
+    parser.add_argument("-o", "--output", default=None, metavar="FILE", help="also write the JSON document to FILE")
     add_hsm_args(parser)
     parser.set_defaults(func=run)
 
@@ -80,8 +83,14 @@ def result_json(system, params, step) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
     from ..engine import Status, descend, hydra_step
 
+    if args.processes is not None and args.processes < 1:
+        raise HydraInputError(f"--processes must be an integer >= 1, got {args.processes}")
+    if args.output is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.output))):
+        raise HydraInputError(f"-o: directory {os.path.dirname(os.path.abspath(args.output))!r} does not exist")
     system = system_from_args(args)
     params = params_from_args(args, potential=system.potential)
     pot = system.potential
@@ -93,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     step = hydra_step(pot, start.x, params, args.seed, processes=args.processes)
 
-    out = sys.stderr if args.json == "-" else sys.stdout  # keep stdout pure JSON for `--json -`
+    out = sys.stderr if args.json else sys.stdout  # with --json, stdout is the JSON document alone
     print(f"system {system.name}  method {params.method}  start minimum E = {start.energy:.10g} "
           f"(max|grad V| {start.grad_max:.2g})", file=out)
     print(f"{'string':>6} {'status':<14} {'saddle':>6} {'energy':>14} {'steps':>8} {'grad_calls':>10} {'wall_s':>8}",
@@ -109,11 +118,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k:>6} {s['energy']:>14.10g} {s['energy'] - start.energy:>12.6g} {s['grad_max']:>9.2g} "
               f"{str(s['linked']):>6} {'0-' + ('?' if j is None else str(j)):>8} {s['n_strings']:>7}", file=out)
     print(step.message, f"({step.wall_s:.2f} s)", file=out)
-    if args.json:
+    if args.json or args.output:
         text = json.dumps(result_json(system, params, step), indent=1)
-        if args.json == "-":
+        if args.json:
             print(text)
-        else:
-            with open(args.json, "w") as fh:
+        if args.output:
+            with open(args.output, "w") as fh:
                 fh.write(text + "\n")
     return 0

@@ -1,14 +1,19 @@
-"""Options shared by several subcommands: the system, the HSM parameters and the database URL."""
+"""Options shared by several subcommands: the system, the HSM parameters, the database URL and ``--json``."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
+import sys
+from typing import Any, Iterable
 
-from ..errors import HydraInputError
+from ..errors import EXIT_USAGE, HydraInputError
 from ..params import EXTENSIONS, INTERPOLATIONS, METHODS, HSMParams
 
 DEFAULT_DB_URL = "sqlite:///hydra.db"
+DB_URL_ENV = "HYDRA_DB_URL"  # read by every command that takes --db, by the service and by docker/compose.yaml
 
 
 def add_system_args(parser: argparse.ArgumentParser, default: str | None = "paper24") -> None:
@@ -61,6 +66,15 @@ _HSM_FLAGS = (
 )
 
 
+def _hsm_help(dest: str) -> str:
+    """A flag's help: the HSMParams field's ``metadata["help"]`` and its Table 1 default."""
+    spec = next(f for f in dataclasses.fields(HSMParams) if f.name == dest)
+    if spec.default is None:  # a derived default (tol_min from tol, ...): the help says which
+        return spec.metadata["help"]
+    return f"{spec.metadata['help']} (default {spec.default:g})" if isinstance(spec.default, float) \
+        else f"{spec.metadata['help']} (default {spec.default})"
+
+
 def add_hsm_args(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("HSM parameters (defaults: the paper's Table 1, method fast)")
     group.add_argument("--params", default=None, metavar="FILE", help="JSON parameter file (as written by `hydra-db tune`)")
@@ -69,7 +83,8 @@ def add_hsm_args(parser: argparse.ArgumentParser) -> None:
                             "by the system's mean contact distance over paper24's (0.229), dt by that ratio squared "
                             "over epsilon (HSMParams.for_system); flags given on top stay as given")
     for flag, dest, typ, choices in _HSM_FLAGS:
-        group.add_argument(flag, dest=f"hsm_{dest}", type=typ, choices=choices, default=None)
+        group.add_argument(flag, dest=f"hsm_{dest}", type=typ, choices=choices, default=None,
+                           metavar=dest.upper() if choices is None else None, help=_hsm_help(dest))
 
 
 def params_from_args(args: argparse.Namespace, base: HSMParams | None = None, potential=None) -> HSMParams:
@@ -96,6 +111,33 @@ def params_from_args(args: argparse.Namespace, base: HSMParams | None = None, po
     return dataclasses.replace(base, **changes)
 
 
+def default_db_url() -> str:
+    """``$HYDRA_DB_URL`` when set (and not blank), else DEFAULT_DB_URL."""
+    return os.environ.get(DB_URL_ENV, "").strip() or DEFAULT_DB_URL
+
+
 def add_db_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL",
-                        help=f"SQLAlchemy URL, e.g. sqlite:///hydra.db or postgresql+psycopg://user@host/db (default {DEFAULT_DB_URL})")
+    parser.add_argument("--db", default=default_db_url(), metavar="URL",
+                        help=f"SQLAlchemy URL, e.g. sqlite:///hydra.db or postgresql+psycopg://user@host/db "
+                             f"(default ${DB_URL_ENV}, else {DEFAULT_DB_URL})")
+
+
+def add_json_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true",
+                        help="print one machine-readable JSON document on stdout instead of the text report")
+
+
+def emit(args: argparse.Namespace, data: Any, lines: Iterable[str] = ()) -> None:
+    """The command's report: ``data`` as JSON on stdout with ``--json``, else the text ``lines``."""
+    if getattr(args, "json", False):
+        json.dump(data, sys.stdout, indent=2, default=str)
+        sys.stdout.write("\n")
+    else:
+        for line in lines:
+            print(line)
+
+
+def group_usage(parser: argparse.ArgumentParser) -> int:
+    """A command group called without its subcommand: its help on stderr, and the usage-error status."""
+    parser.print_help(sys.stderr)
+    return EXIT_USAGE

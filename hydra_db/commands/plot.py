@@ -7,7 +7,7 @@ import os
 
 from ..errors import HydraInputError
 from .analyze import at_least
-from .common import add_db_arg
+from .common import add_db_arg, add_json_arg, emit, group_usage
 
 
 def _common(p: argparse.ArgumentParser, name: str) -> None:
@@ -15,15 +15,18 @@ def _common(p: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--run", type=int, default=None, help="run id (default: the database's only run)")
     p.add_argument("--out", default="analysis", metavar="DIR", help="output directory (default analysis)")
     p.add_argument("--name", default=name, help=f"file stem of the outputs (default {name})")
+    add_json_arg(p)
 
 
-def _write(fig, data: dict, args) -> None:
+def _write(fig, data: dict, args, summary: str) -> None:
+    """Write the figure and the JSON behind it; report ``summary`` and the files (or, with --json, both as
+    one document)."""
     from ..analysis.figures import save
     from ..analysis.report import write_json
 
-    for path in (save(fig, os.path.join(args.out, f"{args.name}.png")),
-                 write_json(data, os.path.join(args.out, f"{args.name}.json"))):
-        print(f"wrote {path}")
+    written = [save(fig, os.path.join(args.out, f"{args.name}.png")),
+               write_json(data, os.path.join(args.out, f"{args.name}.json"))]
+    emit(args, {"plot": args.plot, "summary": summary, "files": written}, [summary, *(f"wrote {p}" for p in written)])
 
 
 def _graph(args):
@@ -48,8 +51,7 @@ def cmd_disconnectivity(args) -> int:
     fig, axes = new_figure(size=(7.0, 5.0))
     draw_disconnectivity(tree, axes[0, 0], label_minima=tree.n_minima <= 40)
     data = {"run": run.run_id, **tree.to_dict()}
-    print(f"disconnectivity graph: {tree.n_minima} minima, {len(tree.levels)} levels")
-    _write(fig, data, args)
+    _write(fig, data, args, f"disconnectivity graph: {tree.n_minima} minima, {len(tree.levels)} levels")
     return 0
 
 
@@ -63,8 +65,8 @@ def cmd_network(args) -> int:
         e["saddle"] = e["saddle"][1]
     fig, axes = new_figure(size=(6.5, 5.5))
     draw_network(data, axes[0, 0])
-    print(f"network: {len(data['nodes'])} minima, {len(data['edges'])} minimum pairs joined by a saddle")
-    _write(fig, {"run": run.run_id, **data}, args)
+    _write(fig, {"run": run.run_id, **data}, args,
+           f"network: {len(data['nodes'])} minima, {len(data['edges'])} minimum pairs joined by a saddle")
     return 0
 
 
@@ -81,15 +83,15 @@ def cmd_path(args) -> int:
     data = {**path_profile(potential, images, energies, title), **info}
     fig, axes = new_figure(size=(6.0, 4.0))
     draw_path_profile(data, axes[0, 0])
-    print(f"path: {len(data['s'])} images, barrier {max(data['energy']) - data['energy'][0]:.6g} from the first minimum")
-    _write(fig, data, args)
+    _write(fig, data, args,
+           f"path: {len(data['s'])} images, barrier {max(data['energy']) - data['energy'][0]:.6g} from the first minimum")
     return 0
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("plot", help="disconnectivity graph, network or MEP profile of a stored run")
     sub = p.add_subparsers(dest="plot", metavar="PLOT")
-    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+    p.set_defaults(func=lambda a: group_usage(p))
 
     d = sub.add_parser("disconnectivity", help="disconnectivity graph of the run's minima and saddles")
     _common(d, "disconnectivity")

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 from ..errors import HydraInputError
-from .common import add_db_arg
+from .common import add_db_arg, add_json_arg, emit
 
 TOKEN_ENV = "HYDRA_SERVICE_TOKEN"
 
@@ -24,8 +25,12 @@ def register(subparsers) -> None:
     p.add_argument("--token", default=None,
                    help=f"enable the state-changing endpoints, guarded by this bearer token (at least 8 characters); "
                         f"also read from ${TOKEN_ENV} so it need not appear in the process list")
-    p.add_argument("--threads", type=int, default=None, help="endpoint threads = read connections (default 40)")
-    p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    p.add_argument("--threads", type=int, default=None,
+                   help="endpoint threads = read connections (default $HYDRA_SERVICE_THREADS, else 40); every other "
+                        "service setting is read from $HYDRA_SERVICE_<NAME> (service/settings.py)")
+    p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"),
+                   help="uvicorn's log level (default info)")
+    add_json_arg(p)
     p.set_defaults(func=run)
 
 
@@ -47,8 +52,11 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     app = create_app(settings)
     mode = "read-write (token required)" if settings.writable else "read-only"
+    url = f"http://{args.host}:{args.port}/"
+    lines = [f"hydra-db serve: {url} ({mode}; API docs at /docs)"]
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"hydra-db serve: binding {args.host}: the API is reachable from other machines", flush=True)
-    print(f"hydra-db serve: http://{args.host}:{args.port}/ ({mode}; API docs at /docs)", flush=True)
+        lines.insert(0, f"hydra-db serve: binding {args.host}: the API is reachable from other machines")
+    emit(args, {"url": url, "docs": url + "docs", "writable": settings.writable, "settings": repr(settings)}, lines)
+    sys.stdout.flush()
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
     return 0

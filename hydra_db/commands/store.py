@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
-from ..errors import HydraInputError
-from .common import add_db_arg, add_hsm_args, add_system_args, params_from_args, system_from_args
+from ..errors import HydraInputError, HydraRuntimeError
+from .common import add_db_arg, add_hsm_args, add_json_arg, add_system_args, emit, params_from_args, system_from_args
 
 NEW_RUN_MAX_MINIMA = 50  # a first `explore` without --max-minima stops after this many minima
 
@@ -64,6 +63,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("init", help="create the hydra-db schema in a database")
     add_db_arg(p)
     add_system_args(p, default=None)
+    add_json_arg(p)
     p.set_defaults(func=cmd_init)
 
     p = subparsers.add_parser("explore", help="explore a system into the database with K local workers (resumes)",
@@ -89,7 +89,9 @@ def register(subparsers) -> None:
                         "on PostgreSQL; 0: one task at a time); larger batches cut database round trips, e.g. to "
                         "a PostgreSQL server across a network")
     _add_db_retry_arg(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar (there is none anyway when stdout is not a terminal)")
+    add_json_arg(p)
     p.set_defaults(func=cmd_explore)
 
     p = subparsers.add_parser("worker", help="one queue worker on an existing run (other machines, job arrays)")
@@ -105,13 +107,14 @@ def register(subparsers) -> None:
     p.add_argument("--max-tasks", type=_positive_int, default=None, help="stop after this many tasks")
     p.add_argument("--wait", action="store_true", help="keep polling when the run is finished (for new work)")
     _add_db_retry_arg(p)
+    add_json_arg(p)
     p.set_defaults(func=cmd_worker)
 
     p = subparsers.add_parser("status", help="runs and their progress")
     add_db_arg(p)
     add_system_args(p, default=None)
     _add_run_arg(p)
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_json_arg(p)
     p.set_defaults(func=cmd_status)
 
     p = subparsers.add_parser("export", help="write the network of minima, saddles and MEPs")
@@ -120,7 +123,9 @@ def register(subparsers) -> None:
     _add_run_arg(p)
     p.add_argument("--format", choices=("json", "graphml", "gexf", "csv"), default="json",
                    help="json: networkx node-link data (edges='edges'); csv writes <stem>_nodes.csv and <stem>_edges.csv")
-    p.add_argument("-o", "--output", required=True, metavar="FILE")
+    p.add_argument("-o", "--output", required=True, metavar="FILE",
+                   help="the file to write (csv: the stem of the two files)")
+    add_json_arg(p)
     p.set_defaults(func=cmd_export)
 
 
@@ -142,6 +147,10 @@ def _system_and_params(args, run):
     return system, params
 
 
+def no_run_yet() -> HydraRuntimeError:
+    return HydraRuntimeError("--db: the database has no run yet; start one with `hydra-db explore`")
+
+
 def _open_run(args, write: bool):
     from ..store import open_db
     from ..store.runs import select_run
@@ -150,7 +159,7 @@ def _open_run(args, write: bool):
     run = db.read(select_run, args.run)
     if run is None:
         db.dispose()
-        raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")
+        raise no_run_yet()
     if _system_given(args):
         from ..store.runs import check_compatible
 
@@ -190,7 +199,8 @@ def cmd_init(args) -> int:
         system_from_args(args)  # validate early; the run itself is created by `explore`
     db = open_db(args.db, create=True, write=True)
     db.dispose()
-    print(f"hydra-db schema version {SCHEMA_VERSION} ready at {db.url.render_as_string(hide_password=True)}")
+    url = db.url.render_as_string(hide_password=True)
+    emit(args, {"schema_version": SCHEMA_VERSION, "url": url}, [f"hydra-db schema version {SCHEMA_VERSION} ready at {url}"])
     return 0
 
 
@@ -214,8 +224,10 @@ def cmd_explore(args) -> int:
                      batch_s=args.batch_s, db_retry_s=args.db_retry_s, **stop)
     st = result.status
     state = "finished" if result.finished else "stopped (run `explore` again to resume)"
-    print(f"run {result.run_id}: {state}; {st['minima']['total']} minima ({st['minima']['explored']} explored), "
-          f"{st['saddles']} saddles, {st['edges']} edges; {st['tasks']['failed']} failed tasks; {result.wall_s:.1f} s")
+    emit(args, {"run_id": result.run_id, "finished": result.finished, "wall_s": result.wall_s, "workers": result.workers,
+                "status": st},
+         [f"run {result.run_id}: {state}; {st['minima']['total']} minima ({st['minima']['explored']} explored), "
+          f"{st['saddles']} saddles, {st['edges']} edges; {st['tasks']['failed']} failed tasks; {result.wall_s:.1f} s"])
     return 0
 
 
@@ -233,8 +245,11 @@ def cmd_worker(args) -> int:
     summary = run_worker(args.db, run.id, lease_s=DEFAULT_LEASE_S if args.lease is None else args.lease, max_tasks=args.max_tasks,
                          batch_s=args.batch_s, db_retry_s=args.db_retry_s,
                          exit_when_done=not args.wait)
-    print(f"worker {summary.worker_id}: {summary.done} tasks done, {summary.failed_attempts} failed attempts, "
-          f"{summary.abandoned} abandoned (lease lost), stopped: {summary.stopped_by}")
+    emit(args, {"run_id": run.id, "worker_id": summary.worker_id, "done": summary.done,
+                "failed_attempts": summary.failed_attempts, "abandoned": summary.abandoned,
+                "stopped_by": summary.stopped_by},
+         [f"worker {summary.worker_id}: {summary.done} tasks done, {summary.failed_attempts} failed attempts, "
+          f"{summary.abandoned} abandoned (lease lost), stopped: {summary.stopped_by}"])
     return 0
 
 
@@ -252,7 +267,7 @@ def cmd_status(args) -> int:
     finally:
         db.dispose()
     if args.json:
-        print(json.dumps(statuses, indent=2, default=str))
+        emit(args, statuses)
         return 0
     if not statuses:
         print("no runs yet")
@@ -276,6 +291,9 @@ def cmd_export(args) -> int:
         info = export_graph(db, run.id, args.format, args.output)
     finally:
         db.dispose()
-    print(f"run {run.id}: wrote {info['nodes']} nodes and {info['edges']} edges to {', '.join(info['files'])}",
-          file=sys.stderr)
+    if args.json:
+        emit(args, {"run_id": run.id, "format": args.format, **info})
+    else:
+        print(f"run {run.id}: wrote {info['nodes']} nodes and {info['edges']} edges to {', '.join(info['files'])}",
+              file=sys.stderr)
     return 0

@@ -34,7 +34,7 @@ from sqlalchemy.engine import URL, Engine, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
 
-from ..errors import HydraInputError
+from ..errors import EXIT_FAILURE, DatabaseUnreachable, HydraInputError
 from .migrations import BASELINE_VERSION, stamp_head
 from .models import SCHEMA_VERSION, Base, Meta
 
@@ -50,6 +50,8 @@ WRITE_RETRIES = 12
 
 class HydraSchemaError(HydraInputError):
     """The database holds another schema version, or is not a hydra-db database."""
+
+    exit_status = EXIT_FAILURE  # the database, not the command line, is what must change
 
 
 class DatabaseNotCreated(HydraSchemaError):
@@ -256,9 +258,9 @@ class Database:
             self._check_schema(create=create)
 
     # -- schema --------------------------------------------------------------------------------
-    def connect_error(self, exc: Exception) -> HydraInputError:
+    def connect_error(self, exc: Exception) -> DatabaseUnreachable:
         first = str(getattr(exc, "orig", exc)).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        return HydraInputError(f"--db: cannot open database {mask_url(self.url)}: {first}")
+        return DatabaseUnreachable(f"--db: cannot open database {mask_url(self.url)}: {first}")
 
     def stored_version(self, conn=None) -> str | None:
         """``meta.schema_version`` (None: an empty database; HydraSchemaError: someone else's tables). Read on

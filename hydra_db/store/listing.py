@@ -103,6 +103,13 @@ def check_limit(limit: int | None) -> None:
         raise HydraInputError(f"limit must be an integer >= 1 or None (every row), got {limit!r}")
 
 
+def check_listing(kind: str, where: str | None, sort: str | None, limit: int | None) -> tuple[list[Condition], tuple[str, bool]]:
+    """Every listing argument checked (before any database is opened): the parsed filter and sort."""
+    conditions, order = parse_where(where, kind), parse_sort(sort, kind)
+    check_limit(limit)
+    return conditions, order
+
+
 def _columns(kind: str) -> dict[str, Any]:
     if kind == "minima":
         return {name: getattr(Minimum, name) for name in _MINIMUM_COLUMNS}
@@ -138,9 +145,7 @@ def list_states(db, kind: str, run_id: int, where: str | None = None, sort: str 
     """``(rows, total)``: the listed columns of one run's minima or saddles matching ``where``, sorted and
     limited, in one short read transaction; ``total`` counts every matching row. ``coords`` (when asked) are
     raw float64 bytes with ``n_particles`` and ``dim``."""
-    conditions = parse_where(where, kind)
-    order = parse_sort(sort, kind)
-    check_limit(limit)
+    conditions, order = check_listing(kind, where, sort, limit)
 
     def read(session):
         rows = [dict(r._mapping) for r in session.execute(listing_statement(kind, run_id, conditions, order, limit,

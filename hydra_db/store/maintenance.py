@@ -23,7 +23,7 @@ from typing import Any
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError, OperationalError
 
-from ..errors import HydraInputError
+from ..errors import DatabaseBusy, HydraInputError
 from .db import SCHEMA_LOCK_KEY, Database, HydraSchemaError, mask_url, schema_refusal, schema_state
 from .migrations import BASELINE_VERSION, HEAD_REVISION, revision_id, stored_revision, upgrade_connection
 from .models import SCHEMA_VERSION
@@ -52,7 +52,7 @@ def _refuse_live_leases(db: Database, conn, where: str) -> None:
     live = conn.execute(text(f"SELECT count(*) FROM tasks WHERE state = 'running' AND lease_expires_at > {db.now_sql().text}")
                         ).scalar()
     if live:
-        raise HydraInputError(f"--db: {where} has {live} task(s) leased by running workers; stop them (SIGTERM releases "
+        raise DatabaseBusy(f"--db: {where} has {live} task(s) leased by running workers; stop them (SIGTERM releases "
                               "their tasks) or wait until their leases expire, then upgrade. Nothing was written")
 
 

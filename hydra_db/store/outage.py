@@ -22,7 +22,7 @@ from typing import Callable, TypeVar
 
 from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 
-from ..errors import HydraInputError
+from ..errors import EXIT_TEMPFAIL, HydraInputError
 
 T = TypeVar("T")
 
@@ -40,6 +40,8 @@ _SQLITE_OUTAGE_WORDS = ("disk is full", "disk i/o error", "unable to open databa
 
 class DatabaseUnavailable(RuntimeError):
     """The database stayed unreachable for longer than ``--db-retry-s``."""
+
+    exit_status = EXIT_TEMPFAIL
 
 
 def check_db_retry_s(retry_s: float) -> None:

@@ -17,7 +17,7 @@ from hydra_db.systems import get_system
 
 def test_climb_json_document(tmp_path, capsys):
     out = tmp_path / "step.json"
-    rc = main(["climb", "--system", "paper24", "--n-strings", "4", "--seed", "3", "--json", str(out)])
+    rc = main(["climb", "--system", "paper24", "--n-strings", "4", "--seed", "3", "-o", str(out)])
     assert rc == 0
     table = capsys.readouterr().out
     assert "status" in table and "saddle" in table and "strings reached linked index-1 saddles" in table
@@ -48,10 +48,10 @@ def test_climb_with_start_file_on_muller_brown(tmp_path):
     start.write_text(json.dumps([[0.6, 0.05]]))
     proc = subprocess.run(
         [sys.executable, "-m", "hydra_db", "climb", "--system", "muller-brown", "--start", str(start), "--extend",
-         "random", "--dist-ext", "0.1", "--n-strings", "6", "--dt", "2e-5", "--json", "-"],
+         "random", "--dist-ext", "0.1", "--n-strings", "6", "--dt", "2e-5", "--json"],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    doc = json.loads(proc.stdout)  # with --json - the table goes to stderr and stdout is pure JSON
+    doc = json.loads(proc.stdout)  # with --json the table goes to stderr and stdout is pure JSON
     assert "status" in proc.stderr
     # the start descended to Mueller-Brown minimum B (0.623, 0.028) (Mueller & Brown 1979)
     assert np.allclose(doc["minima"][0]["coords"], [[0.623, 0.028]], atol=1.5e-3)
