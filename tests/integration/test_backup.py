@@ -166,17 +166,18 @@ def test_backup_bad_input_writes_nothing(small_db, tmp_path, capsys):
     con.execute("CREATE TABLE parts (id INTEGER PRIMARY KEY)")
     con.commit()
     con.close()
+    # exit 2: a bad -o (usage); exit 1: a --db that holds no hydra-db database (a runtime failure)
     cases = [
-        (url, source, ["--force"], "is the database being backed up"),
-        (url, in_use, ["--force"], "is an SQLite database in use"),
-        (url, tmp_path / "nodir" / "x.db", [], "does not exist"),
-        (url, tmp_path, [], "is a directory"),
-        (f"sqlite:///{foreign}", tmp_path / "f.db", [], "not a hydra-db database"),
-        (f"sqlite:///{tmp_path / 'missing.db'}", tmp_path / "m.db", [], "does not exist"),
+        (url, source, ["--force"], "is the database being backed up", 2),
+        (url, in_use, ["--force"], "is an SQLite database in use", 2),
+        (url, tmp_path / "nodir" / "x.db", [], "does not exist", 2),
+        (url, tmp_path, [], "is a directory", 2),
+        (f"sqlite:///{foreign}", tmp_path / "f.db", [], "not a hydra-db database", 1),
+        (f"sqlite:///{tmp_path / 'missing.db'}", tmp_path / "m.db", [], "does not exist", 1),
     ]
     before = sorted(os.listdir(tmp_path))
-    for db_url, out, extra, message in cases:
-        assert main(["db", "backup", "--db", db_url, "-o", str(out), *extra]) == 2, message
+    for db_url, out, extra, message, status in cases:
+        assert main(["db", "backup", "--db", db_url, "-o", str(out), *extra]) == status, message
         assert message in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path)) == before
     assert _digest(source) == digest

@@ -253,7 +253,7 @@ def test_cli_refuses_changed_system_or_params_and_writes_nothing(full_run, tmp_p
     assert r.returncode == 2 and "tol" in r.stderr
     assert open(copy, "rb").read() == digest
     r = _cli("status", "--db", "postgresql+psycopg://nobody@127.0.0.1:1/x")
-    assert r.returncode == 2 and "cannot open database" in r.stderr
+    assert r.returncode == 1 and "cannot open database" in r.stderr
     r = _cli("explore", "--db", curl, "--max-minima", "-3")
     assert r.returncode == 2 and "max-minima" in r.stderr
     r = _cli("worker", "--db", curl, "--batch-seconds", "-1")

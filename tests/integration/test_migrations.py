@@ -137,7 +137,7 @@ def test_v2_database_refused_until_upgraded_then_every_row_kept_and_explore_resu
     before_rows, before_digest = _all_rows(url), _digest(path)
     assert before_rows["minima"] and before_rows["tasks"]
     for args in (["status", "--db", url], ["explore", "--db", url, "--quiet"]):
-        assert main(args) == 2
+        assert main(args) == 1
         assert "hydra-db db upgrade --db URL" in capsys.readouterr().err
     with pytest.raises(HydraSchemaError, match="older than this hydra-db"):
         open_db(url, write=False)
@@ -212,7 +212,7 @@ def test_v2_database_upgraded_on_postgres(pg_url, capsys):
     assert _all_rows(pg_url, skip=("created_at",)) == _all_rows(f"sqlite:///{FIXTURE}", skip=("created_at",))
     assert _version(pg_url) == ("2", None)
 
-    assert main(["status", "--db", pg_url]) == 2
+    assert main(["status", "--db", pg_url]) == 1
     assert "hydra-db db upgrade" in capsys.readouterr().err
     assert main(["db", "upgrade", "--db", pg_url]) == 0
     capsys.readouterr()
@@ -235,7 +235,7 @@ def test_upgrade_refuses_versions_it_cannot_start_from(tmp_path, capsys, version
     url, path = _v2_fixture(tmp_path)
     _set_version(path, version)
     digest = _digest(path)
-    assert main(["db", "upgrade", "--db", url]) == 2
+    assert main(["db", "upgrade", "--db", url]) == 1
     assert message in capsys.readouterr().err
     assert _digest(path) == digest
     assert not os.path.exists(str(path) + "-wal")
@@ -254,17 +254,17 @@ def test_upgrade_refuses_what_is_not_a_hydra_db_database(tmp_path, capsys):
     for path, message in ((text_file, "not a database"), (empty, "not a hydra-db database"),
                           (foreign, "not a hydra-db database")):
         digest = _digest(path)
-        assert main(["db", "upgrade", "--db", f"sqlite:///{path}"]) == 2
+        assert main(["db", "upgrade", "--db", f"sqlite:///{path}"]) == 1
         assert message in capsys.readouterr().err
         assert _digest(path) == digest
-    assert main(["db", "upgrade", "--db", f"sqlite:///{tmp_path / 'missing.db'}"]) == 2
+    assert main(["db", "upgrade", "--db", f"sqlite:///{tmp_path / 'missing.db'}"]) == 1
     assert "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "missing.db").exists()
 
 
 @pytest.mark.postgres
 def test_upgrade_refuses_newer_and_empty_postgres(pg_url, capsys):
-    assert main(["db", "upgrade", "--db", pg_url]) == 2  # empty schema: nothing to upgrade, nothing created
+    assert main(["db", "upgrade", "--db", pg_url]) == 1  # empty schema: nothing to upgrade, nothing created
     assert "not a hydra-db database" in capsys.readouterr().err
     engine = sa.create_engine(pg_url, poolclass=sa.pool.NullPool)
     assert inspect(engine).get_table_names() == []
@@ -273,7 +273,7 @@ def test_upgrade_refuses_newer_and_empty_postgres(pg_url, capsys):
     db = open_db(pg_url)
     db.write(lambda s: s.execute(text(f"UPDATE meta SET value='{SCHEMA_VERSION + 1}' WHERE key='schema_version'")))
     db.dispose()
-    assert main(["db", "upgrade", "--db", pg_url]) == 2
+    assert main(["db", "upgrade", "--db", pg_url]) == 1
     assert "newer than this hydra-db" in capsys.readouterr().err
     assert _version(pg_url) == (str(SCHEMA_VERSION + 1), HEAD_REVISION)
 
@@ -287,7 +287,7 @@ def test_upgrade_waits_for_live_leases(tmp_path, capsys):
     con.execute("UPDATE tasks SET state='running', lease_expires_at=? WHERE id=(SELECT min(id) FROM tasks)", (now + 3600,))
     con.commit()
     digest = _digest(path)
-    assert main(["db", "upgrade", "--db", url]) == 2
+    assert main(["db", "upgrade", "--db", url]) == 75
     assert "1 task(s) leased by running workers" in capsys.readouterr().err
     assert _digest(path) == digest and _version(url) == ("2", None)
     con.execute("UPDATE tasks SET lease_expires_at=? WHERE state='running'", (now - 1,))

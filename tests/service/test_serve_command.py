@@ -65,4 +65,4 @@ def test_serve_runs_uvicorn_and_answers(db_url, runs):
 def test_serve_refuses_a_missing_database(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hydra_db", "serve", "--db", f"sqlite:///{tmp_path / 'none.db'}"],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "does not exist" in r.stderr
+    assert r.returncode == 1 and "does not exist" in r.stderr  # a runtime failure: the database is not there
