@@ -5,13 +5,15 @@
 #
 # Settings come from the environment (or a .env file next to this one):
 #   HYDRA_SYSTEM (paper24), HYDRA_MAX_MINIMA (50), HYDRA_SEED (0), HYDRA_PORT (8000)
+# Every hydra-db command that takes --db reads HYDRA_DB_URL when --db is not given, and so does the service
+# (with HYDRA_SERVICE_<NAME> for its other settings, service/settings.py).
 x-hydra: &hydra
   build:
     context: ..
     dockerfile: docker/Dockerfile
   image: hydra-db:latest
   environment:
-    HYDRA_DB: postgresql+psycopg://hydra:hydra@postgres:5432/hydra
+    HYDRA_DB_URL: postgresql+psycopg://hydra:hydra@postgres:5432/hydra
   depends_on:
     postgres:
       condition: service_healthy
@@ -38,22 +40,22 @@ services:
     entrypoint: ["sh", "-c"]
     command:
       - >-
-        hydra-db init --db "$$HYDRA_DB" &&
-        hydra-db explore --db "$$HYDRA_DB" --system "$${HYDRA_SYSTEM:-paper24}"
+        hydra-db init &&
+        hydra-db explore --system "$${HYDRA_SYSTEM:-paper24}"
         --max-minima "$${HYDRA_MAX_MINIMA:-50}" --seed "$${HYDRA_SEED:-0}" --workers 1 --quiet
     environment:
-      HYDRA_DB: postgresql+psycopg://hydra:hydra@postgres:5432/hydra
+      HYDRA_DB_URL: postgresql+psycopg://hydra:hydra@postgres:5432/hydra
       HYDRA_SYSTEM: ${HYDRA_SYSTEM:-paper24}
       HYDRA_MAX_MINIMA: ${HYDRA_MAX_MINIMA:-50}
       HYDRA_SEED: ${HYDRA_SEED:-0}
     restart: "no"
 
   # Extra workers (scale with --scale worker=N). Until the explorer has created the run a worker exits with
-  # status 2 ("no run yet") and is restarted; once the run is finished it exits 0 and stays down.
+  # status 1 ("no run yet") and is restarted; once the run is finished it exits 0 and stays down.
   worker:
     <<: *hydra
     entrypoint: ["sh", "-c"]
-    command: ['exec hydra-db worker --db "$$HYDRA_DB"']
+    command: ['exec hydra-db worker']
     restart: on-failure
     stop_signal: SIGTERM
     stop_grace_period: 2m  # SIGTERM: the worker finishes its current task (a second SIGTERM releases it)
@@ -61,7 +63,7 @@ services:
   api:
     <<: *hydra
     entrypoint: ["sh", "-c"]
-    command: ['hydra-db init --db "$$HYDRA_DB" && exec hydra-db serve --db "$$HYDRA_DB" --host 0.0.0.0 --port 8000']
+    command: ['hydra-db init && exec hydra-db serve --host 0.0.0.0 --port 8000']
     ports:
       - "${HYDRA_PORT:-8000}:8000"
     restart: unless-stopped

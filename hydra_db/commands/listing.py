@@ -1,7 +1,7 @@
 """`hydra-db minima | saddles | path`: listings of a stored run, in the manner of `ase db`.
 
     hydra-db minima  [--db URL] [--run ID] [--where 'energy<0.4, depth<=2'] [--sort energy] [--limit N] [--format table|json|csv]
-    hydra-db saddles [--db URL] [--run ID] [--where 'barrier<1'] [--sort -barrier] ...
+    hydra-db saddles [--db URL] [--run ID] [--where 'barrier<1'] [--sort=-barrier] ...
     hydra-db path SADDLE_ID [--db URL] [--format table|json|csv]
 
 ``--where`` is parsed (hydra_db.store.listing: comparisons < <= > >= = != of a listed column with a number,
@@ -62,7 +62,7 @@ def register(subparsers) -> None:
                        help=f"keep the rows where every comparison holds, e.g. '{example}': COLUMN OP NUMBER with OP "
                             f"one of < <= > >= = !=, joined by ',' or 'and'; columns: {columns}")
         p.add_argument("--sort", default=None, metavar="COLUMN",
-                       help="sort by this column, '-COLUMN' for descending (default id); empty values last")
+                       help="sort by this column; descending with a leading '-' (write --sort=-energy) (default id); empty values last")
         p.add_argument("--limit", type=_count, default=DEFAULT_LIMIT, metavar="N",
                        help=f"show at most N rows (default {DEFAULT_LIMIT}; 0: every row)")
         p.add_argument("--coords", action="store_true", help="add the coordinates (n_particles x dim) to json and csv")
