@@ -23,7 +23,7 @@ from hydra_db import __version__
 from hydra_db.errors import HydraInputError
 
 from .deps import PotentialCache, TTLCache, open_database
-from .routes import actions, graph, health, minima, paths, runs, saddles
+from .routes import actions, graph, health, landscape, minima, paths, runs, saddles
 from .settings import ServiceSettings
 from .status_cache import StatusCache
 
@@ -65,7 +65,7 @@ def create_app(settings: ServiceSettings, *, database=None) -> FastAPI:
 
     _install_error_handlers(app)
 
-    for module in (health, runs, minima, saddles, paths, graph):
+    for module in (health, runs, minima, saddles, paths, graph, landscape):
         app.include_router(module.router)
     if settings.writable:
         app.include_router(actions.router)

@@ -278,3 +278,41 @@ class ActionResult(Model):
     run_id: int
     state: str
     detail: str
+
+
+# -- the paper's questions: saturation of the saddle count, barriers (routes/landscape.py) --------------------
+class Curve(Model):
+    strings: list[int] = Field(description="strings launched (x)")
+    saddles: list[float] = Field(description="distinct saddles found by then (y); a mean over minima in `mean`")
+
+
+class MinimumCurve(Curve):
+    minimum_id: int
+    energy: float
+
+
+class SaturationOut(Model):
+    """Distinct saddles against strings launched (the paper's efficiency analysis, Sec. 4.3, live)."""
+
+    strings: int = Field(description="strings launched in the run (string attempts stored)")
+    distinct_saddles: int = Field(description="distinct saddles those strings reached")
+    run: Curve = Field(description="over the run, strings in the order their results were stored (thinned to "
+                                   "at most `points` points, the last one kept)")
+    mean: Curve = Field(description="per minimum, averaged over the minima with at least K strings: K against the "
+                                    "mean distinct saddles among their first K")
+    mean_minima: list[int] = Field(description="how many minima the mean at each K is over")
+    minima: list[MinimumCurve] = Field(description="per-minimum curves of the minima with the most strings "
+                                                   "(at most `max_minima`)")
+    total_minima: int = Field(description="minima with at least one string")
+
+
+class BarriersOut(Model):
+    """Histogram of the barriers E_saddle - E_minimum over every minimum-saddle edge, in ε."""
+
+    unit: Literal["ε"] = "ε"
+    n: int = Field(description="edges counted")
+    bin_edges: list[float] = Field(description="len(counts) + 1 bin edges (ε)")
+    counts: list[int]
+    min: Finite = None
+    median: Finite = None
+    max: Finite = None
