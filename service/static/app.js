@@ -8,6 +8,8 @@ const NETWORK_EVERY_MS = 10000;    // network + disconnectivity graph, only when
 const ui = {
   runId: null, run: null, layout: null, network: null, positions: new Map(),
   selected: null, lastCounts: "", drawnCounts: "", writable: false, statusTimer: null, networkTimer: null, surface: null,
+  data: {},            // the data behind each view, for its CSV download (see "downloads")
+  saturationMode: "run",
 };
 
 // ---------------------------------------------------------------- helpers
@@ -143,7 +145,7 @@ function shade(hex, t) {
 }
 
 function selectRun(run) {
-  ui.runId = run.id; ui.run = run; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null; ui.view = null;
+  ui.runId = run.id; ui.run = run; ui.data = {}; ui.network = null; ui.positions = new Map(); ui.selected = null; ui.lastCounts = ""; ui.drawnCounts = ""; ui.surface = null; ui.view = null;
   $("run-info").textContent = run.system + " · " + run.method + " · " + run.ndof + " DOF";
   const buttons = document.querySelectorAll("#layout-choice button");
   for (const b of buttons) {
@@ -203,6 +205,7 @@ function renderStatus(s) {
 }
 
 function renderThroughput(tp) {
+  ui.data.throughput = tp;
   const svg = $("throughput"); clear(svg);
   const bins = tp.minutes;
   const peak = Math.max(1, ...bins.map(b => Math.max(b.minima, b.saddles)));
@@ -217,6 +220,7 @@ function renderThroughput(tp) {
 }
 
 function renderOutcomes(st) {
+  ui.data.outcomes = st;
   const body = $("outcomes").querySelector("tbody"); clear(body);
   const rows = Object.entries(st.outcomes).sort((a, b) => b[1] - a[1]);
   for (const [name, n] of rows) {
@@ -253,6 +257,7 @@ async function refreshNetwork() {
     drawNetwork();
     const dg = await api("runs/" + runId + "/disconnectivity");
     if (runId === ui.runId) drawDisconnectivity(dg);
+    await refreshLandscape(runId);
   } catch (err) { showError(err); }
 }
 
@@ -349,7 +354,7 @@ function drawNetwork() {
     const order = minima.slice().sort((a, b) => a.energy - b.energy || a.id - b.id);
     const rank = new Map(order.map((m, i) => [m.id, i]));
     const x = linearScale(0, Math.max(1, minima.length - 1), pad + 40, W - pad), y = linearScale(emin, emax, H - pad - 20, pad);
-    drawAxes(svg, x, y, {l: pad + 40, r: W - pad, t: pad, b: H - pad - 20}, "rank by energy", "energy");
+    drawAxes(svg, x, y, {l: pad + 40, r: W - pad, t: pad, b: H - pad - 20}, "rank by energy", "energy (ε)");
     px = m => x(rank.get(m.id)); py = m => y(m.energy);
   } else {
     forceLayout(minima, links.map(s => s.minima), ui.positions);
@@ -385,7 +390,7 @@ function drawNetwork() {
   }
   const shown = minima.length + " minima, " + links.length + " saddles drawn";
   $("network-info").textContent = net.truncated ? shown + " (of " + net.total_minima + ": the basin grown from the lowest minimum over the lowest saddles)" : shown;
-  $("network-legend").innerHTML = 'E <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> ' +
+  $("network-legend").innerHTML = 'E (ε) <span class="ramp" style="background:linear-gradient(90deg,' + VIRIDIS.join(",") + ')"></span> ' +
     fmt(emin) + " … " + fmt(emax) + ' <span class="spacer"></span> dashed ring: not explored yet · wheel: zoom · drag: pan · double-click: reset';
 }
 
@@ -450,7 +455,7 @@ async function selectMinimum(id) {
     const m = await api("runs/" + ui.runId + "/minima/" + id);
     $("detail-title").textContent = "minimum " + m.id;
     const box = $("detail"); clear(box);
-    box.insertAdjacentHTML("beforeend", '<dl class="kv"><dt>energy</dt><dd>' + fmt(m.energy, 10) + "</dd><dt>state</dt><dd>" + esc(m.state) +
+    box.insertAdjacentHTML("beforeend", '<dl class="kv"><dt>energy (ε)</dt><dd>' + fmt(m.energy, 10) + "</dd><dt>state</dt><dd>" + esc(m.state) +
       "</dd><dt>lowest Hessian eigenvalues</dt><dd>" + (m.eigenvalues.length ? m.eigenvalues.slice(0, 4).map(v => fmt(v, 4)).join(", ") : "–") +
       "</dd><dt>contacts / rattlers</dt><dd>" + m.contacts.length + " / " + m.rattlers.length + "</dd></dl>");
     if (ui.writable && m.state === "new") {
@@ -470,7 +475,7 @@ async function selectMinimum(id) {
 function neighbourTable(box, m) {
   if (!m.neighbours.length) { box.insertAdjacentHTML("beforeend", '<p class="muted">no saddles found from or to this minimum yet</p>'); return; }
   const table = document.createElement("table"); table.className = "table";
-  table.innerHTML = "<thead><tr><th>neighbour</th><th>saddle</th><th>barrier</th><th>back</th></tr></thead>";
+  table.innerHTML = "<thead><tr><th>neighbour</th><th>saddle</th><th>barrier (ε)</th><th>back (ε)</th></tr></thead>";
   const body = document.createElement("tbody"); table.appendChild(body);
   for (const nb of m.neighbours) {
     const tr = document.createElement("tr"); tr.className = "link";
@@ -565,8 +570,8 @@ async function selectSaddle(id) {
     const s = await api("runs/" + ui.runId + "/saddles/" + id);
     $("detail-title").textContent = "saddle " + s.id;
     const box = $("detail"); clear(box);
-    box.insertAdjacentHTML("beforeend", '<dl class="kv"><dt>energy</dt><dd>' + fmt(s.energy, 10) + "</dd><dt>minima</dt><dd>" +
-      s.minima.map(v => v === null ? "–" : v).join(" ⇄ ") + "</dd><dt>barriers</dt><dd>" + s.barriers.map(v => fmt(v)).join(" / ") +
+    box.insertAdjacentHTML("beforeend", '<dl class="kv"><dt>energy (ε)</dt><dd>' + fmt(s.energy, 10) + "</dd><dt>minima</dt><dd>" +
+      s.minima.map(v => v === null ? "–" : v).join(" ⇄ ") + "</dd><dt>barriers (ε)</dt><dd>" + s.barriers.map(v => fmt(v)).join(" / ") +
       "</dd><dt>Hessian index</dt><dd>" + s.n_negative + " (λ = " + s.eigenvalues.slice(0, 3).map(v => fmt(v, 4)).join(", ") + ")</dd></dl>");
     if (s.path_id === null) { box.insertAdjacentHTML("beforeend", '<p class="muted">no stored path</p>'); return; }
     const p = await api("runs/" + ui.runId + "/paths/" + s.path_id);
@@ -592,11 +597,12 @@ async function selectSaddle(id) {
 
 // The MEP energy against the normalised arclength (the paper's Fig. 1c).
 function drawProfile(svg, p) {
+  ui.data.profile = p;
   const W = 320, H = 200, box = {l: 52, r: W - 10, t: 10, b: H - 32};
   svg.setAttribute("viewBox", "0 0 " + W + " " + H);
   const emin = Math.min(...p.energies), emax = Math.max(...p.energies), pad = 0.06 * ((emax - emin) || 1);
   const x = linearScale(0, 1, box.l, box.r), y = linearScale(emin - pad, emax + pad, box.b, box.t);
-  drawAxes(svg, x, y, box, "reaction coordinate (normalised arclength)", "energy");
+  drawAxes(svg, x, y, box, "reaction coordinate (normalised arclength)", "energy (ε)");
   el("path", {d: p.s.map((s, i) => (i ? "L" : "M") + x(s) + "," + y(p.energies[i])).join(""), fill: "none", stroke: "#2a6fdb", "stroke-width": 1.8}, svg);
   p.s.forEach((s, i) => el("circle", {cx: x(s), cy: y(p.energies[i]), r: 2, fill: i === p.saddle_index ? "#c8453b" : "#2a6fdb"}, svg));
   el("circle", {class: "cursor", cx: x(p.s[p.saddle_index]), cy: y(p.energies[p.saddle_index]), r: 5, fill: "none", stroke: "#c8453b", "stroke-width": 1.5}, svg);
@@ -607,6 +613,7 @@ function drawProfile(svg, p) {
 // Tree and layout come from the server (hydra_db.analysis.disconnectivity: superbasins level by level, x of a
 // basin = mean x of its leaves); drawn as pele draws it, a line from each node up to its parent basin.
 function drawDisconnectivity(dg) {
+  ui.data.disconnectivity = dg;
   const svg = $("dgraph"); clear(svg);
   const W = svg.clientWidth || 800, H = svg.clientHeight || 360, box = {l: 60, r: W - 12, t: 12, b: H - 16};
   svg.setAttribute("viewBox", "0 0 " + W + " " + H);
@@ -618,7 +625,7 @@ function drawDisconnectivity(dg) {
   const xs = dg.nodes.map(n => n.x), es = dg.nodes.map(n => n.energy);
   const x0 = Math.min(...xs), x1 = Math.max(...xs), elo = Math.min(...es), ehi = Math.max(...es), pad = 0.03 * ((ehi - elo) || 1);
   const x = linearScale(x0 - 0.5, x1 + 0.5, box.l, box.r), y = linearScale(elo - pad, ehi + pad, box.b, box.t);
-  drawAxes(svg, {ticks: () => []}, y, box, "", "energy");
+  drawAxes(svg, {ticks: () => []}, y, box, "", "energy (ε)");
   const g = el("g", {}, svg);
   const leaves = dg.n_minima, width = leaves > 300 ? 0.5 : 1, dot = Math.max(1, Math.min(3, 400 / leaves));
   for (const n of dg.nodes) {
@@ -638,8 +645,144 @@ function drawDisconnectivity(dg) {
   }
 }
 
+// ---------------------------------------------------------------- the paper's questions: saturation, barriers
+// Saturation (the paper's efficiency analysis, Sec. 4.3): distinct saddles against strings launched. Over the
+// run, a curve that flattens means new strings mostly find saddles already known; per minimum, the first K
+// strings of each minimum and their mean against the ideal "every string a new saddle" (the diagonal).
+async function refreshLandscape(runId) {
+  const [sat, barriers] = await Promise.all([api("runs/" + runId + "/saturation"), api("runs/" + runId + "/barriers")]);
+  if (runId !== ui.runId) return;
+  ui.data.saturation = sat; ui.data.barriers = barriers;
+  drawSaturation(); drawBarriers();
+}
+
+function chartBox(svg, left) {
+  const W = svg.clientWidth || 600, H = svg.clientHeight || 260;
+  svg.setAttribute("viewBox", "0 0 " + W + " " + H);
+  return {W: W, H: H, box: {l: left || 52, r: W - 12, t: 10, b: H - 34}};
+}
+
+function curvePath(xs, ys, x, y) { return xs.map((v, i) => (i ? "L" : "M") + x(v) + "," + y(ys[i])).join(""); }
+
+function drawSaturation() {
+  const sat = ui.data.saturation, svg = $("saturation"); clear(svg);
+  for (const b of document.querySelectorAll("#sat-choice button")) b.classList.toggle("on", b.dataset.sat === ui.saturationMode);
+  if (!sat) return;
+  $("sat-info").textContent = sat.strings ? sat.strings + " strings → " + sat.distinct_saddles + " distinct saddles (" +
+    Math.round(100 * sat.distinct_saddles / sat.strings) + "% new) from " + sat.total_minima + " minima" : "no strings yet";
+  const {box} = chartBox(svg);
+  if (ui.saturationMode === "run") {
+    const xmax = Math.max(1, ...sat.run.strings), ymax = Math.max(1, ...sat.run.saddles);
+    const x = linearScale(0, xmax, box.l, box.r), y = linearScale(0, ymax, box.b, box.t);
+    drawAxes(svg, x, y, box, "strings launched (run)", "distinct saddles");
+    if (sat.run.strings.length) el("path", {class: "run-curve", d: curvePath(sat.run.strings, sat.run.saddles, x, y)}, svg);
+    return;
+  }
+  const kmax = Math.max(1, ...sat.mean.strings), ymax = Math.max(1, ...sat.minima.map(c => Math.max(0, ...c.saddles)));
+  const x = linearScale(0, kmax, box.l, box.r), y = linearScale(0, Math.max(ymax, 1), box.b, box.t);
+  drawAxes(svg, x, y, box, "strings launched from the minimum (K)", "distinct saddles");
+  const top = Math.min(kmax, Math.max(ymax, 1));  // the diagonal up to the top of the chart
+  el("line", {class: "ideal", x1: x(0), y1: y(0), x2: x(top), y2: y(top)}, svg)
+    .appendChild(document.createElementNS(SVGNS, "title")).textContent = "every string a new saddle";
+  for (const c of sat.minima) {
+    el("path", {class: "minimum-curve", "data-minimum": c.minimum_id, d: curvePath(c.strings, c.saddles, x, y)}, svg)
+      .appendChild(document.createElementNS(SVGNS, "title")).textContent = "minimum " + c.minimum_id + " (E = " + fmt(c.energy) + " ε)";
+  }
+  if (sat.mean.strings.length) el("path", {class: "mean-curve", d: curvePath(sat.mean.strings, sat.mean.saddles, x, y)}, svg);
+}
+
+function drawBarriers() {
+  const h = ui.data.barriers, svg = $("barriers"); clear(svg);
+  if (!h) return;
+  $("barrier-info").textContent = h.n ? h.n + " minimum–saddle edges · median " + fmt(h.median) + " ε" : "no edges yet";
+  if (!h.n) return;
+  const {box} = chartBox(svg, 44);
+  const lo = h.bin_edges[0], hi = h.bin_edges[h.bin_edges.length - 1];
+  const x = linearScale(lo, hi > lo ? hi : lo + 1, box.l, box.r), y = linearScale(0, Math.max(...h.counts), box.b, box.t);
+  drawAxes(svg, x, y, box, "barrier E_saddle − E_minimum (ε)", "edges");
+  h.counts.forEach((n, i) => {
+    const x0 = x(h.bin_edges[i]), x1 = hi > lo ? x(h.bin_edges[i + 1]) : box.r;
+    el("rect", {class: "hist-bar", x: x0 + 0.5, y: y(n), width: Math.max(0.5, x1 - x0 - 1), height: box.b - y(n), "data-count": n}, svg)
+      .appendChild(document.createElementNS(SVGNS, "title")).textContent = fmt(h.bin_edges[i]) + " – " + fmt(h.bin_edges[i + 1]) + " ε: " + n;
+  });
+}
+
+function setupSaturationChoice() {
+  for (const b of document.querySelectorAll("#sat-choice button")) b.onclick = () => { ui.saturationMode = b.dataset.sat; drawSaturation(); };
+}
+
+// ---------------------------------------------------------------- downloads (CSV and SVG of every view)
+// Each view names its SVG element and how to turn the data behind it into rows; energies are in ε.
+const VIEWS = {
+  throughput: {svg: "throughput", header: ["minute", "minima", "saddles"],
+               rows: d => d.minutes.map(b => [b.minute, b.minima, b.saddles])},
+  network: {svg: "network", header: ["kind", "id", "energy_eps", "state", "minima", "x", "y"],
+            rows: d => d.minima.map(m => ["minimum", m.id, m.energy, m.state, "", ...(m.xy || ["", ""])])
+              .concat(d.saddles.map(s => ["saddle", s.id, s.energy, "", s.minima.join(" "), ...(s.xy || ["", ""])]))},
+  profile: {svg: "profile", header: ["image", "s", "energy_eps"], rows: d => d.s.map((s, i) => [i, s, d.energies[i]])},
+  disconnectivity: {svg: "dgraph", header: ["id", "parent", "level", "energy_eps", "x", "minimum_id", "size"],
+                    rows: d => d.nodes.map(n => [n.id, n.parent, n.level, n.energy, n.x, n.minimum_id, n.size])},
+  saturation: {svg: "saturation", header: ["curve", "minimum_id", "strings", "distinct_saddles"],
+               rows: d => d.run.strings.map((k, i) => ["run", "", k, d.run.saddles[i]])
+                 .concat(d.mean.strings.map((k, i) => ["mean", "", k, d.mean.saddles[i]]))
+                 .concat(...d.minima.map(c => c.strings.map((k, i) => ["minimum", c.minimum_id, k, c.saddles[i]])))},
+  barriers: {svg: "barriers", header: ["barrier_low_eps", "barrier_high_eps", "edges"],
+             rows: d => d.counts.map((n, i) => [d.bin_edges[i], d.bin_edges[i + 1], n])},
+  outcomes: {svg: null, header: ["outcome", "strings"], rows: d => Object.entries(d.outcomes)},
+};
+const DATA_OF = {network: () => ui.network};  // views whose data is kept elsewhere
+
+function csvCell(v) {
+  if (v === null || v === undefined) return "";
+  const s = String(v);
+  return /[",\n]/.test(s) ? '"' + s.replace(/"/g, '""') + '"' : s;
+}
+function viewCsv(name) {
+  const view = VIEWS[name], data = DATA_OF[name] ? DATA_OF[name]() : ui.data[name];
+  if (!data) throw new Error(name + ": nothing drawn yet" + (name === "profile" ? " (click a saddle)" : ""));
+  return [view.header, ...view.rows(data)].map(r => r.map(csvCell).join(",")).join("\n") + "\n";
+}
+// A standalone SVG: the drawn element with the stylesheet's paint copied onto each node.
+function viewSvg(name) {
+  const source = VIEWS[name].svg && $(VIEWS[name].svg);
+  if (!source || !source.firstChild) throw new Error(name + ": nothing drawn yet" + (name === "profile" ? " (click a saddle)" : ""));
+  const copy = source.cloneNode(true), from = [source, ...source.querySelectorAll("*")], to = [copy, ...copy.querySelectorAll("*")];
+  const props = ["fill", "stroke", "stroke-width", "stroke-opacity", "fill-opacity", "stroke-dasharray", "font-size", "font-family"];
+  from.forEach((node, i) => {
+    const style = getComputedStyle(node);
+    to[i].setAttribute("style", props.map(p => p + ":" + style.getPropertyValue(p)).join(";"));
+  });
+  copy.setAttribute("xmlns", SVGNS);
+  copy.setAttribute("width", source.clientWidth || 600);
+  copy.setAttribute("height", source.clientHeight || 300);
+  return new XMLSerializer().serializeToString(copy);
+}
+function saveFile(filename, text, type) {
+  const url = URL.createObjectURL(new Blob([text], {type: type}));
+  const a = document.createElement("a");
+  a.href = url; a.download = filename;
+  document.body.appendChild(a); a.click(); a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
+}
+function setupDownloads() {
+  for (const slot of document.querySelectorAll(".downloads[data-view]")) {
+    const name = slot.dataset.view, stem = () => "hydra-run" + ui.runId + "-" + name;
+    const button = (label, make) => {
+      const b = document.createElement("button");
+      b.type = "button"; b.textContent = label; b.dataset.download = label.toLowerCase(); b.title = "download this view as " + label;
+      b.onclick = () => { try { make(); showError(null); } catch (err) { showError(err); } };
+      slot.appendChild(b);
+    };
+    button("CSV", () => saveFile(stem() + ".csv", viewCsv(name), "text/csv"));
+    if (VIEWS[name].svg) button("SVG", () => saveFile(stem() + ".svg", viewSvg(name), "image/svg+xml"));
+  }
+}
+window.hydraDownloads = {csv: viewCsv, svg: viewSvg, views: Object.keys(VIEWS)};  // what the buttons save, for tests
+
 // ---------------------------------------------------------------- start
-window.addEventListener("resize", () => { ui.view = null; if (ui.network) drawNetwork(); });
+window.addEventListener("resize", () => { ui.view = null; if (ui.network) drawNetwork(); drawSaturation(); drawBarriers(); });
 enableZoom($("network"));
+setupSaturationChoice();
+setupDownloads();
 loadRuns().catch(showError);
 setupActions().catch(showError);

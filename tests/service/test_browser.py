@@ -230,3 +230,56 @@ def test_configuration_view_draws_a_sphere_packing(dashboard, tmp_path):
         d.save_screenshot(str(shot))
         assert shot.stat().st_size > 10_000
         assert severe_logs(d) == []
+
+
+def test_saturation_barriers_and_downloads_of_every_view(dashboard, runs, client, store_db):
+    """The paper's questions on the dashboard: the saturation curve, the barrier histogram, energies in ε, and a
+    CSV (and SVG) download of every view whose content is the data the API serves."""
+    import csv
+    import io
+
+    from selenium.webdriver.common.by import By
+
+    from hydra_db.store.models import Edge
+
+    base, d = dashboard
+    rid = runs["paper2d"]
+    d.get(f"{base}/?run={rid}")
+    wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#saturation path.run-curve"), what="saturation curve")
+    sat = client.get(f"/runs/{rid}/saturation").json()
+    hist = client.get(f"/runs/{rid}/barriers").json()
+    bars = d.find_elements(By.CSS_SELECTOR, "#barriers rect.hist-bar")
+    assert [int(b.get_attribute("data-count")) for b in bars] == hist["counts"]
+    assert sum(hist["counts"]) == count(store_db, Edge, run_id=rid)
+    labels = " ".join(t.text for t in d.find_elements(By.CSS_SELECTOR, "#barriers .axis text, #dgraph .axis text"))
+    assert "barrier E_saddle − E_minimum (ε)" in labels and "energy (ε)" in labels
+
+    rows = list(csv.DictReader(io.StringIO(d.execute_script("return hydraDownloads.csv('saturation')"))))
+    run_rows = [r for r in rows if r["curve"] == "run"]
+    assert [int(r["distinct_saddles"]) for r in run_rows] == [int(v) for v in sat["run"]["saddles"]]
+    assert {int(r["minimum_id"]) for r in rows if r["curve"] == "minimum"} == {c["minimum_id"] for c in sat["minima"]}
+    barrier_rows = list(csv.DictReader(io.StringIO(d.execute_script("return hydraDownloads.csv('barriers')"))))
+    assert [int(r["edges"]) for r in barrier_rows] == hist["counts"]
+
+    # per minimum: one curve per minimum, the mean, and the diagonal
+    d.find_element(By.CSS_SELECTOR, "#sat-choice button[data-sat=minimum]").click()
+    curves = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#saturation path.minimum-curve"), what="per-minimum curves")
+    assert len(curves) == len(sat["minima"]) and d.find_elements(By.CSS_SELECTOR, "#saturation path.mean-curve")
+
+    # every view has its buttons, and each one's content can be produced (the profile after a saddle is clicked)
+    edges = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network path.edge"), what="edges")
+    click(d, edges[0])
+    wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#profile path"), what="profile")
+    views = d.execute_script("return hydraDownloads.views")
+    assert len(d.find_elements(By.CSS_SELECTOR, ".downloads [data-download=csv]")) == len(views) == 7
+    for view in views:
+        text = d.execute_script(f"return hydraDownloads.csv('{view}')")
+        assert len(text.splitlines()) >= 2, view
+    for view in views:
+        if view == "outcomes":
+            continue  # a table: CSV only
+        svg = d.execute_script(f"return hydraDownloads.svg('{view}')")
+        assert svg.startswith("<svg") and 'xmlns="http://www.w3.org/2000/svg"' in svg, view
+    d.find_element(By.CSS_SELECTOR, ".downloads[data-view=barriers] [data-download=svg]").click()
+    assert d.find_element(By.ID, "error").get_attribute("hidden") is not None
+    assert severe_logs(d) == []
