@@ -160,7 +160,7 @@ def explore(db_url: str, system, params: HSMParams | None = None, *, workers: in
     procs: list = []
     out = ctx.Queue()
     summaries: list[WorkerSummary] = []
-    bar = progress_bar(None, "explored minima", enabled=progress, unit="min")
+    bar = progress_bar(None, "explored", enabled=progress, unit="minima")
     try:  # SIGTERM to explore stops it like Ctrl-C: workers finish (or release) their task
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     except ValueError:  # not the main thread

@@ -282,4 +282,5 @@ def test_saturation_barriers_and_downloads_of_every_view(dashboard, runs, client
         assert svg.startswith("<svg") and 'xmlns="http://www.w3.org/2000/svg"' in svg, view
     d.find_element(By.CSS_SELECTOR, ".downloads[data-view=barriers] [data-download=svg]").click()
     assert d.find_element(By.ID, "error").get_attribute("hidden") is not None
-    assert severe_logs(d) == []
+    # the driver is shared: a page of an earlier test may have logged failed polls of its own, stopped service
+    assert [e for e in severe_logs(d) if "127.0.0.1:" not in e["message"] or base in e["message"]] == []
