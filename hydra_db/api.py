@@ -190,6 +190,12 @@ class Network:
         rows, _ = list_states(self._db, kind, run_id, where, order_by, limit, with_coords)
         return Records(_record(kind, run_id, row) for row in rows)
 
+    def to_pandas(self, run: int | None = None, *, with_coords: bool = False) -> dict:
+        """``{"runs": DataFrame, "minima": DataFrame, "saddles": DataFrame}`` of ``run`` (needs pandas)."""
+        return {"runs": self.runs().to_pandas(),
+                "minima": self.minima(run, with_coords=with_coords).to_pandas(),
+                "saddles": self.saddles(run, with_coords=with_coords).to_pandas()}
+
     # -- paths and the graph -----------------------------------------------------------------------
     def path(self, saddle_id: int, run: int | None = None) -> PathRecord:
         """The MEP through saddle ``saddle_id`` (of ``run`` when given)."""

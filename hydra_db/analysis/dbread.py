@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import networkx as nx
 import numpy as np
 
-from ..errors import HydraInputError
+from ..errors import HydraInputError, HydraRuntimeError
 from ..params import HSMParams
 
 PAGE = 2000
@@ -85,7 +85,7 @@ def load_run(db_url: str, run_id: int | None = None, *, states: bool = True, att
         def header(session):
             run = select_run(session, run_id)
             if run is None:
-                raise HydraInputError(f"--db: {db_url} holds no runs yet; start one with `hydra-db explore`")
+                raise HydraRuntimeError(f"--db: {db_url} holds no runs yet; start one with `hydra-db explore`")
             return run.id, dict(run.system_spec), dict(run.params)
 
         rid, spec, params = db.read(header)

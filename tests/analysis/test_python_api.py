@@ -105,9 +105,14 @@ def test_to_pandas_and_without_pandas(net, monkeypatch):
     pd = pytest.importorskip("pandas", reason="pandas is in the test extra; this case covers the installed path")
     frame = net.saddles().to_pandas()
     assert isinstance(frame, pd.DataFrame) and list(frame["node"]) == [s.node for s in net.saddles()]
+    tables = net.to_pandas()
+    assert list(tables["minima"]["node"]) == [m.node for m in net.minima()] and len(tables["runs"]) == 1
+    assert tables["saddles"]["coords"].isna().all()  # with_coords=False by default: a table of scalars
     monkeypatch.setitem(sys.modules, "pandas", None)  # import pandas now raises ImportError
     with pytest.raises(ImportError, match="pip install pandas"):
         net.runs().to_pandas()
+    with pytest.raises(ImportError, match="pip install pandas"):
+        net.to_pandas()
 
 
 @pytest.mark.parametrize("kwargs, message", [
