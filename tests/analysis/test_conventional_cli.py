@@ -93,9 +93,10 @@ def test_no_run_and_no_database_are_runtime_failures(tmp_path, capsys):
     url = f"sqlite:///{tmp_path / 'empty.db'}"
     assert main(["init", "--db", url]) == 0
     capsys.readouterr()
-    for argv in (["minima"], ["export", "-o", str(tmp_path / "x.json")], ["worker"]):
-        assert main([*argv, "--db", url]) == EXIT_FAILURE
-        assert "no run yet" in capsys.readouterr().err
+    for argv in (["minima"], ["export", "-o", str(tmp_path / "x.json")], ["worker"], ["plot", "network", "--out", str(tmp_path)],
+                 ["analyze", "pairwise", "--out", str(tmp_path), "--no-progress"]):
+        assert main([*argv, "--db", url]) == EXIT_FAILURE, argv
+        assert "no run" in capsys.readouterr().err
     assert main(["status", "--db", f"sqlite:///{tmp_path / 'missing.db'}"]) == EXIT_FAILURE
     assert "does not exist" in capsys.readouterr().err
 
