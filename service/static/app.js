@@ -757,8 +757,26 @@ function viewSvg(name) {
   copy.setAttribute("height", source.clientHeight || 300);
   return new XMLSerializer().serializeToString(copy);
 }
+// The same picture as a PNG at twice the drawn size: the standalone SVG rendered onto a canvas.
+function viewPng(name) {
+  const svg = viewSvg(name), source = $(VIEWS[name].svg), scale = 2;
+  const w = source.clientWidth || 600, h = source.clientHeight || 300;
+  return new Promise((resolve, reject) => {
+    const img = new Image();
+    img.onload = () => {
+      const canvas = document.createElement("canvas");
+      canvas.width = w * scale; canvas.height = h * scale;
+      const ctx = canvas.getContext("2d");
+      ctx.fillStyle = "#ffffff"; ctx.fillRect(0, 0, canvas.width, canvas.height);
+      ctx.drawImage(img, 0, 0, canvas.width, canvas.height);
+      canvas.toBlob(blob => blob ? resolve(blob) : reject(new Error(name + ": PNG rendering failed")), "image/png");
+    };
+    img.onerror = () => reject(new Error(name + ": the SVG could not be rendered"));
+    img.src = "data:image/svg+xml;charset=utf-8," + encodeURIComponent(svg);
+  });
+}
 function saveFile(filename, text, type) {
-  const url = URL.createObjectURL(new Blob([text], {type: type}));
+  const url = URL.createObjectURL(text instanceof Blob ? text : new Blob([text], {type: type}));
   const a = document.createElement("a");
   a.href = url; a.download = filename;
   document.body.appendChild(a); a.click(); a.remove();
@@ -774,10 +792,13 @@ function setupDownloads() {
       slot.appendChild(b);
     };
     button("CSV", () => saveFile(stem() + ".csv", viewCsv(name), "text/csv"));
-    if (VIEWS[name].svg) button("SVG", () => saveFile(stem() + ".svg", viewSvg(name), "image/svg+xml"));
+    if (VIEWS[name].svg) {
+      button("SVG", () => saveFile(stem() + ".svg", viewSvg(name), "image/svg+xml"));
+      button("PNG", () => viewPng(name).then(blob => saveFile(stem() + ".png", blob), showError));
+    }
   }
 }
-window.hydraDownloads = {csv: viewCsv, svg: viewSvg, views: Object.keys(VIEWS)};  // what the buttons save, for tests
+window.hydraDownloads = {csv: viewCsv, svg: viewSvg, png: viewPng, views: Object.keys(VIEWS)};  // what the buttons save, for tests
 
 // ---------------------------------------------------------------- start
 window.addEventListener("resize", () => { ui.view = null; if (ui.network) drawNetwork(); drawSaturation(); drawBarriers(); });

@@ -272,6 +272,7 @@ def test_saturation_barriers_and_downloads_of_every_view(dashboard, runs, client
     wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#profile path"), what="profile")
     views = d.execute_script("return hydraDownloads.views")
     assert len(d.find_elements(By.CSS_SELECTOR, ".downloads [data-download=csv]")) == len(views) == 7
+    assert len(d.find_elements(By.CSS_SELECTOR, ".downloads [data-download=png]")) == len(views) - 1  # not the table
     for view in views:
         text = d.execute_script(f"return hydraDownloads.csv('{view}')")
         assert len(text.splitlines()) >= 2, view
@@ -280,6 +281,9 @@ def test_saturation_barriers_and_downloads_of_every_view(dashboard, runs, client
             continue  # a table: CSV only
         svg = d.execute_script(f"return hydraDownloads.svg('{view}')")
         assert svg.startswith("<svg") and 'xmlns="http://www.w3.org/2000/svg"' in svg, view
+        png = d.execute_async_script(f"const done = arguments[0]; hydraDownloads.png('{view}').then(b => b.arrayBuffer())"
+                                     ".then(a => done(Array.from(new Uint8Array(a).slice(0, 8))), e => done(String(e)))")
+        assert png == [137, 80, 78, 71, 13, 10, 26, 10], (view, png)  # the PNG signature
     d.find_element(By.CSS_SELECTOR, ".downloads[data-view=barriers] [data-download=svg]").click()
     assert d.find_element(By.ID, "error").get_attribute("hidden") is not None
     # the driver is shared: a page of an earlier test may have logged failed polls of its own, stopped service
