@@ -22,7 +22,7 @@ from ..errors import HydraInputError
 from ..params import HSMParams
 from .basin import resolve_processes, run_pool
 from ..identity import identity_distance
-from .progress import Progress
+from ..progress import progress_bar
 from .saddle_counts import MinimumAttempts
 
 
@@ -104,12 +104,12 @@ def climb_from_minima(potential, minima: list[np.ndarray], k: int, params: HSMPa
             tasks.append((potential, np.asarray(x, dtype=np.float64), pd, seeds[start:start + chunk]))
             owners.append(j)
     nproc = resolve_processes(processes, len(tasks))
-    with Progress(len(tasks), f"climbing {k} strings x {len(minima)} minima (chunks)", enabled=progress) as bar:
+    with progress_bar(len(tasks), f"climbing {k} strings x {len(minima)} minima (chunks)", enabled=progress) as bar:
         if nproc == 1:
             results = []
             for t in tasks:
                 results.append(_climb_chunk(t))
-                bar.advance()
+                bar.update()
         else:
             results = run_pool(_climb_chunk, tasks, nproc, bar)
     climbs: list[list[RawClimb]] = [[] for _ in minima]
@@ -160,9 +160,9 @@ def explore_minima(system, params: HSMParams, n_minima: int, seed: int, progress
             run_id = prepare_run(db, system, params, seed=int(seed), order="bfs", max_minima=int(n_minima))
         finally:
             db.dispose()
-        with Progress(1, f"exploring {int(n_minima)} minima", enabled=progress) as bar:
+        with progress_bar(1, f"exploring {int(n_minima)} minima", enabled=progress) as bar:
             summary = run_worker(url, run_id, poll_s=0.01)
-            bar.advance()
+            bar.update()
         if summary.stopped_by == "signal":  # (Ctrl-C / SIGTERM: the worker released its task)
             raise KeyboardInterrupt
         run = load_run(url, run_id)
