@@ -99,10 +99,9 @@ class HSMParams:
     handoff_rel: float = field(default=2.5e-4, metadata={
         "help": "fast: first hand-off at max|grad V| <= handoff_rel * lambda_max * dist_ext"})
     handoff_attempts: int = field(default=4, metadata={"help": "fast: hand-offs tried, each 10x tighter"})
-    # fast: the refined saddle must stay within handoff_radius * dist_ext of the climbing image. 0.1: on paper24
-    # a refinement that went further than that had jumped to another saddle than the string's (one of 24
-    # strings; same linked count and speed as 0.25 on paper24, disks 64/256, walls 19, spheres 64).
-    handoff_radius: float = field(default=0.1, metadata={
+    # fast: the refined saddle must stay within handoff_radius * dist_ext of the climbing image. 0.1 agreed with
+    # paper on one more paper24 string of 24 (22 vs 21) but linked 1 of 3 strings at N = 1024 against 2 of 3.
+    handoff_radius: float = field(default=0.25, metadata={
         "help": "fast: the refined saddle stays within this many dist_ext of the climbing image"})
     # fast: a hand-off point with more negative Hessian modes than this is not near an index-1 saddle.
     handoff_max_negative: int = field(default=3, metadata={
