@@ -14,7 +14,7 @@ import pytest
 import hydra_db
 from hydra_db.errors import HydraInputError, HydraRuntimeError
 from hydra_db.store import open_db
-from hydra_db.store.read import export_graph
+from hydra_db.store.export import export_graph
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "python-api.md"
 
