@@ -125,8 +125,7 @@ def cmd_path(args) -> int:
         axes[0, 0].plot([data["s"][i] for i in data["saddle_positions"]], [data["energy"][i] for i in data["saddle_positions"]],
                         "r^", ms=6)
         axes[0, 0].set_xlabel("normalised arclength along the dominant path")
-        print(f"dominant path: {len(minima)} minima, {len(saddles)} saddles, {len(data['s'])} images")
-        _write(fig, data, args)
+        _write(fig, data, args, f"dominant path: {len(minima)} minima, {len(saddles)} saddles, {len(data['s'])} images")
         return 0
     if args.id is None:
         raise HydraInputError("plot path: give a path id (or a saddle id with --saddle), or --dominant KINETICS.json")

@@ -112,7 +112,7 @@ def test_exit_statuses_of_database_errors():
 def test_hydra_db_url_is_the_default_of_every_db_flag(paper2d_db, monkeypatch, capsys):
     monkeypatch.setenv("HYDRA_DB_URL", paper2d_db)
     assert run_json(capsys, "minima", "--json")["run_id"] == 1
-    assert run_json(capsys, "status", "--json")[0]["run"]["id"] == 1
+    assert run_json(capsys, "status", "--json")[0]["run_id"] == 1
     parser = build_parser()
     for argv in (["status"], ["explore"], ["worker"], ["export", "-o", "x"], ["db", "current"], ["serve"],
                  ["plot", "network"], ["analyze", "pairwise"]):
