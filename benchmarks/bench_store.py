@@ -2,6 +2,10 @@
 
     /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres] [--overhead-only N]
 
+``--overhead-only N`` runs measurement 1 only, SQLite and PostgreSQL interleaved N times, and counts the
+statements (PostgreSQL: round trips) a worker sends per task (``statements_per_task``), into
+``<out>/store_overhead.json``.
+
 1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
    minima opened, with the default task batching (``--batch-seconds`` 0.2 s on SQLite, 0.5 s on PostgreSQL)
    and, side by side, one task per claim (``batch_s=0``). Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
@@ -233,14 +237,144 @@ def run(quick: bool = False, out_dir=None, postgres: bool = True) -> dict:
     return result
 
 
+class _StatementCounter:
+    """Counts what a worker sends to the database, at the DB-API cursor (so the raw-cursor dedup and input
+    queries are counted beside SQLAlchemy's): ``statements`` (an executemany is one; on PostgreSQL the
+    transaction's implicit BEGIN and every COMMIT count too) and, on PostgreSQL, ``round_trips`` (statements
+    sent in one psycopg pipeline count once). Installed through SQLAlchemy's ``do_connect`` event, which
+    gives every new DB-API connection of this process a counting cursor (and, SQLite, connection) class."""
+
+    def __init__(self) -> None:
+        self.statements = self.round_trips = 0
+        self.by_kind: dict[str, int] = {}  # statements by their first words ("SELECT tasks", "BEGIN", ...)
+        self._pipeline = None  # the psycopg pipeline of the last statement (held, so its id is not reused)
+        self._begin_pending = False
+
+    def count(self, dbapi_conn=None, sql=None) -> None:
+        pipeline = getattr(dbapi_conn, "_pipeline", None)
+        if self._begin_pending:  # psycopg sends BEGIN with the transaction's first statement: alone, or in its pipeline
+            self._begin_pending = False
+            self._tally("BEGIN")
+            if pipeline is None:
+                self.round_trips += 1
+        self._tally(sql)
+        if pipeline is None or pipeline is not self._pipeline:
+            self.round_trips += 1
+        self._pipeline = pipeline
+
+    def _tally(self, sql) -> None:
+        self.statements += 1
+        kind = _statement_kind(sql)
+        self.by_kind[kind] = self.by_kind.get(kind, 0) + 1
+
+    def install(self):
+        import sqlite3
+
+        import psycopg
+        from sqlalchemy import event
+        from sqlalchemy.engine import Engine
+
+        counter = self
+
+        class PgCursor(psycopg.Cursor):
+            def execute(self, *args, **kwargs):
+                counter.count(self.connection, args[0])
+                return super().execute(*args, **kwargs)
+
+            def executemany(self, *args, **kwargs):
+                counter.count(self.connection, args[0])
+                return super().executemany(*args, **kwargs)
+
+        class SqliteCursor(sqlite3.Cursor):
+            def execute(self, *args, **kwargs):
+                counter.count(None, args[0])
+                return super().execute(*args, **kwargs)
+
+            def executemany(self, *args, **kwargs):
+                counter.count(None, args[0])
+                return super().executemany(*args, **kwargs)
+
+        class SqliteConnection(sqlite3.Connection):
+            def cursor(self, factory=SqliteCursor):
+                return super().cursor(factory)
+
+            def commit(self):
+                if self.in_transaction:
+                    counter.count(None, "COMMIT")
+                return super().commit()
+
+        def do_connect(dialect, _record, _cargs, cparams):
+            if dialect.name == "sqlite":
+                cparams["factory"] = SqliteConnection
+            else:
+                cparams["cursor_factory"] = PgCursor
+
+        def begin(conn):  # (SQLite's BEGIN IMMEDIATE is a cursor's statement)
+            if conn.dialect.name == "postgresql":
+                counter._begin_pending = True
+
+        def commit(conn):
+            if conn.dialect.name == "postgresql":
+                counter.count(conn.connection.dbapi_connection, "COMMIT")
+
+        hooks = [(Engine, "do_connect", do_connect), (Engine, "begin", begin), (Engine, "commit", commit)]
+        for target, name, fn in hooks:
+            event.listen(target, name, fn)
+        return hooks
+
+
+def _statement_kind(sql) -> str:
+    """``"SELECT minima"``, ``"UPDATE tasks"``, ``"BEGIN"``: a statement's verb and first table."""
+    import re
+
+    text = sql if isinstance(sql, str) else str(sql)
+    verb = (text.split(None, 1) or ["?"])[0].upper()
+    table = re.search(r"\b(?:FROM|INTO|UPDATE)\s+\"?(\w+)", text, re.IGNORECASE)
+    return f"{verb} {table.group(1)}" if table and verb not in ("BEGIN", "COMMIT", "PRAGMA") else verb
+
+
+def statements_per_task(url: str, max_minima: int, batch: int = 16) -> dict:
+    """What one worker sends to the database per task (:class:`_StatementCounter`) exploring paper24 (method
+    fast) to ``max_minima`` minima, in process, with batches of exactly ``batch`` tasks (``batch_s`` at its
+    largest, so the batch size does not follow the timing): a count that does not depend on the machine's
+    load. Start-up (run creation, the worker's registration) is counted too."""
+    from sqlalchemy import event
+
+    from hydra_db.explore import prepare_run
+    from hydra_db.params import HSMParams
+    from hydra_db.store import open_db
+    from hydra_db.systems import get_system
+    from hydra_db.worker import DEFAULT_LEASE_S, run_worker
+
+    db = open_db(url, create=True)
+    try:
+        run_id = prepare_run(db, get_system("paper24"), HSMParams(method="fast"), max_minima=max_minima)
+    finally:
+        db.dispose()
+    counter = _StatementCounter()
+    hooks = counter.install()
+    try:
+        s = run_worker(url, run_id, batch_s=DEFAULT_LEASE_S / 4, max_batch=batch)
+    finally:
+        for target, name, fn in hooks:
+            event.remove(target, name, fn)
+    out = {"backend": url.split(":")[0], "max_minima": max_minima, "batch": batch, "tasks": s.done,
+           "statements": counter.statements, "statements_per_task": counter.statements / s.done,
+           "by_kind": dict(sorted(counter.by_kind.items(), key=lambda kv: -kv[1]))}
+    if not url.startswith("sqlite"):
+        out.update(round_trips=counter.round_trips, round_trips_per_task=counter.round_trips / s.done)
+    return out
+
+
 def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None) -> dict:
     """Only measurement 1, batched (the defaults), SQLite and PostgreSQL interleaved (S, P, S, P, ...) on fresh
     databases, ``repeats`` times: the median and spread of each backend's database share of worker time, and
-    of the per-pair ratio PostgreSQL / SQLite. Written to ``<out>/store_overhead.json``."""
+    of the per-pair ratio PostgreSQL / SQLite; then the statements (and PostgreSQL round trips) per task
+    (:func:`statements_per_task`). Written to ``<out>/store_overhead.json``."""
     from .common import ratio_spread
 
     _warm_numba_cache()
-    runs = []
+    runs, loadavg_before = [], os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
             pg, cleanup = _pg_schema_url()
@@ -253,6 +387,15 @@ def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None) -> di
             finally:
                 if cleanup:
                     cleanup()
+        # what one worker sends per task, with batches of a fixed size (a count the machine's load does not
+        # change, beside the timings it does)
+        counts = [statements_per_task(f"sqlite:///{Path(tmp) / 'statements.db'}", max_minima)]
+        pg, cleanup = _pg_schema_url()
+        if pg:
+            try:
+                counts.append(statements_per_task(pg, max_minima))
+            finally:
+                cleanup()
     by = {b: [o for o in runs if o["backend"].startswith(b)] for b in ("sqlite", "postgresql")}
     result = {"benchmark": "store_overhead", "max_minima": max_minima, "repeats": repeats, "runs": runs,
               "overhead_fraction": {b: spread([o["overhead_fraction"] for o in rows]) for b, rows in by.items()},
@@ -260,7 +403,7 @@ def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None) -> di
                                  for b, rows in by.items()},
               "postgresql_over_sqlite": ratio_spread([o["overhead_fraction"] for o in by["postgresql"]],
                                                      [o["overhead_fraction"] for o in by["sqlite"]]),
-              "loadavg_after": os.getloadavg()[0]}
+              "statements": counts, "loadavg_before": loadavg_before, "loadavg_after": os.getloadavg()}
     write_json(result, "store_overhead.json", out_dir)
     return result
 
@@ -296,6 +439,10 @@ def main(argv=None) -> int:
         result = overhead_side_by_side(args.overhead_only, out_dir=args.out)
         result["overhead"] = result["runs"]
         print(table(result))
+        for c in result["statements"]:
+            trips = f", {c['round_trips_per_task']:.2f} round trips" if "round_trips_per_task" in c else ""
+            print(f"{c['backend']}: {c['statements_per_task']:.2f} statements per task{trips} ({c['tasks']} tasks, "
+                  f"batches of {c['batch']})")
         return 0
     result = run(quick=args.quick, out_dir=args.out, postgres=not args.no_postgres)
     print(table(result))

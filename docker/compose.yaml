@@ -4,7 +4,8 @@
 #   open http://localhost:8000/        (the dashboard; API docs at /docs)
 #
 # Settings come from the environment (or a .env file next to this one):
-#   HYDRA_SYSTEM (paper24), HYDRA_MAX_MINIMA (50), HYDRA_SEED (0), HYDRA_PORT (8000)
+#   HYDRA_SYSTEM (paper24), HYDRA_MAX_MINIMA (50), HYDRA_SEED (0), HYDRA_PORT (8000),
+#   HYDRA_BIND (127.0.0.1: the API is reachable from this host only; 0.0.0.0 publishes it on every interface)
 x-hydra: &hydra
   build:
     context: ..
@@ -39,7 +40,7 @@ services:
     command:
       - >-
         hydra-db init --db "$$HYDRA_DB" &&
-        hydra-db explore --db "$$HYDRA_DB" --system "$${HYDRA_SYSTEM:-paper24}"
+        exec hydra-db explore --db "$$HYDRA_DB" --system "$${HYDRA_SYSTEM:-paper24}"
         --max-minima "$${HYDRA_MAX_MINIMA:-50}" --seed "$${HYDRA_SEED:-0}" --workers 1 --quiet
     environment:
       HYDRA_DB: postgresql+psycopg://hydra:hydra@postgres:5432/hydra
@@ -47,6 +48,9 @@ services:
       HYDRA_MAX_MINIMA: ${HYDRA_MAX_MINIMA:-50}
       HYDRA_SEED: ${HYDRA_SEED:-0}
     restart: "no"
+    # exec above: explore itself gets the SIGTERM (not sh), stops its worker after the current task and exits
+    stop_signal: SIGTERM
+    stop_grace_period: 2m
 
   # Extra workers (scale with --scale worker=N). Until the explorer has created the run a worker exits with
   # status 2 ("no run yet") and is restarted; once the run is finished it exits 0 and stays down.
@@ -63,7 +67,7 @@ services:
     entrypoint: ["sh", "-c"]
     command: ['hydra-db init --db "$$HYDRA_DB" && exec hydra-db serve --db "$$HYDRA_DB" --host 0.0.0.0 --port 8000']
     ports:
-      - "${HYDRA_PORT:-8000}:8000"
+      - "${HYDRA_BIND:-127.0.0.1}:${HYDRA_PORT:-8000}:8000"
     restart: unless-stopped
 
 volumes:

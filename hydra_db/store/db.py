@@ -252,6 +252,9 @@ class Database:
                 _postgres_events(self.writer)
         except NoSuchModuleError as exc:
             raise HydraInputError(f"--db: no driver for {mask_url(self.url)} ({exc}); for PostgreSQL install psycopg") from None
+        # read transactions are READ ONLY on PostgreSQL (BEGIN READ ONLY, no extra round trip), so a read path
+        # cannot write whatever code path it takes (the service's routes, `status`, a worker's checks)
+        self._read_engine = self.reader if self.is_sqlite else self.reader.execution_options(postgresql_readonly=True)
         if check_schema:
             self._check_schema(create=create)
 
@@ -326,7 +329,7 @@ class Database:
         for attempt in range(WRITE_RETRIES):
             try:
                 # close() ends the transaction and detaches loaded objects without expiring them
-                with Session(self.reader, expire_on_commit=False) as session:
+                with Session(self._read_engine, expire_on_commit=False) as session:
                     return fn(session, *args, **kwargs)
             except (OperationalError, DBAPIError) as exc:
                 if attempt + 1 < WRITE_RETRIES and is_retryable(exc):

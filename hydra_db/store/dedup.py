@@ -14,7 +14,9 @@ keys within ``tol`` of each other (minimum image), since the distance bounds eve
 displacement; so the candidates are the window's states with a key in ``[key - tol, key + tol]`` (two ranges
 where that wraps) plus those without a key, and all of them when the new state's own key particle is a
 rattler. The index checks the key on its entries, so only those rows are read: at 10^5 paper24-like minima
-about 30 of the window's 1400. Nothing scans a table.
+about 30 of the window's 1400. Nothing scans a table. All the states a worker's batch stores are looked up
+in one statement per kind (:func:`read_candidates`: the probes joined to the table, statements.py), not one
+per state: on PostgreSQL that lookup rides the pipeline of the batch's fence and locks (results.py).
 Both states compared are critical points (refined to ``|grad V| <= g``), and for two critical points
 the energy difference is *third* order in their distance: writing ``E(b) - E(a)`` as the integral of
 ``grad V . d`` along ``d = b - a`` and applying the trapezoid rule (whose end values are ``<= g |d|``),
@@ -39,8 +41,10 @@ The window is fixed per run (stored on ``runs``) because the PostgreSQL locks be
 
 **Identity of the candidates.** The candidates within ``tol`` (few: usually none or one) are then judged by
 the identity rule, closest first, the first one it calls the same state wins. What the rule needs beyond
-the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``, and the run's method) is read
-for them only, by id, in a second query: a lookup that finds no state within ``tol`` costs what it did.
+the distance (``grad_max``, ``eigenvalues``, ``n_zero``, ``contact_hash``) comes with the candidates on
+PostgreSQL (whose heap row is read anyway) and is read for those within ``tol`` only, by id, in a second
+query on SQLite (whose covering index does not hold it); the run's method (which rule) comes from the
+caller (results.RunInfo) or is read once when a comparison needs it.
 The contact hash does not pick candidates: it is constant on surfaces without contacts and flips when a
 marginal contact breaks; within the rule, equal hashes skip the coordinate comparison of the networks.
 
@@ -66,7 +70,7 @@ from ..engine.scales import force_scale
 from ..identity import CriticalPoint, contact_hash, same_state, strict_identity
 from .arrays import from_bytes, to_bytes
 from .models import Minimum, Saddle
-from .statements import stmts
+from .statements import UNBOUNDED_KEY, Pending, probe_params, send, stmts
 
 CONTENT_KEY_GRID = 1e-6  # coordinate rounding of the content key (far above refinement noise, far below tol)
 
@@ -139,18 +143,19 @@ def energy_bin_keys(run_id: int, kind: str, energy: float, delta: float) -> list
     return [_bin_lock_key(run_id, kind, b), _bin_lock_key(run_id, kind, b + 1)]
 
 
-def lock_keys(session: Session, keys) -> None:
+def lock_keys(session: Session, keys) -> Pending:
     """PostgreSQL: take transaction advisory locks on ``keys`` in ascending order, in one statement (no-op on
     SQLite, whose BEGIN IMMEDIATE already serializes writers). Every transaction takes all the bin locks it
-    needs at once, in the same global order, so two of them can never wait on each other in a cycle."""
+    needs at once, in the same global order, so two of them can never wait on each other in a cycle. Sent
+    with statements.send: inside a pipeline the locks are held before the pipeline's later statements run."""
     if session.get_bind().dialect.name != "postgresql" or not keys:
-        return
-    session.connection().execute(stmts(session).advisory_locks, {"keys": sorted(set(keys))})
+        return Pending(rows=[])
+    return send(session.connection(), "advisory_locks", {"keys": sorted(set(keys))})
 
 
 def lock_energy_bins(session: Session, run_id: int, kind: str, energy: float, delta: float) -> None:
     """PostgreSQL: transaction-scoped advisory locks on bins floor(E/delta) and +1 (no-op on SQLite)."""
-    lock_keys(session, energy_bin_keys(run_id, kind, energy, delta))
+    lock_keys(session, energy_bin_keys(run_id, kind, energy, delta)).rows()
 
 
 def key_dof(potential) -> int:
@@ -199,57 +204,82 @@ def find_duplicate(session: Session, model, run_id: int, potential, coords: np.n
     ``point`` carries the new state's accuracy (without it, it is compared by distance only); ``strict``:
     the rule of the method (None: the run's)."""
     mine = np.asarray(potential.rattler_mask(coords) if rattlers is None else rattlers, dtype=bool)
-    point = point if point is not None else CriticalPoint(np.asarray(coords, dtype=np.float64), float(energy),
-                                                          rattlers=mine)
-    near, method = _stored_within(session, model, run_id, potential, coords, energy, window, tol, mine)
+    coords = np.asarray(coords, dtype=np.float64)
+    point = point if point is not None else CriticalPoint(coords, float(energy), rattlers=mine)
+    near, = _stored_within(session, model, potential, [(coords, float(energy), mine)], tol,
+                           read_candidates(session, model, run_id, potential, [(coords, float(energy), mine)],
+                                           window, tol))
     if not near:
         return None
-    best = _first_same(potential, point, near, tol, strict_identity(method) if strict is None else strict)
+    strict = run_is_strict(session, run_id) if strict is None else strict
+    best = _first_same(potential, point, near, tol, strict)
     return None if best is None else best[0]
 
 
-def _stored_within(session: Session, model, run_id: int, potential, coords, energy: float, window: float,
-                   tol: float, mine: np.ndarray) -> tuple[list[tuple[int, float, float, CriticalPoint]], str | None]:
-    """The stored candidates within ``tol``, closest first, as ``(id, energy, distance, identity-rule view)``,
-    and their run's method (None when there is none)."""
-    conn, sql = session.connection(), stmts(session)
-    params = {"run_id": run_id, "lo": energy - window, "hi": energy + window}
-    ranges = key_ranges(potential, coords, mine, tol)
-    keyed = ranges is not None
-    if keyed:
-        (params["k1lo"], params["k1hi"]), (params["k2lo"], params["k2hi"]) = ranges
-    name = model.__tablename__
-    if (name, keyed) in sql.candidates_raw and _raw_cursor_ok(conn):
-        text_sql, order = sql.candidates_raw[name, keyed]
-        dbapi = conn.connection.dbapi_connection  # the session's own connection and transaction
-        cursor = dbapi.cursor(binary=True) if conn.dialect.name == "postgresql" else dbapi.cursor()
-        try:
-            rows = cursor.execute(text_sql, params if order is None else tuple(params[k] for k in order)).fetchall()
-        finally:
-            cursor.close()
-    else:
-        rows = conn.execute((sql.candidates_keyed if keyed else sql.candidates)[name], params).all()
-    if not rows:
-        return [], None
+def read_candidates(session: Session, model, run_id: int, potential, states: list[tuple], window: float,
+                    tol: float) -> Pending:
+    """Send the one query for the stored candidates of all ``states`` (``(coords, energy, rattlers)`` each):
+    per state its energy window ``|E - E_j| <= window`` narrowed by its key ranges (:func:`key_ranges`; both
+    unbounded when the key cannot narrow). Rows ``(state index, id, coords, rattlers, energy[, identity
+    columns])``; read them with :func:`_stored_within` (on PostgreSQL after the pipeline it was sent in)."""
+    if not states:
+        return Pending(rows=[])
+    probes = []
+    for i, (coords, energy, rattlers) in enumerate(states):
+        ranges = key_ranges(potential, coords, rattlers, tol) or ((-UNBOUNDED_KEY, UNBOUNDED_KEY), (1.0, 0.0))
+        (k1lo, k1hi), (k2lo, k2hi) = ranges
+        probes.append((i, energy - window, energy + window, k1lo, k1hi, k2lo, k2hi))
+    conn = session.connection()
+    return send(conn, f"candidates_{model.__tablename__}", probe_params(conn.dialect.name, run_id, probes))
+
+
+def candidates_of(candidates: Pending, keep: list[int]) -> Pending:
+    """The rows of a :func:`read_candidates` answer that belong to the states at positions ``keep``,
+    renumbered as if only those states had been sent (a batch whose fence dropped some tasks)."""
+    position = {k: j for j, k in enumerate(keep)}
+    return Pending(rows=[(position[r[0]], *r[1:]) for r in candidates.rows() if r[0] in position])
+
+
+def _stored_within(session: Session, model, potential, states: list[tuple], tol: float,
+                   candidates: Pending) -> list[list[tuple[int, float, float, CriticalPoint]]]:
+    """For each of ``states`` (as given to :func:`read_candidates`, whose answer ``candidates`` is), the stored
+    candidates within ``tol``, closest first, as ``(id, energy, distance, identity-rule view)``. What the
+    identity rule needs of them comes with the candidates (PostgreSQL) or is read for those within ``tol``
+    only, all states' at once (SQLite: one more query, only when one is that close)."""
+    rows = candidates.rows()
+    by_state: list[list] = [[] for _ in states]
+    for r in rows:
+        by_state[int(r[0])].append(r)
     n = potential.n_particles
-    stored = np.frombuffer(b"".join([r[1] for r in rows]), dtype="<f8").reshape(len(rows), potential.ndof)
     none = bytes(n)
-    theirs = np.frombuffer(b"".join([r[2] or none for r in rows]), dtype=np.uint8).reshape(len(rows), n)
-    dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
-    near = np.flatnonzero(dist <= tol)
-    if not near.size:
-        return [], None
-    near = near[np.argsort(dist[near], kind="stable")]
-    cols = {int(r[0]): r[1:] for r in conn.execute(sql.identity_columns[name],
-                                                   {"ids": [int(rows[k][0]) for k in near]}).all()}
-    out, method = [], None
-    for k in near:
-        sid, e = int(rows[k][0]), float(rows[k][3])
-        grad_max, eigenvalues, n_zero, chash, method = cols[sid]
-        point = CriticalPoint.of(stored[k], e, grad_max, from_bytes(eigenvalues), n_zero,
-                                 rattlers=theirs[k].astype(bool), contact_hash=chash)
-        out.append((sid, e, float(dist[k]), point))
-    return out, method
+    near_rows = []  # per state: (row, coords, rattlers, distance) within tol, closest first
+    for (coords, _, mine), mine_rows in zip(states, by_state):
+        if not mine_rows:
+            near_rows.append([])
+            continue
+        stored = np.frombuffer(b"".join([r[2] for r in mine_rows]), dtype="<f8").reshape(len(mine_rows), potential.ndof)
+        theirs = np.frombuffer(b"".join([r[3] or none for r in mine_rows]), dtype=np.uint8).reshape(len(mine_rows), n)
+        dist = _distances(potential, coords, mine, stored, theirs.astype(bool))
+        near = np.flatnonzero(dist <= tol)
+        near = near[np.argsort(dist[near], kind="stable")]
+        near_rows.append([(mine_rows[k], stored[k], theirs[k].astype(bool), float(dist[k])) for k in near])
+    ids = sorted({int(r[1]) for near in near_rows for r, *_ in near})
+    if not ids:
+        return [[] for _ in states]
+    if len(rows[0]) > 5:  # the identity columns came with the candidates
+        cols = {int(r[1]): r[5:] for near in near_rows for r, *_ in near}
+    else:
+        cols = {int(r[0]): r[1:] for r in session.connection().execute(
+            stmts(session).identity_columns[model.__tablename__], {"ids": ids}).all()}
+    out = []
+    for near in near_rows:
+        views = []
+        for r, coords, rattlers, dist in near:
+            grad_max, eigenvalues, n_zero, chash = cols[int(r[1])]
+            views.append((int(r[1]), float(r[4]), dist, CriticalPoint.of(
+                coords, float(r[4]), grad_max, from_bytes(eigenvalues), n_zero, rattlers=rattlers, contact_hash=chash)))
+        out.append(views)
+    return out
 
 
 def _first_same(potential, point: CriticalPoint, near: list, tol: float,
@@ -279,29 +309,35 @@ def _distances(potential, coords: np.ndarray, mine: np.ndarray, stored: np.ndarr
 
 
 def store_unique(session: Session, model, run_id: int, potential, states: list["PreparedState"], *, tol: float,
-                 window: float, values: list[dict], strict: bool | None = None) -> list[tuple[int, bool, float]]:
+                 window: float, values: list[dict], strict: bool | None = None,
+                 candidates: Pending | None = None, ids: list[int] | None = None) -> list[tuple[int, bool, float]]:
     """Dedup-insert several states of one kind in the caller's write transaction, which holds their bin locks
     (PostgreSQL): for each, ``(id, is_new, stored energy)``.
 
-    Each state is looked up among the stored ones (one indexed candidate query) and among the new states of
-    this call before it, and is a duplicate of the closest one within ``tol`` that the identity rule calls the
-    same state (``strict``: the rule of the method; None reads the run's when a candidate is found); the new
-    ones are inserted together, in one multi-row statement, with ``values[j]`` (run-specific columns) added to
-    their columns."""
+    The stored candidates of all of them are read in one statement (:func:`read_candidates`; ``candidates``
+    when the caller sent it already). Each state is compared with its candidates and with the new states of
+    this call before it, and is a duplicate of the closest one within ``tol`` that the identity rule calls
+    the same state (``strict``: the rule of the method; None reads the run's when a comparison needs it); the
+    new ones are inserted together, in one multi-row statement, with ``values[j]`` (run-specific columns)
+    added to their columns. ``ids``: ids taken for them already (at least one per new state, used in order;
+    PostgreSQL's ``allocate_<table>``), so the insert reads nothing back and may ride the caller's pipeline
+    (statements.one_round_trip) -- which then must not need a read here: pass ``strict`` and ``candidates``."""
+    if not states:
+        return []
     table = model.__table__
+    lookups = [(st.coords, st.energy, st.rattlers) for st in states]
+    if candidates is None:
+        candidates = read_candidates(session, model, run_id, potential, lookups, window, tol)
+    near_all = _stored_within(session, model, potential, lookups, tol, candidates)
     new: list[int] = []  # indices of the states to insert
     found: list[tuple] = []  # per state: ("stored", id, energy) or ("new", index into states)
-    for j, st in enumerate(states):
-        near, method = _stored_within(session, model, run_id, potential, st.coords, st.energy, window, tol,
-                                      st.rattlers)
-        if strict is None and method is not None:
-            strict = strict_identity(method)
+    for j, (st, near) in enumerate(zip(states, near_all)):
         batch = [i for i in new if abs(states[i].energy - st.energy) <= window]
         if batch:
             dist = _distances(potential, st.coords, st.rattlers, np.array([states[i].coords for i in batch]),
                               np.array([states[i].rattlers for i in batch]))
             batch = [(float(d), i) for d, i in sorted(zip(dist, batch)) if d <= tol]
-        if batch and strict is None:  # (rare: within tol of an earlier new state, no stored one in the window)
+        if (near or batch) and strict is None:
             strict = run_is_strict(session, run_id)
         best = _first_same(potential, st.point, near, tol, strict) if near else None
         twin = next((i for d, i in batch if (best is None or d < best[2])
@@ -313,19 +349,19 @@ def store_unique(session: Session, model, run_id: int, potential, states: list["
         else:
             found.append(("new", j))
             new.append(j)
-    ids = {}
+    new_ids = {}
     if new:
         columns = set(table.c.keys())  # (content_key is a minimum's column, unstable_mode a saddle's)
         rows = [{**{k: v for k, v in states[j].columns.items() if k in columns}, **values[j]} for j in new]
-        inserted = session.connection().execute(stmts(session).insert_states[table.name], rows).scalars().all()
-        ids = dict(zip(new, inserted))
-    return [(f[1], False, f[2]) if f[0] == "stored" else (ids[f[1]], f[1] == j, states[f[1]].energy)
+        if ids is None:
+            inserted = session.connection().execute(stmts(session).insert_states[table.name], rows).scalars().all()
+        else:
+            inserted = [int(k) for k in ids[:len(new)]]
+            session.connection().execute(stmts(session).insert_states_with_ids[table.name],
+                                         [{**row, "id": k} for row, k in zip(rows, inserted)])
+        new_ids = dict(zip(new, inserted))
+    return [(f[1], False, f[2]) if f[0] == "stored" else (new_ids[f[1]], f[1] == j, states[f[1]].energy)
             for j, f in enumerate(found)]
-
-
-def _raw_cursor_ok(conn) -> bool:
-    """The raw-cursor path needs the driver its SQL was compiled for (sqlite3 or psycopg 3)."""
-    return conn.dialect.driver in ("pysqlite", "psycopg")
 
 
 def pack_mask(mask: np.ndarray) -> bytes:

@@ -28,7 +28,7 @@ from sqlalchemy import case, exists, func, select, text, update
 from sqlalchemy.orm import Session
 
 from .models import Run, Saddle, StringAttempt, Task, Worker
-from .statements import db_now_column, stmts
+from .statements import Pending, db_now_column, one_round_trip, send, stmts
 
 PRIORITY_DESCEND = 0  # descents first: they are short and produce the minima that feed the queue
 PRIORITY_CLIMB = 1
@@ -119,16 +119,18 @@ def open_minimum(session: Session, run, minimum_id: int, content_key: int) -> in
     ``run`` (a Run or a run_for_open row) must be locked by the caller. Returns the number of climbs."""
     n_strings = int(run.params.get("n_strings", 24))
     sql = stmts(session)
-    _run_sql(session, sql.open_minimum, {"b_id": minimum_id, "b_n": n_strings, "b_seq": run.n_opened})
-    _run_sql(session, sql.count_opened, {"b_id": run.id})
-    enqueue_climbs(session, run, minimum_id, content_key, n_strings)
+    with one_round_trip(session.connection()):  # three writes that read nothing back
+        _run_sql(session, sql.open_minimum, {"b_id": minimum_id, "b_n": n_strings, "b_seq": run.n_opened})
+        _run_sql(session, sql.count_opened, {"b_id": run.id})
+        enqueue_climbs(session, run, minimum_id, content_key, n_strings)
     return n_strings
 
 
-def open_next_minimum(session: Session, run_id: int) -> int | None:
+def open_next_minimum(session: Session, run_id: int, run=None) -> int | None:
     """Enqueue the climb tasks of the next minimum; returns its id, or None if nothing may be opened (or the
-    run is paused)."""
-    run = _lock_run(session, run_id)
+    run is paused). ``run``: the run's row as :func:`_lock_run` returned it in this transaction, if it did
+    (the lock is held, the row still current: only opening a minimum changes it, and that takes the lock)."""
+    run = _lock_run(session, run_id) if run is None else run
     if run.state == "paused":
         return None
     row = next_openable_minimum(session, run)
@@ -182,10 +184,9 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
     if reap:
         reap_expired(session, run_id)
     tasks: list[ClaimedTask] = []
-    reaped, locked = reap, False
+    reaped, locked, run_row = reap, False, None
     while len(tasks) < limit:
-        want, todo = _fair_share(session, run_id, lease_s, limit - len(tasks))
-        got = _claim_todo(session, run_id, worker_id, lease_s, want) if todo != 0 else []  # none while paused
+        got, want, todo = _claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))
         tasks += got
         if got:
             if todo is None or len(got) < min(want, todo) or want < todo:
@@ -196,27 +197,36 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
             if reap_expired(session, run_id):
                 continue
         if not locked:
-            _lock_run(session, run_id)
-            locked = True
+            run_row, locked = _lock_run(session, run_id), True
             # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
-            got = _claim_todo(session, run_id, worker_id, lease_s, _fair_share(session, run_id, lease_s,
-                                                                               limit - len(tasks))[0])
+            got = _claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))[0]
             if got:
                 tasks += got
                 continue
-        if open_next_minimum(session, run_id) is None:  # none left, a stop rule holds, or paused
+        if open_next_minimum(session, run_id, run_row) is None:  # none left, a stop rule holds, or paused
             break
+        run_row = None  # (its n_opened changed: the next opening reads it again)
     return sorted(tasks, key=lambda t: (t.priority, t.id))
 
 
-def _fair_share(session: Session, run_id: int, lease_s: float, limit: int) -> tuple[int, int | None]:
-    """``(tasks to claim, todo tasks)``: at most ``limit`` and at most ``ceil(todo / live workers)``, where a
-    live worker has stamped its row within the lease (heartbeats come every quarter lease). A single task
-    needs no count: ``(1, None)``."""
+def _claim_share(session: Session, run_id: int, worker_id: str, lease_s: float,
+                 limit: int) -> tuple[list[ClaimedTask], int, int | None]:
+    """Claim a fair share of the queue: ``(tasks, share, todo)``, at most ``limit`` and at most ``share =
+    ceil(todo / live workers)`` tasks, where a live worker has stamped its row within the lease (heartbeats
+    come every quarter lease) and ``todo`` counts the queue before the claim. A single task needs no count:
+    ``(tasks, 1, None)``. The count and the claim (which counts again, in the statement) go in one round
+    trip (PostgreSQL pipeline)."""
     if limit <= 1:
-        return 1, None
-    todo, workers = _run_sql(session, stmts(session).queue_load, {"run_id": run_id, "since_s": float(lease_s)}).one()
-    return max(1, min(limit, -(-int(todo) // max(1, int(workers))))), int(todo)
+        return _claim_todo(session, run_id, worker_id, lease_s, 1), 1, None
+    conn, lease_s = session.connection(), float(lease_s)
+    with one_round_trip(conn):
+        load = send(conn, "queue_load", {"run_id": run_id, "since_s": lease_s})
+        claimed = send(conn, "claim_shared", {"b_run_id": run_id, "worker_id": worker_id, "lease_s": lease_s,
+                                              "b_limit": int(limit), "since_s": lease_s})
+    (todo, workers), = load.rows()
+    share = max(1, min(limit, -(-int(todo) // max(1, int(workers)))))
+    tasks = sorted((ClaimedTask(*row) for row in claimed.rows()), key=lambda t: (t.priority, t.id))
+    return tasks, share, int(todo)
 
 
 def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:
@@ -231,7 +241,8 @@ def _fenced(task: ClaimedTask):
 
 
 def _fence_params(tasks) -> dict:
-    return {"ids": [t.id for t in tasks], "pairs": [(t.id, t.lease_token) for t in tasks]}
+    return {"ids": [t.id for t in tasks], "pairs": [(t.id, t.lease_token) for t in tasks],
+            "tokens": [t.lease_token for t in tasks]}
 
 
 def heartbeat_many(session: Session, tasks: list[ClaimedTask], lease_s: float) -> set[int]:
@@ -250,9 +261,25 @@ def heartbeat(session: Session, task: ClaimedTask, lease_s: float) -> bool:
 def fence_done_many(session: Session, tasks: list[ClaimedTask]) -> set[int]:
     """Mark ``tasks`` done where the fence (id, state='running', our lease token) holds; returns their ids.
     A task left out lost its lease: the caller must write none of its results."""
+    return fenced_ids(send_fence_done(session, tasks))
+
+
+def send_fence_done(session: Session, tasks: list[ClaimedTask]) -> Pending:
+    """:func:`fence_done_many` sent (statements.send: on PostgreSQL inside an open pipeline, read later);
+    :func:`fenced_ids` reads its answer."""
+    return send(session.connection(), "fence_done", _fence_params(tasks)) if tasks else Pending(rows=[])
+
+
+def fenced_ids(pending: Pending) -> set[int]:
+    return {int(row[0]) for row in pending.rows()}
+
+
+def unfence(session: Session, tasks: list[ClaimedTask]) -> set[int]:
+    """Put tasks this worker fenced done in the current transaction back to the queue, unstarted, as
+    :func:`release_tasks` does with running ones; returns their ids."""
     if not tasks:
         return set()
-    return set(_run_sql(session, stmts(session).fence_done, _fence_params(tasks)).scalars().all())
+    return set(_run_sql(session, stmts(session).unfence, _fence_params(tasks)).scalars().all())
 
 
 def done_by_claim(session: Session, tasks: list[ClaimedTask]) -> set[int]:

@@ -16,11 +16,13 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from .arrays import to_bytes
-from .dedup import PreparedState, StateRecord, minimum_values, prepare_state, saddle_values, store_unique
+from ..identity import strict_identity
+from .dedup import (PreparedState, StateRecord, candidates_of, minimum_values, prepare_state, run_is_strict,
+                    saddle_values, store_unique)
 from .models import Minimum, Run, Saddle
-from .queue import (ClaimedTask, LeaseLost, descend_task_row, done_by_claim, fence_done_many, mark_climbs_finished,
-                    release_tasks)
-from .statements import one_round_trip, stmts
+from .queue import (ClaimedTask, LeaseLost, descend_task_row, done_by_claim, fenced_ids, mark_climbs_finished,
+                    send_fence_done, unfence)
+from .statements import one_round_trip, send, stmts
 
 
 @dataclass(frozen=True)
@@ -32,10 +34,11 @@ class RunInfo:
     energy_window_min: float
     energy_window_sad: float
     max_attempts: int
+    method: str | None = None  # which identity rule (identity.strict_identity); None: read from runs when needed
 
     @classmethod
     def of(cls, run: Run) -> "RunInfo":
-        return cls(run.id, run.seed, run.energy_window_min, run.energy_window_sad, run.max_attempts)
+        return cls(run.id, run.seed, run.energy_window_min, run.energy_window_sad, run.max_attempts, run.method)
 
 
 @dataclass
@@ -128,63 +131,130 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
                    tol_min: float | None = None, tol_sad: float | None = None) -> list[Completed]:
     """Commit a batch of finished tasks in the caller's (one) write transaction, in order.
 
-    Each task is fenced (its lease token must still hold, else nothing of it is written). Then the batch's new
-    states are dedup-inserted, each kind in one pass (``dedup.store_unique``: one candidate query per state,
-    one insert for all new ones; on PostgreSQL under the bin locks of all the batch's states, taken first in
-    one ascending pass), and the rows that follow from them -- edges, paths,
-    descent tasks, string attempts, climb counters, saddle descent states -- are collected and
-    written at the end, one multi-row statement per table. ``tol_sad`` is needed for climbs, ``tol_min`` for
-    descents."""
-    from .dedup import energy_bin_keys, lock_keys
-
-    sql, conn = stmts(session), session.connection()
-    fenced = fence_done_many(session, [it.task for it in items if it.same_as is None])
-    # a climb that stopped into the saddle of an earlier item is written only if that item is; otherwise it goes
-    # back to the queue (its lease still holds), to be recomputed
-    dependent = [it for it in items if it.same_as is not None]
-    if dependent:
-        fenced |= fence_done_many(session, [it.task for it in dependent if items[it.same_as].task.id in fenced])
-    # a task the fence missed may have been committed by an earlier attempt of this very completion (its
-    # acknowledgement lost in an outage): done under our token, it is written no second time
-    missed = [it.task for it in items if it.task.id not in fenced]
-    already = done_by_claim(session, missed) if missed else set()
-    released = release_tasks(session, [it.task for it in dependent if it.task.id not in fenced]) if dependent else set()
-    live = [it.task.id in fenced for it in items]
-    out = [Completed(task=it.task, committed=ok or it.task.id in already, released=it.task.id in released,
-                     already_done=it.task.id in already) for it, ok in zip(items, live)]
-    todo = [(i, it) for i, it in enumerate(items) if live[i]]
-    climbs = [(i, it) for i, it in todo if it.task.kind == "climb"]
-    descents = [(i, it) for i, it in todo if it.task.kind == "descend"]
-    if climbs and tol_sad is None or descents and tol_min is None:
+    Three steps, two round trips on PostgreSQL. :func:`_fence`: each task is fenced (its lease token must
+    still hold, else nothing of it is written) while, in the same pipeline, the bin locks of all the batch's
+    states are taken (one ascending pass), their dedup candidates read (one statement per kind) and ids for
+    them taken. :func:`_dedup`: the fenced tasks' new states are dedup-inserted (``dedup.store_unique``, one
+    insert per kind). :func:`_rows`: the rows that follow from them -- edges, paths, descent tasks, string
+    attempts, climb counters, saddle descent states -- one multi-row statement per table, sent with the
+    inserts in one pipeline. ``tol_sad`` is needed for climbs, ``tol_min`` for descents."""
+    kinds = {it.task.kind for it in items}
+    if "climb" in kinds and tol_sad is None or "descend" in kinds and tol_min is None:
         raise ValueError("complete_tasks: tol_sad is needed for climbs and tol_min for descents")
     # the batch's new states (prepared already when the worker computed them), each kind in batch order
-    with_saddle = [(i, it) for i, it in climbs if it.record.saddle is not None]
-    with_minimum = [(i, it) for i, it in descents if it.record.minimum is not None]
-    for _, it in with_saddle:
-        it.record.saddle = prepare_state(potential, it.record.saddle)
-    for _, it in with_minimum:
-        it.record.minimum = prepare_state(potential, it.record.minimum)
-    lock_keys(session, [key for _, it in with_saddle
-                        for key in energy_bin_keys(run.id, "saddle", it.record.saddle.energy, run.energy_window_sad)]
-              + [key for _, it in with_minimum
-                 for key in energy_bin_keys(run.id, "minimum", it.record.minimum.energy, run.energy_window_min)])
-    minimum_energy = _column_by_id(session, sql.minimum_energies,
-                                   [it.task.minimum_id for _, it in climbs if it.minimum_energy is None])
-    saddle_energy = _column_by_id(session, sql.saddle_energies,
-                                  [it.task.saddle_id for _, it in descents if it.saddle_energy is None])
-    depths = _column_by_id(session, sql.minimum_depths,
-                           [it.task.minimum_id for _, it in with_minimum if it.origin_depth is None])
-    edges, paths, new_tasks, attempts, descended, lowered = [], [], [], [], [], []
-    finished_climbs: dict[int, int] = {}
+    for it in items:
+        if it.task.kind == "climb" and it.record.saddle is not None:
+            it.record.saddle = prepare_state(potential, it.record.saddle)
+        elif it.task.kind == "descend" and it.record.minimum is not None:
+            it.record.minimum = prepare_state(potential, it.record.minimum)
+    out, candidates = _fence(session, potential, items, run, tol_min, tol_sad)
+    live = [(i, it) for i, it in enumerate(items) if out[i].committed and not out[i].already_done]
+    # what the inserts and rows need from the database, read before their pipeline (usually nothing: the
+    # worker read it at claim time; RunInfo carries the run's method)
+    strict = strict_identity(run.method) if run.method is not None else run_is_strict(session, run.id)
+    known = _known_columns(session, live)
+    with one_round_trip(session.connection()):
+        saddles, minima, depth = _dedup(session, potential, live, run, tol_min, tol_sad, candidates, strict, known)
+        _rows(session, potential, live, out, saddles, minima, depth, known, worker_id, run)
+    return out
+
+
+def _new_state(item: Finished) -> PreparedState | None:
+    """The state a finished task stores: a climb's saddle, a descent's minimum (None: it found none)."""
+    return item.record.saddle if item.task.kind == "climb" else item.record.minimum
+
+
+def _fence(session: Session, potential, items: list[Finished], run: RunInfo, tol_min, tol_sad):
+    """Fence the batch: ``(Completed per item, {kind: (candidates, ids)})``, the candidates and ids (None
+    on SQLite) for the states of that kind's live items. Sent in one pipeline (PostgreSQL): BEGIN, the
+    fence of every task, the bin locks of every state, each kind's candidate lookup (which therefore runs
+    under the locks) and its ids. A task the fence missed writes nothing; a climb that stopped into the
+    saddle of an earlier item (``same_as``) is written only if that item is, otherwise it goes back to the
+    queue (its lease still holds), to be recomputed; a task the fence missed that an earlier attempt of
+    this very completion committed (its acknowledgement lost in an outage) is done under our token, and is
+    written no second time."""
+    from . import dedup  # (module attribute lookups: the race test disables the locks by patching them)
+
+    conn = session.connection()
+    kinds = (("saddle", "climb", Saddle, run.energy_window_sad, tol_sad),
+             ("minimum", "descend", Minimum, run.energy_window_min, tol_min))
+    states = {kind: [(i, _new_state(it)) for i, it in enumerate(items)
+                     if it.task.kind == task_kind and _new_state(it) is not None]
+              for kind, task_kind, *_ in kinds}
+    allocate = conn.dialect.name == "postgresql"
+    lookups, allocated = {}, {}
+    with one_round_trip(conn):
+        fence = send_fence_done(session, [it.task for it in items])
+        locks = dedup.lock_keys(session, [key for kind, _, _, window, _ in kinds for _, st in states[kind]
+                                          for key in dedup.energy_bin_keys(run.id, kind, st.energy, window)])
+        for kind, _, model, window, tol in kinds:
+            group = [(st.coords, st.energy, st.rattlers) for _, st in states[kind]]
+            lookups[kind] = dedup.read_candidates(session, model, run.id, potential, group, window, tol)
+            if allocate and group:
+                allocated[kind] = send(conn, f"allocate_{model.__tablename__}", {"n": len(group)})
+    fenced = fenced_ids(fence)
+    locks.rows()
+    orphans = [it.task for it in items if it.same_as is not None and it.task.id in fenced
+               and items[it.same_as].task.id not in fenced]
+    released = unfence(session, orphans) if orphans else set()
+    fenced -= {t.id for t in orphans}
+    missed = [it.task for it in items if it.task.id not in fenced and it.task.id not in released]
+    already = done_by_claim(session, missed) if missed else set()
+    out = [Completed(task=it.task, committed=it.task.id in fenced or it.task.id in already,
+                     released=it.task.id in released, already_done=it.task.id in already) for it in items]
+    live = {i for i, it in enumerate(items) if it.task.id in fenced}
+    candidates = {}
+    for kind, group in states.items():
+        keep = [k for k, (i, _) in enumerate(group) if i in live]
+        ids = sorted(int(r[0]) for r in allocated[kind].rows()) if kind in allocated else None
+        candidates[kind] = (candidates_of(lookups[kind], keep), ids)
+    return out, candidates
+
+
+def _known_columns(session: Session, live: list[tuple[int, Finished]]) -> dict:
+    """What the claim did not read already (``Finished.minimum_energy`` etc. None): ``{"depth": ...,
+    "minimum_energy": ..., "saddle_energy": ...}``, each ``{id: value}``."""
+    sql = stmts(session)
+    descents = [it for _, it in live if it.task.kind == "descend" and it.record.minimum is not None]
+    return {"depth": _column_by_id(session, sql.minimum_depths,
+                                   [it.task.minimum_id for it in descents if it.origin_depth is None]),
+            "minimum_energy": _column_by_id(session, sql.minimum_energies,
+                                            [it.task.minimum_id for _, it in live
+                                             if it.task.kind == "climb" and it.minimum_energy is None]),
+            "saddle_energy": _column_by_id(session, sql.saddle_energies,
+                                           [it.task.saddle_id for it in descents if it.saddle_energy is None])}
+
+
+def _dedup(session: Session, potential, live: list[tuple[int, Finished]], run: RunInfo, tol_min, tol_sad,
+           candidates: dict, strict: bool, known: dict) -> tuple[dict, dict, dict]:
+    """Dedup-insert the live items' new states: ``(saddles, minima, depth)``, the first two ``{item index: (id,
+    is_new, energy)}`` (dedup.store_unique), ``depth`` the new minima's depth by item index."""
+    with_saddle = [(i, it) for i, it in live if it.task.kind == "climb" and it.record.saddle is not None]
+    with_minimum = [(i, it) for i, it in live if it.task.kind == "descend" and it.record.minimum is not None]
+    (saddle_candidates, saddle_ids), (minimum_candidates, minimum_ids) = candidates["saddle"], candidates["minimum"]
     saddles = dict(zip([i for i, _ in with_saddle], store_unique(
         session, Saddle, run.id, potential, [it.record.saddle for _, it in with_saddle], tol=tol_sad,
-        window=run.energy_window_sad, values=[saddle_values(run.id, it.task.minimum_id) for _, it in with_saddle])))
-    depth = {i: 1 + int(it.origin_depth if it.origin_depth is not None else depths[it.task.minimum_id])
+        window=run.energy_window_sad, values=[saddle_values(run.id, it.task.minimum_id) for _, it in with_saddle],
+        strict=strict, candidates=saddle_candidates, ids=saddle_ids)))
+    depth = {i: 1 + int(it.origin_depth if it.origin_depth is not None else known["depth"][it.task.minimum_id])
              for i, it in with_minimum}
     minima = dict(zip([i for i, _ in with_minimum], store_unique(
         session, Minimum, run.id, potential, [it.record.minimum for _, it in with_minimum], tol=tol_min,
-        window=run.energy_window_min,
-        values=[minimum_values(run.id, depth[i], it.task.saddle_id) for i, it in with_minimum])))
+        window=run.energy_window_min, values=[minimum_values(run.id, depth[i], it.task.saddle_id)
+                                              for i, it in with_minimum],
+        strict=strict, candidates=minimum_candidates, ids=minimum_ids)))
+    return saddles, minima, depth
+
+
+def _rows(session: Session, potential, live: list[tuple[int, Finished]], out: list[Completed], saddles: dict,
+          minima: dict, depth: dict, known: dict, worker_id: str | None, run: RunInfo) -> None:
+    """Write the rows that follow from the live items and their stored states, one multi-row statement per
+    table (none reads anything back, so all may ride one pipeline); fills in ``out``'s outcomes and state
+    ids."""
+    sql, conn = stmts(session), session.connection()
+    minimum_energy, saddle_energy = known["minimum_energy"], known["saddle_energy"]
+    edges, paths, new_tasks, attempts, descended, lowered = [], [], [], [], [], []
+    finished_climbs: dict[int, int] = {}
 
     def link(minimum_id, saddle_id, barrier, half, path):
         key = {"run_id": run.id, "minimum_id": minimum_id, "saddle_id": saddle_id}
@@ -193,12 +263,12 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
             images, energies, n = path
             paths.append({**key, "half": half, "images": images, "energies": energies, "n_images": n})
 
-    for i, it in todo:
+    for i, it in live:
         task, rec, c = it.task, it.record, out[i]
         if task.kind == "climb":
-            e_min = it.minimum_energy if it.minimum_energy is not None else minimum_energy[task.minimum_id]
             outcome, saddle_id = rec.outcome, None
             if i in saddles:
+                e_min = it.minimum_energy if it.minimum_energy is not None else minimum_energy[task.minimum_id]
                 saddle_id, c.is_new, e_sad = saddles[i]
                 outcome = "new_saddle" if c.is_new else "duplicate"
                 path = it.path if it.path is not None else path_columns(potential, rec.path_images, rec.path_energies)
@@ -228,14 +298,11 @@ def complete_tasks(session: Session, potential, items: list[Finished], *, worker
             link(mid, task.saddle_id, e_sad - e_min, "descent", path)
             descended.append({"b_id": task.saddle_id, "b_state": "done", "b_minimum_id": mid})
             c.state_id = mid
-    with one_round_trip(conn):  # independent writes: one round trip on PostgreSQL
-        for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
-                           (sql.insert_attempt, attempts), (sql.saddle_descended, descended),
-                           (sql.lower_depth, lowered)):
-            if rows:
-                conn.execute(stmt, rows)
-        mark_climbs_finished(session, finished_climbs)
-    return out
+    for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
+                       (sql.insert_attempt, attempts), (sql.saddle_descended, descended), (sql.lower_depth, lowered)):
+        if rows:
+            conn.execute(stmt, rows)
+    mark_climbs_finished(session, finished_climbs)
 
 
 def complete_climb(session: Session, potential, task: ClaimedTask, rec: ClimbRecord, *, worker_id: str | None,

@@ -1,8 +1,11 @@
 """Prebuilt SQL for the hot path (claim, heartbeat, completion, dedup lookup), one set per dialect.
 
 Building a SQLAlchemy statement costs 100-200 us of Python, executing a prebuilt one with bound parameters
-about 30 us; a task's claim and completion run about a dozen statements, so building them once keeps the
-database share of a worker's time small (benchmarks/bench_store.py). The statements are immutable values,
+about 30 us, so building them once keeps the database share of a worker's time small
+(benchmarks/bench_store.py). On PostgreSQL each round trip also waits for the server process to be scheduled,
+which on a busy host costs far more than the statement: a batch's statements that need no answer from each
+other are sent together in a psycopg pipeline (:func:`one_round_trip`, :func:`send`), so a batch's commit
+and the next claim take a handful of round trips whatever the batch's size (bench_store counts them). The statements are immutable values,
 memoized per dialect name; they hold no connection or configuration.
 """
 
@@ -10,9 +13,10 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, union_all, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -55,15 +59,39 @@ def build(dialect: str) -> SimpleNamespace:
         todo = todo.with_for_update(skip_locked=True)
     ns = SimpleNamespace()
     ns.now = now
+    ns.raw = {}  # name -> (DB-API SQL, parameter order or None), sent by ``send`` through the raw cursor
+    ns.portable = {}  # name -> the same statement for SQLAlchemy (any driver; a form the raw SQL lacks)
     # the columns of a queue.ClaimedTask, in its fields' order
     claimed_columns = (T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id,
                        T.c.string_index, T.c.seed, T.c.attempts, T.c.priority)
-    ns.claim = (
-        update(T).where(T.c.id.in_(todo.scalar_subquery()))
-        .values(state="running", attempts=T.c.attempts + 1, lease_token=T.c.lease_token + 1,
-                lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
-        .returning(*claimed_columns)
-    )
+
+    def claim_of(todo_ids):
+        return (update(T).where(T.c.id.in_(todo_ids.scalar_subquery()))
+                .values(state="running", attempts=T.c.attempts + 1, lease_token=T.c.lease_token + 1,
+                        lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
+                .returning(*claimed_columns))
+
+    ns.claim = claim_of(todo)
+    def load_counts(run_param: str):
+        """The queue's load for a fair batch (queue.claim_tasks): todo tasks, and workers stamped within the
+        lease, as scalar subqueries."""
+        todo_n = select(func.count()).select_from(T).where(T.c.run_id == bindparam(run_param), T.c.state == "todo")
+        live_n = select(func.count()).select_from(W).where(
+            W.c.run_id == bindparam(run_param), W.c.state == "running",
+            W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float))
+        return todo_n.scalar_subquery(), live_n.scalar_subquery()
+
+    ns.portable["queue_load"] = select(*load_counts("run_id"))
+    # the claim of a fair share: at most :b_limit and at most ceil(todo / live workers) tasks, counted in the
+    # statement itself, so it need not wait for queue_load's answer (one pipeline, queue._claim_share)
+    todo_n, live_n = load_counts("b_run_id")
+    workers = case((live_n < 1, 1), else_=live_n)
+    share = (todo_n + workers - 1) // workers
+    b_limit = bindparam("b_limit", type_=Integer)
+    ns.portable["claim_shared"] = claim_of(todo.limit(case((share > b_limit, b_limit), (share < 1, 1), else_=share)))
+    if dialect == "postgresql":
+        for name in ("queue_load", "claim_shared"):
+            ns.raw[name] = _compiled(dialect, ns.portable[name])
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
     # opening minima (queue.open_next_minimum): the run's row, locked on PostgreSQL; the next openable
@@ -84,13 +112,6 @@ def build(dialect: str) -> SimpleNamespace:
     ns.open_minimum = (update(M).where(M.c.id == bindparam("b_id"))
                        .values(explore_state="exploring", climbs_left=bindparam("b_n"), opened_seq=bindparam("b_seq")))
     ns.count_opened = update(R).where(R.c.id == bindparam("b_id")).values(n_opened=R.c.n_opened + 1)
-    # the queue's load for a fair batch (queue.claim_tasks): todo tasks, and workers stamped within the lease
-    ns.queue_load = select(
-        select(func.count()).select_from(T).where(T.c.run_id == bindparam("run_id"), T.c.state == "todo")
-        .scalar_subquery(),
-        select(func.count()).select_from(W).where(
-            W.c.run_id == bindparam("run_id"), W.c.state == "running",
-            W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float)).scalar_subquery())
     ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
                                       T.c.lease_expires_at < select(now).scalar_subquery())
     if dialect == "postgresql":
@@ -101,8 +122,14 @@ def build(dialect: str) -> SimpleNamespace:
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
     ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
                          .returning(T.c.id))
-    ns.fence_done = (update(T).where(*fenced_many).values(state="done", finished_at=now, lease_expires_at=None)
-                     .returning(T.c.id))
+    ns.portable["fence_done"] = (update(T).where(*fenced_many).values(state="done", finished_at=now,
+                                                                      lease_expires_at=None).returning(T.c.id))
+    # a dependent climb (results.Finished.same_as) fenced with its batch whose parent lost its lease: undone,
+    # back to the queue as an unstarted task (queue.release_tasks)
+    ns.unfence = (update(T).where(T.c.id.in_(bindparam("ids", expanding=True)), T.c.state == "done",
+                                  tuple_(T.c.id, T.c.lease_token).in_(bindparam("pairs", expanding=True)))
+                  .values(state="todo", attempts=T.c.attempts - 1, worker_id=None, lease_expires_at=None,
+                          finished_at=None).returning(T.c.id))
     # tasks marked done under these very lease tokens (a commit whose acknowledgement was lost; a token is
     # used by one claim only, so this is our own earlier commit)
     ns.done_by_claim = select(T.c.id).where(T.c.id.in_(bindparam("ids", expanding=True)), T.c.state == "done",
@@ -129,14 +156,13 @@ def build(dialect: str) -> SimpleNamespace:
               "known_saddles": (select(E.c.minimum_id, S.c.id, S.c.coords, S.c.energy, S.c.rattlers, S.c.n_particles)
                                 .join(E, E.c.saddle_id == S.c.id).order_by(E.c.minimum_id, S.c.id), E.c.minimum_id)}
     for name, (stmt, key) in inputs.items():
-        setattr(ns, name, stmt.where(key.in_(ids)))
+        ns.portable[name] = stmt.where(key.in_(ids))
     # PostgreSQL: the same queries as DB-API SQL over an id array (= ANY), sent together by read_together: a
     # claimed batch's inputs in one round trip instead of three
-    ns.inputs_raw = {}
     if dialect == "postgresql":
         id_array = bindparam("ids", type_=pg_dialect.ARRAY(Integer))
-        ns.inputs_raw = {name: stmt.where(key == any_(id_array)).compile(dialect=pg_psycopg_dialect()).string
-                         for name, (stmt, key) in inputs.items()}
+        for name, (stmt, key) in inputs.items():
+            ns.raw[name] = _compiled(dialect, stmt.where(key == any_(id_array)))
     ns.minimum_energies = select(M.c.id, M.c.energy).where(M.c.id.in_(ids))
     ns.minimum_depths = select(M.c.id, M.c.depth).where(M.c.id.in_(ids))
     ns.saddle_energies = select(S.c.id, S.c.energy).where(S.c.id.in_(ids))
@@ -144,42 +170,30 @@ def build(dialect: str) -> SimpleNamespace:
                       .values(depth=bindparam("b_depth")))
     ns.saddle_descended = update(S).where(S.c.id == bindparam("b_id")).values(
         descent_state=bindparam("b_state"), descent_minimum_id=bindparam("b_minimum_id"))
-    ns.candidates = {}
     ns.insert_states = {}
-    ns.candidates_keyed = {}
+    ns.insert_states_with_ids = {}
     ns.identity_columns = {}
     for table in (M, S):
-        window = select(table.c.id, table.c.coords, table.c.rattlers, table.c.energy).where(
-            table.c.run_id == bindparam("run_id"), table.c.energy >= bindparam("lo"), table.c.energy <= bindparam("hi"))
-        ns.candidates[table.name] = window
-        # the window narrowed by the key (dedup.py): two key ranges (a periodic range may wrap) and the states
-        # without a key, as simple conditions the index checks on its entries before any row is read
-        key = table.c.dedup_key
-        ns.candidates_keyed[table.name] = union_all(
-            window.where(key >= bindparam("k1lo"), key <= bindparam("k1hi")),
-            window.where(key >= bindparam("k2lo"), key <= bindparam("k2hi")),
-            window.where(key.is_(None)))
         # many rows in one statement, their ids returned in the rows' order
         ns.insert_states[table.name] = insert(table).returning(table.c.id, sort_by_parameter_order=True)
-        # what the identity rule needs of the few candidates within tol (identity.identity_verdict), by id, and
-        # their run's method (which rule): read only when a candidate is that close, so a lookup that finds
-        # none costs what it did (selecting these with the candidates costs SQLite its covering index: +40 %)
-        ns.identity_columns[table.name] = (
-            select(table.c.id, table.c.grad_max, table.c.eigenvalues, table.c.n_zero, table.c.contact_hash, R.c.method)
-            .join(R, R.c.id == table.c.run_id).where(table.c.id.in_(ids)))
+        # what the identity rule needs of the few candidates within tol (identity.identity_verdict), by id:
+        # SQLite reads it only when a candidate is that close (selecting these with the candidates costs its
+        # covering index +40 %); PostgreSQL reads the heap row anyway and selects them with the candidates
+        ns.identity_columns[table.name] = select(
+            table.c.id, table.c.grad_max, table.c.eigenvalues, table.c.n_zero, table.c.contact_hash
+        ).where(table.c.id.in_(ids))
+        if dialect == "postgresql":
+            # ids for the new states of a batch, taken from the table's sequence before the dedup (one per state,
+            # unused ones are gaps): the states are then inserted without RETURNING, inside the pipeline of the
+            # batch's other writes (results.complete_tasks)
+            ns.portable[f"allocate_{table.name}"] = text(
+                f"SELECT nextval(pg_get_serial_sequence('{table.name}', 'id')) FROM generate_series(1, :n)")
+            ns.raw[f"allocate_{table.name}"] = _compiled(dialect, ns.portable[f"allocate_{table.name}"])
+        ns.insert_states_with_ids[table.name] = insert(table).inline()
+        candidates = _candidates_sql(dialect, table.name)
+        ns.portable[f"candidates_{table.name}"] = candidates
+        ns.raw[f"candidates_{table.name}"] = _compiled(dialect, candidates)
     ns.run_method = select(R.c.method).where(R.c.id == bindparam("run_id"))
-    # the same candidate queries compiled to DB-API SQL (text, parameter order or None for named parameters),
-    # read through the raw cursor: thousands of rows per lookup at 10^5 states, where a SQLAlchemy result row
-    # costs twice a raw one (SQLite) and psycopg's default text format sends bytea as hex (PostgreSQL: the raw
-    # cursor asks for binary results, 6.1 -> 3.7 ms per 1300-row lookup here)
-    ns.candidates_raw = {}
-    compiler = {"sqlite": sqlite_dialect.dialect, "postgresql": pg_psycopg_dialect}.get(dialect)
-    if compiler is not None:
-        for keyed, statements in ((False, ns.candidates), (True, ns.candidates_keyed)):
-            for name, stmt in statements.items():
-                compiled = stmt.compile(dialect=compiler())
-                ns.candidates_raw[name, keyed] = (compiled.string,
-                                                  tuple(compiled.positiontup) if compiled.positional else None)
     # executed with many rows at once (one round trip); a row whose key exists is skipped; inline: no new
     # primary key is read back (a one-row INSERT would otherwise add RETURNING id, whose result a pipeline,
     # statements.one_round_trip, cannot hand over before its end)
@@ -187,9 +201,15 @@ def build(dialect: str) -> SimpleNamespace:
     ns.insert_path = _insert_ignore(dialect, P, ["saddle_id", "minimum_id"]).inline()
     ns.insert_task = _insert_ignore(dialect, T, ["run_id", "task_key"]).inline()
     ns.insert_worker = _insert_ignore(dialect, W, ["id"])
-    # PostgreSQL: transaction advisory locks on the given keys, taken in the array's order (dedup.py)
-    ns.advisory_locks = (text("SELECT pg_advisory_xact_lock(k) FROM unnest(CAST(:keys AS BIGINT[])) AS k")
-                         if dialect == "postgresql" else None)
+    if dialect == "postgresql":
+        # transaction advisory locks on the given keys, taken in the array's order (dedup.py)
+        ns.portable["advisory_locks"] = text("SELECT pg_advisory_xact_lock(k) FROM unnest(CAST(:keys AS BIGINT[])) AS k")
+        ns.raw["advisory_locks"] = _compiled(dialect, ns.portable["advisory_locks"])
+        # fence_done over arrays of ids and their lease tokens, so it can be sent in a pipeline (``send``)
+        ns.raw["fence_done"] = _compiled(dialect, text(
+            f"UPDATE tasks SET state = 'done', finished_at = {now}, lease_expires_at = NULL "
+            "WHERE id = ANY(CAST(:ids AS INTEGER[])) AND state = 'running' AND (id, lease_token) IN "
+            "(SELECT * FROM unnest(CAST(:ids AS INTEGER[]), CAST(:tokens AS BIGINT[]))) RETURNING id"))
     ns.insert_attempt = insert(A).inline()
     return ns
 
@@ -198,23 +218,98 @@ def stmts(session: Session) -> SimpleNamespace:
     return build(session.get_bind().dialect.name)
 
 
-def read_together(conn, queries: list[tuple[str, dict]]) -> list[list]:
-    """The rows of several prebuilt read statements (``(name, params)``, a name of ``build``'s namespace),
-    each list in order. PostgreSQL (psycopg 3): sent in one pipeline over the raw connection with binary
-    results (``inputs_raw``), one round trip for all; elsewhere one SQLAlchemy execution each."""
+RAW_DRIVERS = ("pysqlite", "psycopg")  # the DB-API drivers the raw statements are compiled for
+
+
+class Pending:
+    """The rows of a statement sent by :func:`send`, read when first asked for: inside a PostgreSQL pipeline
+    (:func:`one_round_trip`) ask after the block, when every statement's result has come back together."""
+
+    def __init__(self, cursor=None, rows: list | None = None) -> None:
+        self._cursor, self._rows = cursor, rows
+
+    def rows(self) -> list:
+        if self._rows is None:
+            try:
+                self._rows = self._cursor.fetchall()
+            finally:
+                self._cursor.close()
+        return self._rows
+
+
+def send(conn, name: str, params: dict) -> Pending:
+    """Execute the prebuilt statement ``name`` of ``build(...).raw`` on ``conn``'s own DB-API connection (its
+    transaction): thousands of candidate rows cost half as much there as SQLAlchemy rows (SQLite), and
+    psycopg's binary results send bytea as bytes instead of hex (PostgreSQL). On psycopg the rows are read
+    later (:class:`Pending`), so statements sent inside :func:`one_round_trip` share one round trip. A
+    statement the dialect has no raw form of, or a driver the raw forms were not compiled for, goes through
+    SQLAlchemy (``build(...).portable[name]``), read at once."""
     sql = build(conn.dialect.name)
-    if conn.dialect.driver != "psycopg" or not all(name in sql.inputs_raw for name, _ in queries):
-        return [conn.execute(getattr(sql, name), params).all() for name, params in queries]
-    dbapi = conn.connection.dbapi_connection  # the session's own connection and transaction
-    cursors = [dbapi.cursor(binary=True) for _ in queries]
+    raw = sql.raw.get(name)
+    if raw is None or conn.dialect.driver not in RAW_DRIVERS:
+        return Pending(rows=conn.execute(sql.portable[name], params).all())
+    text_sql, order, fixed = raw
+    params = {**fixed, **params} if fixed else params
+    dbapi = conn.connection.dbapi_connection
+    if conn.dialect.driver == "psycopg":
+        cursor = dbapi.cursor(binary=True)
+        cursor.execute(text_sql, params)
+        return Pending(cursor)
+    cursor = dbapi.cursor()
     try:
-        with _pipeline(dbapi):
-            for cursor, (name, params) in zip(cursors, queries):
-                cursor.execute(sql.inputs_raw[name], params)
-            return [cursor.fetchall() for cursor in cursors]
+        return Pending(rows=cursor.execute(text_sql, params if order is None else [params[k] for k in order]).fetchall())
     finally:
-        for cursor in cursors:
-            cursor.close()
+        cursor.close()
+
+
+def read_together(conn, queries: list[tuple[str, dict]]) -> list[list]:
+    """The rows of several prebuilt read statements (``(name, params)``, names of :func:`send`), each list in
+    order; on PostgreSQL (psycopg 3) sent in one pipeline, one round trip for all."""
+    with one_round_trip(conn):
+        pending = [send(conn, name, params) for name, params in queries]
+    return [p.rows() for p in pending]
+
+
+def _compiled(dialect: str, stmt) -> tuple[str, tuple | None, dict]:
+    """``stmt`` as the DB-API SQL of the dialect's raw driver, with its parameter order (None: named) and the
+    values of the parameters it fixes itself (a literal such as ``state == 'todo'`` becomes one)."""
+    compiled = stmt.compile(dialect={"sqlite": sqlite_dialect.dialect, "postgresql": pg_psycopg_dialect}[dialect]())
+    fixed = {k: v for k, v in compiled.params.items() if v is not None}
+    return compiled.string, tuple(compiled.positiontup) if compiled.positional else None, fixed
+
+
+# The key range of a probe whose key cannot narrow its candidates (dedup.key_ranges is None): every key
+UNBOUNDED_KEY = 1e308
+PROBE_COLUMNS = ("i", "lo", "hi", "k1lo", "k1hi", "k2lo", "k2hi")
+
+
+def _candidates_sql(dialect: str, table: str):
+    """The dedup candidates of several states in one statement (dedup.read_candidates): each probe row
+    ``(i, lo, hi, k1lo, k1hi, k2lo, k2hi)`` (state i, its energy window, its two key ranges) joined to the
+    states of the run in the window and in either key range, or without a key. Three simple conditions,
+    one per branch, that the index (run_id, energy, dedup_key) checks on its entries before any row is
+    read. The probes come as arrays (PostgreSQL: unnest) or as one JSON array of rows (SQLite: json_each).
+    On PostgreSQL the identity rule's columns come along (the heap row is read anyway)."""
+    if dialect == "postgresql":
+        arrays = ", ".join(f"CAST(:{c} AS {'INTEGER' if c == 'i' else 'FLOAT8'}[])" for c in PROBE_COLUMNS)
+        probes = f"SELECT * FROM unnest({arrays}) AS p({', '.join(PROBE_COLUMNS)})"
+        extra = ", t.grad_max, t.eigenvalues, t.n_zero, t.contact_hash"
+    else:
+        probes = "SELECT " + ", ".join(f"json_extract(value, '$[{k}]') AS {c}" for k, c in enumerate(PROBE_COLUMNS)) \
+                 + " FROM json_each(:probes)"
+        extra = ""
+    branch = (f"SELECT q.i, t.id, t.coords, t.rattlers, t.energy{extra} FROM q JOIN {table} t ON t.run_id = :run_id "
+              "AND t.energy >= q.lo AND t.energy <= q.hi AND ")
+    keys = ("t.dedup_key >= q.k1lo AND t.dedup_key <= q.k1hi", "t.dedup_key >= q.k2lo AND t.dedup_key <= q.k2hi",
+            "t.dedup_key IS NULL")
+    return text(f"WITH q AS ({probes}) " + " UNION ALL ".join(branch + k for k in keys))
+
+
+def probe_params(dialect: str, run_id: int, probes: list[tuple]) -> dict:
+    """The parameters of a candidates statement for ``probes`` (rows of PROBE_COLUMNS)."""
+    if dialect == "postgresql":
+        return {"run_id": run_id, **{c: [p[k] for p in probes] for k, c in enumerate(PROBE_COLUMNS)}}
+    return {"run_id": run_id, "probes": json.dumps([list(p) for p in probes])}
 
 
 @contextlib.contextmanager

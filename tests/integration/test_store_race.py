@@ -60,12 +60,14 @@ def _racer(url, run_id, rounds, barrier, p, broken, out):
     if broken == "no_bin_locks":  # PostgreSQL: one READ COMMITTED transaction, no pg_advisory_xact_lock
         import hydra_db.store.dedup as dedup
 
-        dedup.lock_keys = lambda *args, **kwargs: None
+        from hydra_db.store.statements import Pending
+
+        dedup.lock_keys = lambda *args, **kwargs: Pending(rows=[])
     elif broken == "check_before_lock":  # candidates read from a snapshot taken before the write lock
         import hydra_db.store.dedup as dedup
 
-        within, snapshot = dedup._stored_within, {}
-        dedup._stored_within = lambda session, *args, **kwargs: within(snapshot["session"], *args, **kwargs)
+        read, snapshot = dedup.read_candidates, {}
+        dedup.read_candidates = lambda session, *args, **kwargs: read(snapshot["session"], *args, **kwargs)
     info = db.read(lambda s: RunInfo.of(s.get(Run, run_id)))
     worker = f"racer-{p}"
     tasks = []

@@ -181,3 +181,32 @@ def test_explore_resume_flags_still_validated_against_the_run(tmp_path, capsys):
     assert _explore_refused(f"sqlite:///{tmp_path / 'other.db'}", "--run", "3") == 2
     assert "database does not exist yet" in capsys.readouterr().err
     assert not (tmp_path / "other.db").exists()
+
+
+def test_read_transactions_cannot_write(db_url):
+    """Database.read is for reads (the service's routes, `status`): on PostgreSQL its transaction is READ ONLY,
+    so a read path that writes fails instead of committing silently whatever code path it takes; on SQLite
+    a read is rolled back on exit."""
+    from sqlalchemy import select
+    from sqlalchemy.exc import DBAPIError
+
+    from hydra_db.store.models import Meta
+
+    db = open_db(db_url, create=True)
+    try:
+        def write_in_read(session):
+            session.execute(Meta.__table__.insert().values(key="written_by_a_read", value="1"))
+            session.flush()
+            return "wrote"
+
+        if db.is_sqlite:
+            db.read(write_in_read)
+        else:
+            with pytest.raises(DBAPIError, match="read-only transaction"):
+                db.read(write_in_read)
+        assert db.read(lambda s: s.execute(select(Meta.value).where(Meta.key == "written_by_a_read")).first()) is None
+        # and the writer engine still writes (the read-only flag is the read path's own)
+        db.write(lambda s: s.execute(Meta.__table__.insert().values(key="written_by_a_write", value="1")))
+        assert db.read(lambda s: s.execute(select(Meta.value).where(Meta.key == "written_by_a_write")).scalar()) == "1"
+    finally:
+        db.dispose()
