@@ -108,10 +108,12 @@ def next_openable_minimum(session: Session, run) -> tuple[int, int] | None:
     return None if row is None else (int(row[0]), int(row[1]))
 
 
-def _lock_run(session: Session, run_id: int):
+def lock_run(session: Session, run_id: int):
     """The run's row (statements.run_for_open), locked on PostgreSQL: that serializes opening minima (SQLite:
-    BEGIN IMMEDIATE already did)."""
+    BEGIN IMMEDIATE already did). Whoever opens a minimum (:func:`open_minimum`) takes it first, then reads
+    the minimum's state."""
     return _run_sql(session, stmts(session).run_for_open, {"id": run_id}).one()
+
 
 
 def open_minimum(session: Session, run, minimum_id: int, content_key: int) -> int:
@@ -128,9 +130,9 @@ def open_minimum(session: Session, run, minimum_id: int, content_key: int) -> in
 
 def open_next_minimum(session: Session, run_id: int, run=None) -> int | None:
     """Enqueue the climb tasks of the next minimum; returns its id, or None if nothing may be opened (or the
-    run is paused). ``run``: the run's row as :func:`_lock_run` returned it in this transaction, if it did
+    run is paused). ``run``: the run's row as :func:`lock_run` returned it in this transaction, if it did
     (the lock is held, the row still current: only opening a minimum changes it, and that takes the lock)."""
-    run = _lock_run(session, run_id) if run is None else run
+    run = lock_run(session, run_id) if run is None else run
     if run.state == "paused":
         return None
     row = next_openable_minimum(session, run)
@@ -197,7 +199,7 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
             if reap_expired(session, run_id):
                 continue
         if not locked:
-            run_row, locked = _lock_run(session, run_id), True
+            run_row, locked = lock_run(session, run_id), True
             # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
             got = _claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))[0]
             if got:

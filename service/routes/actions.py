@@ -91,8 +91,11 @@ def enqueue_minimum(request: Request, run: RunId, minimum: ObjectId) -> ActionRe
     """Explore this minimum next: enqueue its climb tasks now, whatever the run's order (stop rules aside)."""
 
     def enqueue(session):
-        r = _load_run(session, run)
-        m = session.get(Minimum, minimum)
+        _load_run(session, run)
+        # the run's lock first, as a worker opening a minimum takes it: a worker that opened this minimum
+        # meanwhile has committed, and the minimum is read after it (else both open it: n_opened counted twice)
+        r = store_queue.lock_run(session, run)
+        m = session.get(Minimum, minimum, populate_existing=True)
         if m is None or m.run_id != r.id:
             raise HTTPException(status_code=404, detail=f"minimum {minimum} not found in run {r.id}")
         if r.state == "done":

@@ -107,3 +107,43 @@ def test_pause_and_resume_over_postgres(pg_client, pg_explored):
     else:
         assert pg_client.post(f"/runs/{rid}/pause", headers=auth).json()["state"] == "paused"
         assert pg_client.post(f"/runs/{rid}/resume", headers=auth).json()["state"] == "running"
+
+
+def test_enqueue_racing_a_worker_that_opens_the_same_minimum_counts_it_once(pg_explored):
+    """The "enqueue this minimum" action takes the run's lock before it reads the minimum, as a worker opening
+    a minimum does: while a worker's transaction holds that lock and opens the minimum, the action waits,
+    then finds the minimum exploring (409) instead of opening it a second time (n_opened counted twice)."""
+    import threading
+    import time
+
+    from hydra_db.store import open_db
+    from hydra_db.store import queue as store_queue
+    from hydra_db.store.models import Run
+
+    url, rid = pg_explored
+    db = open_db(url)
+    try:
+        # a minimum that may be opened, in a running run (the fixture's run is finished)
+        mid = db.write(lambda s: s.execute(sa.select(Minimum.id).where(Minimum.run_id == rid)
+                                           .order_by(Minimum.id.desc()).limit(1)).scalar_one())
+        db.write(lambda s: s.execute(sa.update(Minimum).where(Minimum.id == mid)
+                                     .values(explore_state="new", climbs_left=0)))
+        db.write(lambda s: s.execute(sa.update(Run).where(Run.id == rid).values(state="running")))
+        opened_before = db.read(lambda s: s.get(Run, rid).n_opened)
+        with TestClient(create_app(ServiceSettings(db_url=url, token=TOKEN, status_refresh_s=0, threads=4))) as c:
+            with db.write_session() as worker:  # the worker: run lock taken, minimum opened, not committed yet
+                row = store_queue.lock_run(worker, rid)
+                store_queue.open_minimum(worker, row, mid, 0)
+                answer = {}
+                action = threading.Thread(target=lambda: answer.update(r=c.post(
+                    f"/runs/{rid}/minima/{mid}/enqueue", headers={"Authorization": f"Bearer {TOKEN}"})))
+                action.start()
+                time.sleep(1.0)  # the action reaches the run lock and waits there
+                assert action.is_alive(), "the action did not wait for the worker's run lock"
+            action.join(60)
+        assert answer["r"].status_code == 409, answer["r"].text
+        assert "already exploring" in answer["r"].json()["detail"]
+        assert db.read(lambda s: s.get(Run, rid).n_opened) == opened_before + 1
+    finally:
+        db.write(lambda s: s.execute(sa.update(Run).where(Run.id == rid).values(state="done")))
+        db.dispose()
