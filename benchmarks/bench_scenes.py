@@ -213,7 +213,7 @@ def table(result: dict) -> str:
 def _summary(results, args) -> dict:
     # CPU time: on a shared machine wall time measures the neighbours as much as the engine
     growth = [(r["n_particles"], r["methods"]["fast"]["cpu_s_per_saddle"]) for r in results
-              if r["scene"].startswith("disks") and "-phi0.9" in r["scene"] and "methods" in r
+              if r["scene"].startswith("disks") and r["scene"].endswith("-phi0.9") and "methods" in r
               and r["methods"]["fast"].get("cpu_s_per_saddle")]
     return {"scenes": results, "seed": SEED, "repeats": args.repeats, "paper_steps": args.paper_steps,
             "growth_phi0.9": {"points": growth,
