@@ -6,9 +6,13 @@ Floats that may be NaN/inf in the database are sent as null (JSON has neither); 
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
 from pydantic import Field
+
+# A contact: the two particle indices. A list of length 2 rather than a tuple: a tuple's OpenAPI 3.1 schema
+# (prefixItems) was read as an invalid 3.0 tuple schema by schemathesis when the package is installed (not editable), as CI does.
+Contact = Annotated[list[int], Field(min_length=2, max_length=2)]
 
 # the status schema is the store's (one schema for `hydra-db status --json` and /status)
 from hydra_db.store.status import (Finite, MinimaCounts, Model, StatusOut, StringStats, Throughput,
@@ -77,7 +81,7 @@ class MinimumDetail(MinimumSummary):
     coords: list[float]
     n_particles: int
     dim: int
-    contacts: list[tuple[int, int]] = Field(description="pairs of particles in contact (rattlers excluded)")
+    contacts: list[Contact] = Field(description="pairs of particles in contact (rattlers excluded)")
     rattlers: list[int]
     eigenvalues: list[Finite] = Field(description="lowest Hessian eigenvalues, ascending")
     n_negative: Optional[int]
@@ -104,7 +108,7 @@ class SaddleDetail(SaddleSummary):
     coords: list[float]
     n_particles: int
     dim: int
-    contacts: list[tuple[int, int]]
+    contacts: list[Contact]
     rattlers: list[int]
     eigenvalues: list[Finite]
     n_zero: Optional[int]
