@@ -72,9 +72,13 @@ MAX_BATCH = 64
 
 # Engine status -> string-attempt outcome (models.ATTEMPT_OUTCOMES); `converged` becomes new_saddle or
 # duplicate once the store has checked uniqueness.
+# Every engine Status but converged has its entry (tests/unit/test_outcomes.py holds the two vocabularies
+# together); the engine is imported lazily here, so the keys are its strings.
 _CLIMB_OUTCOMES = {
     "not_converged": "not_converged", "index_not_one": "index_not_one", "runaway": "runaway",
     "not_linked": "not_linked", "left_basin": "left_basin", "collapsed": "collapsed",
+    "unjammed": "unjammed", "not_stationary": "not_stationary", "zero_modes": "zero_modes",
+    "not_minimum": "index_not_one",  # (a descent's status; a climb's stopping point with index 0 is index_not_one)
     "known_saddle": "duplicate",  # stopped early into a stored saddle (ClimbRecord.known_saddle_id)
 }
 

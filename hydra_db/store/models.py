@@ -60,6 +60,9 @@ ATTEMPT_OUTCOMES = (
     "not_linked",
     "left_basin",
     "collapsed",
+    "unjammed",  # the start is an unjammed packing: no basin to climb out of
+    "not_stationary",  # paper: the string stopped short of a stationary point
+    "zero_modes",  # the stopping point has unexplained zero modes
     "task_failed",
 )
 
