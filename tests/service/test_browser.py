@@ -17,9 +17,14 @@ if binary is None or driver_path is None:
 
 
 def wait_for(predicate, timeout=20.0, what="condition"):
+    from selenium.common.exceptions import StaleElementReferenceException
+
     deadline = time.time() + timeout
     while time.time() < deadline:
-        value = predicate()
+        try:
+            value = predicate()
+        except StaleElementReferenceException:  # the dashboard redrew the element between find and read
+            value = None
         if value:
             return value
         time.sleep(0.1)
@@ -60,7 +65,8 @@ def test_dashboard_draws_the_network_and_a_disk_configuration(dashboard, runs, s
     assert len(nodes) == n_minima
     # live counts: the cards show the database's numbers
     wait_for(lambda: d.find_element(By.ID, "c-minima").text == str(n_minima), what="minima count card")
-    assert d.find_element(By.ID, "c-saddles").text == str(count(store_db, Saddle, run_id=rid))
+    n_saddles = str(count(store_db, Saddle, run_id=rid))
+    wait_for(lambda: d.find_element(By.ID, "c-saddles").text == n_saddles, what="saddles count card")
     # the disconnectivity graph has one leaf per minimum
     wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, "#dgraph [data-minimum]")) == n_minima, what="disconnectivity leaves")
 
