@@ -52,6 +52,22 @@ def click(driver, element):
     driver.execute_script("arguments[0].dispatchEvent(new MouseEvent('click', {bubbles: true}))", element)
 
 
+def click_first(driver, selector, attribute, what):
+    """Click the first element matching ``selector`` and return its ``attribute``, found afresh on every try: the
+    dashboard redraws its views on each refresh, which makes an element found earlier stale."""
+    from selenium.webdriver.common.by import By
+
+    def attempt():
+        found = driver.find_elements(By.CSS_SELECTOR, selector)
+        if not found:
+            return None
+        value = found[0].get_attribute(attribute)
+        click(driver, found[0])
+        return value
+
+    return wait_for(attempt, what=what)
+
+
 def test_dashboard_draws_the_network_and_a_disk_configuration(dashboard, runs, store_db, tmp_path):
     from selenium.webdriver.common.by import By
 
@@ -70,16 +86,19 @@ def test_dashboard_draws_the_network_and_a_disk_configuration(dashboard, runs, s
     # the disconnectivity graph has one leaf per minimum
     wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, "#dgraph [data-minimum]")) == n_minima, what="disconnectivity leaves")
 
-    click(d, nodes[0])
-    mid = int(nodes[0].get_attribute("data-minimum"))
+    mid = int(click_first(d, "#network [data-minimum]", "data-minimum", "a minimum to click"))
     wait_for(lambda: d.find_element(By.ID, "detail-title").text == f"minimum {mid}".upper()
              or d.find_element(By.ID, "detail-title").text.lower() == f"minimum {mid}", what="detail title")
     # 24 disks, plus their periodic images where they cross the box edge
-    disks = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#config circle.disk"), what="disks")
+    def drawn_disks():
+        disks = d.find_elements(By.CSS_SELECTOR, "#config circle.disk")
+        return [(c.get_attribute("cx"), c.get_attribute("cy"), c.get_attribute("r")) for c in disks] or None
+
+    disks = wait_for(drawn_disks, what="disks")
     assert len(disks) >= 24
-    centres = {(c.get_attribute("cx"), c.get_attribute("cy")) for c in disks}
+    centres = {(cx, cy) for cx, cy, _ in disks}
     assert len(centres) == len(disks)
-    radii = sorted({round(float(c.get_attribute("r")), 4) for c in disks})
+    radii = sorted({round(float(r), 4) for _, _, r in disks})
     assert radii == [0.0954, 0.1336]  # the paper's R_S and R_L (Sec. "Test System")
     detail = d.execute_script(f"return fetch('runs/{rid}/minima/{mid}').then(r => r.json())")
     lines = d.find_elements(By.CSS_SELECTOR, "#config line.contact")
@@ -97,9 +116,8 @@ def test_clicking_an_edge_draws_the_mep_profile(dashboard, runs, tmp_path):
     base, d = dashboard
     rid = runs["paper2d"]
     d.get(f"{base}/?run={rid}")
-    edges = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network path.edge"), what="edges on the 2-D surface")
-    click(d, edges[0])
-    sid = int(edges[0].get_attribute("data-saddle"))
+    wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network path.edge"), what="edges on the 2-D surface")
+    sid = int(click_first(d, "#network path.edge", "data-saddle", "an edge to click"))
     profile = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#profile path"), what="profile")
     assert profile
     saddle = d.execute_script(f"return fetch('runs/{rid}/saddles/{sid}').then(r => r.json())")
@@ -173,9 +191,7 @@ def test_actions_with_the_token_from_the_dashboard(dashboard, runs, db_copy):
         d.find_element(By.ID, "resume-run").click()
         wait_for(lambda: d.find_element(By.ID, "run-state").text.lower() == "running", what="the running badge")
         # an unexplored minimum: explore it next from its detail panel
-        nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network circle.node.new"), what="an unexplored minimum")
-        mid = int(nodes[0].get_attribute("data-minimum"))
-        click(d, nodes[0])
+        mid = int(click_first(d, "#network circle.node.new", "data-minimum", "an unexplored minimum"))
         wait_for(lambda: d.find_elements(By.ID, "enqueue"), what="the enqueue button")[0].click()
         wait_for(lambda: d.execute_script(f"return fetch('runs/{rid}/minima/{mid}').then(r => r.json())")["state"] == "exploring",
                  what="the minimum to be exploring")
@@ -217,8 +233,7 @@ def test_configuration_view_draws_a_sphere_packing(dashboard, tmp_path):
     _, d = dashboard
     with serve_in_thread(create_app(ServiceSettings(db_url=url))) as base:
         d.get(f"{base}/?run={rid}")
-        nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network [data-minimum]"), what="the minimum")
-        click(d, nodes[0])
+        mid = int(click_first(d, "#network [data-minimum]", "data-minimum", "the minimum"))
         spheres = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#config circle.sphere"), what="spheres")
         assert len(spheres) >= 32  # every sphere, plus periodic images across the x and y edges
         assert not d.find_elements(By.CSS_SELECTOR, "#config circle.disk")
@@ -228,7 +243,6 @@ def test_configuration_view_draws_a_sphere_packing(dashboard, tmp_path):
         assert depth == sorted(depth) and depth[0] < depth[-1]  # painted far (low z) to near
         same_size = [c for c in spheres if c.get_attribute("r") == spheres[0].get_attribute("r")]
         assert len({c.get_attribute("fill") for c in same_size}) > 1  # shaded by depth
-        mid = int(nodes[0].get_attribute("data-minimum"))
         detail = d.execute_script(f"return fetch('runs/{rid}/minima/{mid}').then(r => r.json())")
         lines = d.find_elements(By.CSS_SELECTOR, "#config line.contact")
         assert len(lines) >= len(detail["contacts"]) > 0
