@@ -54,6 +54,23 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-back
                   "--disable-dev-shm-usage", "--window-size=1400,1400")
 
 
+def wait_for(predicate, timeout=20.0, what="condition"):
+    """Poll ``predicate`` (a browser read) until it returns something truthy; a read of an element the dashboard
+    redrew between find and read (StaleElementReference) counts as not yet."""
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            value = predicate()
+        except StaleElementReferenceException:
+            value = None
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def find_chromium() -> tuple[str | None, str | None]:
     binary = next((p for p in CHROMIUM_CANDIDATES if os.path.exists(p)), shutil.which("chromium"))
     driver = next((p for p in CHROMEDRIVER_CANDIDATES if os.path.exists(p)), shutil.which("chromedriver"))

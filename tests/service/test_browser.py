@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from svc_support import chromium_driver, count, find_chromium, serve_in_thread
+from svc_support import chromium_driver, count, find_chromium, serve_in_thread, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -14,21 +14,6 @@ binary, driver_path = find_chromium()
 if binary is None or driver_path is None:
     pytest.skip("headless Chromium tests need chromium and chromedriver (Debian: apt-get install chromium chromium-driver); "
                 f"found chromium={binary}, chromedriver={driver_path}", allow_module_level=True)
-
-
-def wait_for(predicate, timeout=20.0, what="condition"):
-    from selenium.common.exceptions import StaleElementReferenceException
-
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            value = predicate()
-        except StaleElementReferenceException:  # the dashboard redrew the element between find and read
-            value = None
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def severe_logs(driver):

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from svc_support import chromium_driver, find_chromium, serve_in_thread
+from svc_support import chromium_driver, find_chromium, serve_in_thread, wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -16,16 +16,8 @@ if binary is None or driver_path is None:
                 f"found chromium={binary}, chromedriver={driver_path}", allow_module_level=True)
 
 
-def wait_for(predicate, timeout=30.0, what="condition"):
-    import time
-
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+# a kinetics answer takes 6 requests: longer waits than the other dashboard tests
+KINETICS_TIMEOUT_S = 30.0
 
 
 def test_kinetics_panel_draws_arrhenius_and_committor(app, runs, client, tmp_path):
@@ -34,7 +26,7 @@ def test_kinetics_panel_draws_arrhenius_and_committor(app, runs, client, tmp_pat
     rid = runs["paper2d"]
     with serve_in_thread(app) as base, chromium_driver() as d:
         d.get(f"{base}/?run={rid}")
-        points = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#arrhenius circle.kin-mfpt"), what="Arrhenius points")
+        points = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#arrhenius circle.kin-mfpt"), KINETICS_TIMEOUT_S, what="Arrhenius points")
         assert len(points) == 6 and len(d.find_elements(By.CSS_SELECTOR, "#arrhenius circle.kin-rate")) == 6
         source, target = d.find_element(By.ID, "kin-from").get_attribute("value"), d.find_element(By.ID, "kin-to").get_attribute("value")
         temperatures = [float(p.get_attribute("data-temperature")) for p in points]
@@ -47,13 +39,13 @@ def test_kinetics_panel_draws_arrhenius_and_committor(app, runs, client, tmp_pat
         values = [float(p.get_attribute("data-value")) for p in points]
         assert values == sorted(values)
         hot = client.get(f"/runs/{rid}/kinetics", params={"temperature": temperatures[0], "from": source, "to": target}).json()
-        nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network circle[data-committor]"), what="committor colours")
+        nodes = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#network circle[data-committor]"), KINETICS_TIMEOUT_S, what="committor colours")
         shown = {int(n.get_attribute("data-minimum")): float(n.get_attribute("data-committor")) for n in nodes}
         assert shown and all(shown[m] == pytest.approx(hot["committor"][str(m)], abs=1e-12) for m in shown)
         assert shown[int(source)] == 0.0 and shown[int(target)] == 1.0
         # another model on request
         d.find_element(By.CSS_SELECTOR, "#kin-model option[value=overdamped]").click()
         d.find_element(By.ID, "kin-run").click()
-        wait_for(lambda: "overdamped" in d.find_element(By.ID, "kin-info").text, what="the overdamped answer")
+        wait_for(lambda: "overdamped" in d.find_element(By.ID, "kin-info").text, KINETICS_TIMEOUT_S, what="the overdamped answer")
         d.save_screenshot(str(tmp_path / "kinetics_panel.png"))
         assert [e for e in d.get_log("browser") if e["level"] in ("SEVERE", "ERROR")] == []
