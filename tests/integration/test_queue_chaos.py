@@ -43,7 +43,7 @@ def _pairwise_min(coords: list[np.ndarray]) -> float:
 
 
 def _chaos(url):
-    params = HSMParams(n_strings=48)  # 196 tasks: long enough to kill workers many times
+    params = HSMParams(n_strings=96)  # 388 tasks: long enough to kill workers many times
     db = open_db(url, create=True)
     run_id = prepare_run(db, get_system("paper2d"), params, max_attempts=50)
     rng = np.random.default_rng(2026)
@@ -54,7 +54,7 @@ def _chaos(url):
     deadline = time.monotonic() + 400
     while time.monotonic() < deadline:
         if kills < MAX_KILLS:
-            time.sleep(rng.uniform(0.3, 1.0))
+            time.sleep(rng.uniform(0.1, 0.5))  # short: the fast engine finishes paper2d in seconds
             alive = [p for p in procs if p.is_alive()]
             if alive:
                 victim = alive[rng.integers(len(alive))]
