@@ -113,6 +113,8 @@ class HSMParams:
         "help": "fast: step a hand-off point with too many negative modes off its extra ones"})
     # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
     refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
+    refine_stall_trust: float = field(default=1e-3, metadata={
+        "help": "fast: a refinement stops once its trust radius is below this fraction of its first one (0: never)"})
     refine_trust: float = field(default=0.05, metadata={"help": "fast: refinement's first trust radius, in dist_ext"})
     refine_max_trust: float = field(default=0.1, metadata={
         "help": "fast: refinement's largest trust radius, in dist_ext"})
@@ -169,6 +171,9 @@ class HSMParams:
         integer_at_least("handoff_attempts", 0)
         integer_at_least("handoff_max_negative", 1)
         integer_at_least("refine_max_iter", 1)
+        v = self.refine_stall_trust
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
+            raise HydraInputError(f"refine_stall_trust must be a number in [0, 1) (0: never stop), got {v!r}")
         choice("fast_integrator", FAST_INTEGRATORS)
         if not isinstance(self.handoff_kick, bool):
             raise HydraInputError(f"handoff_kick must be true or false, got {self.handoff_kick!r}")

@@ -472,7 +472,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         tau = potential.displacement(string.X[-1], string.X[-2])
         ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
                             max_trust=params.refine_max_trust * params.dist_ext, max_distance=radius,
-                            max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative)
+                            max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative,
+                            stall_trust=params.refine_stall_trust or None)
         iters += ref.iterations
         calls += ref.grad_calls
         t2 = time.perf_counter()

@@ -47,6 +47,7 @@ class Stop(str, enum.Enum):
     TRUST_COLLAPSED = "trust_collapsed"
     MAX_DISTANCE = "max_distance"  # moved beyond the caller's max_distance
     MAX_ITER = "max_iter"
+    STALLED = "stalled"  # the trust radius shrank below stall_trust of its start: steps keep raising |grad V|
     NEGATIVE_CURVATURE = "negative_curvature"  # refine_minimum at a point with a negative mode (see ``mode``)
     NO_DESCENT_STEP = "no_descent_step"  # refine_minimum: no backtracked Newton step lowered the gradient
 
@@ -267,13 +268,18 @@ def negative_modes(potential, x, sparse: bool | None = None) -> tuple[np.ndarray
 
 def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
                   max_distance: float | None = None, sparse: bool | None = None,
-                  max_negative: int | None = None) -> Refinement:
+                  max_negative: int | None = None, stall_trust: float | None = None) -> Refinement:
     """Saddle refinement with mode following until max |grad V| over free DOF <= tol: dense P-RFO (maximise along
     the Hessian mode that overlaps most with ``tangent``, then with the previously followed mode; minimise along
     all others) below the sparse crossover, sparse min-mode following above it (``sparse`` forces either). The
     step is controlled by a trust radius (start ``trust``, at most ``max_trust``). ``max_negative``: stop (not
     converged) at a point with more negative Hessian modes than that, a hand-off too far from an index-1 region
-    (sparse: counted by the inertia before any eigensolve; at N = 4096 such an iteration costs 1-2 s)."""
+    (sparse: counted by the inertia before any eigensolve; at N = 4096 such an iteration costs 1-2 s).
+    ``stall_trust``: stop (not converged) once the trust radius is below that fraction of ``trust``. Next to a
+    higher-index point P-RFO can sit in a fixed point where every step raises max |grad V| and only halves the
+    trust radius: on paper24 and the walled Hertzian scene such refinements shrank it monotonically to 1e-9 and
+    used 55 % of the refinement time running to max_iter, while every converging one kept it above 5e-3.
+    """
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
     follow = np.asarray(tangent, dtype=np.float64)[free].copy()
@@ -320,6 +326,10 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         if max_distance is not None and np.linalg.norm(potential.displacement(x, x0)) > max_distance:
             return Refinement(False, x, energy, gmax, it + 1, calls, "refinement moved beyond max_distance",
                               stop=Stop.MAX_DISTANCE)
+        if stall_trust is not None and trust < stall_trust * trust0 and gmax > tol:
+            return Refinement(False, x, energy, gmax, it + 1, calls,
+                              f"stalled: trust radius {trust / trust0:.2g} of its start, max |grad V| = {gmax:.3g}",
+                              stop=Stop.STALLED)
     return _after_max_iter(x, energy, gmax, max_iter, calls, tol)
 
 

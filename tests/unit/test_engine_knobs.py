@@ -15,7 +15,7 @@ from hydra_db.systems import get_system
 
 KNOBS = ("runaway_length", "paper_stationary_rel", "fast_integrator", "move_cap", "h_cap_stiff", "stop_time_stiff",
          "fast_max_steps", "handoff_rel", "handoff_attempts", "handoff_radius", "handoff_max_negative",
-         "refine_max_iter", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel")
+         "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel")
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +66,45 @@ def test_a_refinement_stopped_by_max_distance_says_so_in_its_stop_reason(paper24
                         max_distance=1e-6)
     assert not ref.converged
     assert ref.stop == Stop.MAX_DISTANCE
+
+
+def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has_collapsed(paper24_minimum,
+                                                                                        monkeypatch):
+    """paper24 string 1 (seed string_seed(1, 1)) first hands off next to a point with two negative modes, where
+    P-RFO's steps only raise max |grad V| and halve the trust radius (docs/engine.md): with the stall rule the
+    refinement gives up early; without it, it runs to max_iter. The climb ends on the same saddle either way."""
+    from hydra_db.engine import climbing
+
+    pot, x_min = paper24_minimum
+    calls = []
+    original = climbing.refine_saddle
+
+    def record(*args, **kwargs):
+        calls.append((args, kwargs))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(climbing, "refine_saddle", record)
+    without = climb(pot, x_min, HSMParams(refine_stall_trust=0.0), string_seed(1, 1))
+    args, kwargs = calls[0]
+    kwargs = {k: v for k, v in kwargs.items() if k != "stall_trust"}
+    stuck = original(*args, **kwargs)
+    assert stuck.stop == Stop.MAX_ITER and stuck.iterations == HSMParams().refine_max_iter
+    lam = np.linalg.eigvalsh(pot.hessian(stuck.x))
+    assert np.count_nonzero(lam < -1e-9 * np.abs(lam).max()) == 2
+    stalled = original(*args, stall_trust=1e-3, **kwargs)
+    assert stalled.stop == Stop.STALLED and not stalled.converged
+    assert stalled.iterations < stuck.iterations // 2
+    calls.clear()
+    with_rule = climb(pot, x_min, HSMParams(), string_seed(1, 1))
+    assert calls[0][1]["stall_trust"] == HSMParams().refine_stall_trust
+    assert with_rule.success and without.success
+    assert np.abs(pot.displacement(with_rule.saddle, without.saddle)).max() < 1e-6
+
+
+def test_refine_stall_trust_outside_its_range_is_refused():
+    for bad in (-0.1, 1.0, "x", True):
+        with pytest.raises(HydraInputError, match="refine_stall_trust must be a number in \\[0, 1\\)"):
+            HSMParams(refine_stall_trust=bad)
 
 
 def test_a_run_stored_before_the_knobs_existed_continues_with_their_defaults():
