@@ -185,7 +185,7 @@ class _SparseBlock:
         H = potential.hessian_sparse(x)
         self.lam_max = spectral_radius(H)
         self.zero_tol = ZERO_REL * self.lam_max
-        bb = backbone(potential, x, H)
+        bb = backbone(potential, x, H, rows_only=True)
         self.keep = bb.keep
         self.H = H if bb.everything else H[self.keep][:, self.keep]
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)

@@ -115,19 +115,25 @@ ZERO_ROW_REL = 1e-9  # a Hessian row at most this fraction of the Gershgorin bou
 class Backbone:
     """The free DOF on which the index is counted, and the zero modes expected there.
 
-    ``keep``: positions (into the free DOF) of the block. Every free DOF of a rattler is removed: the index is
+    ``keep``: positions (into the free DOF) of the block. The free DOF of a rattler are removed: the index is
     counted on the rigid backbone (the jamming convention). A rattler with no contact has zero rows; one with
-    a contact or two at a stationary point touches at zero force (r = sigma), so it keeps a finite radial
-    stiffness but has a zero mode across each contact -- counting its DOF one row at a time would leave that
-    zero mode unexplained (measured: disks N = 64, phi = 0.84, a one-contact rattler). ``translation_axes``: the axes along which the block translates rigidly (periodic
-    box, and no non-rattler particle pinned along that axis). ``pinned_rattlers``: pinned particles that are
-    rattlers (they hold nothing)."""
+    one contact at a stationary point touches at zero force (r = sigma), so it keeps a finite radial stiffness
+    but has a zero mode across the contact -- counting its DOF one row at a time would leave that zero mode
+    unexplained (measured: disks N = 64, phi = 0.84, a one-contact rattler). The exception is a *gate*: a
+    particle held between two collinear contacts at a finite force f, whose curvature across them is -f/r per
+    contact, a real negative mode (a particle squeezed through a gap: disks N = 64, phi = 0.86, the saddle at
+    E = 0.0148219 has lambda_min = -1.6 there and was counted as index 0 when its DOF were removed). A rattler
+    whose own dim x dim diagonal Hessian block has an eigenvalue below -tol is kept in the block.
+    ``translation_axes``: the axes along which the block translates rigidly (periodic box, and no non-rattler
+    particle pinned along that axis). ``pinned_rattlers``: pinned particles that are rattlers (they hold
+    nothing). ``gates``: rattler particles kept in the block (negative curvature of their own)."""
 
     keep: np.ndarray
     n_removed: int
     translation_axes: tuple[int, ...]
     pinned_rattlers: tuple[int, ...]
     n_rattler_dof: int  # free DOF of rattlers, removed or not
+    gates: tuple[int, ...] = ()
 
     @property
     def everything(self) -> bool:
@@ -141,38 +147,55 @@ class Backbone:
         text = f"{self.n_removed} rattler DOF removed"
         if self.n_translations:
             text += f", {self.n_translations} rigid translations"
+        if self.gates:
+            text += f"; under-coordinated particle(s) {list(self.gates)} kept: curved downhill across their contacts"
         if self.pinned_rattlers:
             text += f"; pinned particle(s) {list(self.pinned_rattlers)} are rattlers and hold nothing"
         return text
 
 
-def backbone(potential, x, H=None) -> Backbone:
-    """Zero-mode accounting at x: the backbone block, the rigid translations expected there, and the pinned
-    rattlers. Without ``H`` every rattler DOF is removed (verification: the index is the backbone's). With the
-    free-DOF Hessian ``H`` (dense or sparse) only the rattler DOF whose rows are zero to rounding are (Newton
-    steps: a rattler that touches at a small force still has a gradient to remove)."""
+def backbone(potential, x, H, rows_only: bool = False) -> Backbone:
+    """Zero-mode accounting at x on the free-DOF Hessian ``H`` (dense or sparse): the backbone block, the rigid
+    translations expected there, and the pinned rattlers. By default (verification: the index is the
+    backbone's) every rattler DOF is removed but a gate's (see Backbone). ``rows_only``: only the rattler DOF
+    whose rows are zero to rounding are removed (Newton steps: a rattler that touches at a small force still
+    has a gradient to remove)."""
     dim, n = potential.dim, potential.n_particles
     free = np.asarray(potential.free_mask, dtype=bool).reshape(n, dim)
     rattler = np.asarray(potential.rattler_mask(x), dtype=bool)
     n_rattler_dof = 0
     pinned_rattlers: tuple[int, ...] = ()
+    gates: tuple[int, ...] = ()
     keep = np.arange(potential.nfree)
     if rattler.any():  # else kept cheap: verification of paper24 runs thousands of times
         rattler_dof = np.repeat(rattler, dim)[potential.free_index]
-        if H is None:
-            keep = np.flatnonzero(~rattler_dof)
-        else:
-            absH = abs(H)
+        absH = abs(H)
+        tol = ZERO_ROW_REL * float(np.asarray(absH.sum(axis=1)).max())  # of the Gershgorin bound of max |lambda|
+        if rows_only:
             row_max = absH.max(axis=1).toarray().ravel() if sparse.issparse(H) else absH.max(axis=1)
-            row_tol = ZERO_ROW_REL * float(np.asarray(absH.sum(axis=1)).max())
-            keep = np.flatnonzero(~(rattler_dof & (row_max <= row_tol)))
+            keep = np.flatnonzero(~(rattler_dof & (row_max <= tol)))
+        else:
+            removed = rattler_dof.copy()
+            particle_of = np.asarray(potential.free_index) // dim
+            for i in np.flatnonzero(rattler):
+                rows = np.flatnonzero(particle_of == i)
+                if rows.size == 0:
+                    continue
+                block = H[rows][:, rows]
+                block = block.toarray() if sparse.issparse(block) else block
+                if np.linalg.eigvalsh(block)[0] < -tol:
+                    removed[rows] = False
+                    gates += (int(i),)
+            keep = np.flatnonzero(~removed)
         n_rattler_dof = int(np.count_nonzero(rattler_dof))
         pinned_rattlers = tuple(int(i) for i in np.flatnonzero(~free.any(axis=1) & rattler))
     axes: tuple[int, ...] = ()
     if getattr(potential, "periodic", False) and keep.size:
-        held = ~free[~rattler] if n_rattler_dof or pinned_rattlers else ~free
+        structural = ~rattler
+        structural[list(gates)] = True
+        held = ~free[structural] if n_rattler_dof or pinned_rattlers else ~free
         axes = tuple(int(a) for a in range(dim) if not held[:, a].any())
-    return Backbone(keep, int(potential.nfree - keep.size), axes, pinned_rattlers, n_rattler_dof)
+    return Backbone(keep, int(potential.nfree - keep.size), axes, pinned_rattlers, n_rattler_dof, gates)
 
 
 def pseudo_logdet(H, bb: Backbone, potential) -> float:

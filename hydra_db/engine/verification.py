@@ -75,7 +75,7 @@ def _dense_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     H = potential.hessian(x)
     if not np.all(np.isfinite(H)):
         return None
-    bb = backbone(potential, x)
+    bb = backbone(potential, x, H)
     Hb = H if bb.everything else H[np.ix_(bb.keep, bb.keep)]
     mode = None
     if want_mode:
@@ -105,7 +105,7 @@ def _sparse_spectrum(potential, x, want_mode: bool) -> _Spectrum | None:
     H = potential.hessian_sparse(x)
     if not np.all(np.isfinite(H.data)):
         return None
-    bb = backbone(potential, x)
+    bb = backbone(potential, x, H)
     Hb = H if bb.everything else H[bb.keep][:, bb.keep]
     nb = Hb.shape[0]
     if nb <= LOWEST_REPORTED + 1:  # too small for Lanczos; and dense is cheap there anyway

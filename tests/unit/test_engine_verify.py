@@ -187,3 +187,40 @@ def test_verification_is_scale_free(paper24_min, energy, length):
     assert v.zero_tol == pytest.approx(ref.zero_tol * factor, rel=1e-9)
     assert v.ln_prod_eig == pytest.approx(ref.ln_prod_eig + ref.n_positive * math.log(factor), rel=1e-9)
     np.testing.assert_allclose(v.eigenvalues, ref.eigenvalues * factor, rtol=1e-8)
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_a_particle_squeezed_between_collinear_contacts_keeps_its_negative_modes(sparse):
+    """Three equal disks (sigma = 0.2) in a row in a periodic box 0.54 long: every pair overlaps (r = 0.18), each
+    disk has two collinear contacts, so every one is a rattler by count, yet the straight chain is a stationary
+    point of index 2. Analytic spectrum, V = (1 - r/sigma)^2: across the contacts V'(r)/r = -1/0.18 times the
+    ring Laplacian's (0, 3, 3), along them V'' = 2/sigma^2 = 50 times the same, so -50/3 (twice), 0 (the two
+    translations) and 150 (twice). Removing the rattlers' DOF used to hide both negative modes."""
+    pot = SoftDisks([0.1] * 3, [0.54, 1.0], pinned=[])
+    x = np.array([0.09, 0.5, 0.27, 0.5, 0.45, 0.5])
+    assert pot.rattler_mask(x).all()
+    v = verify(pot, x, 2, sparse=sparse)
+    assert v.status == Status.CONVERGED, v.message
+    assert v.n_negative == 2 and v.n_zero == 2
+    lam = np.sort(v.eigenvalues)
+    np.testing.assert_allclose(lam[:2], [-50.0 / 3.0] * 2, rtol=1e-12)
+    assert verify(pot, x, 0, sparse=sparse).status == Status.NOT_MINIMUM
+
+
+def test_a_saddle_whose_unstable_mode_is_an_under_coordinated_particle_has_index_one():
+    """disks N = 64, phi = 0.86 (system seed 0), string string_seed(1, 7): the climb ends where particle 56, held
+    by two collinear contacts, is squeezed through the gap between them (docs/engine.md). The full free-DOF
+    Hessian there has exactly one negative eigenvalue; verification counted 0 when it removed every rattler
+    DOF, and the saddle was rejected as index_not_one."""
+    from hydra_db.engine.hydra import string_seed
+
+    system = get_system("disks", n=64, phi=0.86, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    c = climb(pot, x_min, params, string_seed(1, 7))
+    assert c.status == Status.CONVERGED, c.message
+    lam = np.linalg.eigvalsh(pot.hessian(c.saddle))
+    assert np.count_nonzero(lam < -1e-9 * np.abs(lam).max()) == 1
+    gates = [i for i in np.flatnonzero(pot.rattler_mask(c.saddle))]
+    assert 56 in gates and "under-coordinated particle(s) [56] kept" in c.message

@@ -144,15 +144,17 @@ def test_sparse_refine_minimum_and_negative_curvature(disks64):
 
 @pytest.mark.parametrize("boundary", ["periodic", "walls"])
 def test_sparse_verify_equals_dense_in_3d_with_many_negative_modes(boundary):
-    """An unrelaxed random sphere packing: many negative modes, all counted by the inertia and found. In the
-    walled box a small cluster touching no wall floats; its spheres have fewer than d+1 contacts, so they are
-    rattlers, their DOF are removed from the backbone and its translations explain no extra zero mode."""
+    """An unrelaxed random sphere packing: many negative modes, all counted by the inertia and found, and the
+    same zero modes on both paths. Its under-coordinated spheres carry forces there, so they are kept in the
+    block as gates (spectral.Backbone); in the walled box a small cluster of them touching no wall floats, and
+    its three rigid translations are counted as zero modes by both paths alike."""
     system = get_system("disks", n=60, phi=0.8, dim=3, boundary=boundary, alpha=2.5, seed=2)
     pot, x = system.potential, np.asarray(system.start, dtype=np.float64).ravel()
     n_neg = verify(pot, x, 0, sparse=False).n_negative
     assert n_neg >= 2
-    dense, sp = _agree(pot, x, n_neg)
-    assert sp.n_zero == dense.n_zero >= sp.n_rattler_dof  # the removed rattler DOF are counted as zero modes
+    dense, sp = _agree(pot, x, n_neg, ok=boundary == "periodic")  # walls: the floating cluster's zero modes
+    assert sp.n_zero == dense.n_zero == (3 if boundary == "walls" else 0)
+    assert sp.message == dense.message
     assert sp.unstable_eig == pytest.approx(dense.unstable_eig, rel=1e-10)
 
 
