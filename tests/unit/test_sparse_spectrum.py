@@ -11,7 +11,7 @@ from hydra_db.engine import Status, climb, descend, verify
 from hydra_db.engine.linalg import eigh
 from hydra_db.engine.refine import refine_minimum, refine_saddle
 from hydra_db.engine.spectral import ShiftedFactor, lowest_eigenpairs
-from hydra_db.engine.verification import ZERO_MODES, ZERO_REL
+from hydra_db.engine.verification import ZERO_REL
 from hydra_db.params import HSMParams
 from hydra_db.potentials.softdisks import SoftDisks
 from hydra_db.systems import get_system
