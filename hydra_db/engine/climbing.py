@@ -499,6 +499,10 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
                 message = (f"refined saddle moved beyond {params.handoff_radius:g} dist_ext from the climbing image"
                            if status == Status.LEFT_BASIN else f"saddle refinement: {ref.message}")
                 failure = (start, SaddleCheck(status, message))
+            elif failure[1].status == Status.NOT_LINKED and state_gap(potential, failure[0], start) <= params.tol_sad:
+                # the climbing image is closing in on the verified, unlinked saddle of an earlier hand-off, where
+                # the refinement can no longer converge (spheres 64: such strings ran on to fast_max_steps)
+                break
             if ref.stop == Stop.MAX_NEGATIVE and params.handoff_kick and not final:
                 kick_calls = _kick_off_ridges(potential, string, tau)
                 calls += kick_calls
