@@ -170,3 +170,16 @@ def test_a_hand_off_point_on_ridges_is_kicked_downhill_and_the_string_stays_cons
         E_ref, G_ref = pot.energy_gradient_batch(X)
         np.testing.assert_allclose(E, E_ref, rtol=1e-12, atol=0)
         np.testing.assert_allclose(G, G_ref, rtol=1e-10, atol=1e-14)
+
+
+def test_a_climb_closing_in_on_a_verified_unlinked_saddle_again_ends_with_that_verdict():
+    """spheres N = 64, phi = 0.68 (system seed 0), string string_seed(1, 9): the third hand-off refines to a
+    verified index-1 saddle whose descent reaches another minimum; the fourth hand-off, within tol_sad of it,
+    stalls. The climb used to run on to fast_max_steps and end not_converged."""
+    system = get_system("disks", n=64, phi=0.68, dim=3, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    c = climb(pot, x_min, params, string_seed(1, 9))
+    assert c.status == Status.NOT_LINKED, c.message
+    assert c.climb_steps < params.fast_max_steps // 5
