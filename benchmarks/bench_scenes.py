@@ -53,7 +53,7 @@ def _disks(n, phi, strings, paper, **extra):
 
 
 SCENES = (
-    [Scene("paper24", "paper24", {}, 12, True)]
+    [Scene("paper24", "paper24", {}, 24, True)]
     + [_disks(64, phi, 8, True) for phi in (0.86, 0.90, 0.95)]
     + [_disks(256, phi, 4, True) for phi in (0.86, 0.90, 0.95)]
     + [_disks(1024, phi, 3, False) for phi in (0.86, 0.90, 0.95)]
@@ -211,12 +211,28 @@ def table(result: dict) -> str:
     return markdown_table(HEADER, [_row(r) for r in result["scenes"]])
 
 
+def by_name(name: str) -> Scene:
+    return {s.name: s for s in SCENES}[name]
+
+
 def _summary(results, args) -> dict:
     # CPU time: on a shared machine wall time measures the neighbours as much as the engine
     growth = [(r["n_particles"], r["methods"]["fast"]["cpu_s_per_saddle"]) for r in results
               if r["scene"].startswith("disks") and r["scene"].endswith("-phi0.9") and "methods" in r
               and r["methods"]["fast"].get("cpu_s_per_saddle")]
-    return {"scenes": results, "seed": SEED, "repeats": args.repeats, "paper_steps": args.paper_steps,
+    done = [r for r in results if "methods" in r]
+    compared = sum(r.get("agreement", {}).get("compared", 0) for r in done)
+    same = sum(r.get("agreement", {}).get("same_saddle", 0) for r in done)
+    jammed = [r["methods"]["fast"]["per_repeat"][0] for r in done if by_name(r["scene"]).jammed]
+    linked, strings = sum(p["n_linked"] for p in jammed), sum(p["n_strings"] for p in jammed)
+    behind = [r["scene"] for r in done if "paper" in r["methods"]
+              and r["methods"]["fast"]["linked_fraction"] < r["methods"]["paper"]["linked_fraction"]]
+    targets = {"agreement": {"same_saddle": same, "compared": compared,
+                             "fraction": same / compared if compared else None},
+               "success_above_jamming": {"linked": linked, "strings": strings,
+                                         "fraction": linked / strings if strings else None},
+               "scenes_where_fast_links_fewer_than_paper": behind}
+    return {"scenes": results, "targets": targets, "seed": SEED, "repeats": args.repeats, "paper_steps": args.paper_steps,
             "growth_phi0.9": {"points": growth,
                               "exponent": loglog_slope([g[0] for g in growth], [g[1] for g in growth])
                               if len(growth) >= 2 else None}}
@@ -257,6 +273,7 @@ def main(argv=None) -> int:
         path = write_json(summary, "scenes.json", args.out)  # after every scene: a cut-short run keeps its part
     print(table(summary))
     print(f"growth exponent of fast CPU s/saddle with N (phi 0.9): {fmt(summary['growth_phi0.9']['exponent'])}")
+    print(f"targets: {json.dumps(summary['targets'])}")
     print(f"wrote {path}")
     return 0
 
