@@ -56,6 +56,7 @@ from .store.queue import (
 from .store.results import ClimbRecord, Completed, DescentRecord, Finished, RunInfo, complete_tasks, path_columns
 from .store.runs import select_run
 from .store.statements import read_together
+from .vocabulary import CLIMB_OUTCOMES, AttemptOutcome, Status, TaskKind, WorkerState
 
 DEFAULT_LEASE_S = 120.0
 # A lease longer than a week would leave a killed worker's task stuck for that long; it also keeps the
@@ -69,19 +70,6 @@ MAX_LEASE_S = 7 * 86400.0
 # (benchmarks/bench_store.py).
 DEFAULT_BATCH_S = {"sqlite": 0.2, "postgresql": 0.5}
 MAX_BATCH = 64
-
-# Engine status -> string-attempt outcome (models.ATTEMPT_OUTCOMES); `converged` becomes new_saddle or
-# duplicate once the store has checked uniqueness.
-# Every engine Status but converged has its entry (tests/unit/test_outcomes.py holds the two vocabularies
-# together); the engine is imported lazily here, so the keys are its strings.
-_CLIMB_OUTCOMES = {
-    "not_converged": "not_converged", "index_not_one": "index_not_one", "runaway": "runaway",
-    "not_linked": "not_linked", "left_basin": "left_basin", "collapsed": "collapsed",
-    "unjammed": "unjammed", "not_stationary": "not_stationary", "zero_modes": "zero_modes",
-    "not_minimum": "index_not_one",  # (a descent's status; a climb's stopping point with index 0 is index_not_one)
-    "known_saddle": "duplicate",  # stopped early into a stored saddle (ClimbRecord.known_saddle_id)
-}
-
 
 class WorkerInterrupted(BaseException):
     """Raised in the main thread by a second SIGTERM/SIGINT: abandon the computation and release the task."""
@@ -117,12 +105,14 @@ class EngineExecutor:
         self.params = params
 
     def climb(self, inp: TaskInput) -> ClimbRecord:
-        from .engine import Status, climb
+        from .engine import climb
 
         known = inp.known_saddles
         r = climb(self.potential, inp.x_min, self.params, int(inp.task.seed),
                   known_saddles=[state for _, *state in known])
-        rec = ClimbRecord(outcome=_CLIMB_OUTCOMES.get(r.status, "not_converged"), status=r.status, message=r.message,
+        # (converged has no entry: the store decides between new_saddle and duplicate)
+        outcome = CLIMB_OUTCOMES.get(r.status, AttemptOutcome.NOT_CONVERGED)
+        rec = ClimbRecord(outcome=outcome, status=r.status, message=r.message,
                           n_cuts=r.n_cuts, steps=r.steps, grad_calls=r.grad_calls, wall_s=r.wall_s)
         if r.status == Status.KNOWN_SADDLE:  # committed as a duplicate of that saddle
             rec.known_saddle_id = known[r.known_saddle][0]
@@ -224,8 +214,8 @@ def _load_inputs(session, tasks: list[ClaimedTask]) -> list[TaskInput]:
     """The inputs of a claimed batch, one query per kind of input for all its tasks."""
     if not tasks:
         return []
-    saddle_ids = sorted({t.saddle_id for t in tasks if t.kind == "descend"})
-    climb_minima = sorted({t.minimum_id for t in tasks if t.kind == "climb"})
+    saddle_ids = sorted({t.saddle_id for t in tasks if t.kind == TaskKind.DESCEND})
+    climb_minima = sorted({t.minimum_id for t in tasks if t.kind == TaskKind.CLIMB})
     queries = [("minimum_inputs", {"ids": sorted({t.minimum_id for t in tasks})})]
     queries += [("saddle_inputs", {"ids": saddle_ids})] if saddle_ids else []
     queries += [("known_saddles", {"ids": climb_minima})] if climb_minima else []
@@ -239,7 +229,7 @@ def _load_inputs(session, tasks: list[ClaimedTask]) -> list[TaskInput]:
     for task in tasks:
         inp = TaskInput(task=task)
         inp.x_min, inp.minimum_energy, inp.minimum_depth = minima[task.minimum_id]
-        if task.kind == "descend":
+        if task.kind == TaskKind.DESCEND:
             inp.saddle, inp.unstable_mode, inp.saddle_energy = saddles[task.saddle_id]
         else:
             inp.known_saddles = list(known[task.minimum_id])  # a copy: the batch appends its own saddles
@@ -410,7 +400,7 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
                 beat.stop()
         summary.db_outages = db.outages
         try:
-            raw_db.write(worker_heartbeat, worker_id, state="stopped", done_delta=summary.done)
+            raw_db.write(worker_heartbeat, worker_id, state=WorkerState.STOPPED, done_delta=summary.done)
         except Exception:  # best effort (the database may be gone): the row only informs `status`
             pass
         return summary
@@ -465,9 +455,9 @@ class _WorkerContext:
                 summary.events.append(("lease_lost_commit", c.task.id))
             else:
                 summary.done += 1
-                if c.task.kind == "climb":
+                if c.task.kind == TaskKind.CLIMB:
                     summary.climbs += 1
-                    summary.new_saddles += c.outcome == "new_saddle"
+                    summary.new_saddles += c.outcome == AttemptOutcome.NEW_SADDLE
                 else:
                     summary.descents += 1
                     summary.new_minima += bool(c.is_new)
@@ -521,11 +511,11 @@ class _WorkerContext:
                 self.summary.events.append(("lease_lost_heartbeat", inp.task.id))
                 continue
             finished.append(item)
-            saddle = item.record.saddle if inp.task.kind == "climb" else None
+            saddle = item.record.saddle if inp.task.kind == TaskKind.CLIMB else None
             if saddle is not None:  # later climbs of the batch from the same minimum may stop into it
                 local = (BatchSaddle(len(finished) - 1), saddle.coords, saddle.energy, saddle.rattlers)
                 for later in inputs[j + 1:]:
-                    if later.task.kind == "climb" and later.task.minimum_id == inp.task.minimum_id:
+                    if later.task.kind == TaskKind.CLIMB and later.task.minimum_id == inp.task.minimum_id:
                         later.known_saddles.append(local)
         return finished
 
@@ -534,13 +524,14 @@ class _WorkerContext:
         t1 = time.perf_counter()
         try:
             try:
-                record = self.executor.climb(inp) if task.kind == "climb" else self.executor.descend(inp)
+                record = self.executor.climb(inp) if task.kind == TaskKind.CLIMB else self.executor.descend(inp)
                 # the numerical part of storing (wrapping, rattlers, contact hash, bytes) stays outside the lock
-                if task.kind == "climb" and record.saddle is not None:
+                if task.kind == TaskKind.CLIMB and record.saddle is not None:
                     record.saddle = prepare_state(potential, record.saddle)
-                elif task.kind == "descend" and record.minimum is not None:
+                elif task.kind == TaskKind.DESCEND and record.minimum is not None:
                     record.minimum = prepare_state(potential, record.minimum)
-                path = path_columns(potential, record.path_images, record.path_energies, reverse=task.kind == "descend")
+                path = path_columns(potential, record.path_images, record.path_energies,
+                                    reverse=task.kind == TaskKind.DESCEND)
             finally:
                 dt = time.perf_counter() - t1
                 summary.busy_s += dt
@@ -552,7 +543,7 @@ class _WorkerContext:
             self.db.write(fail_task, task, traceback.format_exc())
             return None
         same_as = None
-        if task.kind == "climb" and isinstance(record.known_saddle_id, BatchSaddle):
+        if task.kind == TaskKind.CLIMB and isinstance(record.known_saddle_id, BatchSaddle):
             same_as, record.known_saddle_id = record.known_saddle_id.index, None
         return Finished(task, record, path, minimum_energy=inp.minimum_energy, saddle_energy=inp.saddle_energy,
                         same_as=same_as, origin_depth=inp.minimum_depth)

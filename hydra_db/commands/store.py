@@ -7,6 +7,7 @@ import math
 import sys
 
 from ..errors import HydraInputError, HydraRuntimeError
+from ..vocabulary import ExploreOrder
 from .common import add_db_arg, add_hsm_args, add_json_arg, add_system_args, emit, params_from_args, system_from_args
 
 NEW_RUN_MAX_MINIMA = 50  # a first `explore` without --max-minima stops after this many minima
@@ -80,7 +81,7 @@ def register(subparsers) -> None:
                    help="do not explore minima above energy E ('none' = no limit)")
     p.add_argument("--max-depth", type=_limit_int, default=argparse.SUPPRESS, metavar="D",
                    help="do not explore minima more than D saddles away from the first one")
-    p.add_argument("--order", choices=("bfs", "energy"), default=argparse.SUPPRESS,
+    p.add_argument("--order", choices=[o.value for o in ExploreOrder], default=argparse.SUPPRESS,
                    help="which minimum to explore next: bfs (the paper's; default) or lowest energy first")
     p.add_argument("--seed", type=int, default=None, help="run seed (new runs: 0); every string's seed derives from it")
     p.add_argument("--lease", type=float, default=None, metavar="SECONDS", help="task lease (default 120 s)")

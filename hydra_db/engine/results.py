@@ -14,29 +14,7 @@ from typing import Any
 
 import numpy as np
 
-
-class Status:
-    """Status strings of engine results."""
-
-    CONVERGED = "converged"  # the stopping rule was met and every check passed
-    NOT_CONVERGED = "not_converged"  # n_step_max reached (or refinement did not reach refine_tol)
-    INDEX_NOT_ONE = "index_not_one"  # the stopping point's free-DOF Hessian does not have exactly one negative mode
-    NOT_MINIMUM = "not_minimum"  # a descent ended at a point with a negative Hessian mode
-    RUNAWAY = "runaway"  # NaN/inf coordinates or energy, or the energy passed E_min + energy_cap
-    LEFT_BASIN = "left_basin"  # the refined saddle is not near the string's climbing image
-    COLLAPSED = "collapsed"  # the string shrank to (almost) zero length
-    NOT_LINKED = "not_linked"  # descending from the saddle towards the origin does not return to x_min
-    UNJAMMED = "unjammed"  # zero energy with zero modes: a flat region, no isolated minimum
-    # the climb was stopped early: it was heading into a saddle the caller already knows (``known_saddles``)
-    KNOWN_SADDLE = "known_saddle"
-    # paper: the string stopped moving where |grad V| is still far above the method's accuracy (tol_diff too loose)
-    NOT_STATIONARY = "not_stationary"
-    # the Hessian has more (near-)zero modes than the removed rattler DOF and rigid translations explain: the
-    # point is not an isolated critical point (a flat direction), so its index is not defined
-    ZERO_MODES = "zero_modes"
-
-    ALL = (CONVERGED, NOT_CONVERGED, INDEX_NOT_ONE, NOT_MINIMUM, RUNAWAY, LEFT_BASIN, COLLAPSED, NOT_LINKED, UNJAMMED,
-           KNOWN_SADDLE, NOT_STATIONARY, ZERO_MODES)
+from ..vocabulary import Status  # defined with the stored vocabularies; re-exported here for the engine
 
 
 def _jsonable(value: Any) -> Any:

@@ -25,7 +25,8 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 
 from ..errors import DatabaseBusy, HydraInputError
 from .db import SCHEMA_LOCK_KEY, Database, HydraSchemaError, mask_url, schema_refusal, schema_state
-from .migrations import BASELINE_VERSION, HEAD_REVISION, revision_id, stored_revision, upgrade_connection
+from .migrations import (BASELINE_VERSION, HEAD_REVISION, migration_transaction, revision_id, stored_revision,
+                         upgrade_connection)
 from .models import SCHEMA_VERSION
 
 def _pg_dump_advice(db: Database) -> str:
@@ -68,7 +69,7 @@ def upgrade_database(url: str) -> tuple[int, int]:
             conn.rollback()
         if before == SCHEMA_VERSION:
             return before, before
-        with db.writer.begin() as conn:
+        with migration_transaction(db.writer) as conn:
             if not db.is_sqlite:
                 conn.execute(text(f"SELECT pg_advisory_xact_lock({SCHEMA_LOCK_KEY})"))
             before = _upgradable(db.stored_version(conn), where)  # again under the lock: another upgrade may have run

@@ -15,6 +15,10 @@ Conventions the rest of the package (and the HTTP service) rely on:
 * Every schema change ships as a migration (``hydra_db/store/migrations``): bump ``SCHEMA_VERSION`` here and
   add the script whose revision id is the new version.
 * Harmonic data (``ln_prod_eig``, ``unstable_eig``) are NULL until computed.
+* A column of a closed vocabulary (states, kinds, outcomes) holds a value of its Enum in
+  ``hydra_db.vocabulary`` (``STORED_VOCABULARIES``), enforced by a CHECK constraint (:func:`one_of`).
+  ``string_attempts.status`` is the engine's own status, kept as diagnostic text without a check, and
+  ``runs.method`` is checked by ``HSMParams``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    CheckConstraint,
     Index,
     Integer,
     LargeBinary,
@@ -38,33 +43,19 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 3  # 2: dedup_key on minima and saddles; 3: harmonic data (ln_prod_eig, unstable_eig)
+from ..vocabulary import (STORED_VOCABULARIES, DescentState, ExploreOrder, MinimumState, RunState, TaskState,
+                          WorkerState)
 
-# Enumerations stored as short strings (portable across SQLite and PostgreSQL).
-RUN_STATES = ("running", "paused", "done")
-EXPLORE_ORDERS = ("bfs", "energy")
-# A minimum is `new` when found, `exploring` once its climb tasks are enqueued, `explored` when all of them
-# are done or failed.
-MINIMUM_STATES = ("new", "exploring", "explored")
-SADDLE_DESCENT_STATES = ("pending", "done", "failed")
-TASK_KINDS = ("climb", "descend")
-TASK_STATES = ("todo", "running", "done", "failed")
-PATH_HALVES = ("climb", "descent")
-# Outcome of one launched string. `task_failed`: the task raised max_attempts times (error in tasks.last_error).
-ATTEMPT_OUTCOMES = (
-    "new_saddle",
-    "duplicate",
-    "not_converged",
-    "index_not_one",
-    "runaway",
-    "not_linked",
-    "left_basin",
-    "collapsed",
-    "unjammed",  # the start is an unjammed packing: no basin to climb out of
-    "not_stationary",  # paper: the string stopped short of a stationary point
-    "zero_modes",  # the stopping point has unexplained zero modes
-    "task_failed",
-)
+# 2: dedup_key on minima and saddles; 3: harmonic data (ln_prod_eig, unstable_eig); 4: CHECK constraints on the
+# columns of a closed vocabulary
+SCHEMA_VERSION = 4
+
+
+def one_of(table: str, column: str) -> CheckConstraint:
+    """The CHECK constraint ``ck_<table>_<column>``: the column holds a value of its vocabulary
+    (hydra_db.vocabulary.STORED_VOCABULARIES), in the Enum's order."""
+    values = ", ".join(f"'{v}'" for v in STORED_VOCABULARIES[(table, column)])
+    return CheckConstraint(f"{column} IN ({values})", name=f"ck_{table}_{column}")
 
 
 class Base(DeclarativeBase):
@@ -95,8 +86,8 @@ class Run(Base):
     seed: Mapped[int] = mapped_column(BigInteger)
     code_version: Mapped[str] = mapped_column(String(32))
     created_at: Mapped[dt.datetime] = _created_at()
-    state: Mapped[str] = mapped_column(String(16), default="running")
-    explore_order: Mapped[str] = mapped_column(String(16), default="bfs")
+    state: Mapped[str] = mapped_column(String(16), default=RunState.RUNNING.value)
+    explore_order: Mapped[str] = mapped_column(String(16), default=ExploreOrder.BFS.value)
     max_minima: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     max_energy: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     max_depth: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
@@ -108,6 +99,8 @@ class Run(Base):
     n_opened: Mapped[int] = mapped_column(Integer, default=0)
     # A task that raised (or lost its lease) this many times is marked failed.
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+
+    __table_args__ = (one_of("runs", "state"), one_of("runs", "explore_order"))
 
 
 class Minimum(Base):
@@ -132,7 +125,7 @@ class Minimum(Base):
     # sum of ln(lambda) over the positive non-zero Hessian modes (harmonic rates, issue 13); NULL until computed
     ln_prod_eig: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     depth: Mapped[int] = mapped_column(Integer, default=0)  # saddle hops from the run's first minimum
-    explore_state: Mapped[str] = mapped_column(String(16), default="new")
+    explore_state: Mapped[str] = mapped_column(String(16), default=MinimumState.NEW.value)
     climbs_left: Mapped[int] = mapped_column(Integer, default=0)
     opened_seq: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)  # order in which it was opened
     found_by_saddle_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
@@ -151,6 +144,7 @@ class Minimum(Base):
         Index("ix_minima_open_energy", "run_id", "explore_state", "energy", "id"),
         Index("ix_minima_run_hash", "run_id", "contact_hash"),
         Index("ix_minima_run_id", "run_id", "id"),
+        one_of("minima", "explore_state"),
     )
 
 
@@ -174,7 +168,7 @@ class Saddle(Base):
     ln_prod_eig: Mapped[Optional[float]] = mapped_column(Float, nullable=True)  # see Minimum; without the unstable mode
     unstable_eig: Mapped[Optional[float]] = mapped_column(Float, nullable=True)  # the negative eigenvalue
     found_from_minimum_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
-    descent_state: Mapped[str] = mapped_column(String(16), default="pending")
+    descent_state: Mapped[str] = mapped_column(String(16), default=DescentState.PENDING.value)
     descent_minimum_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     created_at: Mapped[dt.datetime] = _created_at()
 
@@ -184,6 +178,7 @@ class Saddle(Base):
         .ddl_if(dialect="sqlite"),
         Index("ix_saddles_run_hash", "run_id", "contact_hash"),
         Index("ix_saddles_run_id", "run_id", "id"),
+        one_of("saddles", "descent_state"),
     )
 
 
@@ -204,6 +199,7 @@ class Path(Base):
         UniqueConstraint("saddle_id", "minimum_id", name="uq_paths_saddle_minimum"),
         Index("ix_paths_run_id", "run_id", "id"),
         Index("ix_paths_minimum", "minimum_id"),
+        one_of("paths", "half"),
     )
 
 
@@ -234,7 +230,7 @@ class StringAttempt(Base):
     minimum_id: Mapped[int] = mapped_column(ForeignKey("minima.id", ondelete="CASCADE"))
     string_index: Mapped[int] = mapped_column(Integer)
     seed: Mapped[int] = mapped_column(BigInteger)
-    outcome: Mapped[str] = mapped_column(String(32))
+    outcome: Mapped[str] = mapped_column(String(32))  # vocabulary.AttemptOutcome
     saddle_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)  # new or duplicate saddle
     status: Mapped[str] = mapped_column(String(64), default="")  # the engine's own status string
     message: Mapped[str] = mapped_column(Text, default="")
@@ -249,6 +245,7 @@ class StringAttempt(Base):
         UniqueConstraint("minimum_id", "string_index", name="uq_attempts_minimum_string"),
         Index("ix_attempts_run_id", "run_id", "id"),
         Index("ix_attempts_run_outcome", "run_id", "outcome"),
+        one_of("string_attempts", "outcome"),
     )
 
 
@@ -265,7 +262,7 @@ class Task(Base):
     saddle_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)  # descend: the saddle
     string_index: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     seed: Mapped[int] = mapped_column(BigInteger, default=0)
-    state: Mapped[str] = mapped_column(String(16), default="todo")
+    state: Mapped[str] = mapped_column(String(16), default=TaskState.TODO.value)
     priority: Mapped[int] = mapped_column(Integer, default=0)  # lower first, then id
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
@@ -281,6 +278,8 @@ class Task(Base):
         Index("ix_tasks_claim", "run_id", "state", "priority", "id"),
         Index("ix_tasks_lease", "run_id", "state", "lease_expires_at"),
         Index("ix_tasks_worker", "worker_id", "state"),
+        one_of("tasks", "kind"),
+        one_of("tasks", "state"),
     )
 
 
@@ -292,7 +291,7 @@ class Worker(Base):
     pid: Mapped[int] = mapped_column(Integer)
     started_at: Mapped[float] = mapped_column(Float)  # database clock, epoch seconds
     last_heartbeat: Mapped[float] = mapped_column(Float)
-    state: Mapped[str] = mapped_column(String(16), default="running")  # running / stopped
+    state: Mapped[str] = mapped_column(String(16), default=WorkerState.RUNNING.value)
     tasks_done: Mapped[int] = mapped_column(Integer, default=0)
 
-    __table_args__ = (Index("ix_workers_run_state", "run_id", "state"),)
+    __table_args__ = (Index("ix_workers_run_state", "run_id", "state"), one_of("workers", "state"))

@@ -45,7 +45,7 @@ class RunInfo:
 class ClimbRecord:
     """One string's result. ``saddle`` is set only for a converged, index-1 verified, linked saddle;
     ``known_saddle_id`` when the climb stopped early, heading into that stored saddle (a duplicate);
-    otherwise ``outcome`` says why not (one of models.ATTEMPT_OUTCOMES)."""
+    otherwise ``outcome`` says why not (one of vocabulary.AttemptOutcome)."""
 
     outcome: str
     status: str = ""
@@ -106,7 +106,7 @@ class Finished:
 @dataclass
 class Completed:
     """What committing one task did. ``committed`` is False when its lease was lost (nothing was written).
-    Climb: ``outcome`` (models.ATTEMPT_OUTCOMES) and ``state_id`` the saddle; descent: ``state_id`` the
+    Climb: ``outcome`` (vocabulary.AttemptOutcome) and ``state_id`` the saddle; descent: ``state_id`` the
     minimum (None when the descent failed). ``is_new``: that state was stored by this task. ``released``: not
     committed but put back to the queue (a climb whose ``same_as`` item lost its lease). ``already_done``:
     committed by an earlier attempt whose acknowledgement was lost (nothing written again; ``outcome`` and

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 from .. import __version__
 from ..errors import HydraInputError
 from .dedup import StateRecord, insert_unique_minimum
-from .models import EXPLORE_ORDERS, Run
+from ..vocabulary import ExploreOrder, RunState
+from .models import Run
 
 KEEP = object()  # "leave this stop rule as stored" (resume without the flag)
 
@@ -60,8 +61,8 @@ def check_compatible(run: Run, system, params, seed: int | None = None) -> None:
 
 
 def validate_stop_rules(order: Any = KEEP, max_minima: Any = KEEP, max_energy: Any = KEEP, max_depth: Any = KEEP) -> None:
-    if order is not KEEP and order not in EXPLORE_ORDERS:
-        raise HydraInputError(f"--order must be one of {', '.join(EXPLORE_ORDERS)}; got {order!r}")
+    if order is not KEEP and order not in tuple(ExploreOrder):
+        raise HydraInputError(f"--order must be one of {', '.join(ExploreOrder)}; got {order!r}")
     for name, value in (("max_minima", max_minima), ("max_depth", max_depth)):
         if value is not KEEP and value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
             raise HydraInputError(f"--{name.replace('_', '-')} must be an integer >= 0, got {value!r}")
@@ -75,7 +76,7 @@ def validate_stop_rules(order: Any = KEEP, max_minima: Any = KEEP, max_energy: A
 
 
 def create_run(session: Session, *, system, params, seed: int, first: StateRecord, energy_window_min: float,
-               energy_window_sad: float, order: str = "bfs", max_minima: int | None = None,
+               energy_window_sad: float, order: str = ExploreOrder.BFS, max_minima: int | None = None,
                max_energy: float | None = None, max_depth: int | None = None, max_attempts: int = 3) -> int:
     """Insert a run and its first minimum (depth 0); returns the run id. Call inside ``Database.write``."""
     validate_stop_rules(order, max_minima, max_energy, max_depth)
@@ -84,7 +85,7 @@ def create_run(session: Session, *, system, params, seed: int, first: StateRecor
     if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
         raise HydraInputError(f"max_attempts must be an integer >= 1, got {max_attempts!r}")
     run = Run(system_name=system.name, system_spec=_normal(system.spec()), params=_normal(params.to_dict()),
-              method=params.method, seed=seed, code_version=__version__, state="running", explore_order=order,
+              method=params.method, seed=seed, code_version=__version__, state=RunState.RUNNING, explore_order=order,
               max_minima=max_minima, max_energy=None if max_energy is None else float(max_energy), max_depth=max_depth,
               energy_window_min=float(energy_window_min), energy_window_sad=float(energy_window_sad), n_opened=0,
               max_attempts=max_attempts)

@@ -18,12 +18,13 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from ..errors import HydraInputError
+from ..vocabulary import AttemptOutcome
 from .db import db_now
 from .models import Edge, Minimum, Run, Saddle, StringAttempt, Task, Worker
 
 # Recent-activity figures read at most this many newest rows per table; above it the rates are lower bounds.
 RECENT_ROWS_CAP = 5_000
-SADDLE_OUTCOMES = ("new_saddle", "duplicate")
+SADDLE_OUTCOMES = (AttemptOutcome.NEW_SADDLE, AttemptOutcome.DUPLICATE)
 WINDOW_MIN = 15  # minutes of throughput history (the service's status_window_min default)
 WORKER_STALE_S = 120.0  # a running worker silent for longer is not alive (the workers' default lease)
 

@@ -23,6 +23,7 @@ from hydra_db.store.migrations import (
     HEAD_REVISION,
     MIGRATIONS_DIR,
     downgrade_connection,
+    migration_transaction,
     revision_id,
     script_head,
     stored_revision,
@@ -64,7 +65,8 @@ def _all_rows(url: str, skip=()) -> dict[str, list[tuple]]:
 
 
 def _schema(url: str) -> dict:
-    """Columns (name, type, nullable), indexes, unique constraints and foreign keys of every hydra-db table."""
+    """Columns (name, type, nullable), indexes, unique constraints, CHECK constraints and foreign keys of every
+    hydra-db table."""
     engine = sa.create_engine(url, poolclass=sa.pool.NullPool)
     try:
         insp = inspect(engine)
@@ -74,6 +76,7 @@ def _schema(url: str) -> dict:
                 "indexes": sorted((i["name"], tuple(i["column_names"]), bool(i["unique"])) for i in insp.get_indexes(t)),
                 "unique": sorted((u["name"], tuple(u["column_names"])) for u in insp.get_unique_constraints(t)),
                 "fks": sorted((tuple(f["constrained_columns"]), f["referred_table"]) for f in insp.get_foreign_keys(t)),
+                "checks": sorted((c["name"], c["sqltext"]) for c in insp.get_check_constraints(t)),
             }
             for t in TABLES
         }
@@ -174,11 +177,11 @@ def test_v2_database_refused_until_upgraded_then_every_row_kept_and_explore_resu
 
 
 def test_downgrade_to_baseline_gives_the_version_2_schema(tmp_path):
-    """The downgrade (which the PostgreSQL test uses to build a version-2 database) undoes 0003 exactly: the
-    result has the schema the version-2 code wrote (the fixture)."""
+    """The downgrade (which the PostgreSQL test uses to build a version-2 database) undoes 0004 and 0003
+    exactly: the result has the schema the version-2 code wrote (the fixture)."""
     url = f"sqlite:///{tmp_path / 'down.db'}"
     db = open_db(url, create=True)
-    with db.writer.begin() as conn:
+    with migration_transaction(db.writer) as conn:
         downgrade_connection(conn, revision_id(BASELINE_VERSION))
     db.dispose()
     assert _version(url) == ("2", revision_id(BASELINE_VERSION))
@@ -190,7 +193,7 @@ def test_v2_database_upgraded_on_postgres(pg_url, capsys):
     """PostgreSQL: a version-2 schema (head downgraded to the baseline, alembic_version removed, as the
     version-2 code left it) filled with the fixture's rows, refused, upgraded, resumed."""
     db = open_db(pg_url, create=True)
-    with db.writer.begin() as conn:
+    with migration_transaction(db.writer) as conn:
         downgrade_connection(conn, revision_id(BASELINE_VERSION))
         conn.execute(text("DROP TABLE alembic_version"))
         conn.execute(text("DELETE FROM workers"))  # keep only the fixture's rows below

@@ -5,17 +5,16 @@ from __future__ import annotations
 
 from hydra_db.engine import Status, climb
 from hydra_db.params import HSMParams
-from hydra_db.store.models import ATTEMPT_OUTCOMES
 from hydra_db.systems import random_disks
-from hydra_db.worker import _CLIMB_OUTCOMES
+from hydra_db.vocabulary import CLIMB_OUTCOMES, AttemptOutcome
 
 
 def test_every_engine_status_but_converged_has_a_stored_outcome():
-    assert set(Status.ALL) - {Status.CONVERGED} == set(_CLIMB_OUTCOMES)
-    assert set(_CLIMB_OUTCOMES.values()) <= set(ATTEMPT_OUTCOMES)
+    assert set(Status.ALL) - {Status.CONVERGED} == set(CLIMB_OUTCOMES)
+    assert set(CLIMB_OUTCOMES.values()) <= set(AttemptOutcome)
     # the statuses that are outcomes of their own keep their name
     for status in (Status.UNJAMMED, Status.NOT_STATIONARY, Status.ZERO_MODES, Status.NOT_LINKED):
-        assert _CLIMB_OUTCOMES[status] == status
+        assert CLIMB_OUTCOMES[status] == status
 
 
 def test_an_unjammed_climb_is_stored_as_unjammed():
@@ -26,4 +25,4 @@ def test_an_unjammed_climb_is_stored_as_unjammed():
     assert relaxed.status == Status.UNJAMMED
     result = climb(system.potential, relaxed.x, HSMParams(), 0)
     assert result.status == Status.UNJAMMED
-    assert _CLIMB_OUTCOMES[result.status] == "unjammed"
+    assert CLIMB_OUTCOMES[result.status] == "unjammed"

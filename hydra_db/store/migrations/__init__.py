@@ -11,13 +11,19 @@ Revision 0002 is the baseline: the schema of version 2, the last one before migr
 written then carry as ``meta.schema_version = 2`` without an ``alembic_version`` table. ``upgrade`` stamps
 such a database with 0002 before it migrates.
 
+SQLite cannot alter a table's constraints: a migration rebuilds the table (Alembic batch mode: create a copy,
+copy the rows, drop the old table, rename the copy). Dropping a table with foreign keys on would delete, by
+``ON DELETE CASCADE``, every row that references it, so migrations run in :func:`migration_transaction`, which
+turns them off for the transaction and checks them all before it commits.
+
 Alembic is imported only here, and only when a database is created or upgraded.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
-from typing import Any
+from typing import Any, Iterator
 
 from ..models import SCHEMA_VERSION
 
@@ -73,11 +79,43 @@ def stamp_head(connection: Any) -> None:
     MigrationContext.configure(connection).stamp(ScriptDirectory(MIGRATIONS_DIR), HEAD_REVISION)
 
 
+@contextlib.contextmanager
+def migration_transaction(engine: Any) -> Iterator[Any]:
+    """A connection of ``engine`` inside one transaction, committed when the block ends without an error. On
+    SQLite, foreign keys are off for the transaction (a table rebuild must not cascade; the pragma only takes
+    effect outside a transaction) and every foreign key is checked before the commit."""
+    with engine.connect() as connection:
+        sqlite = connection.dialect.name == "sqlite"
+        if sqlite:
+            connection.connection.driver_connection.execute("PRAGMA foreign_keys = OFF")
+        try:
+            with connection.begin():
+                yield connection
+                if sqlite:
+                    broken = connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+                    if broken:
+                        raise RuntimeError(f"a migration left {len(broken)} row(s) whose foreign key points nowhere "
+                                           f"(first: {tuple(broken[0])}); rolled back")
+        finally:
+            if sqlite:
+                try:
+                    connection.connection.driver_connection.execute("PRAGMA foreign_keys = ON")
+                except Exception:  # (a broken connection) never back into the pool with foreign keys off
+                    connection.invalidate()
+
+
+def _refuse_cascading_rebuilds(connection: Any) -> None:
+    if connection.dialect.name == "sqlite" and connection.exec_driver_sql("PRAGMA foreign_keys").scalar():
+        raise RuntimeError("migrate SQLite inside migrations.migration_transaction: with foreign keys on, the table "
+                           "rebuild of a batch migration would delete the rows that reference the table")
+
+
 def upgrade_connection(connection: Any, version: int, target: str = HEAD_REVISION) -> None:
     """Migrate a database at schema ``version`` (BASELINE_VERSION <= version) to ``target``, on
-    ``connection`` and inside its open transaction (the caller commits)."""
+    ``connection`` and inside its open transaction (:func:`migration_transaction`; the caller commits)."""
     from alembic import command
 
+    _refuse_cascading_rebuilds(connection)
     cfg = _config(connection)
     if stored_revision(connection) is None:
         command.stamp(cfg, revision_id(version))  # a version-2 database from before migrations
@@ -85,7 +123,9 @@ def upgrade_connection(connection: Any, version: int, target: str = HEAD_REVISIO
 
 
 def downgrade_connection(connection: Any, target: str) -> None:
-    """Migrate back to revision ``target`` (tests build older databases this way)."""
+    """Migrate back to revision ``target`` (tests build older databases this way), inside
+    :func:`migration_transaction`."""
     from alembic import command
 
+    _refuse_cascading_rebuilds(connection)
     command.downgrade(_config(connection), target)
