@@ -18,6 +18,9 @@ loop (docs/queue.md):
 SIGTERM (or SIGINT): the first one lets the current task finish, releases the batch's unstarted tasks and
 stops; a second one interrupts the computation, releases the current task too and stops.
 
+In the code: :func:`_claim_loop` runs the rounds, :meth:`_WorkerContext.commit_and_claim` is the completion
+(and the claim), :class:`_Heartbeat` the leases, :meth:`_WorkerContext.execute_batch` the computation.
+
 The work itself is an :class:`Executor`. :class:`EngineExecutor` (the default) calls ``hydra_db.engine``;
 tests may pass another executor to exercise queue semantics.
 """
@@ -326,9 +329,11 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
     next batch. ``batch_s=0`` claims one task at a time; None takes the backend's default (DEFAULT_BATCH_S).
 
     A database outage (store.outage) is ridden out for up to ``db_retry_s`` seconds, then the worker stops
-    with DatabaseUnavailable; its leases expire and other workers redo its tasks."""
+    with DatabaseUnavailable; its leases expire and other workers redo its tasks.
+
+    The pieces: :func:`_start_worker` (the run, the executor, the worker's row), :class:`_Heartbeat` (the
+    leases), :func:`_claim_loop` (claim, execute, complete), :func:`_sign_off` (the worker's row, stopped)."""
     from .blas import one_blas_thread
-    from .systems import system_from_spec
 
     one_blas_thread()  # a worker shares its machine with other workers (hydra_db.blas)
     check_batch_s(batch_s, lease_s)
@@ -338,74 +343,133 @@ def run_worker(db_url: str, run_id: int | None = None, *, lease_s: float = DEFAU
     raw_db = open_db(db_url, create=False, write=True)
     db = RidingDatabase(raw_db, db_retry_s)
     try:
-        if batch_s is None:
-            batch_s = DEFAULT_BATCH_S["sqlite" if db.is_sqlite else "postgresql"]
-        run = db.read(select_run, run_id)
-        if run is None:
-            raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")
-        system = system_from_spec(run.system_spec)
-        params = HSMParams.from_dict(run.params)
-        potential = system.potential
-        executor = (executor_factory or EngineExecutor)(potential, params)
-        worker_id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        db.write(register_worker, worker_id, run.id, socket.gethostname(), os.getpid())
-        summary = WorkerSummary(worker_id=worker_id, run_id=run.id)
-        ctx = _WorkerContext(db, executor, potential, params, RunInfo.of(run), worker_id, lease_s, summary,
-                             BatchSizer(batch_s, int(max_batch)))
+        ctx = _start_worker(db, run_id, executor_factory, lease_s, batch_s, int(max_batch))
         interval = heartbeat_s if heartbeat_s is not None else max(0.05, lease_s / 4.0)
-        beat = _Heartbeat(raw_db, lease_s, interval, worker_id)  # a failed beat is simply skipped
+        beat = _Heartbeat(raw_db, lease_s, interval, ctx.worker_id)  # a failed beat is simply skipped
         beat.start()
-        idle_since, idle_polls = None, 0
-        # re-queue expired leases every few seconds (a local timer for scheduling only; leases use the DB clock)
-        last_reap, reap_every = -1e9, min(5.0, lease_s / 4.0)
-        finished: list[Finished] = []  # computed, waiting to be committed with the next claim
+        rules = _StopRules(stop, max_tasks, exit_when_done, idle_timeout_s, poll_s)
         with _Signals() as signals:
             try:
-                while True:
-                    if signals.count:
-                        summary.stopped_by = "signal"
-                    elif stop is not None and stop():
-                        summary.stopped_by = "stop"
-                    elif max_tasks is not None and summary.done + len(finished) >= max_tasks:
-                        summary.stopped_by = "max_tasks"
-                    limit = 0 if summary.stopped_by else ctx.sizer.size()
-                    if max_tasks is not None:
-                        limit = min(limit, max_tasks - summary.done - len(finished))
-                    t0 = time.perf_counter()
-                    reap = t0 - last_reap > reap_every
-                    inputs = ctx.commit_and_claim(finished, [], limit, reap)
-                    finished = []
-                    beat.watch([inp.task for inp in inputs])
-                    if reap and limit > 0:
-                        last_reap = t0
-                    if summary.stopped_by:
-                        break
-                    if not inputs:
-                        if exit_when_done and db.read(run_finished, run.id):
-                            summary.stopped_by = "finished"
-                            break
-                        idle_since = idle_since or time.monotonic()
-                        if idle_timeout_s is not None and time.monotonic() - idle_since > idle_timeout_s:
-                            summary.stopped_by = "idle"
-                            break
-                        # back off from 20 ms to poll_s: new work (a descent's minimum) usually comes soon
-                        time.sleep(min(poll_s, 0.02 * 2**idle_polls))
-                        idle_polls += 1
-                        continue
-                    idle_since, idle_polls = None, 0
-                    finished = ctx.compute_batch(inputs, beat, lambda: signals.count > 0 or (stop is not None and stop()))
+                _claim_loop(ctx, beat, signals, rules)
             except WorkerInterrupted:
-                summary.stopped_by = "signal"
+                ctx.summary.stopped_by = "signal"
             finally:
                 beat.stop()
-        summary.db_outages = db.outages
-        try:
-            raw_db.write(worker_heartbeat, worker_id, state=WorkerState.STOPPED, done_delta=summary.done)
-        except Exception:  # best effort (the database may be gone): the row only informs `status`
-            pass
-        return summary
+        ctx.summary.db_outages = db.outages
+        _sign_off(raw_db, ctx.summary)
+        return ctx.summary
     finally:
         raw_db.dispose()
+
+
+def _start_worker(db: RidingDatabase, run_id: int | None, executor_factory, lease_s: float, batch_s: float | None,
+                  max_batch: int) -> "_WorkerContext":
+    """Read the run (``run_id``, None: the only one), build its potential and executor, register the worker."""
+    from .systems import system_from_spec
+
+    if batch_s is None:
+        batch_s = DEFAULT_BATCH_S["sqlite" if db.is_sqlite else "postgresql"]
+    run = db.read(select_run, run_id)
+    if run is None:
+        raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")
+    system = system_from_spec(run.system_spec)
+    params = HSMParams.from_dict(run.params)
+    potential = system.potential
+    executor = (executor_factory or EngineExecutor)(potential, params)
+    worker_id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    db.write(register_worker, worker_id, run.id, socket.gethostname(), os.getpid())
+    return _WorkerContext(db, executor, potential, params, RunInfo.of(run), worker_id, lease_s,
+                          WorkerSummary(worker_id=worker_id, run_id=run.id), BatchSizer(batch_s, max_batch))
+
+
+def _sign_off(raw_db: Database, summary: WorkerSummary) -> None:
+    """Mark the worker's row stopped, with its count of tasks done."""
+    try:
+        raw_db.write(worker_heartbeat, summary.worker_id, state=WorkerState.STOPPED, done_delta=summary.done)
+    except Exception:  # best effort (the database may be gone): the row only informs `status`
+        pass
+
+
+@dataclass(frozen=True)
+class _StopRules:
+    """When a worker stops, besides a signal (run_worker's options)."""
+
+    stop: Callable[[], bool] | None  # asked before every claim and every task
+    max_tasks: int | None  # tasks done (or computed and waiting for their commit)
+    exit_when_done: bool  # stop when the run is finished
+    idle_timeout_s: float | None  # stop after this long without a task
+    poll_s: float  # the longest wait between claims when there is no task
+
+    def requested(self) -> bool:
+        return self.stop is not None and self.stop()
+
+
+class _IdleWait:
+    """The wait between claims that found no task: from 20 ms doubling to ``poll_s``, since new work (a
+    descent's minimum) usually comes soon; over once ``timeout_s`` has passed without a task."""
+
+    def __init__(self, poll_s: float, timeout_s: float | None) -> None:
+        self.poll_s, self.timeout_s = poll_s, timeout_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.since: float | None = None
+        self.polls = 0
+
+    def wait(self) -> bool:
+        """Sleep before the next claim; False (without sleeping) when the idle timeout has passed."""
+        self.since = self.since or time.monotonic()
+        if self.timeout_s is not None and time.monotonic() - self.since > self.timeout_s:
+            return False
+        time.sleep(min(self.poll_s, 0.02 * 2**self.polls))
+        self.polls += 1
+        return True
+
+
+def _stop_reason(ctx: "_WorkerContext", signals: "_Signals", rules: _StopRules, n_computed: int) -> str:
+    """Why the worker stops claiming now ("" when it goes on); ``n_computed`` tasks wait for their commit."""
+    if signals.count:
+        return "signal"
+    if rules.requested():
+        return "stop"
+    if rules.max_tasks is not None and ctx.summary.done + n_computed >= rules.max_tasks:
+        return "max_tasks"
+    return ""
+
+
+def _claim_loop(ctx: "_WorkerContext", beat: _Heartbeat, signals: "_Signals", rules: _StopRules) -> None:
+    """Round after round: commit the last batch's results and claim the next batch in one transaction (the
+    completion), hand its leases to the heartbeat, execute it. Returns with ``summary.stopped_by`` set, after
+    committing what was computed."""
+    summary = ctx.summary
+    idle = _IdleWait(rules.poll_s, rules.idle_timeout_s)
+    # re-queue expired leases every few seconds (a local timer for scheduling only; leases use the DB clock)
+    last_reap, reap_every = -1e9, min(5.0, ctx.lease_s / 4.0)
+    finished: list[Finished] = []  # computed, waiting to be committed with the next claim
+    while True:
+        summary.stopped_by = _stop_reason(ctx, signals, rules, len(finished))
+        limit = 0 if summary.stopped_by else ctx.sizer.size()
+        if rules.max_tasks is not None:
+            limit = min(limit, rules.max_tasks - summary.done - len(finished))
+        t0 = time.perf_counter()
+        reap = t0 - last_reap > reap_every
+        inputs = ctx.commit_and_claim(finished, [], limit, reap)
+        finished = []
+        beat.watch([inp.task for inp in inputs])
+        if reap and limit > 0:
+            last_reap = t0
+        if summary.stopped_by:
+            return
+        if not inputs:
+            if rules.exit_when_done and ctx.db.read(run_finished, ctx.info.id):
+                summary.stopped_by = "finished"
+                return
+            if not idle.wait():
+                summary.stopped_by = "idle"
+                return
+            continue
+        idle.reset()
+        finished = ctx.execute_batch(inputs, beat, lambda: signals.count > 0 or rules.requested())
 
 
 @dataclass
@@ -490,7 +554,7 @@ class _WorkerContext:
             out.append(c)
         return out
 
-    def compute_batch(self, inputs: list[TaskInput], beat: _Heartbeat, stopping: Callable[[], bool]) -> list[Finished]:
+    def execute_batch(self, inputs: list[TaskInput], beat: _Heartbeat, stopping: Callable[[], bool]) -> list[Finished]:
         """Run the batch's tasks in order; returns what is ready to commit. A stop request releases the tasks
         not started yet; a second signal (WorkerInterrupted) releases the current one too, after committing
         those already finished."""
@@ -500,7 +564,7 @@ class _WorkerContext:
                 self.commit_and_claim(finished, [i.task for i in inputs[j:]], 0, False)
                 return []
             try:
-                item = self._compute(inp)
+                item = self._execute(inp)
             except WorkerInterrupted:
                 self.commit_and_claim(finished, [i.task for i in inputs[j:]], 0, False)
                 raise
@@ -519,7 +583,8 @@ class _WorkerContext:
                         later.known_saddles.append(local)
         return finished
 
-    def _compute(self, inp: TaskInput) -> Finished | None:
+    def _execute(self, inp: TaskInput) -> Finished | None:
+        """Run one task and prepare its result for the commit; None when the executor raised (recorded)."""
         task, potential, summary = inp.task, self.potential, self.summary
         t1 = time.perf_counter()
         try:
