@@ -207,8 +207,28 @@ def test_upgrade_refuses_rows_outside_the_vocabularies_naming_them(tmp_path, cap
     err = capsys.readouterr().err
     assert "tasks.state = 'lost' in 2 row(s) (allowed: todo, running, done, failed)" in err
     assert "workers.state = 'gone' in 1 row(s) (allowed: running, stopped, dead)" in err
+    assert "rolled back" in err
     con = sqlite3.connect(path)
     assert con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("2",)
     assert con.execute("SELECT name FROM sqlite_master WHERE name = 'alembic_version'").fetchall() == []
     assert {t: con.execute(f"SELECT * FROM {t} ORDER BY id").fetchall() for t in TABLES} == before
     con.close()
+
+
+def test_upgrade_from_3_refuses_rows_outside_the_vocabularies(db_url, capsys):
+    """The same refusal from schema version 3, on both backends: the constraints stay absent, the rows as they were."""
+    _fill_from_fixture(db_url)
+    db = open_db(db_url)
+    with migration_transaction(db.writer) as conn:
+        downgrade_connection(conn, revision_id(SCHEMA_VERSION - 1))
+        conn.execute(text("UPDATE runs SET explore_order = 'random'"))
+    db.dispose()
+    assert main(["db", "upgrade", "--db", db_url]) == 1
+    assert "runs.explore_order = 'random' in 1 row(s) (allowed: bfs, energy)" in capsys.readouterr().err
+    assert _database_checks(db_url) == {}
+    engine = sa.create_engine(db_url, poolclass=sa.pool.NullPool)
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT explore_order FROM runs")).scalars().all() == ["random"]
+        version = conn.execute(text("SELECT value FROM meta WHERE key = 'schema_version'")).scalar()
+    assert version == str(SCHEMA_VERSION - 1)
+    engine.dispose()

@@ -65,7 +65,7 @@ def _refuse_values_outside_the_vocabularies() -> None:
     if found:
         raise HydraSchemaError("--db: the upgrade to schema version 4 checks the columns of a closed vocabulary, and "
                                "these rows hold other values: " + "; ".join(found) + ". Correct or delete them, then "
-                               "upgrade again. Nothing was written")
+                               "upgrade again. The upgrade was rolled back: no table changed")
 
 
 def upgrade() -> None:
