@@ -23,7 +23,6 @@ from . import schemas
 from .routes.common import encode_cursor
 
 ID_CHUNK = 500  # ids per IN (...) list
-SADDLE_OUTCOMES = ("new_saddle", "duplicate")
 
 
 def chunks(ids: Sequence[int], size: int = ID_CHUNK) -> Iterable[Sequence[int]]:

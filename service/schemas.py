@@ -15,11 +15,12 @@ from pydantic import Field
 Contact = Annotated[list[int], Field(min_length=2, max_length=2)]
 
 # the status schema is the store's (one schema for `hydra-db status --json` and /status)
+from hydra_db import vocabulary
 from hydra_db.store.status import (Finite, MinimaCounts, Model, StatusOut, StringStats, Throughput,
                                    ThroughputBin, WorkerOut)
 
 
-MinimumState = Literal["new", "exploring", "explored"]
+MinimumState = vocabulary.MinimumState  # one vocabulary: the stored column's, with its CHECK constraint
 
 
 class Error(Model):
@@ -204,7 +205,7 @@ class RunCreate(Model):
     system_options: dict[str, Any] = Field(default_factory=dict, description="options of get_system, e.g. for disks: n, phi, size_ratio, alpha, boundary, seed")
     parameters: dict[str, Any] = Field(default_factory=dict, description="HSM parameters overriding Table 1 (HSMParams fields)")
     seed: int = Field(0, ge=0, le=2**62)
-    order: Literal["bfs", "energy"] = "bfs"
+    order: vocabulary.ExploreOrder = vocabulary.ExploreOrder.BFS
     max_minima: Optional[int] = Field(None, ge=1, le=10**9, description="stop after opening this many minima")
     max_energy: Optional[float] = Field(None, allow_inf_nan=False, description="explore only minima at or below this energy")
     max_depth: Optional[int] = Field(None, ge=0, le=10**6)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Query
 
@@ -10,7 +10,7 @@ from hydra_db.store.models import Minimum
 
 from .. import queries
 from ..deps import ReadDep, RunId, load_row, load_run
-from ..schemas import MinimaPage, MinimumDetail
+from ..schemas import MinimaPage, MinimumDetail, MinimumState
 from .common import READ_RESPONSES, After, EnergyBound, Limit, ObjectId, SortKey, decode_cursor, empty_energy_range
 
 router = APIRouter(tags=["minima"], responses=READ_RESPONSES)
@@ -20,7 +20,7 @@ router = APIRouter(tags=["minima"], responses=READ_RESPONSES)
 def list_minima(read: ReadDep, run: RunId, limit: Limit = 100, after: After = None,
                 sort: Annotated[SortKey, Query(description="energy (then id) or id")] = "energy",
                 emin: EnergyBound = None, emax: EnergyBound = None,
-                state: Annotated[Literal["new", "exploring", "explored"] | None, Query(description="explore state")] = None) -> MinimaPage:
+                state: Annotated[MinimumState | None, Query(description="explore state")] = None) -> MinimaPage:
     """Minima in pages: pass `next_after` back as `after` for the next page (keyset paging, no OFFSET)."""
     if empty_energy_range(emin, emax):
         return MinimaPage(limit=limit, next_after=None, items=[])
