@@ -18,6 +18,7 @@ METHODS = ("fast", "paper")
 # The length unit in which Table 1 is written: the mean contact distance (2 * mean radius) of the paper's 24
 # disks, R1 + R2 = 0.13360268 + 0.09543049 (their xy_24ParticleData.mat). dist_ext = 0.16 is 0.70 of it.
 TABLE1_LENGTH_UNIT = 0.22903317
+TABLE1_DT = 1e-3  # Table 1's time step, in the time unit of the same system (epsilon = 1, TABLE1_LENGTH_UNIT)
 # Table 1's parameters that are lengths (scaled by for_system) and the one that is a time (flow time scales as
 # length^2 / energy for the gradient flow x' = -grad V).
 LENGTH_PARAMS = ("dist_ext", "tol", "tol_min", "tol_sad", "tol_diff")

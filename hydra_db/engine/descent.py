@@ -22,7 +22,7 @@ from .adapter import kernel_of, period_of
 from .linalg import stiffness
 from .refine import refine_minimum
 from .results import DescentResult, MinimizeResult, Status
-from .scales import force_scale, gradient_tolerance
+from .scales import force_scale, gradient_tolerance, paper_descent_gradient_tolerance
 from .strings import INTERP_CODES, INTERP_LINEAR, reinterpolate
 from .verification import free_grad_max, verify
 
@@ -138,7 +138,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
     n_step_max = params.n_step_max * max(1, params.n_images)
     if params.method == "paper":
         h = params.dt * params.paper_grad_scale
-        code, steps, calls, traj = _flow(potential, x, h, params.tol_diff / params.paper_grad_scale, 0.0,
+        code, steps, calls, traj = _flow(potential, x, h, paper_descent_gradient_tolerance(params), 0.0,
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
     tol = gradient_tolerance(potential, params)
@@ -274,7 +274,8 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         X = np.ascontiguousarray(X)
         code = loops.compiled("descent_string", args)(
             fn, args, X, E, G, period_of(potential), float(params.dt * params.paper_grad_scale),
-            float(params.paper_grad_scale), float(params.tol_diff), int(params.n_step_max), INTERP_CODES[params.interp],
+            paper_descent_gradient_tolerance(params), float(params.tol_diff), int(params.n_step_max),
+            INTERP_CODES[params.interp],
             counters)
         steps, calls = int(counters[0]), calls + int(counters[1])
         x_end = X[-1].copy()

@@ -228,10 +228,10 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     return CODE_MAX_STEPS
 
 
-def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_step_max, interp, counters):
+def descent_string_loop(fn, args, X, E, G, period, h, gtol, tol_diff, n_step_max, interp, counters):
     """The authors' descent string: image 0 fixed (the saddle), images 1..m-1 descend (the last one free),
-    re-interpolation each step; stop when no image moves more than tol_diff and the last image's scaled
-    gradient is below tol_diff too."""
+    re-interpolation each step; stop when no image moves more than tol_diff and the last image's max |grad V|
+    is below gtol (scales.paper_descent_gradient_tolerance: the authors' scaled-gradient rule in any units)."""
     m = X.shape[0]
     X0 = np.empty_like(X)
     Xn = np.empty_like(X)
@@ -250,7 +250,7 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
         if not all_finite(X, E):
             X[:, :] = X0
             return CODE_RUNAWAY
-        if max(max_move(X, X0, period, work[4]), grad_scale * row_abs_max(G, m - 1)) < tol_diff:
+        if max_move(X, X0, period, work[4]) < tol_diff and row_abs_max(G, m - 1) < gtol:
             return CODE_CONVERGED
     return CODE_MAX_STEPS
 

@@ -23,3 +23,16 @@ def gradient_tolerance(potential, params) -> float:
     """The absolute max |grad V| to which ``fast`` refines minima and saddles: ``params.refine_tol`` is relative
     to the system's force unit (energy_scale / length_scale)."""
     return float(params.refine_tol) * force_scale(potential)
+
+
+def paper_descent_gradient_tolerance(params) -> float:
+    """The max |grad V| below which the ``paper`` descents stop. The authors stop when the scaled gradient
+    ``paper_grad_scale * |grad V|`` is below ``tol_diff``: a gradient compared with a length, which holds only in
+    Table 1's units. tol_diff / dt is a force in any units (length over flow time: unit mobility), so the rule is
+    read as ``|grad V| < tol_diff / paper_grad_scale * TABLE1_DT / dt``: Table 1's rule on paper24 (dt = TABLE1_DT),
+    and the same rule, up to the scale factors, for any epsilon and length (HSMParams.for_system scales dt as
+    length^2 / energy). Before, an epsilon of 1e-6 stopped paper's descents early: on disks N = 64 a string
+    took 2.0 million gradient calls against 3.3 million at epsilon = 1, from the same climb."""
+    from ..params import TABLE1_DT
+
+    return float(params.tol_diff) / float(params.paper_grad_scale) * TABLE1_DT / float(params.dt)

@@ -58,3 +58,26 @@ def test_same_network_up_to_the_scale_factors(reference, energy, length):
         assert c.energy / energy == pytest.approx(r.energy, rel=1e-9)
         assert c.n_negative == r.n_negative == 1 and c.n_zero == r.n_zero
         assert np.max(np.abs(pot.displacement(c.saddle, r.saddle * length) / length)) < 1e-6
+
+
+@pytest.mark.parametrize("energy,length", [(1e-6, 1.0), (1e3, 1.0), (1.0, 0.01)])
+def test_paper_descents_stop_at_the_same_point_up_to_the_scale_factors(energy, length):
+    """The paper method's descents stop on the authors' scaled-gradient rule read in the system's units
+    (scales.paper_descent_gradient_tolerance): the same number of steps for any epsilon and length. Before, the
+    rule compared |grad V| with a length, and any epsilon or length other than Table 1's changed the step counts."""
+    from hydra_db.engine.descent import descend_from_saddle
+
+    results = []
+    for e, s in ((1.0, 1.0), (energy, length)):
+        system = _scaled(e, s)
+        pot = system.potential
+        params = HSMParams.for_system(pot, method="paper")
+        m = descend(pot, system.start, params)
+        assert m.status == "converged", m.message
+        c = climb(pot, m.x, HSMParams.for_system(pot, method="fast"), SEEDS[0])
+        assert c.success, c.message
+        d = descend_from_saddle(pot, c.saddle, m.x, params, c.unstable_mode)
+        results.append((m, d))
+    (m_ref, d_ref), (m, d) = results
+    assert m.steps == m_ref.steps and m.energy / energy == pytest.approx(m_ref.energy, rel=1e-9)
+    assert d.steps == d_ref.steps and d.status == d_ref.status
