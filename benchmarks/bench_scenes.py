@@ -34,6 +34,8 @@ import numpy as np
 from benchmarks.common import fmt, log, loglog_slope, markdown_table, write_json
 
 SEED = 1
+# statuses of a climb that ended on a verified index-1 saddle (linked to its start, or not)
+VERIFIED_SADDLE = ("converged", "not_linked")
 PAPER_STEPS = 1_000_000
 
 
@@ -145,15 +147,19 @@ def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dic
             st[key] = float(np.median(vals)) if vals else None
     out["methods"] = stats
     if scene.paper:
-        compared = same = 0
-        for p_rec, f_rec in zip(first["paper"], first["fast"]):
-            if not p_rec["linked"]:
-                continue
-            compared += 1
+        def same_saddle(p_rec, f_rec):
             excl = rattler_mask(pot, p_rec["saddle"]) | rattler_mask(pot, f_rec["saddle"])
-            gap = float(state_distance(pot, p_rec["saddle"], f_rec["saddle"], exclude=excl))
-            same += bool(f_rec["linked"] and gap <= fast.tol_sad)
-        out["agreement"] = {"compared": compared, "same_saddle": same}
+            return float(state_distance(pot, p_rec["saddle"], f_rec["saddle"], exclude=excl)) <= fast.tol_sad
+
+        pairs = list(zip(first["paper"], first["fast"]))
+        linked = [(p_rec, f_rec) for p_rec, f_rec in pairs if p_rec["linked"]]
+        out["agreement"] = {"compared": len(linked),
+                            "same_saddle": sum(f["linked"] and same_saddle(p, f) for p, f in linked)}
+        # the wording: over the strings where paper converges, i.e. ends on a verified index-1 saddle,
+        # linked to the start or not (a shared not_linked saddle is the same saddle found)
+        saddle = [(p_rec, f_rec) for p_rec, f_rec in pairs if p_rec["status"] in VERIFIED_SADDLE]
+        out["agreement_converged"] = {"compared": len(saddle), "same_saddle": sum(
+            f["status"] in VERIFIED_SADDLE and same_saddle(p, f) for p, f in saddle)}
         p_, f_ = stats["paper"], stats["fast"]
         if p_["wall_s_per_saddle"] and f_["wall_s_per_saddle"]:
             out["speedup"] = p_["wall_s_per_saddle"] / f_["wall_s_per_saddle"]
@@ -192,17 +198,18 @@ def _row(r):
         return [r["scene"], "-", "-", "-", "-", "-", "-", "-", "-", r["error"][:60]]
     f = r["methods"]["fast"]
     p = r["methods"].get("paper")
-    agree = r.get("agreement")
+    agree, agree_c = r.get("agreement"), r.get("agreement_converged")
     return [r["scene"], f"{f['per_repeat'][0]['n_linked']}/{f['per_repeat'][0]['n_strings']}",
             f"{p['per_repeat'][0]['n_linked']}/{p['per_repeat'][0]['n_strings']}" if p else "-",
-            f"{agree['same_saddle']}/{agree['compared']}" if agree else "-",
+            (f"{agree['same_saddle']}/{agree['compared']}" if agree else "-")
+            + (f"; {agree_c['same_saddle']}/{agree_c['compared']}" if agree_c else ""),
             fmt(f["wall_s_per_saddle"]), fmt(p["wall_s_per_saddle"]) if p else "-",
             fmt(r.get("speedup")) + " / " + fmt(r.get("speedup_without_link")) if r.get("speedup") else "-",
             fmt(r.get("cpu_speedup")) + " / " + fmt(r.get("cpu_speedup_without_link")) if r.get("cpu_speedup") else "-",
             fmt(f.get("cpu_s_per_saddle")), fmt(r.get("peak_rss_mb"))]
 
 
-HEADER = ["scene", "fast linked", "paper linked", "same saddle", "fast s/saddle", "paper s/saddle",
+HEADER = ["scene", "fast linked", "paper linked", "same saddle (paper linked; paper on a saddle)", "fast s/saddle", "paper s/saddle",
           "speed-up, wall (with / without link check)", "speed-up, CPU (with / without)", "fast CPU s/saddle",
           "peak RSS MB"]
 
@@ -223,12 +230,16 @@ def _summary(results, args) -> dict:
     done = [r for r in results if "methods" in r]
     compared = sum(r.get("agreement", {}).get("compared", 0) for r in done)
     same = sum(r.get("agreement", {}).get("same_saddle", 0) for r in done)
+    compared_c = sum(r.get("agreement_converged", {}).get("compared", 0) for r in done)
+    same_c = sum(r.get("agreement_converged", {}).get("same_saddle", 0) for r in done)
     jammed = [r["methods"]["fast"]["per_repeat"][0] for r in done if by_name(r["scene"]).jammed]
     linked, strings = sum(p["n_linked"] for p in jammed), sum(p["n_strings"] for p in jammed)
     behind = [r["scene"] for r in done if "paper" in r["methods"]
               and r["methods"]["fast"]["linked_fraction"] < r["methods"]["paper"]["linked_fraction"]]
     targets = {"agreement": {"same_saddle": same, "compared": compared,
                              "fraction": same / compared if compared else None},
+               "agreement_where_paper_converges": {"same_saddle": same_c, "compared": compared_c,
+                                                   "fraction": same_c / compared_c if compared_c else None},
                "success_above_jamming": {"linked": linked, "strings": strings,
                                          "fraction": linked / strings if strings else None},
                "scenes_where_fast_links_fewer_than_paper": behind}
