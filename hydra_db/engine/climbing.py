@@ -37,6 +37,7 @@ from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_
                       unjammed_energy_scale)
 from .linalg import stiffness
 from .refine import Stop, negative_modes, refine_saddle
+from .spectral import SpectralError
 from .results import ClimbResult, Status
 from .scales import gradient_tolerance
 from .strings import INTERP_CODES
@@ -422,7 +423,12 @@ def _kick_off_ridges(potential, string: ClimbingString, tau) -> int:
     tangent ``tau`` (descent.step_off_negative_mode, a tenth of an image spacing or less), and refresh the
     string's energies and gradients. Returns the gradient calls spent."""
     x = string.X[-1].copy()
-    lam, V = negative_modes(potential, x)
+    try:
+        lam, V = negative_modes(potential, x)
+    except SpectralError:
+        # Lanczos missed modes the inertia counts (disks N = 4096, phi = 0.86: 23 of 27 found): no kick; the
+        # climb goes on with a tighter hand-off, as after any failed refinement
+        return 0
     if lam.size < 2:
         return 0
     free = potential.free_index

@@ -183,3 +183,27 @@ def test_a_climb_closing_in_on_a_verified_unlinked_saddle_again_ends_with_that_v
     c = climb(pot, x_min, params, string_seed(1, 9))
     assert c.status == Status.NOT_LINKED, c.message
     assert c.climb_steps < params.fast_max_steps // 5
+
+
+def test_a_sparse_eigensolver_failure_at_a_ridge_kick_does_not_end_the_climb(monkeypatch):
+    """At disks N = 4096, phi = 0.86 Lanczos once found 23 of the 27 negative modes the inertia counted at a
+    hand-off point, and the SpectralError ended the whole climb (a task failure in a worker). The kick is an
+    optimisation: without its modes the climb goes on. disks N = 64, phi = 0.86, string string_seed(1, 3) hands
+    off first at a point with 5 negative modes, so it kicks."""
+    from hydra_db.engine import climbing
+    from hydra_db.engine.spectral import SpectralError
+
+    system = get_system("disks", n=64, phi=0.86, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    asked = []
+
+    def failing(*args, **kwargs):
+        asked.append(1)
+        raise SpectralError("Lanczos below the spectrum found 23 eigenvalues below -zero_tol, the inertia counts 27")
+
+    monkeypatch.setattr(climbing, "negative_modes", failing)
+    c = climb(pot, x_min, params, string_seed(1, 3))
+    assert asked, "the climb never tried a ridge kick: the test lost its point"
+    assert c.status in Status.ALL and c.climb_steps > 0
