@@ -112,19 +112,36 @@ def lock_run(session: Session, run_id: int):
     """The run's row (statements.run_for_open), locked on PostgreSQL: that serializes opening minima (SQLite:
     BEGIN IMMEDIATE already did). Whoever opens a minimum (:func:`open_minimum`) takes it first, then reads
     the minimum's state."""
-    return _run_sql(session, stmts(session).run_for_open, {"id": run_id}).one()
+    return _run_row(session, send(session.connection(), "run_for_open", {"id": run_id}))
 
+
+def _run_row(session: Session, pending: Pending):
+    """The one row of a sent run_for_open, with its columns as attributes."""
+    (row,) = pending.rows()
+    return _RunRow(stmts(session).run_columns, row)
+
+
+class _RunRow:
+    """A run_for_open row (from SQLAlchemy or the raw cursor alike) read by column name."""
+
+    def __init__(self, columns: tuple[str, ...], row) -> None:
+        self.__dict__.update(zip(columns, row))
 
 
 def open_minimum(session: Session, run, minimum_id: int, content_key: int) -> int:
     """Open one minimum: mark it exploring, count it as the run's next opened minimum and enqueue its climbs.
     ``run`` (a Run or a run_for_open row) must be locked by the caller. Returns the number of climbs."""
+    with one_round_trip(session.connection()):  # three writes that read nothing back
+        return _send_open_minimum(session, run, minimum_id, content_key)
+
+
+def _send_open_minimum(session: Session, run, minimum_id: int, content_key: int) -> int:
+    """:func:`open_minimum`'s writes, sent (on PostgreSQL inside the caller's pipeline)."""
     n_strings = int(run.params.get("n_strings", 24))
     sql = stmts(session)
-    with one_round_trip(session.connection()):  # three writes that read nothing back
-        _run_sql(session, sql.open_minimum, {"b_id": minimum_id, "b_n": n_strings, "b_seq": run.n_opened})
-        _run_sql(session, sql.count_opened, {"b_id": run.id})
-        enqueue_climbs(session, run, minimum_id, content_key, n_strings)
+    _run_sql(session, sql.open_minimum, {"b_id": minimum_id, "b_n": n_strings, "b_seq": run.n_opened})
+    _run_sql(session, sql.count_opened, {"b_id": run.id})
+    enqueue_climbs(session, run, minimum_id, content_key, n_strings)
     return n_strings
 
 
@@ -133,42 +150,35 @@ def open_next_minimum(session: Session, run_id: int, run=None) -> int | None:
     run is paused). ``run``: the run's row as :func:`lock_run` returned it in this transaction, if it did
     (the lock is held, the row still current: only opening a minimum changes it, and that takes the lock)."""
     run = lock_run(session, run_id) if run is None else run
-    if run.state == "paused":
-        return None
-    row = next_openable_minimum(session, run)
+    row = _openable(session, run)
     if row is None:
         return None
     open_minimum(session, run, *row)
     return row[0]
 
 
+def _openable(session: Session, run) -> tuple[int, int] | None:
+    """The next minimum to open under the locked ``run`` (None: paused, or nothing may be opened)."""
+    return None if run.state == "paused" else next_openable_minimum(session, run)
+
+
 # -- claim ---------------------------------------------------------------------------------------
-def _claim_todo(session: Session, run_id: int, worker_id: str, lease_s: float, limit: int) -> list[ClaimedTask]:
-    # UPDATE tasks SET state='running', lease_token+1, lease_expires_at=<db now>+L ... WHERE id IN (SELECT id
-    # ... state='todo' ORDER BY priority, id LIMIT n [FOR UPDATE SKIP LOCKED]) RETURNING ...
-    rows = _run_sql(session, stmts(session).claim, {"b_run_id": run_id, "worker_id": worker_id,
-                                                    "lease_s": float(lease_s), "b_limit": int(limit)}).all()
-    return sorted((ClaimedTask(*row) for row in rows), key=lambda t: (t.priority, t.id))  # RETURNING has no order
+def _send_reap(session: Session, run_id: int) -> Pending:
+    return send(session.connection(), "reap", {"b_run_id": run_id})
+
+
+def _reaped(session: Session, pending: Pending) -> int:
+    """Finish a sent reap: the bookkeeping of the tasks it failed; returns how many leases it reaped."""
+    rows = pending.rows()
+    for task_id, state in rows:
+        if state == "failed":
+            _on_task_failed(session, session.get(Task, task_id, populate_existing=True))
+    return len(rows)
 
 
 def reap_expired(session: Session, run_id: int) -> int:
     """Put running tasks whose lease expired back to todo (or failed after max_attempts); returns how many."""
-    now = now_expr(session)
-    expired = _run_sql(session, stmts(session).expired, {"run_id": run_id}).scalars().all()
-    for task_id in expired:
-        row = session.execute(
-            update(Task)
-            .where(Task.id == task_id, Task.state == "running", Task.lease_expires_at < now)
-            .values(state=case((Task.attempts >= Task.max_attempts, "failed"), else_="todo"), worker_id=None,
-                    last_error=case((Task.attempts >= Task.max_attempts,
-                                     "lease expired on every attempt (worker killed or stalled)"),
-                                    else_=Task.last_error))
-            .returning(Task.state)
-            .execution_options(synchronize_session=False)
-        ).first()
-        if row is not None and row[0] == "failed":
-            _on_task_failed(session, session.get(Task, task_id, populate_existing=True))
-    return len(expired)
+    return _reaped(session, _send_reap(session, run_id))
 
 
 def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *, limit: int = 1,
@@ -180,55 +190,75 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
 
     ``reap=False`` skips re-queueing expired leases while todo tasks remain (a worker reaps every few
     seconds, not on every claim); with an empty queue expired leases are always reaped first.
-    A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing."""
+    A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing.
+
+    Each step is one round trip on PostgreSQL (one pipeline): what the step needs first -- the reap, the run
+    lock (taken once the queue runs dry, before a minimum may be opened) or the opening of a minimum -- and
+    then the claim, which sees its effect (the server runs a pipeline's statements in order)."""
     if limit < 1:
         raise ValueError(f"claim limit must be >= 1, got {limit!r}")
-    if reap:
-        reap_expired(session, run_id)
     tasks: list[ClaimedTask] = []
-    reaped, locked, run_row = reap, False, None
+    reap_now, lock_now, opening = reap, False, None
+    reaped, run_row = False, None  # run_row: the locked run's current row (None: not locked, or changed since)
+    locked = False
     while len(tasks) < limit:
-        got, want, todo = _claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))
-        tasks += got
-        if got:
-            if todo is None or len(got) < min(want, todo) or want < todo:
-                break  # the rest of the queue is the other workers' share (or locked by them)
-            continue  # this claim emptied the queue: fill the batch from the next minimum
-        if not reaped:
+        conn = session.connection()
+        with one_round_trip(conn):
+            reaping = _send_reap(session, run_id) if reap_now else None
+            locking = send(conn, "run_for_open", {"id": run_id}) if lock_now else None
+            if opening is not None:
+                _send_open_minimum(session, run_row, *opening)
+            claimed = _send_claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))
+        if reaping is not None:
+            _reaped(session, reaping)
             reaped = True
-            if reap_expired(session, run_id):
-                continue
+        if locking is not None:
+            run_row, locked = _run_row(session, locking), True
+        elif opening is not None:
+            run_row = None  # (its n_opened changed: the next opening reads it again)
+        got, want, todo = claimed()
+        tasks += got
+        reap_now, lock_now, opening = False, False, None
+        if got and (todo is None or len(got) < min(want, todo) or want < todo):
+            break  # the rest of the queue is the other workers' share (or locked by them)
+        # the queue is empty (this claim emptied it, or found nothing): expired leases are reaped and the run
+        # locked, then (the queue still empty) the next minimum is opened
         if not locked:
-            run_row, locked = lock_run(session, run_id), True
-            # Another worker may have opened a minimum while we waited for the run lock (PostgreSQL).
-            got = _claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))[0]
-            if got:
-                tasks += got
-                continue
-        if open_next_minimum(session, run_id, run_row) is None:  # none left, a stop rule holds, or paused
+            reap_now, lock_now = not reaped, True
+            continue
+        if run_row is None:
+            run_row = lock_run(session, run_id)
+        opening = _openable(session, run_row)
+        if opening is None:  # none left, a stop rule holds, or paused
             break
-        run_row = None  # (its n_opened changed: the next opening reads it again)
     return sorted(tasks, key=lambda t: (t.priority, t.id))
 
 
-def _claim_share(session: Session, run_id: int, worker_id: str, lease_s: float,
-                 limit: int) -> tuple[list[ClaimedTask], int, int | None]:
-    """Claim a fair share of the queue: ``(tasks, share, todo)``, at most ``limit`` and at most ``share =
+def _send_claim_share(session: Session, run_id: int, worker_id: str, lease_s: float, limit: int):
+    """Send the claim of a fair share of the queue (on PostgreSQL inside the caller's pipeline); returns a
+    function that reads its answer, ``(tasks, share, todo)``: at most ``limit`` and at most ``share =
     ceil(todo / live workers)`` tasks, where a live worker has stamped its row within the lease (heartbeats
     come every quarter lease) and ``todo`` counts the queue before the claim. A single task needs no count:
-    ``(tasks, 1, None)``. The count and the claim (which counts again, in the statement) go in one round
-    trip (PostgreSQL pipeline)."""
-    if limit <= 1:
-        return _claim_todo(session, run_id, worker_id, lease_s, 1), 1, None
+    ``(tasks, 1, None)``. The count and the claim (which counts again, in the statement) need not wait for
+    each other."""
     conn, lease_s = session.connection(), float(lease_s)
-    with one_round_trip(conn):
-        load = send(conn, "queue_load", {"run_id": run_id, "since_s": lease_s})
-        claimed = send(conn, "claim_shared", {"b_run_id": run_id, "worker_id": worker_id, "lease_s": lease_s,
-                                              "b_limit": int(limit), "since_s": lease_s})
-    (todo, workers), = load.rows()
-    share = max(1, min(limit, -(-int(todo) // max(1, int(workers)))))
-    tasks = sorted((ClaimedTask(*row) for row in claimed.rows()), key=lambda t: (t.priority, t.id))
-    return tasks, share, int(todo)
+    params = {"b_run_id": run_id, "worker_id": worker_id, "lease_s": lease_s, "b_limit": int(limit)}
+    if limit <= 1:
+        claimed = send(conn, "claim", params)
+        return lambda: (_claimed(claimed), 1, None)
+    load = send(conn, "queue_load", {"run_id": run_id, "since_s": lease_s})
+    claimed = send(conn, "claim_shared", {**params, "since_s": lease_s})
+
+    def answer():
+        (todo, workers), = load.rows()
+        share = max(1, min(limit, -(-int(todo) // max(1, int(workers)))))
+        return _claimed(claimed), share, int(todo)
+    return answer
+
+
+def _claimed(pending: Pending) -> list[ClaimedTask]:
+    # (RETURNING has no order)
+    return sorted((ClaimedTask(*row) for row in pending.rows()), key=lambda t: (t.priority, t.id))
 
 
 def claim_task(session: Session, run_id: int, worker_id: str, lease_s: float, reap: bool = True) -> ClaimedTask | None:

@@ -16,7 +16,7 @@ import functools
 import json
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, literal_column, null, or_, select, text, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -71,7 +71,7 @@ def build(dialect: str) -> SimpleNamespace:
                         lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
                 .returning(*claimed_columns))
 
-    ns.claim = claim_of(todo)
+    ns.portable["claim"] = claim_of(todo)
     def load_counts(run_param: str):
         """The queue's load for a fair batch (queue.claim_tasks): todo tasks, and workers stamped within the
         lease, as scalar subqueries."""
@@ -89,9 +89,6 @@ def build(dialect: str) -> SimpleNamespace:
     share = (todo_n + workers - 1) // workers
     b_limit = bindparam("b_limit", type_=Integer)
     ns.portable["claim_shared"] = claim_of(todo.limit(case((share > b_limit, b_limit), (share < 1, 1), else_=share)))
-    if dialect == "postgresql":
-        for name in ("queue_load", "claim_shared"):
-            ns.raw[name] = _compiled(dialect, ns.portable[name])
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
     # opening minima (queue.open_next_minimum): the run's row, locked on PostgreSQL; the next openable
@@ -101,7 +98,8 @@ def build(dialect: str) -> SimpleNamespace:
     # FOR NO KEY UPDATE, not FOR UPDATE: every completion inserts rows whose foreign key takes FOR KEY SHARE
     # on this row, which FOR UPDATE would wait for -- while the waiting claimer holds the row of the minimum
     # those completions count their climbs on: a lock cycle per claim with 8 workers (bench_chaos.py)
-    ns.run_for_open = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
+    ns.portable["run_for_open"] = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
+    ns.run_columns = tuple(c.name for c in run_row.selected_columns)
     max_e, max_d = bindparam("max_energy", type_=Float), bindparam("max_depth", type_=Integer)
     openable = select(M.c.id, M.c.content_key).where(
         M.c.run_id == bindparam("run_id"), M.c.explore_state == "new",
@@ -112,13 +110,26 @@ def build(dialect: str) -> SimpleNamespace:
     ns.open_minimum = (update(M).where(M.c.id == bindparam("b_id"))
                        .values(explore_state="exploring", climbs_left=bindparam("b_n"), opened_seq=bindparam("b_seq")))
     ns.count_opened = update(R).where(R.c.id == bindparam("b_id")).values(n_opened=R.c.n_opened + 1)
-    ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
-                                      T.c.lease_expires_at < select(now).scalar_subquery())
+    expired = select(T.c.id).where(T.c.run_id == bindparam("b_run_id"), T.c.state == "running",
+                                   T.c.lease_expires_at < select(now).scalar_subquery())
     if dialect == "postgresql":
         # an expired task whose row is locked (its late owner is committing or beating it, another worker is
         # reaping it) is left for the next reap: waiting for it here, while this transaction holds the rows
         # of its own completion, closed lock cycles under chaos (bench_chaos.py)
-        ns.expired = ns.expired.with_for_update(skip_locked=True)
+        expired = expired.with_for_update(skip_locked=True)
+    # the expired leases put back to todo, or failed once max_attempts claims are used, in one statement (so
+    # it can ride the pipeline of the claim that follows it, queue.claim_tasks)
+    used_up = T.c.attempts >= T.c.max_attempts
+    ns.portable["reap"] = (
+        update(T).where(T.c.id.in_(expired.scalar_subquery()), T.c.state == "running",
+                        T.c.lease_expires_at < select(now).scalar_subquery())
+        .values(state=case((used_up, "failed"), else_="todo"), worker_id=null(),
+                last_error=case((used_up, "lease expired on every attempt (worker killed or stalled)"),
+                                else_=T.c.last_error))
+        .returning(T.c.id, T.c.state))
+    if dialect == "postgresql":
+        for name in ("queue_load", "claim_shared", "claim", "run_for_open", "reap"):
+            ns.raw[name] = _compiled(dialect, ns.portable[name])
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
     ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
                          .returning(T.c.id))
