@@ -16,7 +16,7 @@ import functools
 import json
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, literal_column, null, or_, select, text, tuple_, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, literal_column, null, or_, select, text, true, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -74,21 +74,27 @@ def build(dialect: str) -> SimpleNamespace:
     ns.portable["claim"] = claim_of(todo)
     def load_counts(run_param: str):
         """The queue's load for a fair batch (queue.claim_tasks): todo tasks, and workers stamped within the
-        lease, as scalar subqueries."""
-        todo_n = select(func.count()).select_from(T).where(T.c.run_id == bindparam(run_param), T.c.state == "todo")
-        live_n = select(func.count()).select_from(W).where(
+        lease, as one-row subqueries (column ``n``)."""
+        todo_n = select(func.count().label("n")).select_from(T).where(T.c.run_id == bindparam(run_param),
+                                                                      T.c.state == "todo")
+        live_n = select(func.count().label("n")).select_from(W).where(
             W.c.run_id == bindparam(run_param), W.c.state == "running",
             W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float))
-        return todo_n.scalar_subquery(), live_n.scalar_subquery()
+        return todo_n.subquery("todo_n"), live_n.subquery("live_n")
 
-    ns.portable["queue_load"] = select(*load_counts("run_id"))
+    todo_q, live_q = load_counts("run_id")
+    ns.portable["queue_load"] = select(todo_q.c.n, live_q.c.n).select_from(todo_q.join(live_q, true()))
     # the claim of a fair share: at most :b_limit and at most ceil(todo / live workers) tasks, counted in the
-    # statement itself, so it need not wait for queue_load's answer (one pipeline, queue._claim_share)
-    todo_n, live_n = load_counts("b_run_id")
-    workers = case((live_n < 1, 1), else_=live_n)
-    share = (todo_n + workers - 1) // workers
+    # statement itself, so it need not wait for queue_load's answer (one pipeline, queue._send_claim_share);
+    # each count is taken once, in one subquery for the LIMIT (written out inline, the share repeated them:
+    # 3 counts of the queue and 12 of the workers per claim)
+    todo_q, live_q = load_counts("b_run_id")
+    workers = case((live_q.c.n < 1, 1), else_=live_q.c.n)
+    share = (todo_q.c.n + workers - 1) // workers
     b_limit = bindparam("b_limit", type_=Integer)
-    ns.portable["claim_shared"] = claim_of(todo.limit(case((share > b_limit, b_limit), (share < 1, 1), else_=share)))
+    fair = select(case((share > b_limit, b_limit), (share < 1, 1), else_=share)).select_from(
+        todo_q.join(live_q, true())).scalar_subquery()
+    ns.portable["claim_shared"] = claim_of(todo.limit(fair))
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
     # opening minima (queue.open_next_minimum): the run's row, locked on PostgreSQL; the next openable
