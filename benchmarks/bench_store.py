@@ -4,7 +4,9 @@
 
 ``--overhead-only N`` runs measurement 1 only, SQLite and PostgreSQL interleaved N times, and counts the
 statements (PostgreSQL: round trips) a worker sends per task (``statements_per_task``), into
-``<out>/store_overhead.json``.
+``<out>/store_overhead.json``. With ``--baseline COMMIT`` each repeat also runs the same pair with the code of
+that commit (exported with ``git archive``, run in a subprocess) just before this tree's: before and
+after measured side by side under the same load (``baseline`` and ``pg_share_after_over_before`` in the file).
 
 1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
    minima opened, with the default task batching (``--batch-seconds`` 0.2 s on SQLite, 0.5 s on PostgreSQL)
@@ -37,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import log, spread, write_json
+from .common import ROOT, log, spread, write_json
 
 PG_URL = os.environ.get("HYDRA_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 
@@ -366,17 +368,63 @@ def statements_per_task(url: str, max_minima: int, batch: int = 16) -> dict:
     return out
 
 
-def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None) -> dict:
+def _export_commit(commit: str, into: Path) -> str:
+    """The tree of ``commit`` (its hydra_db and benchmarks) written into ``into``; returns the full commit id."""
+    import subprocess
+
+    full = subprocess.run(["git", "rev-parse", "--verify", f"{commit}^{{commit}}"], cwd=ROOT, check=True,
+                          capture_output=True, text=True).stdout.strip()
+    archive = subprocess.run(["git", "archive", full, "hydra_db", "benchmarks"], cwd=ROOT, check=True,
+                             capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return full
+
+
+def _baseline_repeat(tree: Path, max_minima: int, out: Path) -> dict:
+    """One repeat of ``--overhead-only`` with the code in ``tree``, in a subprocess: its result file."""
+    import json
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    subprocess.run([sys.executable, "-m", "benchmarks.bench_store", "--overhead-only", "1", "--out", str(out)],
+                   cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
+    result = json.loads((out / "store_overhead.json").read_text())
+    if result.get("max_minima", max_minima) != max_minima:
+        raise ValueError(f"--baseline: that code explores {result['max_minima']} minima, this one {max_minima}")
+    return result
+
+
+def _shares(runs: list[dict]) -> dict:
+    """Each backend's database share of worker time and database milliseconds per task (spreads)."""
+    by = {b: [o for o in runs if o["backend"].startswith(b)] for b in ("sqlite", "postgresql")}
+    return {"overhead_fraction": {b: spread([o["overhead_fraction"] for o in rows]) for b, rows in by.items()},
+            "db_ms_per_task": {b: spread([o["claim_ms_per_task"] + o["commit_ms_per_task"] for o in rows])
+                               for b, rows in by.items()}}
+
+
+def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None, baseline: str | None = None) -> dict:
     """Only measurement 1, batched (the defaults), SQLite and PostgreSQL interleaved (S, P, S, P, ...) on fresh
     databases, ``repeats`` times: the median and spread of each backend's database share of worker time, and
     of the per-pair ratio PostgreSQL / SQLite; then the statements (and PostgreSQL round trips) per task
-    (:func:`statements_per_task`). Written to ``<out>/store_overhead.json``."""
+    (:func:`statements_per_task`). ``baseline``: a commit whose code runs the same pair in each repeat, just
+    before this tree's (:func:`_baseline_repeat`). Written to ``<out>/store_overhead.json``."""
     from .common import ratio_spread
 
     _warm_numba_cache()
-    runs, loadavg_before = [], os.getloadavg()
+    runs, base_results, loadavg_before = [], [], os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
+        base_tree, base_commit = Path(tmp) / "baseline", None
+        if baseline:
+            base_tree.mkdir()
+            base_commit = _export_commit(baseline, base_tree)
         for r in range(repeats):
+            if baseline:
+                base_out = Path(tmp) / f"baseline-{r}"
+                base_results.append(_baseline_repeat(base_tree, max_minima, base_out))
+                for o in base_results[-1]["runs"]:
+                    log(f"overhead {o['backend']} (repeat {r}, baseline {base_commit[:7]}): "
+                        f"{100 * o['overhead_fraction']:.1f} %")
             pg, cleanup = _pg_schema_url()
             try:
                 for url in [f"sqlite:///{Path(tmp) / f'overhead-{r}.db'}"] + ([pg] if pg else []):
@@ -396,14 +444,19 @@ def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None) -> di
                 counts.append(statements_per_task(pg, max_minima))
             finally:
                 cleanup()
-    by = {b: [o for o in runs if o["backend"].startswith(b)] for b in ("sqlite", "postgresql")}
+    pg = [o["overhead_fraction"] for o in runs if o["backend"].startswith("postgresql")]
     result = {"benchmark": "store_overhead", "max_minima": max_minima, "repeats": repeats, "runs": runs,
-              "overhead_fraction": {b: spread([o["overhead_fraction"] for o in rows]) for b, rows in by.items()},
-              "db_ms_per_task": {b: spread([o["claim_ms_per_task"] + o["commit_ms_per_task"] for o in rows])
-                                 for b, rows in by.items()},
-              "postgresql_over_sqlite": ratio_spread([o["overhead_fraction"] for o in by["postgresql"]],
-                                                     [o["overhead_fraction"] for o in by["sqlite"]]),
+              **_shares(runs),
+              "postgresql_over_sqlite": ratio_spread(pg, [o["overhead_fraction"] for o in runs
+                                                          if o["backend"] == "sqlite"]),
               "statements": counts, "loadavg_before": loadavg_before, "loadavg_after": os.getloadavg()}
+    if baseline:
+        base_runs = [o for b in base_results for o in b["runs"]]
+        base_pg = [o["overhead_fraction"] for o in base_runs if o["backend"].startswith("postgresql")]
+        result["baseline"] = {"commit": base_commit, "runs": base_runs, **_shares(base_runs),
+                              "statements": base_results[-1]["statements"]}
+        # per repeat: this tree's PostgreSQL share over the baseline's, measured right after it
+        result["pg_share_after_over_before"] = ratio_spread(pg, base_pg)
     write_json(result, "store_overhead.json", out_dir)
     return result
 
@@ -434,11 +487,20 @@ def main(argv=None) -> int:
     parser.add_argument("--no-postgres", action="store_true", help="SQLite only")
     parser.add_argument("--overhead-only", type=int, default=0, metavar="REPEATS",
                         help="only the database share of worker time, SQLite and PostgreSQL interleaved REPEATS times")
+    parser.add_argument("--baseline", default=None, metavar="COMMIT",
+                        help="with --overhead-only: also run each repeat with the code of COMMIT (before/after)")
     args = parser.parse_args(argv)
+    if args.baseline and not args.overhead_only:
+        parser.error("--baseline needs --overhead-only")
     if args.overhead_only:
-        result = overhead_side_by_side(args.overhead_only, out_dir=args.out)
+        result = overhead_side_by_side(args.overhead_only, out_dir=args.out, baseline=args.baseline)
         result["overhead"] = result["runs"]
         print(table(result))
+        if args.baseline:
+            b, after = result["baseline"], result["overhead_fraction"]
+            for backend in ("sqlite", "postgresql"):
+                print(f"{backend}: {100 * b['overhead_fraction'][backend]['median']:.1f} % at {b['commit'][:7]} -> "
+                      f"{100 * after[backend]['median']:.1f} % here (medians of {args.overhead_only})")
         for c in result["statements"]:
             trips = f", {c['round_trips_per_task']:.2f} round trips" if "round_trips_per_task" in c else ""
             print(f"{c['backend']}: {c['statements_per_task']:.2f} statements per task{trips} ({c['tasks']} tasks, "
