@@ -98,14 +98,14 @@ def descend_task_row(run, saddle_id: int, origin_minimum_id: int) -> dict:
 # -- opening minima ------------------------------------------------------------------------------
 def next_openable_minimum(session: Session, run) -> tuple[int, int] | None:
     """``(id, content_key)`` of the next minimum to explore under the run's order and stop rules, or None.
-    ``run`` is a Run or a row of statements.run_for_open."""
-    if run.max_minima is not None and run.n_opened >= run.max_minima:
-        return None
-    sql = stmts(session)
-    # bfs: the paper's first-found-first-explored list, by depth from the start; energy: lowest first
-    stmt = sql.next_openable["energy" if run.explore_order == "energy" else "bfs"]
-    row = _run_sql(session, stmt, {"run_id": run.id, "max_energy": run.max_energy, "max_depth": run.max_depth}).first()
-    return None if row is None else (int(row[0]), int(row[1]))
+    ``run`` is a Run or a row of statements.run_for_open (its id is used: the statement reads the rest from
+    the runs row, statements.next_openable)."""
+    return _openable_row(send(session.connection(), "next_openable", {"run_id": run.id}))
+
+
+def _openable_row(pending: Pending) -> tuple[int, int] | None:
+    rows = pending.rows()
+    return None if not rows else (int(rows[0][0]), int(rows[0][1]))
 
 
 def lock_run(session: Session, run_id: int):
@@ -150,16 +150,11 @@ def open_next_minimum(session: Session, run_id: int, run=None) -> int | None:
     run is paused). ``run``: the run's row as :func:`lock_run` returned it in this transaction, if it did
     (the lock is held, the row still current: only opening a minimum changes it, and that takes the lock)."""
     run = lock_run(session, run_id) if run is None else run
-    row = _openable(session, run)
+    row = None if run.state == "paused" else next_openable_minimum(session, run)
     if row is None:
         return None
     open_minimum(session, run, *row)
     return row[0]
-
-
-def _openable(session: Session, run) -> tuple[int, int] | None:
-    """The next minimum to open under the locked ``run`` (None: paused, or nothing may be opened)."""
-    return None if run.state == "paused" else next_openable_minimum(session, run)
 
 
 # -- claim ---------------------------------------------------------------------------------------
@@ -193,14 +188,14 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
     A paused run (``runs.state = 'paused'``, set by ``hydra-db serve``'s pause endpoint) hands out nothing.
 
     Each step is one round trip on PostgreSQL (one pipeline): what the step needs first -- the reap, the run
-    lock (taken once the queue runs dry, before a minimum may be opened) or the opening of a minimum -- and
-    then the claim, which sees its effect (the server runs a pipeline's statements in order)."""
+    lock (taken once the queue runs dry, before a minimum may be opened) or the opening of a minimum -- then
+    the claim, which sees its effect (the server runs a pipeline's statements in order), and, the lock held,
+    the minimum to open next should the claim leave the queue empty."""
     if limit < 1:
         raise ValueError(f"claim limit must be >= 1, got {limit!r}")
     tasks: list[ClaimedTask] = []
     reap_now, lock_now, opening = reap, False, None
-    reaped, run_row = False, None  # run_row: the locked run's current row (None: not locked, or changed since)
-    locked = False
+    reaped, run_row = False, None  # run_row: the locked run's row (None: not locked yet)
     while len(tasks) < limit:
         conn = session.connection()
         with one_round_trip(conn):
@@ -209,13 +204,14 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
             if opening is not None:
                 _send_open_minimum(session, run_row, *opening)
             claimed = _send_claim_share(session, run_id, worker_id, lease_s, limit - len(tasks))
+            openable = send(conn, "next_openable", {"run_id": run_id}) if lock_now or run_row is not None else None
         if reaping is not None:
             _reaped(session, reaping)
             reaped = True
         if locking is not None:
-            run_row, locked = _run_row(session, locking), True
+            run_row = _run_row(session, locking)
         elif opening is not None:
-            run_row = None  # (its n_opened changed: the next opening reads it again)
+            run_row.n_opened += 1  # (what the opening's count_opened did to the locked row)
         got, want, todo = claimed()
         tasks += got
         reap_now, lock_now, opening = False, False, None
@@ -223,12 +219,10 @@ def claim_tasks(session: Session, run_id: int, worker_id: str, lease_s: float, *
             break  # the rest of the queue is the other workers' share (or locked by them)
         # the queue is empty (this claim emptied it, or found nothing): expired leases are reaped and the run
         # locked, then (the queue still empty) the next minimum is opened
-        if not locked:
+        if run_row is None:
             reap_now, lock_now = not reaped, True
             continue
-        if run_row is None:
-            run_row = lock_run(session, run_id)
-        opening = _openable(session, run_row)
+        opening = None if run_row.state == "paused" else _openable_row(openable)
         if opening is None:  # none left, a stop rule holds, or paused
             break
     return sorted(tasks, key=lambda t: (t.priority, t.id))

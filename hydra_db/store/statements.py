@@ -16,7 +16,7 @@ import functools
 import json
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, literal_column, null, or_, select, text, true, tuple_, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, exists, func, insert, literal_column, null, or_, select, text, true, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -106,13 +106,28 @@ def build(dialect: str) -> SimpleNamespace:
     # those completions count their climbs on: a lock cycle per claim with 8 workers (bench_chaos.py)
     ns.portable["run_for_open"] = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
     ns.run_columns = tuple(c.name for c in run_row.selected_columns)
-    max_e, max_d = bindparam("max_energy", type_=Float), bindparam("max_depth", type_=Integer)
-    openable = select(M.c.id, M.c.content_key).where(
-        M.c.run_id == bindparam("run_id"), M.c.explore_state == "new",
-        # (CAST: PostgreSQL cannot type a bare NULL parameter)
-        or_(cast(max_e, Float).is_(None), M.c.energy <= max_e), or_(cast(max_d, Integer).is_(None), M.c.depth <= max_d))
-    ns.next_openable = {"bfs": openable.order_by(M.c.depth, M.c.id).limit(1),
-                        "energy": openable.order_by(M.c.energy, M.c.id).limit(1)}
+    # The next minimum to open, (id, content_key) or no row, under the run's order and stop rules as the runs
+    # row holds them (one-row subqueries, evaluated once): it needs only the run's id, so a claim sends it in
+    # the pipeline that takes the run lock, before it has read the row (queue.claim_tasks). One subquery per
+    # order, each scanning its index in order (ix_minima_open_bfs / _energy) up to its first row.
+    run_id = bindparam("run_id")
+
+    def run_column(column):
+        return select(column).where(R.c.id == run_id).scalar_subquery()
+
+    max_e, max_d = run_column(R.c.max_energy), run_column(R.c.max_depth)
+    may_open = exists().where(R.c.id == run_id, or_(R.c.max_minima.is_(None), R.c.n_opened < R.c.max_minima))
+    openable = select(M.c.id).where(
+        M.c.run_id == run_id, M.c.explore_state == "new", may_open,
+        or_(max_e.is_(None), M.c.energy <= max_e), or_(max_d.is_(None), M.c.depth <= max_d))
+    # bfs: the paper's first-found-first-explored list, by depth from the start; energy: lowest first. The
+    # other order's branch gets LIMIT 0 (NULL), which both databases answer without reading a row.
+    by_energy = run_column(R.c.explore_order) == "energy"
+    first = func.coalesce(
+        openable.order_by(M.c.depth, M.c.id).limit(case((by_energy, 0), else_=1)).scalar_subquery(),
+        openable.order_by(M.c.energy, M.c.id).limit(case((by_energy, 1), else_=0)).scalar_subquery())
+    found = M.alias("found")
+    ns.portable["next_openable"] = select(found.c.id, found.c.content_key).where(found.c.id == first)
     ns.open_minimum = (update(M).where(M.c.id == bindparam("b_id"))
                        .values(explore_state="exploring", climbs_left=bindparam("b_n"), opened_seq=bindparam("b_seq")))
     ns.count_opened = update(R).where(R.c.id == bindparam("b_id")).values(n_opened=R.c.n_opened + 1)
@@ -134,7 +149,7 @@ def build(dialect: str) -> SimpleNamespace:
                                 else_=T.c.last_error))
         .returning(T.c.id, T.c.state))
     if dialect == "postgresql":
-        for name in ("queue_load", "claim_shared", "claim", "run_for_open", "reap"):
+        for name in ("queue_load", "claim_shared", "claim", "run_for_open", "reap", "next_openable"):
             ns.raw[name] = _compiled(dialect, ns.portable[name])
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
     ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
