@@ -70,7 +70,7 @@ from ..engine.scales import force_scale
 from ..identity import CriticalPoint, contact_hash, same_state, state_distances, strict_identity
 from .arrays import from_bytes, to_bytes
 from .models import Minimum, Saddle
-from .statements import UNBOUNDED_KEY, Pending, probe_params, send, stmts
+from .statements import UNBOUNDED_KEY, Pending, probe_params, send, stmts, write_many
 
 CONTENT_KEY_GRID = 1e-6  # coordinate rounding of the content key (far above refinement noise, far below tol)
 
@@ -349,8 +349,8 @@ def store_unique(session: Session, model, run_id: int, potential, states: list["
             inserted = session.connection().execute(stmts(session).insert_states[table.name], rows).scalars().all()
         else:
             inserted = [int(k) for k in ids[:len(new)]]
-            session.connection().execute(stmts(session).insert_states_with_ids[table.name],
-                                         [{**row, "id": k} for row, k in zip(rows, inserted)])
+            write_many(session.connection(), f"insert_{table.name}_with_ids",
+                       [{**row, "id": k} for row, k in zip(rows, inserted)])
         new_ids = dict(zip(new, inserted))
     return [(f[1], False, f[2]) if f[0] == "stored" else (new_ids[f[1]], f[1] == j, states[f[1]].energy)
             for j, f in enumerate(found)]

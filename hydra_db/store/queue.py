@@ -28,7 +28,7 @@ from sqlalchemy import case, exists, func, select, text, update
 from sqlalchemy.orm import Session
 
 from .models import Run, Saddle, StringAttempt, Task, Worker
-from .statements import Pending, db_now_column, one_round_trip, send, stmts
+from .statements import Pending, db_now_column, one_round_trip, send, stmts, write_many
 
 PRIORITY_DESCEND = 0  # descents first: they are short and produce the minima that feed the queue
 PRIORITY_CLIMB = 1
@@ -85,7 +85,7 @@ def _task_row(run, kind: str, key: str, minimum_id, saddle_id, string_index, see
 
 def enqueue_climbs(session: Session, run, minimum_id: int, content_key: int, n_strings: int) -> None:
     """The minimum's ``n_strings`` climb tasks (``run`` needs ``id``, ``seed`` and ``max_attempts``)."""
-    _run_sql(session, stmts(session).insert_task, [_task_row(
+    write_many(session.connection(), "insert_task", [_task_row(
         run, "climb", f"climb:{minimum_id}:{i}", minimum_id, None, i, task_seed(run.seed, content_key, i),
         PRIORITY_CLIMB) for i in range(n_strings)])
 

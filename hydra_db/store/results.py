@@ -22,7 +22,7 @@ from .dedup import (PreparedState, StateRecord, candidates_of, minimum_values, p
 from .models import Minimum, Run, Saddle
 from .queue import (ClaimedTask, LeaseLost, descend_task_row, done_by_claim, fenced_ids, mark_climbs_finished,
                     send_fence_done, unfence)
-from .statements import one_round_trip, send, stmts
+from .statements import one_round_trip, send, stmts, write_many
 
 
 @dataclass(frozen=True)
@@ -298,10 +298,11 @@ def _rows(session: Session, potential, live: list[tuple[int, Finished]], out: li
             link(mid, task.saddle_id, e_sad - e_min, "descent", path)
             descended.append({"b_id": task.saddle_id, "b_state": "done", "b_minimum_id": mid})
             c.state_id = mid
-    for stmt, rows in ((sql.insert_edge, edges), (sql.insert_path, paths), (sql.insert_task, new_tasks),
-                       (sql.insert_attempt, attempts), (sql.saddle_descended, descended), (sql.lower_depth, lowered)):
-        if rows:
-            conn.execute(stmt, rows)
+    for name, rows in (("insert_edge", edges), ("insert_path", paths), ("insert_task", new_tasks),
+                       ("insert_attempt", attempts), ("saddle_descended", descended)):
+        write_many(conn, name, rows)
+    if lowered:  # (rare; a minimum may appear twice, each row lowers its depth further)
+        conn.execute(sql.lower_depth, lowered)
     mark_climbs_finished(session, finished_climbs)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import re
 from types import SimpleNamespace
 
 from sqlalchemy import Float, Integer, any_, bindparam, case, exists, func, insert, literal_column, null, or_, select, text, true, tuple_, update
@@ -243,7 +244,103 @@ def build(dialect: str) -> SimpleNamespace:
             "WHERE id = ANY(CAST(:ids AS INTEGER[])) AND state = 'running' AND (id, lease_token) IN "
             "(SELECT * FROM unnest(CAST(:ids AS INTEGER[]), CAST(:tokens AS BIGINT[]))) RETURNING id"))
     ns.insert_attempt = insert(A).inline()
+    # PostgreSQL: the many-row writes of a completion as one statement each over one array per column (see
+    # write_many), with the same effect as the SQLAlchemy statement executed once per row
+    ns.arrays = {}
+    if dialect == "postgresql":
+        for name, table, conflict in (("insert_edge", E, ("saddle_id", "minimum_id")),
+                                      ("insert_path", P, ("saddle_id", "minimum_id")),
+                                      ("insert_task", T, ("run_id", "task_key")), ("insert_attempt", A, None),
+                                      ("insert_minima_with_ids", M, None), ("insert_saddles_with_ids", S, None)):
+            ns.arrays[name] = ArrayInsert(table, conflict)
+        # (one descent per saddle: a saddle's descent task key is unique, so no saddle appears twice)
+        ns.arrays["saddle_descended"] = ArrayStatement(_binary_params(_compiled(dialect, text(
+            "UPDATE saddles SET descent_state = v.state, descent_minimum_id = v.minimum_id FROM unnest("
+            "CAST(:b_id AS INTEGER[]), CAST(:b_state AS VARCHAR(16)[]), CAST(:b_minimum_id AS INTEGER[])) "
+            "AS v(id, state, minimum_id) WHERE saddles.id = v.id"))))
+    ns.many = {"insert_edge": ns.insert_edge, "insert_path": ns.insert_path, "insert_task": ns.insert_task,
+               "insert_attempt": ns.insert_attempt, "saddle_descended": ns.saddle_descended,
+               "insert_minima_with_ids": ns.insert_states_with_ids[M.name],
+               "insert_saddles_with_ids": ns.insert_states_with_ids[S.name]}
     return ns
+
+
+def _binary_params(raw: tuple) -> tuple:
+    """A raw psycopg statement whose parameters are sent in binary (``%(name)b``): a bytea array in text form
+    would be hex that the server parses back."""
+    text_sql, order, fixed = raw
+    return re.sub(r"%\((\w+)\)s", r"%(\1)b", text_sql), order, fixed
+
+
+class ArrayStatement:
+    """A PostgreSQL statement over one array per parameter (raw DB-API SQL, :func:`_compiled`): the rows'
+    values of each key become that key's array."""
+
+    def __init__(self, raw: tuple) -> None:
+        self.raw = raw
+
+    def sql(self, columns: tuple[str, ...]) -> tuple:
+        return self.raw
+
+    @staticmethod
+    def params(columns: tuple[str, ...], rows: list[dict]) -> dict:
+        return {c: [r[c] for r in rows] for c in columns}
+
+
+class ArrayInsert(ArrayStatement):
+    """``INSERT INTO table (columns) SELECT * FROM unnest(<one array per column>) [ON CONFLICT (conflict) DO
+    NOTHING]`` for the columns the rows have, plus those with a scalar Python default that the rows leave
+    out (as SQLAlchemy's INSERT would fill them in). The rows are inserted in their order (unnest keeps it, so
+    serial ids follow the rows as with one INSERT per row); a row whose key exists already, or repeats an
+    earlier row's key, is skipped."""
+
+    def __init__(self, table, conflict: tuple[str, ...] | None) -> None:
+        self.table, self.conflict = table, conflict
+        self.defaults = {c.name: c.default.arg for c in table.c
+                         if c.default is not None and getattr(c.default, "is_scalar", False)}
+        self._sql: dict[tuple[str, ...], tuple] = {}
+
+    def sql(self, columns: tuple[str, ...]) -> tuple:
+        columns = self._with_defaults(columns)
+        if columns not in self._sql:
+            t, pg = self.table, pg_psycopg_dialect()
+            arrays = ", ".join(f"CAST(:{c} AS {t.c[c].type.compile(dialect=pg)}[])" for c in columns)
+            sql = f"INSERT INTO {t.name} ({', '.join(columns)}) SELECT * FROM unnest({arrays})"
+            if self.conflict:
+                sql += f" ON CONFLICT ({', '.join(self.conflict)}) DO NOTHING"
+            self._sql[columns] = _binary_params(_compiled("postgresql", text(sql)))
+        return self._sql[columns]
+
+    def params(self, columns: tuple[str, ...], rows: list[dict]) -> dict:
+        out = {c: [r[c] for r in rows] for c in columns}
+        for c in self._with_defaults(columns)[len(columns):]:
+            out[c] = [self.defaults[c]] * len(rows)
+        return out
+
+    def _with_defaults(self, columns: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = set(columns) - set(self.table.c.keys())
+        if unknown:
+            raise ValueError(f"write_many: {sorted(unknown)} are not columns of {self.table.name}")
+        return columns + tuple(c for c in self.defaults if c not in columns)
+
+
+def write_many(conn, name: str, rows: list[dict]) -> None:
+    """Execute the many-row write ``name`` (``build(...).many``: an INSERT or UPDATE given one dict per row,
+    all with the same keys) for ``rows``. On PostgreSQL (psycopg) it is one statement over arrays
+    (``build(...).arrays``), sent on the raw connection (inside an open :func:`one_round_trip` it rides the
+    pipeline): the server plans and runs one statement instead of one per row. Elsewhere SQLAlchemy executes
+    the statement once per row (executemany)."""
+    if not rows:
+        return
+    columns = tuple(rows[0])
+    if any(r.keys() != rows[0].keys() for r in rows):
+        raise ValueError(f"write_many({name!r}): every row needs the same keys, the first row's {columns}")
+    sql = build(conn.dialect.name)
+    array = sql.arrays.get(name)
+    if array is None or conn.dialect.driver != "psycopg":
+        conn.execute(sql.many[name], rows)
+        return
+    _send_raw(conn, array.sql(columns), array.params(columns, rows))
 
 
 def stmts(session: Session) -> SimpleNamespace:
@@ -280,6 +377,11 @@ def send(conn, name: str, params: dict) -> Pending:
     raw = sql.raw.get(name)
     if raw is None or conn.dialect.driver not in RAW_DRIVERS:
         return Pending(rows=conn.execute(sql.portable[name], params).all())
+    return _send_raw(conn, raw, params)
+
+
+def _send_raw(conn, raw: tuple, params: dict) -> Pending:
+    """Execute ``raw`` (:func:`_compiled`) with ``params`` on ``conn``'s DB-API connection (:func:`send`)."""
     text_sql, order, fixed = raw
     params = {**fixed, **params} if fixed else params
     dbapi = conn.connection.dbapi_connection
