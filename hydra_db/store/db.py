@@ -37,6 +37,7 @@ from sqlalchemy.orm import Session
 from ..errors import EXIT_FAILURE, DatabaseUnreachable, HydraInputError
 from .migrations import BASELINE_VERSION, stamp_head
 from .models import SCHEMA_VERSION, Base, Meta
+from .statements import build as build_statements
 
 T = TypeVar("T")
 
@@ -257,6 +258,9 @@ class Database:
         # read transactions are READ ONLY on PostgreSQL (BEGIN READ ONLY, no extra round trip), so a read path
         # cannot write whatever code path it takes (the service's routes, `status`, a worker's checks)
         self._read_engine = self.reader if self.is_sqlite else self.reader.execution_options(postgresql_readonly=True)
+        # the hot path's prebuilt SQL (statements.build, memoized per process), compiled now rather than inside
+        # a worker's first write transaction, which would hold its locks for those 5-15 ms
+        build_statements(self.backend)
         if check_schema:
             self._check_schema(create=create)
 
