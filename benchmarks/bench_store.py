@@ -387,8 +387,10 @@ def _baseline_repeat(tree: Path, max_minima: int, out: Path) -> dict:
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    subprocess.run([sys.executable, "-m", "benchmarks.bench_store", "--overhead-only", "1", "--out", str(out)],
-                   cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
+    done = subprocess.run([sys.executable, "-m", "benchmarks.bench_store", "--overhead-only", "1", "--out", str(out)],
+                          cwd=tree, env=env, capture_output=True, text=True)  # (its log would repeat ours)
+    if done.returncode != 0:
+        raise RuntimeError(f"--baseline: the baseline's bench_store failed ({done.returncode}):\n{done.stderr[-3000:]}")
     result = json.loads((out / "store_overhead.json").read_text())
     if result.get("max_minima", max_minima) != max_minima:
         raise ValueError(f"--baseline: that code explores {result['max_minima']} minima, this one {max_minima}")
