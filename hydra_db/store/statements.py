@@ -14,9 +14,10 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import re
 from types import SimpleNamespace
 
-from sqlalchemy import Float, Integer, any_, bindparam, case, cast, exists, func, insert, or_, literal_column, select, text, tuple_, update
+from sqlalchemy import Float, Integer, any_, bindparam, case, exists, func, insert, literal_column, null, or_, select, text, true, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
 from sqlalchemy.dialects import sqlite as sqlite_dialect
 from sqlalchemy.dialects.postgresql.psycopg import PGDialect_psycopg as pg_psycopg_dialect
@@ -71,27 +72,30 @@ def build(dialect: str) -> SimpleNamespace:
                         lease_expires_at=now + bindparam("lease_s", type_=Float), worker_id=bindparam("worker_id"))
                 .returning(*claimed_columns))
 
-    ns.claim = claim_of(todo)
+    ns.portable["claim"] = claim_of(todo)
     def load_counts(run_param: str):
         """The queue's load for a fair batch (queue.claim_tasks): todo tasks, and workers stamped within the
-        lease, as scalar subqueries."""
-        todo_n = select(func.count()).select_from(T).where(T.c.run_id == bindparam(run_param), T.c.state == "todo")
-        live_n = select(func.count()).select_from(W).where(
+        lease, as one-row subqueries (column ``n``)."""
+        todo_n = select(func.count().label("n")).select_from(T).where(T.c.run_id == bindparam(run_param),
+                                                                      T.c.state == "todo")
+        live_n = select(func.count().label("n")).select_from(W).where(
             W.c.run_id == bindparam(run_param), W.c.state == "running",
             W.c.last_heartbeat > select(now).scalar_subquery() - bindparam("since_s", type_=Float))
-        return todo_n.scalar_subquery(), live_n.scalar_subquery()
+        return todo_n.subquery("todo_n"), live_n.subquery("live_n")
 
-    ns.portable["queue_load"] = select(*load_counts("run_id"))
+    todo_q, live_q = load_counts("run_id")
+    ns.portable["queue_load"] = select(todo_q.c.n, live_q.c.n).select_from(todo_q.join(live_q, true()))
     # the claim of a fair share: at most :b_limit and at most ceil(todo / live workers) tasks, counted in the
-    # statement itself, so it need not wait for queue_load's answer (one pipeline, queue._claim_share)
-    todo_n, live_n = load_counts("b_run_id")
-    workers = case((live_n < 1, 1), else_=live_n)
-    share = (todo_n + workers - 1) // workers
+    # statement itself, so it need not wait for queue_load's answer (one pipeline, queue._send_claim_share);
+    # each count is taken once, in one subquery for the LIMIT (written out inline, the share repeated them:
+    # 3 counts of the queue and 12 of the workers per claim)
+    todo_q, live_q = load_counts("b_run_id")
+    workers = case((live_q.c.n < 1, 1), else_=live_q.c.n)
+    share = (todo_q.c.n + workers - 1) // workers
     b_limit = bindparam("b_limit", type_=Integer)
-    ns.portable["claim_shared"] = claim_of(todo.limit(case((share > b_limit, b_limit), (share < 1, 1), else_=share)))
-    if dialect == "postgresql":
-        for name in ("queue_load", "claim_shared"):
-            ns.raw[name] = _compiled(dialect, ns.portable[name])
+    fair = select(case((share > b_limit, b_limit), (share < 1, 1), else_=share)).select_from(
+        todo_q.join(live_q, true())).scalar_subquery()
+    ns.portable["claim_shared"] = claim_of(todo.limit(fair))
     # the clock as a one-row subquery, evaluated once: compared directly, a volatile clock_timestamp() keeps
     # PostgreSQL from using ix_tasks_lease
     # opening minima (queue.open_next_minimum): the run's row, locked on PostgreSQL; the next openable
@@ -101,24 +105,53 @@ def build(dialect: str) -> SimpleNamespace:
     # FOR NO KEY UPDATE, not FOR UPDATE: every completion inserts rows whose foreign key takes FOR KEY SHARE
     # on this row, which FOR UPDATE would wait for -- while the waiting claimer holds the row of the minimum
     # those completions count their climbs on: a lock cycle per claim with 8 workers (bench_chaos.py)
-    ns.run_for_open = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
-    max_e, max_d = bindparam("max_energy", type_=Float), bindparam("max_depth", type_=Integer)
-    openable = select(M.c.id, M.c.content_key).where(
-        M.c.run_id == bindparam("run_id"), M.c.explore_state == "new",
-        # (CAST: PostgreSQL cannot type a bare NULL parameter)
-        or_(cast(max_e, Float).is_(None), M.c.energy <= max_e), or_(cast(max_d, Integer).is_(None), M.c.depth <= max_d))
-    ns.next_openable = {"bfs": openable.order_by(M.c.depth, M.c.id).limit(1),
-                        "energy": openable.order_by(M.c.energy, M.c.id).limit(1)}
+    ns.portable["run_for_open"] = run_row.with_for_update(key_share=True) if dialect == "postgresql" else run_row
+    ns.run_columns = tuple(c.name for c in run_row.selected_columns)
+    # The next minimum to open, (id, content_key) or no row, under the run's order and stop rules as the runs
+    # row holds them (one-row subqueries, evaluated once): it needs only the run's id, so a claim sends it in
+    # the pipeline that takes the run lock, before it has read the row (queue.claim_tasks). One subquery per
+    # order, each scanning its index in order (ix_minima_open_bfs / _energy) up to its first row.
+    run_id = bindparam("run_id")
+
+    def run_column(column):
+        return select(column).where(R.c.id == run_id).scalar_subquery()
+
+    max_e, max_d = run_column(R.c.max_energy), run_column(R.c.max_depth)
+    may_open = exists().where(R.c.id == run_id, or_(R.c.max_minima.is_(None), R.c.n_opened < R.c.max_minima))
+    openable = select(M.c.id).where(
+        M.c.run_id == run_id, M.c.explore_state == "new", may_open,
+        or_(max_e.is_(None), M.c.energy <= max_e), or_(max_d.is_(None), M.c.depth <= max_d))
+    # bfs: the paper's first-found-first-explored list, by depth from the start; energy: lowest first. The
+    # other order's branch gets LIMIT 0 (NULL), which both databases answer without reading a row.
+    by_energy = run_column(R.c.explore_order) == "energy"
+    first = func.coalesce(
+        openable.order_by(M.c.depth, M.c.id).limit(case((by_energy, 0), else_=1)).scalar_subquery(),
+        openable.order_by(M.c.energy, M.c.id).limit(case((by_energy, 1), else_=0)).scalar_subquery())
+    found = M.alias("found")
+    ns.portable["next_openable"] = select(found.c.id, found.c.content_key).where(found.c.id == first)
     ns.open_minimum = (update(M).where(M.c.id == bindparam("b_id"))
                        .values(explore_state="exploring", climbs_left=bindparam("b_n"), opened_seq=bindparam("b_seq")))
     ns.count_opened = update(R).where(R.c.id == bindparam("b_id")).values(n_opened=R.c.n_opened + 1)
-    ns.expired = select(T.c.id).where(T.c.run_id == bindparam("run_id"), T.c.state == "running",
-                                      T.c.lease_expires_at < select(now).scalar_subquery())
+    expired = select(T.c.id).where(T.c.run_id == bindparam("b_run_id"), T.c.state == "running",
+                                   T.c.lease_expires_at < select(now).scalar_subquery())
     if dialect == "postgresql":
         # an expired task whose row is locked (its late owner is committing or beating it, another worker is
         # reaping it) is left for the next reap: waiting for it here, while this transaction holds the rows
         # of its own completion, closed lock cycles under chaos (bench_chaos.py)
-        ns.expired = ns.expired.with_for_update(skip_locked=True)
+        expired = expired.with_for_update(skip_locked=True)
+    # the expired leases put back to todo, or failed once max_attempts claims are used, in one statement (so
+    # it can ride the pipeline of the claim that follows it, queue.claim_tasks)
+    used_up = T.c.attempts >= T.c.max_attempts
+    ns.portable["reap"] = (
+        update(T).where(T.c.id.in_(expired.scalar_subquery()), T.c.state == "running",
+                        T.c.lease_expires_at < select(now).scalar_subquery())
+        .values(state=case((used_up, "failed"), else_="todo"), worker_id=null(),
+                last_error=case((used_up, "lease expired on every attempt (worker killed or stalled)"),
+                                else_=T.c.last_error))
+        .returning(T.c.id, T.c.state))
+    if dialect == "postgresql":
+        for name in ("queue_load", "claim_shared", "claim", "run_for_open", "reap", "next_openable"):
+            ns.raw[name] = _compiled(dialect, ns.portable[name])
     ns.heartbeat = update(T).where(*fenced).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
     ns.heartbeat_many = (update(T).where(*fenced_many).values(lease_expires_at=now + bindparam("lease_s", type_=Float))
                          .returning(T.c.id))
@@ -211,7 +244,103 @@ def build(dialect: str) -> SimpleNamespace:
             "WHERE id = ANY(CAST(:ids AS INTEGER[])) AND state = 'running' AND (id, lease_token) IN "
             "(SELECT * FROM unnest(CAST(:ids AS INTEGER[]), CAST(:tokens AS BIGINT[]))) RETURNING id"))
     ns.insert_attempt = insert(A).inline()
+    # PostgreSQL: the many-row writes of a completion as one statement each over one array per column (see
+    # write_many), with the same effect as the SQLAlchemy statement executed once per row
+    ns.arrays = {}
+    if dialect == "postgresql":
+        for name, table, conflict in (("insert_edge", E, ("saddle_id", "minimum_id")),
+                                      ("insert_path", P, ("saddle_id", "minimum_id")),
+                                      ("insert_task", T, ("run_id", "task_key")), ("insert_attempt", A, None),
+                                      ("insert_minima_with_ids", M, None), ("insert_saddles_with_ids", S, None)):
+            ns.arrays[name] = ArrayInsert(table, conflict)
+        # (one descent per saddle: a saddle's descent task key is unique, so no saddle appears twice)
+        ns.arrays["saddle_descended"] = ArrayStatement(_binary_params(_compiled(dialect, text(
+            "UPDATE saddles SET descent_state = v.state, descent_minimum_id = v.minimum_id FROM unnest("
+            "CAST(:b_id AS INTEGER[]), CAST(:b_state AS VARCHAR(16)[]), CAST(:b_minimum_id AS INTEGER[])) "
+            "AS v(id, state, minimum_id) WHERE saddles.id = v.id"))))
+    ns.many = {"insert_edge": ns.insert_edge, "insert_path": ns.insert_path, "insert_task": ns.insert_task,
+               "insert_attempt": ns.insert_attempt, "saddle_descended": ns.saddle_descended,
+               "insert_minima_with_ids": ns.insert_states_with_ids[M.name],
+               "insert_saddles_with_ids": ns.insert_states_with_ids[S.name]}
     return ns
+
+
+def _binary_params(raw: tuple) -> tuple:
+    """A raw psycopg statement whose parameters are sent in binary (``%(name)b``): a bytea array in text form
+    would be hex that the server parses back."""
+    text_sql, order, fixed = raw
+    return re.sub(r"%\((\w+)\)s", r"%(\1)b", text_sql), order, fixed
+
+
+class ArrayStatement:
+    """A PostgreSQL statement over one array per parameter (raw DB-API SQL, :func:`_compiled`): the rows'
+    values of each key become that key's array."""
+
+    def __init__(self, raw: tuple) -> None:
+        self.raw = raw
+
+    def sql(self, columns: tuple[str, ...]) -> tuple:
+        return self.raw
+
+    @staticmethod
+    def params(columns: tuple[str, ...], rows: list[dict]) -> dict:
+        return {c: [r[c] for r in rows] for c in columns}
+
+
+class ArrayInsert(ArrayStatement):
+    """``INSERT INTO table (columns) SELECT * FROM unnest(<one array per column>) [ON CONFLICT (conflict) DO
+    NOTHING]`` for the columns the rows have, plus those with a scalar Python default that the rows leave
+    out (as SQLAlchemy's INSERT would fill them in). The rows are inserted in their order (unnest keeps it, so
+    serial ids follow the rows as with one INSERT per row); a row whose key exists already, or repeats an
+    earlier row's key, is skipped."""
+
+    def __init__(self, table, conflict: tuple[str, ...] | None) -> None:
+        self.table, self.conflict = table, conflict
+        self.defaults = {c.name: c.default.arg for c in table.c
+                         if c.default is not None and getattr(c.default, "is_scalar", False)}
+        self._sql: dict[tuple[str, ...], tuple] = {}
+
+    def sql(self, columns: tuple[str, ...]) -> tuple:
+        columns = self._with_defaults(columns)
+        if columns not in self._sql:
+            t, pg = self.table, pg_psycopg_dialect()
+            arrays = ", ".join(f"CAST(:{c} AS {t.c[c].type.compile(dialect=pg)}[])" for c in columns)
+            sql = f"INSERT INTO {t.name} ({', '.join(columns)}) SELECT * FROM unnest({arrays})"
+            if self.conflict:
+                sql += f" ON CONFLICT ({', '.join(self.conflict)}) DO NOTHING"
+            self._sql[columns] = _binary_params(_compiled("postgresql", text(sql)))
+        return self._sql[columns]
+
+    def params(self, columns: tuple[str, ...], rows: list[dict]) -> dict:
+        out = {c: [r[c] for r in rows] for c in columns}
+        for c in self._with_defaults(columns)[len(columns):]:
+            out[c] = [self.defaults[c]] * len(rows)
+        return out
+
+    def _with_defaults(self, columns: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = set(columns) - set(self.table.c.keys())
+        if unknown:
+            raise ValueError(f"write_many: {sorted(unknown)} are not columns of {self.table.name}")
+        return columns + tuple(c for c in self.defaults if c not in columns)
+
+
+def write_many(conn, name: str, rows: list[dict]) -> None:
+    """Execute the many-row write ``name`` (``build(...).many``: an INSERT or UPDATE given one dict per row,
+    all with the same keys) for ``rows``. On PostgreSQL (psycopg) it is one statement over arrays
+    (``build(...).arrays``), sent on the raw connection (inside an open :func:`one_round_trip` it rides the
+    pipeline): the server plans and runs one statement instead of one per row. Elsewhere SQLAlchemy executes
+    the statement once per row (executemany)."""
+    if not rows:
+        return
+    columns = tuple(rows[0])
+    if any(r.keys() != rows[0].keys() for r in rows):
+        raise ValueError(f"write_many({name!r}): every row needs the same keys, the first row's {columns}")
+    sql = build(conn.dialect.name)
+    array = sql.arrays.get(name)
+    if array is None or conn.dialect.driver != "psycopg":
+        conn.execute(sql.many[name], rows)
+        return
+    _send_raw(conn, array.sql(columns), array.params(columns, rows))
 
 
 def stmts(session: Session) -> SimpleNamespace:
@@ -248,6 +377,11 @@ def send(conn, name: str, params: dict) -> Pending:
     raw = sql.raw.get(name)
     if raw is None or conn.dialect.driver not in RAW_DRIVERS:
         return Pending(rows=conn.execute(sql.portable[name], params).all())
+    return _send_raw(conn, raw, params)
+
+
+def _send_raw(conn, raw: tuple, params: dict) -> Pending:
+    """Execute ``raw`` (:func:`_compiled`) with ``params`` on ``conn``'s DB-API connection (:func:`send`)."""
     text_sql, order, fixed = raw
     params = {**fixed, **params} if fixed else params
     dbapi = conn.connection.dbapi_connection
