@@ -133,10 +133,10 @@ class ClimbingString:
     def irun(self, n_step_max: int | None = None):
         """Generator: one step per iteration (ASE ``irun`` style); yields (step, code or None)."""
         limit = self.params.n_step_max if n_step_max is None else n_step_max
-        while self.counters[0] < limit:
-            code = self.run(self.counters[0] + 1)
+        while self.counters[loops.STEPS] < limit:
+            code = self.run(self.counters[loops.STEPS] + 1)
             done = code != loops.CODE_MAX_STEPS
-            yield int(self.counters[0]), (code if done else None)
+            yield int(self.counters[loops.STEPS]), (code if done else None)
             if done:
                 return
 
@@ -153,17 +153,17 @@ class ClimbingString:
         X[1:-1] -= self.h * G[1:-1]
         X[-1] += self.h * (-G[-1] + p.nu * float(G[-1] @ tau) * tau)
         self.X = X = _resample_numpy(pot, X, m)
-        self.counters[0] += 1
+        self.counters[loops.STEPS] += 1
         self.E, self.G = pot.energy_gradient_batch(X)
-        self.counters[1] += m
+        self.counters[loops.GRAD_CALLS] += m
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(self.E))):
             return "runaway"
         falls = [k for k in range(2, m - 1) if self.E[k + 1] < self.E[k]]
         if falls:
-            self.counters[2] += 1
+            self.counters[loops.N_CUTS] += 1
             self.X = _resample_numpy(pot, X[: falls[0] + 1], m)
             self.E, self.G = pot.energy_gradient_batch(self.X)
-            self.counters[1] += m
+            self.counters[loops.GRAD_CALLS] += m
             return "cut"
         if np.max(np.abs(pot.displacement(self.X, X0))) < p.tol_diff:
             return "converged"
@@ -171,15 +171,15 @@ class ClimbingString:
 
     @property
     def steps(self) -> int:
-        return int(self.counters[0])
+        return int(self.counters[loops.STEPS])
 
     @property
     def grad_calls(self) -> int:
-        return int(self.counters[1])
+        return int(self.counters[loops.GRAD_CALLS])
 
     @property
     def n_cuts(self) -> int:
-        return int(self.counters[2])
+        return int(self.counters[loops.N_CUTS])
 
 
 def _resample_numpy(potential, X, m):

@@ -88,12 +88,14 @@ def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0,
     """loops.flow_loop on x in place; ``peak``: a (1,) array carrying the largest gradient across calls."""
     fn, args = kernel_of(potential)
     path = np.empty((PATH_BUFFER, potential.ndof))
-    counters = np.zeros(3, dtype=np.int64)
-    peak = np.zeros(1) if peak is None else peak
-    code = loops.compiled("flow", args)(fn, args, x, float(h), float(lam_max), float(move_cap), float(gtol),
-                                        float(peak_frac), float(tol_move), int(n_step_max), float(record_ds), path,
-                                        counters, peak)
-    return code, int(counters[0]), int(counters[1]), path[: int(counters[2])]
+    state = np.zeros(1, dtype=loops.FLOW_STATE)
+    if peak is not None:
+        state[0]["peak"] = peak[0]
+    controls = loops.flow_controls(h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max)
+    code = loops.compiled("flow", args)(fn, args, x, controls, path, state)
+    if peak is not None:
+        peak[0] = state[0]["peak"]
+    return code, int(state[0]["steps"]), int(state[0]["grad_calls"]), path[: int(state[0]["n_path"])]
 
 
 def unjammed_energy_scale(potential) -> float | None:
@@ -276,7 +278,7 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
             fn, args, X, E, G, period_of(potential), float(params.dt * params.paper_grad_scale),
             float(params.paper_grad_scale), float(params.tol_diff), int(params.n_step_max), INTERP_CODES[params.interp],
             counters)
-        steps, calls = int(counters[0]), calls + int(counters[1])
+        steps, calls = int(counters[loops.STEPS]), calls + int(counters[loops.GRAD_CALLS])
         x_end = X[-1].copy()
         converged = code == loops.CODE_CONVERGED
         traj = X

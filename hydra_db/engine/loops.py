@@ -42,21 +42,23 @@ CODE_HANDOFF = 4
 MIN_STEP_FRACTION = 1e-12
 RECOVER_AFTER = 8  # accepted steps in a row after which the step and the stiffness estimate relax back
 
-# counters layout: [steps, grad_calls, n_cuts]
+# The climbing loops' counters (an int64 array of 3; flow_loop has its own FLOW_STATE record): steps, gradient
+# calls (one per image evaluated), cuts of the string.
+STEPS, GRAD_CALLS, N_CUTS = 0, 1, 2
 
 
 @numba.njit(cache=True)
 def _evaluate(fn, args, X, E, G, counters):
     # all images, image 0 (fixed) included, as the authors' code does; the kernel wants C-contiguous arrays
     fn(X, E, G, args)
-    counters[1] += X.shape[0]
+    counters[GRAD_CALLS] += X.shape[0]
 
 
 @numba.njit(cache=True)
 def _evaluate_moving(fn, args, X, E, G, counters):
     # images 1.. only: image 0 is fixed, its E and G never change (leading-axis slices stay C-contiguous)
     fn(X[1:], E[1:], G[1:], args)
-    counters[1] += X.shape[0] - 1
+    counters[GRAD_CALLS] += X.shape[0] - 1
 
 
 CODE_CONTINUE = -1
@@ -92,7 +94,7 @@ def _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_l
     m = X.shape[0]
     length = reinterpolate_into(X, m, m, period, interp, Xn, work)
     X[:, :] = Xn
-    counters[0] += 1
+    counters[STEPS] += 1
     _evaluate_images(fn, args, X, E, G, all_images, counters)
     if not all_finite(X, E) or E[m - 1] > e_limit:
         X[:, :] = X0  # hand back the last finite string
@@ -103,7 +105,7 @@ def _finish_step(fn, args, X, X0, Xn, work, E, G, period, interp, e_limit, min_l
         return CODE_RUNAWAY
     k = first_cut(E, m)
     if k >= 0:
-        counters[2] += 1
+        counters[N_CUTS] += 1
         reinterpolate_into(X, k + 1, m, period, interp, Xn, work)
         X[:, :] = Xn
         _evaluate_images(fn, args, X, E, G, all_images, counters)
@@ -135,7 +137,7 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
     Xn = np.empty_like(X)
     work = interp_workspace(X.shape[0], X.shape[1])  # once per call: no step allocates
     e_limit = E[0] + energy_cap
-    while counters[0] < n_step_max:
+    while counters[STEPS] < n_step_max:
         climbing_tangent(X, m, period, tau)
         X0[:, :] = X
         euler_climb_step(X, G, m, h, nu, tau)
@@ -181,7 +183,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     lam = lam_max
     h_local = h_cap
     accepted_run = 0
-    while counters[0] < n_step_max:
+    while counters[STEPS] < n_step_max:
         string_force(X, G, m, nu, period, tau, F)
         fmax = 0.0
         for i in range(1, m):
@@ -238,14 +240,14 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
     work = interp_workspace(X.shape[0], X.shape[1])  # once per call: no step allocates
     ndof = X.shape[1]
     _evaluate(fn, args, X, E, G, counters)
-    while counters[0] < n_step_max:
+    while counters[STEPS] < n_step_max:
         X0[:, :] = X
         for i in range(1, m):
             for q in range(ndof):
                 X[i, q] -= h * G[i, q]
         reinterpolate_into(X, m, m, period, interp, Xn, work)
         X[:, :] = Xn
-        counters[0] += 1
+        counters[STEPS] += 1
         _evaluate(fn, args, X, E, G, counters)
         if not all_finite(X, E):
             X[:, :] = X0
@@ -255,11 +257,29 @@ def descent_string_loop(fn, args, X, E, G, period, h, grad_scale, tol_diff, n_st
     return CODE_MAX_STEPS
 
 
-def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max, record_ds, path, counters,
-              peak_io):
+# The flow loop's inputs and outputs, as records (one-element structured arrays, shared with numba by reference)
+FLOW_CONTROLS = np.dtype([("h", np.float64), ("lam_max", np.float64), ("move_cap", np.float64), ("gtol", np.float64),
+                          ("peak_frac", np.float64), ("tol_move", np.float64), ("record_ds", np.float64),
+                          ("n_step_max", np.int64)], align=True)
+FLOW_STATE = np.dtype([("steps", np.int64), ("grad_calls", np.int64), ("n_path", np.int64), ("peak", np.float64)],
+                      align=True)
+
+
+def flow_controls(h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max) -> np.ndarray:
+    """One FLOW_CONTROLS record (see flow_loop)."""
+    rec = np.zeros(1, dtype=FLOW_CONTROLS)
+    rec[0] = (h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max)
+    return rec
+
+
+def flow_loop(fn, args, x, controls, path, state):
     """Steepest descent x' = -grad V, in place on x (ndof,): explicit Euler with step h when lam_max <= 0, else
     RKL1 (see climb_rkl_loop) with time step min(h, move_cap / max|grad V|) and as many stages as stability at
     lam_max needs.
+
+    ``controls`` (one FLOW_CONTROLS record) holds h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max and
+    record_ds; ``state`` (one FLOW_STATE record) the steps, gradient calls, recorded path rows and peak gradient,
+    added to / updated in place.
 
     Stops (CODE_CONVERGED) when max |grad V| <= gtol and also <= peak_frac times the largest max |grad V| met so
     far -- so a start next to a saddle, where the gradient is small, first has to fall off it -- or, if
@@ -268,10 +288,14 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
     means the step was too large for the local curvature; after RECOVER_AFTER accepted steps the step and
     lam_max relax back (see climb_rkl_loop). Points at
     least ``record_ds`` apart (Euclidean, unwrapped trajectory) are recorded into ``path``; the number of rows
-    written is returned in counters[2] (the last row is always the final point). ``peak_io`` (1,): the largest
+    written is returned in state.n_path (the last row is always the final point). state.peak: the largest
     max |grad V| met before this call (0 for a new descent), updated on return, so a descent run in chunks
     keeps one peak.
     """
+    c = controls[0]
+    out = state[0]
+    h, lam_max, move_cap, gtol, peak_frac = c.h, c.lam_max, c.move_cap, c.gtol, c.peak_frac
+    tol_move, record_ds, n_step_max = c.tol_move, c.record_ds, c.n_step_max
     ndof = x.shape[0]
     X = x.reshape((1, ndof))
     E = np.empty(1)
@@ -285,16 +309,16 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
     h_local = h
     accepted_run = 0
     fn(X, E, G, args)
-    counters[1] += 1
+    out.grad_calls += 1
     n_rec = 0
     path[0, :] = x
     n_rec = 1
     last = x.copy()
     cap = path.shape[0]
-    peak = peak_io[0]
+    peak = out.peak
     while True:
         if not (math.isfinite(E[0])):
-            counters[2] = n_rec
+            out.n_path = n_rec
             return CODE_RUNAWAY
         gmax = row_abs_max(G, 0)
         if gmax > peak:
@@ -302,7 +326,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
         if gmax <= gtol and gmax <= peak_frac * peak:
             code = CODE_CONVERGED
             break
-        if counters[0] >= n_step_max:
+        if out.steps >= n_step_max:
             code = CODE_MAX_STEPS
             break
         hs = h_local
@@ -313,7 +337,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
                 Yp[0, q] = X[0, q] - w1 * hs * G[0, q]
             for j in range(2, st + 1):
                 fn(Yp, Et, Gt, args)
-                counters[1] += 1
+                out.grad_calls += 1
                 mu = (2.0 * j - 1.0) / j
                 nuj = (1.0 - j) / j
                 for q in range(ndof):
@@ -325,7 +349,7 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
             for q in range(ndof):
                 Xt[0, q] = X[0, q] - hs * G[0, q]
         fn(Xt, Et, Gt, args)
-        counters[1] += 1
+        out.grad_calls += 1
         if not Et[0] <= E[0] + 1e-14 * abs(E[0]):
             # too large a step for the local curvature: shorten it (and, for RKL, add stages), bounded
             h_local = 0.5 * hs
@@ -333,11 +357,11 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
             if lam > 0.0:
                 lam *= 2.0
             if lam > 1e300 or h_local < MIN_STEP_FRACTION * h:
-                counters[2] = n_rec
+                out.n_path = n_rec
                 return CODE_RUNAWAY
             continue
         accepted_run, lam, h_local = _after_accepted_step(accepted_run, lam, lam_max, h_local, h)
-        counters[0] += 1
+        out.steps += 1
         moved = hs * gmax
         X[0, :] = Xt[0]
         E[0] = Et[0]
@@ -356,8 +380,8 @@ def flow_loop(fn, args, x, h, lam_max, move_cap, gtol, peak_frac, tol_move, n_st
             break
     path[n_rec, :] = x
     n_rec += 1
-    counters[2] = n_rec
-    peak_io[0] = peak
+    out.n_path = n_rec
+    out.peak = peak
     return code
 
 
@@ -376,7 +400,7 @@ def _signature(name, kt, at):
     if name == "descent_string":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _IV)
     if name == "flow":
-        return _I8(kt, at, _V, _F8, _F8, _F8, _F8, _F8, _F8, _I8, _F8, _M, _IV, _V)
+        return _I8(kt, at, _V, numba.from_dtype(FLOW_CONTROLS)[::1], _M, numba.from_dtype(FLOW_STATE)[::1])
     raise KeyError(name)
 
 
