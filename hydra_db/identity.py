@@ -404,6 +404,12 @@ def same_state(potential, p: CriticalPoint, q: CriticalPoint, tol: float, strict
     return identity_verdict(potential, p, q, tol, strict, distance) == SAME
 
 
+def first_same(potential, p: CriticalPoint, known: list[CriticalPoint], tol: float, strict: bool) -> int | None:
+    """Index of the first of ``known`` that is the same state as ``p`` (:func:`same_state`), or None: the
+    in-memory dedup of a list of states, first one wins (engine.hydra_step's saddles and minima)."""
+    return next((j for j, other in enumerate(known) if same_state(potential, p, other, tol, strict)), None)
+
+
 def strict_identity(method: str | None) -> bool:
     """The identity rule of a method: ``paper`` compares by distance only (module docstring); any other method,
     or an unknown one (None: a run row the caller did not write), gets the full rule."""

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from ..blas import engine_pool
-from ..identity import CriticalPoint, same_state, strict_identity
+from ..identity import CriticalPoint, first_same, strict_identity
 from .climbing import as_rng, climb
 from .descent import check_positions, descend_from_saddle
 from .results import HydraStepResult, Status, StringRecord
@@ -78,8 +78,7 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
         k = None
         if c.success:
             point = CriticalPoint.of(c.saddle, c.energy, c.grad_max, c.eigenvalues, c.n_zero, measure=True)
-            k = next((j for j, other in enumerate(saddle_points)
-                      if same_state(potential, point, other, params.tol_sad, strict)), None)
+            k = first_same(potential, point, saddle_points, params.tol_sad, strict)
             if k is not None:
                 saddles[k]["n_strings"] += 1
             else:
@@ -113,8 +112,7 @@ def hydra_step(potential, x_min, params, seed, processes: int | None = None) -> 
         if d.status != Status.CONVERGED:
             continue
         point = CriticalPoint.of(d.minimum, d.energy, d.grad_max, d.eigenvalues, d.n_zero, measure=True)
-        j = next((j for j, other in enumerate(minimum_points)
-                  if same_state(potential, point, other, params.tol_min, strict)), None)
+        j = first_same(potential, point, minimum_points, params.tol_min, strict)
         if j is not None:
             s["minima"] = [0, j]
         else:
