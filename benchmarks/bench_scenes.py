@@ -230,8 +230,14 @@ def _summary(results, args) -> dict:
     done = [r for r in results if "methods" in r]
     compared = sum(r.get("agreement", {}).get("compared", 0) for r in done)
     same = sum(r.get("agreement", {}).get("same_saddle", 0) for r in done)
-    compared_c = sum(r.get("agreement_converged", {}).get("compared", 0) for r in done)
-    same_c = sum(r.get("agreement_converged", {}).get("same_saddle", 0) for r in done)
+    def where_paper_converges(r):  # a result written before agreement_converged: where paper linked every
+        # string, the strings it converged on are the ones it linked
+        if "agreement_converged" in r or "paper" not in r["methods"]:
+            return r.get("agreement_converged", {})
+        return r.get("agreement", {}) if r["methods"]["paper"]["linked_fraction"] == 1.0 else {}
+
+    compared_c = sum(where_paper_converges(r).get("compared", 0) for r in done)
+    same_c = sum(where_paper_converges(r).get("same_saddle", 0) for r in done)
     jammed = [r["methods"]["fast"]["per_repeat"][0] for r in done if by_name(r["scene"]).jammed]
     linked, strings = sum(p["n_linked"] for p in jammed), sum(p["n_strings"] for p in jammed)
     behind = [r["scene"] for r in done if "paper" in r["methods"]
