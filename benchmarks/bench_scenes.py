@@ -218,8 +218,7 @@ def table(result: dict) -> str:
     return markdown_table(HEADER, [_row(r) for r in result["scenes"]])
 
 
-def by_name(name: str) -> Scene:
-    return {s.name: s for s in SCENES}[name]
+SCENES_BY_NAME = {s.name: s for s in SCENES}
 
 
 def _summary(results, args) -> dict:
@@ -238,7 +237,7 @@ def _summary(results, args) -> dict:
 
     compared_c = sum(where_paper_converges(r).get("compared", 0) for r in done)
     same_c = sum(where_paper_converges(r).get("same_saddle", 0) for r in done)
-    jammed = [r["methods"]["fast"]["per_repeat"][0] for r in done if by_name(r["scene"]).jammed]
+    jammed = [r["methods"]["fast"]["per_repeat"][0] for r in done if SCENES_BY_NAME[r["scene"]].jammed]
     linked, strings = sum(p["n_linked"] for p in jammed), sum(p["n_strings"] for p in jammed)
     behind = [r["scene"] for r in done if "paper" in r["methods"]
               and r["methods"]["fast"]["linked_fraction"] < r["methods"]["paper"]["linked_fraction"]]
@@ -268,9 +267,8 @@ def main(argv=None) -> int:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    by_name = {s.name: s for s in SCENES}
     if args.child:
-        scene = by_name[args.child]
+        scene = SCENES_BY_NAME[args.child]
         if args.strings:
             scene = dataclasses.replace(scene, n_strings=args.strings)
         result = run_scene(scene, args.repeats, args.paper_steps)
@@ -278,9 +276,9 @@ def main(argv=None) -> int:
             json.dump(result, fh, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))
         return 0
     names = args.scenes.split(",") if args.scenes else (list(QUICK) if args.quick else [s.name for s in SCENES])
-    unknown = [n for n in names if n not in by_name]
+    unknown = [n for n in names if n not in SCENES_BY_NAME]
     if unknown:
-        ap.error(f"unknown scene(s) {unknown}; allowed: {sorted(by_name)}")
+        ap.error(f"unknown scene(s) {unknown}; allowed: {sorted(SCENES_BY_NAME)}")
     results = []
     for name in names:
         log(f"scene {name}")

@@ -36,7 +36,7 @@ class HSMParams:
     """
 
     nu: float = field(default=2.0, metadata={"help": "climbing strength of the last image (the paper's Eq. 1); > 1"})
-    dt: float = field(default=1e-3, metadata={"help": "time step of the string's flow (method paper; the fast "
+    dt: float = field(default=TABLE1_DT, metadata={"help": "time step of the string's flow (method paper; the fast "
                                                       "integrator's first step)"})
     tol_diff: float = field(default=1e-8, metadata={"help": "a string has stopped when no image moves more than this "
                                                             "per step"})

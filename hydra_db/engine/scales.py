@@ -13,6 +13,8 @@ up to those factors (tests/unit/test_scale_invariance.py).
 
 from __future__ import annotations
 
+from ..params import TABLE1_DT
+
 
 def force_scale(potential) -> float:
     """energy / length: the unit of |grad V|."""
@@ -33,6 +35,4 @@ def paper_descent_gradient_tolerance(params) -> float:
     and the same rule, up to the scale factors, for any epsilon and length (HSMParams.for_system scales dt as
     length^2 / energy). Before, an epsilon of 1e-6 stopped paper's descents early: on disks N = 64 a string
     took 2.0 million gradient calls against 3.3 million at epsilon = 1, from the same climb."""
-    from ..params import TABLE1_DT
-
     return float(params.tol_diff) / float(params.paper_grad_scale) * TABLE1_DT / float(params.dt)
