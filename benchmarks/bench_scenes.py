@@ -82,7 +82,10 @@ def _string(potential, x_min, params, seed):
             "index_one_linked": bool(c.success), "energy": c.energy, "grad_max": c.grad_max, "saddle": c.saddle,
             "wall_s": wall, "cpu_s": cpu, "link_s": float(c.timings.get("link_s", 0.0)), "climb_steps": c.climb_steps,
             "grad_calls": c.grad_calls + (0 if d is None else d.grad_calls),
-            "descent_status": None if d is None else d.status}
+            "descent_status": None if d is None else d.status,
+            # fast, bridge_unlinked: the verified not_linked saddle of the first string, before the bridge
+            "bridged": c.unlinked_saddle is not None, "unlinked_saddle": c.unlinked_saddle,
+            "unlinked_energy": None if c.unlinked_saddle is None else float(potential.energy(c.unlinked_saddle))}
 
 
 def _per_saddle(records):
@@ -147,19 +150,23 @@ def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dic
             st[key] = float(np.median(vals)) if vals else None
     out["methods"] = stats
     if scene.paper:
-        def same_saddle(p_rec, f_rec):
-            excl = rattler_mask(pot, p_rec["saddle"]) | rattler_mask(pot, f_rec["saddle"])
-            return float(state_distance(pot, p_rec["saddle"], f_rec["saddle"], exclude=excl)) <= fast.tol_sad
+        def same_saddle(p_rec, f_rec, key="saddle"):
+            if f_rec.get(key) is None:
+                return False
+            excl = rattler_mask(pot, p_rec["saddle"]) | rattler_mask(pot, f_rec[key])
+            return float(state_distance(pot, p_rec["saddle"], f_rec[key], exclude=excl)) <= fast.tol_sad
 
         pairs = list(zip(first["paper"], first["fast"]))
         linked = [(p_rec, f_rec) for p_rec, f_rec in pairs if p_rec["linked"]]
         out["agreement"] = {"compared": len(linked),
                             "same_saddle": sum(f["linked"] and same_saddle(p, f) for p, f in linked)}
         # the wording: over the strings where paper converges, i.e. ends on a verified index-1 saddle,
-        # linked to the start or not (a shared not_linked saddle is the same saddle found)
+        # linked to the start or not (a shared not_linked saddle is the same saddle found, also when fast went on
+        # from it to a linked saddle: bridge_unlinked)
         saddle = [(p_rec, f_rec) for p_rec, f_rec in pairs if p_rec["status"] in VERIFIED_SADDLE]
         out["agreement_converged"] = {"compared": len(saddle), "same_saddle": sum(
-            f["status"] in VERIFIED_SADDLE and same_saddle(p, f) for p, f in saddle)}
+            (f["status"] in VERIFIED_SADDLE and same_saddle(p, f)) or same_saddle(p, f, "unlinked_saddle")
+            for p, f in saddle)}
         p_, f_ = stats["paper"], stats["fast"]
         if p_["wall_s_per_saddle"] and f_["wall_s_per_saddle"]:
             out["speedup"] = p_["wall_s_per_saddle"] / f_["wall_s_per_saddle"]
@@ -168,7 +175,7 @@ def run_scene(scene: Scene, repeats: int, paper_steps: int = PAPER_STEPS) -> dic
             out["cpu_speedup"] = p_["cpu_s_per_saddle"] / f_["cpu_s_per_saddle"]
             out["cpu_speedup_without_link"] = (p_["cpu_s_per_saddle_without_link"]
                                                / f_["cpu_s_per_saddle_without_link"])
-    out["strings"] = [{name: {k: v for k, v in rec.items() if k != "saddle"} for name, rec in
+    out["strings"] = [{name: {k: v for k, v in rec.items() if k not in ("saddle", "unlinked_saddle")} for name, rec in
                        zip(methods, recs)} for recs in zip(*(first[name] for name in methods))]
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return out

@@ -112,6 +112,11 @@ class HSMParams:
     # string before the climb resumes (descent's step off a saddle). False: the climb just resumes.
     handoff_kick: bool = field(default=True, metadata={
         "help": "fast: step a hand-off point with too many negative modes off its extra ones"})
+    # fast: a verified saddle whose descent towards the origin ends in another minimum m' (not_linked) lies beyond
+    # a basin next to x_min's: the string crossed the low ridge between x_min and m' without an energy maximum on
+    # its images. Climb once more from x_min, extended towards m', for the saddle on that ridge (linked to x_min).
+    bridge_unlinked: bool = field(default=True, metadata={
+        "help": "fast: after a not_linked saddle, climb once more from x_min towards the minimum its descent reached"})
     # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
     refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
     refine_stall_trust: float = field(default=1e-3, metadata={
@@ -176,8 +181,9 @@ class HSMParams:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
             raise HydraInputError(f"refine_stall_trust must be a number in [0, 1) (0: never stop), got {v!r}")
         choice("fast_integrator", FAST_INTEGRATORS)
-        if not isinstance(self.handoff_kick, bool):
-            raise HydraInputError(f"handoff_kick must be true or false, got {self.handoff_kick!r}")
+        for name in ("handoff_kick", "bridge_unlinked"):
+            if not isinstance(getattr(self, name), bool):
+                raise HydraInputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.refine_max_trust < self.refine_trust:
             raise HydraInputError(f"refine_max_trust must be >= refine_trust ({self.refine_trust!r}), "
                                   f"got {self.refine_max_trust!r}")

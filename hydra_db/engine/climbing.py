@@ -15,7 +15,10 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
    ~1e-2 on paper24), a P-RFO refinement with mode following and a trust radius takes it to ``refine_tol``.
    The hand-off is guarded: the refined point must stay within handoff_radius * dist_ext of the climbing image,
    have Hessian index 1 and be linked to x_min; otherwise the climb resumes with a 10x tighter threshold;
-3. the descents (link check, next minimum) are compiled RKL flows finished by Newton steps (descent.py).
+3. the descents (link check, next minimum) are compiled RKL flows finished by Newton steps (descent.py);
+4. a verified saddle whose descent towards the origin ends in another minimum m' (``not_linked``) is bridged
+   (``bridge_unlinked``): one more string from x_min, extended towards m', climbs onto the ridge between the
+   two basins, and its saddle, linked to x_min, is the result when it verifies (:func:`_bridge`).
 
 ``fast_integrator="euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
 Every knob named here is an HSMParams field (hydra_db.params), stored with the run.
@@ -243,6 +246,8 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
     if flat:
         return _start_refused(potential, x_min, params, seed_int, Status.UNJAMMED, flat, time.perf_counter() - t0)
     timings = {}
+    first = None  # fast, bridged: the first climb's (saddle, check)
+    earlier = (0, 0, 0)  # fast, bridged: the first string's steps, gradient calls and cuts
     x_end = extension_end(potential, x_min, params, rng)
     X = initial_string(potential, x_min, x_end, params.n_images)
     e_cap = float("inf") if params.energy_cap is None else params.energy_cap
@@ -255,14 +260,23 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
         refine_calls = 0
         check = None
     else:
-        lam_max = max(stiffness(potential, x_min), stiffness(potential, x_end))
-        if not (np.isfinite(lam_max) and lam_max > 0):
-            lam_max = 1.0 / paper_h
-        string = ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap)
+        string, lam_max = _fast_string(potential, x_min, X, params, e_cap)
         code, saddle, refine_iter, refine_calls, check = _fast_climb(potential, string, x_min, params, lam_max,
                                                                      timings, known)
+        if params.bridge_unlinked and check is not None and check.far_minimum is not None:
+            bridge = _bridge(potential, x_min, check.far_minimum, params, e_cap, known)
+            if bridge is not None:
+                b_string, b_code, b_saddle, b_iter, b_calls, b_check, b_timings = bridge
+                for key, value in b_timings.items():
+                    timings[key] = timings.get(key, 0.0) + value
+                refine_iter, refine_calls = refine_iter + b_iter, refine_calls + b_calls
+                if b_check.status in (Status.CONVERGED, Status.KNOWN_SADDLE):  # report the bridge's string
+                    first, earlier = (saddle, check), (string.steps, string.grad_calls, string.n_cuts)
+                    string, code, saddle, check = b_string, b_code, b_saddle, b_check
+                else:  # report the first string; the bridge's work is counted all the same
+                    earlier = (b_string.steps, b_string.grad_calls, b_string.n_cuts)
     timings["climb_s"] = time.perf_counter() - t0
-    steps_climb = string.steps
+    steps_climb = string.steps + earlier[0]
 
     def result(status, message, linked=False, link_distance=float("inf"), ver=None, mode=None, link_calls=0,
                known_index=-1):
@@ -281,13 +295,15 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
             saddle=saddle, energy=energy, grad_max=gmax,
             path=path, path_energies=path_e,
             unstable_mode=np.zeros(potential.ndof) if mode is None else mode,
-            n_cuts=string.n_cuts, steps=string.steps + refine_iter, grad_calls=string.grad_calls + refine_calls + link_calls,
+            n_cuts=string.n_cuts + earlier[2], steps=string.steps + earlier[0] + refine_iter,
+            grad_calls=string.grad_calls + earlier[1] + refine_calls + link_calls,
             wall_s=time.perf_counter() - t0,
             n_negative=-1 if ver is None else ver.n_negative, n_zero=-1 if ver is None else ver.n_zero,
             eigenvalues=np.empty(0) if ver is None else ver.eigenvalues[:6].copy(),
             linked=linked, link_distance=link_distance, refine_steps=refine_iter, climb_steps=steps_climb,
             link_grad_calls=link_calls, timings=dict(timings), known_saddle=known_index,
             ln_prod_eig=None if ver is None else ver.ln_prod_eig, unstable_eig=None if ver is None else ver.unstable_eig,
+            unlinked_saddle=None if first is None else first[0].copy(),
         )
 
     if code in _CODE_STATUS:
@@ -302,8 +318,45 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
         check = check_saddle(potential, saddle, x_min, params)
         timings["link_s"] = time.perf_counter() - t1
         timings["integrate_s"] = t1 - t0
-    return result(check.status, check.message, linked=check.linked, link_distance=check.distance, ver=check.ver,
+    message = check.message
+    if first is not None:
+        message = (f"{message}; bridged: the first saddle (E = {float(potential.energy(first[0])):.7g}) descended "
+                   f"towards the origin into a minimum {first[1].distance:.3g} from x_min, and a string from x_min "
+                   "towards that minimum found this one")
+    return result(check.status, message, linked=check.linked, link_distance=check.distance, ver=check.ver,
                   mode=check.mode, link_calls=check.grad_calls, known_index=check.known)
+
+
+def _fast_string(potential, x_min, X, params, e_cap: float) -> tuple[ClimbingString, float]:
+    """The fast method's climbing string from the initial images ``X``, and lambda_max (the analytic Hessian's
+    largest eigenvalue at its two ends), which sets the RKL stages and step caps."""
+    paper_h = params.dt * params.paper_grad_scale
+    lam_max = max(stiffness(potential, x_min), stiffness(potential, X[-1]))
+    if not (np.isfinite(lam_max) and lam_max > 0):
+        lam_max = 1.0 / paper_h
+    return ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap), lam_max
+
+
+def _bridge(potential, x_min, far_minimum, params, e_cap: float, known):
+    """The climb after a ``not_linked`` saddle (params.bridge_unlinked): the saddle's descent towards the origin
+    reached another minimum m', so the first string crossed the ridge between x_min's basin and m''s without an
+    energy maximum on its images. One more fast climb from x_min, extended dist_ext (or the whole way, if m' is
+    nearer) towards m', climbs onto that ridge: the saddle there borders x_min's basin. Rattler DOF of x_min are
+    left out of the direction, as in :func:`extension_end`. Returns (string, code, saddle, refine_iterations,
+    refine_calls, check, timings), or None when m' differs from x_min only on rattlers. Never bridged again:
+    one extra climb at most."""
+    step = potential.displacement(far_minimum, x_min)
+    step[~(potential.free_mask & ~np.repeat(rattler_mask(potential, x_min), potential.dim))] = 0.0
+    length = float(np.linalg.norm(step))
+    if not length > 0.0:
+        return None
+    X = initial_string(potential, x_min, x_min + step * min(1.0, params.dist_ext / length), params.n_images)
+    string, lam_max = _fast_string(potential, x_min, X, params, e_cap)
+    timings = {}
+    code, saddle, iters, calls, check = _fast_climb(potential, string, x_min, params, lam_max, timings, known)
+    if check is None:
+        return None
+    return string, code, saddle, iters, calls, check, timings
 
 
 def _unjammed_start(potential, x_min) -> str:
@@ -340,6 +393,7 @@ class SaddleCheck:
     distance: float = float("nan")
     grad_calls: int = 0
     known: int = -1  # status known_saddle: index into the known saddles
+    far_minimum: np.ndarray | None = None  # not_linked: the minimum the descent towards the origin reached
 
 
 def _known_saddles(potential, known_saddles) -> list[tuple[np.ndarray, float, np.ndarray]]:
@@ -413,7 +467,8 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     dist = state_gap(potential, back.minimum, x_min)
     if dist > params.tol_min:
         return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin reached a minimum {dist:.3g} from x_min "
-                           f"(tol_min {params.tol_min:g})", ver, mode, False, dist, back.grad_calls)
+                           f"(tol_min {params.tol_min:g})", ver, mode, False, dist, back.grad_calls,
+                           far_minimum=back.minimum)
     return SaddleCheck(Status.CONVERGED, f"index-1 saddle linked to x_min ({ver.message})", ver, mode, True, dist,
                        back.grad_calls)
 

@@ -160,6 +160,9 @@ class ClimbResult(_ResultMixin):
     # harmonic data of the saddle's verification (Verification.ln_prod_eig / unstable_eig); None without one
     ln_prod_eig: float | None = None
     unstable_eig: float | None = None
+    # fast, params.bridge_unlinked: the verified saddle the first string reached, whose descent towards the origin
+    # ended in another minimum, when a second string aimed at that minimum found ``saddle``; else None
+    unlinked_saddle: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

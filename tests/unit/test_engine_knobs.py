@@ -3,6 +3,8 @@ stored with the run (to_dict / from_dict), and honoured by the engine."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,8 @@ from hydra_db.systems import get_system
 
 KNOBS = ("runaway_length", "paper_stationary_rel", "fast_integrator", "move_cap", "h_cap_stiff", "stop_time_stiff",
          "fast_max_steps", "handoff_rel", "handoff_attempts", "handoff_radius", "handoff_max_negative",
-         "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel")
+         "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel",
+         "bridge_unlinked")
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +183,7 @@ def test_a_climb_closing_in_on_a_verified_unlinked_saddle_again_ends_with_that_v
     pot = system.potential
     params = HSMParams.for_system(pot, method="fast")
     x_min = descend(pot, system.start, params).x
-    c = climb(pot, x_min, params, string_seed(1, 9))
+    c = climb(pot, x_min, dataclasses.replace(params, bridge_unlinked=False), string_seed(1, 9))
     assert c.status == Status.NOT_LINKED, c.message
     assert c.climb_steps < params.fast_max_steps // 5
 
@@ -207,3 +210,34 @@ def test_a_sparse_eigensolver_failure_at_a_ridge_kick_does_not_end_the_climb(mon
     c = climb(pot, x_min, params, string_seed(1, 3))
     assert asked, "the climb never tried a ridge kick: the test lost its point"
     assert c.status in Status.ALL and c.climb_steps > 0
+
+
+def test_a_not_linked_saddle_is_bridged_to_the_saddle_on_the_ridge_next_to_x_min():
+    """disks N = 64, phi = 0.95 (system seed 0), string string_seed(1, 2): both methods reach the index-1 saddle at
+    E = 0.40612 whose descent towards the origin ends in another minimum 0.0287 from x_min (README scene table,
+    third session). Its string crossed the ridge between x_min's basin and that minimum's. bridge_unlinked climbs
+    a second string from x_min aimed at that minimum, onto that ridge: a verified index-1 saddle linked to x_min."""
+    from hydra_db.engine import descend_from_saddle, verify
+    from hydra_db.identity import identity_distance
+
+    system = get_system("disks", n=64, phi=0.95, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    plain = climb(pot, x_min, dataclasses.replace(params, bridge_unlinked=False), string_seed(1, 2))
+    assert plain.status == Status.NOT_LINKED and plain.unlinked_saddle is None, plain.message
+    c = climb(pot, x_min, params, string_seed(1, 2))
+    assert c.status == Status.CONVERGED and c.linked, c.message
+    assert "bridged" in c.message
+    # the first saddle is the one the plain climb reported; the bridged one is another, lower, verified saddle
+    assert identity_distance(pot, c.unlinked_saddle, plain.saddle) <= params.tol_sad
+    assert identity_distance(pot, c.saddle, plain.saddle) > params.tol_sad
+    assert verify(pot, c.saddle, 1).ok and verify(pot, c.unlinked_saddle, 1).ok
+    assert c.energy < plain.energy
+    assert c.grad_calls > plain.grad_calls  # the first string's work is counted with the bridge's
+    assert descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode) is not None
+
+
+def test_bridge_unlinked_is_validated():
+    with pytest.raises(HydraInputError, match="bridge_unlinked must be true or false"):
+        HSMParams(bridge_unlinked="yes")
