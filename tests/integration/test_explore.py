@@ -196,7 +196,7 @@ def test_resume_after_daemon_killed(tmp_path, full_run):
     url = f"sqlite:///{tmp_path / 'r.db'}"
     # one task per claim, so commits come one string at a time: a warm engine explores all of paper2d in well
     # under a second, and batched claims could commit the last strings before the poll below sees 20
-    cmd = HYDRA + ["explore", "--db", url, "--system", "paper2d", "--workers", "2", "--quiet", "--lease", "30",
+    cmd = HYDRA + ["explore", "--db", url, "--system", "paper2d", "--workers", "2", "--quiet", "--lease", "300",
                    "--batch-seconds", "0"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     db = open_db(url, create=True)
@@ -217,7 +217,8 @@ def test_resume_after_daemon_killed(tmp_path, full_run):
     done = _cli("explore", "--db", url, "--workers", "2", "--quiet")
     assert done.returncode == 0, done.stderr
     assert "finished" in done.stdout
-    assert time.monotonic() - t0 < 25  # did not wait out the 30 s leases
+    # did not wait out the 300 s leases (the resumed run itself takes 10-30 s here, depending on the load)
+    assert time.monotonic() - t0 < 150
     full_url, full = full_run
     ref = open_db(full_url, write=False)
     for model in (Minimum, Saddle):
