@@ -36,8 +36,8 @@ from ..identity import CriticalPoint, rattler_mask, same_state, state_distance
 from ..identity import identity_distance as state_gap  # rattlers of either state excluded
 from . import loops
 from .adapter import kernel_of, period_of
-from .descent import (UNJAMMED_ENERGY, check_positions, descend_along, resample_path, step_off_negative_mode,
-                      unjammed_energy_scale)
+from .descent import (UNJAMMED_ENERGY, _descend_point, check_positions, descend_along, resample_path,
+                      step_off_negative_mode, unjammed_energy_scale)
 from .linalg import stiffness
 from .refine import Stop, negative_modes, refine_saddle
 from .spectral import SpectralError
@@ -221,6 +221,9 @@ def _stationarity(potential, x, ver, params) -> SaddleCheck | None:
                        f"{params.paper_stationary_rel:g} dist_ext: not a saddle yet (tighten tol_diff)", ver)
 
 
+# the verdicts of a bridge (see _bridge) that replace the first string's not_linked one
+BRIDGED = (Status.CONVERGED, Status.KNOWN_SADDLE)
+
 _CODE_STATUS = {
     loops.CODE_RUNAWAY: (Status.RUNAWAY, "the string produced NaN/inf, passed the energy cap, or grew longer than "
                                          "runaway_length dist_ext"),
@@ -248,6 +251,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
     timings = {}
     first = None  # fast, bridged: the first climb's (saddle, check)
     earlier = (0, 0, 0)  # fast, bridged: the first string's steps, gradient calls and cuts
+    extra_steps = extra_calls = 0  # fast: the work of a bridge not reported (a missed one, the basin tests)
     x_end = extension_end(potential, x_min, params, rng)
     X = initial_string(potential, x_min, x_end, params.n_images)
     e_cap = float("inf") if params.energy_cap is None else params.energy_cap
@@ -265,12 +269,23 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
                                                                      timings, known)
         if params.bridge_unlinked and check is not None and check.far_minimum is not None:
             bridge = _bridge(potential, x_min, check.far_minimum, params, e_cap, known)
+            if bridge is None or bridge[5].status not in BRIDGED:
+                # aimed at m' the bridge missed the ridge (m' far off, or so near that the end sat in it): aim at
+                # where the first string itself left x_min's basin
+                along, basin_calls = _bridge_along(potential, string.X, x_min, params, e_cap, known)
+                missed = along  # the bridge whose string is not reported: its work is counted here
+                if along is not None and along[5].status in BRIDGED:
+                    bridge, missed = along, bridge
+                if missed is not None:
+                    extra_steps += missed[0].steps + missed[3]
+                    extra_calls += missed[0].grad_calls + missed[4]
+                extra_calls += basin_calls
             if bridge is not None:
                 b_string, b_code, b_saddle, b_iter, b_calls, b_check, b_timings = bridge
                 for key, value in b_timings.items():
                     timings[key] = timings.get(key, 0.0) + value
                 refine_iter, refine_calls = refine_iter + b_iter, refine_calls + b_calls
-                if b_check.status in (Status.CONVERGED, Status.KNOWN_SADDLE):  # report the bridge's string
+                if b_check.status in BRIDGED:  # report the bridge's string
                     first, earlier = (saddle, check), (string.steps, string.grad_calls, string.n_cuts)
                     string, code, saddle, check = b_string, b_code, b_saddle, b_check
                 else:  # report the first string; the bridge's work is counted all the same
@@ -295,8 +310,8 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
             saddle=saddle, energy=energy, grad_max=gmax,
             path=path, path_energies=path_e,
             unstable_mode=np.zeros(potential.ndof) if mode is None else mode,
-            n_cuts=string.n_cuts + earlier[2], steps=string.steps + earlier[0] + refine_iter,
-            grad_calls=string.grad_calls + earlier[1] + refine_calls + link_calls,
+            n_cuts=string.n_cuts + earlier[2], steps=string.steps + earlier[0] + extra_steps + refine_iter,
+            grad_calls=string.grad_calls + earlier[1] + extra_calls + refine_calls + link_calls,
             wall_s=time.perf_counter() - t0,
             n_negative=-1 if ver is None else ver.n_negative, n_zero=-1 if ver is None else ver.n_zero,
             eigenvalues=np.empty(0) if ver is None else ver.eigenvalues[:6].copy(),
@@ -325,6 +340,30 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
                    "towards that minimum found this one")
     return result(check.status, message, linked=check.linked, link_distance=check.distance, ver=check.ver,
                   mode=check.mode, link_calls=check.grad_calls, known_index=check.known)
+
+
+def _bridge_along(potential, X, x_min, params, e_cap: float, known):
+    """The second bridge, when the one aimed at m' missed: the first image of the first string ``X`` (x_min
+    first) whose steepest descent does not come back to x_min, found by bisection over the images (at most
+    log2(n_images) descents), is where that string left x_min's basin, just past the ridge; a fast climb from
+    x_min extended to that image climbs onto the ridge. Returns what :func:`_bridge` returns plus the basin tests'
+    gradient calls: (result or None, calls)."""
+    inside, outside, calls = 0, X.shape[0] - 1, 0
+    while outside - inside > 1:
+        mid = (inside + outside) // 2
+        x, converged, _, c, _, _ = _descend_point(potential, X[mid].copy(), params)
+        calls += c
+        if converged and state_gap(potential, x, x_min) <= params.tol_min:
+            inside = mid
+        else:
+            outside = mid
+    string, lam_max = _fast_string(potential, x_min, initial_string(potential, x_min, X[outside], params.n_images),
+                                   params, e_cap)
+    timings = {}
+    code, saddle, iters, c, check = _fast_climb(potential, string, x_min, params, lam_max, timings, known)
+    if check is None:
+        return None, calls
+    return (string, code, saddle, iters, c, check, timings), calls
 
 
 def _fast_string(potential, x_min, X, params, e_cap: float) -> tuple[ClimbingString, float]:

@@ -241,3 +241,27 @@ def test_a_not_linked_saddle_is_bridged_to_the_saddle_on_the_ridge_next_to_x_min
 def test_bridge_unlinked_is_validated():
     with pytest.raises(HydraInputError, match="bridge_unlinked must be true or false"):
         HSMParams(bridge_unlinked="yes")
+
+
+def test_a_bridge_that_misses_the_ridge_aims_at_where_the_first_string_left_the_basin(monkeypatch):
+    """Hertzian walls, N = 19, phi 0.86 (alpha 2.5, system seed 0), string string_seed(1, 2): both methods reach
+    the saddle at E = 0.043381 whose descent towards the origin ends in a minimum m' 0.148 from x_min, nearer
+    than dist_ext. The bridge aimed at m' ends in m' itself and stops there (index 0). The second bridge, to the
+    first image of the first string that descends elsewhere, climbs onto the ridge: a linked saddle just above
+    m' (E = 0.029781 against 0.029772)."""
+    from hydra_db.engine import climbing, verify
+    from hydra_db.identity import identity_distance
+
+    system = get_system("disks", n=19, phi=0.86, alpha=2.5, boundary="walls", seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    plain = climb(pot, x_min, dataclasses.replace(params, bridge_unlinked=False), string_seed(1, 2))
+    assert plain.status == Status.NOT_LINKED, plain.message
+    c = climb(pot, x_min, params, string_seed(1, 2))
+    assert c.status == Status.CONVERGED and c.linked and "bridged" in c.message, c.message
+    assert identity_distance(pot, c.unlinked_saddle, plain.saddle) <= params.tol_sad
+    assert verify(pot, c.saddle, 1).ok and c.energy < plain.energy
+    monkeypatch.setattr(climbing, "_bridge_along", lambda *args: (None, 0))
+    aimed_only = climb(pot, x_min, params, string_seed(1, 2))
+    assert aimed_only.status == Status.NOT_LINKED, aimed_only.message
