@@ -18,7 +18,8 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
 3. the descents (link check, next minimum) are compiled RKL flows finished by Newton steps (descent.py);
 4. a verified saddle whose descent towards the origin ends in another minimum m' (``not_linked``) is bridged
    (``bridge_unlinked``): one more string from x_min, extended towards m', climbs onto the ridge between the
-   two basins, and its saddle, linked to x_min, is the result when it verifies (:func:`_bridge`).
+   two basins, and its saddle, linked to x_min, is the result when it verifies (:func:`_bridge`; if that
+   misses, :func:`_bridge_along` aims at where the first string left x_min's basin).
 
 ``fast_integrator="euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
 Every knob named here is an HSMParams field (hydra_db.params), stored with the run.
