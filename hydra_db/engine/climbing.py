@@ -487,8 +487,11 @@ def match_known_saddle(potential, x, known, tol_sad: float) -> int:
 
 
 def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
-    """Index 1 at the saddle, then the link: the steepest descent from the saddle on the origin side (unstable
-    mode pointing towards x_min) must come back to x_min within tol_min (rattlers excluded)."""
+    """Index 1 at the saddle, then the link: the steepest descent from the saddle on one side of its unstable mode
+    must come back to x_min within tol_min (rattlers excluded). The origin side (the mode pointing towards x_min)
+    is tried first; when it ends elsewhere, the other side too: a steepest-descent path can leave a saddle away
+    from x_min and curve back into its basin (disks N = 64, phi 0.9, string 2: the straight line from x_min picks
+    the side that descends into a minimum 0.24 away). The mode returned points away from the side that linked."""
     ver = verify(potential, saddle, 1)
     if not ver.ok:
         return SaddleCheck(ver.status if ver.status != Status.NOT_CONVERGED else Status.INDEX_NOT_ONE,
@@ -501,16 +504,24 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     if float(mode @ potential.displacement(saddle, x_min)) < 0.0:
         mode = -mode
     back = descend_along(potential, saddle, -mode, params, lam_max=ver.eigenvalues[-1])
+    calls = back.grad_calls
+    dist = state_gap(potential, back.minimum, x_min) if back.status == Status.CONVERGED else float("inf")
+    if dist <= params.tol_min:
+        return SaddleCheck(Status.CONVERGED, f"index-1 saddle linked to x_min ({ver.message})", ver, mode, True, dist,
+                           calls)
+    other = descend_along(potential, saddle, mode, params, lam_max=ver.eigenvalues[-1])
+    calls += other.grad_calls
+    if other.status == Status.CONVERGED:
+        other_dist = state_gap(potential, other.minimum, x_min)
+        if other_dist <= params.tol_min:
+            return SaddleCheck(Status.CONVERGED, f"index-1 saddle linked to x_min on the side away from it "
+                               f"({ver.message})", ver, -mode, True, other_dist, calls)
     if back.status != Status.CONVERGED:
         return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin did not reach a minimum: {back.message}",
-                           ver, mode, grad_calls=back.grad_calls)
-    dist = state_gap(potential, back.minimum, x_min)
-    if dist > params.tol_min:
-        return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin reached a minimum {dist:.3g} from x_min "
-                           f"(tol_min {params.tol_min:g})", ver, mode, False, dist, back.grad_calls,
-                           far_minimum=back.minimum)
-    return SaddleCheck(Status.CONVERGED, f"index-1 saddle linked to x_min ({ver.message})", ver, mode, True, dist,
-                       back.grad_calls)
+                           ver, mode, grad_calls=calls)
+    return SaddleCheck(Status.NOT_LINKED, f"descent towards the origin reached a minimum {dist:.3g} from x_min "
+                       f"(tol_min {params.tol_min:g}), the other side not x_min either", ver, mode, False, dist, calls,
+                       far_minimum=back.minimum)
 
 
 def _kick_off_ridges(potential, string: ClimbingString, tau) -> int:
