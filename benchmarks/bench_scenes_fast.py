@@ -13,7 +13,9 @@ The recorded file holds energies, not coordinates, so "same saddle" is judged he
 the saddle it bridged from, ``unlinked_saddle``) within a relative 1e-5 of paper's. Distinct saddles of the scene
 table differ by more than 1e-4 relative; the same saddle found by both methods agrees to 1e-6 (paper stops at
 |grad V| ~ 1e-5). Speed is not measured here: CPU time per string (the first one's includes loading the compiled
-loops) is reported only beside the recorded fast time of the same string, which another machine may have set. Writes ``scenes_fast_only.json`` (default benchmarks/results/).
+loops) is reported only beside the recorded fast time of the same string, which another machine may have set. ``--recheck-paper`` re-runs paper on the strings
+it ended ``not_linked`` (only its saddle check can differ from the recorded run's: the climb is the same), for
+an engine change to that check. Writes ``scenes_fast_only.json`` (default benchmarks/results/).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import argparse
 import json
 import time
 
-from benchmarks.bench_scenes import SCENES_BY_NAME, SEED, VERIFIED_SADDLE
+from benchmarks.bench_scenes import PAPER_STEPS, SCENES_BY_NAME, SEED, VERIFIED_SADDLE
 from benchmarks.common import log, write_json
 
 SAME_ENERGY_REL = 1e-5
@@ -48,7 +50,19 @@ def _knob(text: str):
     return name, kind(value)
 
 
-def run_scene(name: str, recorded: dict, overrides: dict) -> dict:
+def _paper_again(pot, x_min, seed: int) -> dict:
+    """paper on one string with this tree's saddle check (the paper climb itself is the recorded one)."""
+    from hydra_db.engine import climb, descend_from_saddle
+    from hydra_db.params import HSMParams
+
+    paper = HSMParams.for_system(pot, method="paper", n_step_max=PAPER_STEPS if pot.n_particles > 24 else 100_000)
+    c = climb(pot, x_min, paper, seed)
+    d = descend_from_saddle(pot, c.saddle, x_min, paper, c.unstable_mode) if c.success else None
+    return {"status": c.status, "linked": bool(c.success and d is not None and d.status == "converged"),
+            "energy": c.energy, "rechecked": True}
+
+
+def run_scene(name: str, recorded: dict, overrides: dict, recheck_paper: bool = False) -> dict:
     from hydra_db.engine import climb, descend, descend_from_saddle
     from hydra_db.engine.hydra import string_seed
     from hydra_db.params import HSMParams
@@ -67,11 +81,13 @@ def run_scene(name: str, recorded: dict, overrides: dict) -> dict:
         energy = c.energy if c.status in VERIFIED_SADDLE else None
         unlinked = None if c.unlinked_saddle is None else float(pot.energy(c.unlinked_saddle))
         paper = rec.get("paper")
+        if recheck_paper and paper and paper["status"] == "not_linked":
+            paper = _paper_again(pot, x_min, string_seed(SEED, i))
         out = {"status": c.status, "linked": bool(c.success and d is not None and d.status == "converged"),
                "energy": energy, "unlinked_energy": unlinked, "cpu_s": time.process_time() - c0,
                "recorded_fast": {k: rec["fast"].get(k) for k in ("status", "linked", "energy", "cpu_s")}}
         if paper:
-            out["paper"] = {k: paper.get(k) for k in ("status", "linked", "energy")}
+            out["paper"] = {k: paper.get(k) for k in ("status", "linked", "energy", "rechecked")}
             out["same_saddle"] = (_same_energy(energy, paper["energy"]) or _same_energy(unlinked, paper["energy"])
                                   if paper["status"] in VERIFIED_SADDLE else None)
         strings.append(out)
@@ -82,6 +98,7 @@ def run_scene(name: str, recorded: dict, overrides: dict) -> dict:
     return {"scene": name, "n_strings": len(strings), "fast_linked": sum(s["linked"] for s in strings),
             "recorded_fast_linked": sum(bool(s["recorded_fast"]["linked"]) for s in strings),
             "paper_linked": len(paper_linked) if "paper" in recorded["strings"][0] else None,
+            "paper_rechecked": sum(bool(s.get("paper", {}).get("rechecked")) for s in strings),
             "same_saddle_where_paper_linked": [sum(s["linked"] and s["same_saddle"] for s in paper_linked),
                                                len(paper_linked)],
             "same_saddle_where_paper_on_saddle": [sum(bool(s["same_saddle"]) for s in paper_on_saddle),
@@ -94,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--against", required=True, help="a scenes.json written by bench_scenes")
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: every scene recorded)")
     ap.add_argument("--set", action="append", default=[], metavar="KNOB=VALUE", help="an HSMParams knob for fast")
+    ap.add_argument("--recheck-paper", action="store_true",
+                    help="re-run paper where it ended not_linked, to judge its saddle with this tree's link check")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     from hydra_db.blas import one_blas_thread
@@ -108,7 +127,7 @@ def main(argv=None) -> int:
     overrides = dict(_knob(text) for text in args.set)
     results = []
     for name in names:
-        results.append(run_scene(name, recorded[name], overrides))
+        results.append(run_scene(name, recorded[name], overrides, args.recheck_paper))
         jammed = [r for r in results if r["jammed"]]
         totals = {"fast_linked": [sum(r["fast_linked"] for r in jammed), sum(r["n_strings"] for r in jammed)],
                   "recorded_fast_linked": [sum(r["recorded_fast_linked"] for r in jammed),

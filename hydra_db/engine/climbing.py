@@ -295,6 +295,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
     steps_climb = string.steps + earlier[0]
 
     def result(status, message, linked=False, link_distance=float("inf"), ver=None, mode=None, link_calls=0,
+               link_counted=False,
                known_index=-1):
         # a runaway hands back the last finite string; energies that overflowed there are +inf, never NaN
         path = string.X.copy()
@@ -312,7 +313,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
             path=path, path_energies=path_e,
             unstable_mode=np.zeros(potential.ndof) if mode is None else mode,
             n_cuts=string.n_cuts + earlier[2], steps=string.steps + earlier[0] + extra_steps + refine_iter,
-            grad_calls=string.grad_calls + earlier[1] + extra_calls + refine_calls + link_calls,
+            grad_calls=string.grad_calls + earlier[1] + extra_calls + refine_calls + (0 if link_counted else link_calls),
             wall_s=time.perf_counter() - t0,
             n_negative=-1 if ver is None else ver.n_negative, n_zero=-1 if ver is None else ver.n_zero,
             eigenvalues=np.empty(0) if ver is None else ver.eigenvalues[:6].copy(),
@@ -339,8 +340,10 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
         message = (f"{message}; bridged: the first saddle (E = {float(potential.energy(first[0])):.7g}) descended "
                    f"towards the origin into a minimum {first[1].distance:.3g} from x_min, and a string from x_min "
                    "towards that minimum found this one")
+    # fast: _fast_climb has counted a failed check's descents in refine_calls already
+    counted = params.method == "fast" and check.status != Status.CONVERGED
     return result(check.status, message, linked=check.linked, link_distance=check.distance, ver=check.ver,
-                  mode=check.mode, link_calls=check.grad_calls, known_index=check.known)
+                  mode=check.mode, link_calls=check.grad_calls, known_index=check.known, link_counted=counted)
 
 
 def _bridge_along(potential, X, x_min, params, e_cap: float, known):
