@@ -182,7 +182,12 @@ def _sqlite_events(engine: Engine, immediate: bool) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
+_NEVER_PREPARED = 2**62  # psycopg's prepare_threshold: executions before it prepares a statement by itself
+
+
 def _postgres_events(engine: Engine) -> None:
+    from . import pg_arrays  # (psycopg's module: PostgreSQL only)
+
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record):
         # Commits return before their WAL record is flushed (the flush follows within wal_writer_delay).
@@ -192,8 +197,18 @@ def _postgres_events(engine: Engine) -> None:
         # fsync per claim and per completion (about 10 ms each on this machine's disk).
         cur = dbapi_conn.cursor()
         cur.execute("SET synchronous_commit TO OFF")
+        # The hot path's prebuilt statements (statements.send) are prepared at their first execution and
+        # planned once, generically: a worker's connection then parses and plans each of them once instead
+        # of on every one of its first ~10 executions (psycopg prepares after 5, PostgreSQL plans the first 5
+        # executions of a prepared statement for their parameters), 30-40 % of the server's time on a
+        # paper24 run. Their plans do not depend on the values (index lookups by id, run or energy range).
+        # Nothing else is prepared (a threshold never reached; None would refuse prepare=True too), so no
+        # other query gets a generic plan.
+        cur.execute("SET plan_cache_mode TO force_generic_plan")
         cur.close()
         dbapi_conn.commit()
+        dbapi_conn.prepare_threshold = _NEVER_PREPARED
+        pg_arrays.register(dbapi_conn.adapters)  # the raw statements' array parameters (statements._send_raw)
 
 
 def is_retryable(exc: BaseException) -> bool:

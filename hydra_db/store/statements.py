@@ -5,7 +5,10 @@ about 30 us, so building them once keeps the database share of a worker's time s
 (benchmarks/bench_store.py). On PostgreSQL each round trip also waits for the server process to be scheduled,
 which on a busy host costs far more than the statement: a batch's statements that need no answer from each
 other are sent together in a psycopg pipeline (:func:`one_round_trip`, :func:`send`), so a batch's commit
-and the next claim take a handful of round trips whatever the batch's size (bench_store counts them). The statements are immutable values,
+and the next claim take a handful of round trips whatever the batch's size (bench_store counts them). On
+PostgreSQL each raw statement is also prepared once per connection with one generic plan (db.py; its fixed
+values are written into the SQL, so that plan knows them) and its array parameters are encoded by
+pg_arrays instead of psycopg's per-list type search. The statements are immutable values,
 memoized per dialect name; they hold no connection or configuration.
 """
 
@@ -16,6 +19,7 @@ import functools
 import json
 import re
 from types import SimpleNamespace
+from typing import NamedTuple
 
 from sqlalchemy import Float, Integer, any_, bindparam, case, exists, func, insert, literal_column, null, or_, select, text, true, tuple_, update
 from sqlalchemy.dialects import postgresql as pg_dialect
@@ -60,7 +64,7 @@ def build(dialect: str) -> SimpleNamespace:
         todo = todo.with_for_update(skip_locked=True)
     ns = SimpleNamespace()
     ns.now = now
-    ns.raw = {}  # name -> (DB-API SQL, parameter order or None), sent by ``send`` through the raw cursor
+    ns.raw = {}  # name -> its DB-API SQL (a Raw), sent by ``send`` through the raw cursor
     ns.portable = {}  # name -> the same statement for SQLAlchemy (any driver; a form the raw SQL lacks)
     # the columns of a queue.ClaimedTask, in its fields' order
     claimed_columns = (T.c.id, T.c.run_id, T.c.kind, T.c.lease_token, T.c.minimum_id, T.c.saddle_id,
@@ -254,10 +258,10 @@ def build(dialect: str) -> SimpleNamespace:
                                       ("insert_minima_with_ids", M, None), ("insert_saddles_with_ids", S, None)):
             ns.arrays[name] = ArrayInsert(table, conflict)
         # (one descent per saddle: a saddle's descent task key is unique, so no saddle appears twice)
-        ns.arrays["saddle_descended"] = ArrayStatement(_binary_params(_compiled(dialect, text(
+        ns.arrays["saddle_descended"] = ArrayStatement(_compiled(dialect, text(
             "UPDATE saddles SET descent_state = v.state, descent_minimum_id = v.minimum_id FROM unnest("
             "CAST(:b_id AS INTEGER[]), CAST(:b_state AS VARCHAR(16)[]), CAST(:b_minimum_id AS INTEGER[])) "
-            "AS v(id, state, minimum_id) WHERE saddles.id = v.id"))))
+            "AS v(id, state, minimum_id) WHERE saddles.id = v.id")))
     ns.many = {"insert_edge": ns.insert_edge, "insert_path": ns.insert_path, "insert_task": ns.insert_task,
                "insert_attempt": ns.insert_attempt, "saddle_descended": ns.saddle_descended,
                "insert_minima_with_ids": ns.insert_states_with_ids[M.name],
@@ -265,21 +269,14 @@ def build(dialect: str) -> SimpleNamespace:
     return ns
 
 
-def _binary_params(raw: tuple) -> tuple:
-    """A raw psycopg statement whose parameters are sent in binary (``%(name)b``): a bytea array in text form
-    would be hex that the server parses back."""
-    text_sql, order, fixed = raw
-    return re.sub(r"%\((\w+)\)s", r"%(\1)b", text_sql), order, fixed
-
-
 class ArrayStatement:
     """A PostgreSQL statement over one array per parameter (raw DB-API SQL, :func:`_compiled`): the rows'
     values of each key become that key's array."""
 
-    def __init__(self, raw: tuple) -> None:
+    def __init__(self, raw: Raw) -> None:
         self.raw = raw
 
-    def sql(self, columns: tuple[str, ...]) -> tuple:
+    def sql(self, columns: tuple[str, ...]) -> Raw:
         return self.raw
 
     @staticmethod
@@ -298,9 +295,9 @@ class ArrayInsert(ArrayStatement):
         self.table, self.conflict = table, conflict
         self.defaults = {c.name: c.default.arg for c in table.c
                          if c.default is not None and getattr(c.default, "is_scalar", False)}
-        self._sql: dict[tuple[str, ...], tuple] = {}
+        self._sql: dict[tuple[str, ...], Raw] = {}
 
-    def sql(self, columns: tuple[str, ...]) -> tuple:
+    def sql(self, columns: tuple[str, ...]) -> Raw:
         columns = self._with_defaults(columns)
         if columns not in self._sql:
             t, pg = self.table, pg_psycopg_dialect()
@@ -308,7 +305,7 @@ class ArrayInsert(ArrayStatement):
             sql = f"INSERT INTO {t.name} ({', '.join(columns)}) SELECT * FROM unnest({arrays})"
             if self.conflict:
                 sql += f" ON CONFLICT ({', '.join(self.conflict)}) DO NOTHING"
-            self._sql[columns] = _binary_params(_compiled("postgresql", text(sql)))
+            self._sql[columns] = _compiled("postgresql", text(sql))
         return self._sql[columns]
 
     def params(self, columns: tuple[str, ...], rows: list[dict]) -> dict:
@@ -380,14 +377,18 @@ def send(conn, name: str, params: dict) -> Pending:
     return _send_raw(conn, raw, params)
 
 
-def _send_raw(conn, raw: tuple, params: dict) -> Pending:
-    """Execute ``raw`` (:func:`_compiled`) with ``params`` on ``conn``'s DB-API connection (:func:`send`)."""
-    text_sql, order, fixed = raw
+def _send_raw(conn, raw: Raw, params: dict) -> Pending:
+    """Execute ``raw`` (:func:`_compiled`) with ``params`` on ``conn``'s DB-API connection (:func:`send`).
+    psycopg: the array parameters go encoded (pg_arrays), and the statement is prepared on the server at
+    its first execution on the connection and planned once (db.py sets plan_cache_mode for that)."""
+    text_sql, order, fixed, arrays = raw
     params = {**fixed, **params} if fixed else params
     dbapi = conn.connection.dbapi_connection
     if conn.dialect.driver == "psycopg":
+        if arrays:
+            params = {k: arrays[k](v) if k in arrays else v for k, v in params.items()}
         cursor = dbapi.cursor(binary=True)
-        cursor.execute(text_sql, params)
+        cursor.execute(text_sql, params, prepare=True)
         return Pending(cursor)
     cursor = dbapi.cursor()
     try:
@@ -404,12 +405,42 @@ def read_together(conn, queries: list[tuple[str, dict]]) -> list[list]:
     return [p.rows() for p in pending]
 
 
-def _compiled(dialect: str, stmt) -> tuple[str, tuple | None, dict]:
-    """``stmt`` as the DB-API SQL of the dialect's raw driver, with its parameter order (None: named) and the
-    values of the parameters it fixes itself (a literal such as ``state == 'todo'`` becomes one)."""
+class Raw(NamedTuple):
+    """A statement as the DB-API SQL of a dialect's raw driver (:func:`_compiled`)."""
+
+    sql: str
+    order: tuple | None  # the parameters' order (None: named)
+    fixed: dict  # the values of the parameters it fixes itself (a literal such as ``state == 'todo'``)
+    arrays: dict  # PostgreSQL: parameter -> its pg_arrays encoder, for those cast to an array (sent in binary)
+
+
+def _compiled(dialect: str, stmt) -> Raw:
+    """``stmt`` as a :class:`Raw` of the dialect's raw driver."""
     compiled = stmt.compile(dialect={"sqlite": sqlite_dialect.dialect, "postgresql": pg_psycopg_dialect}[dialect]())
     fixed = {k: v for k, v in compiled.params.items() if v is not None}
-    return compiled.string, tuple(compiled.positiontup) if compiled.positional else None, fixed
+    order = tuple(compiled.positiontup) if compiled.positional else None
+    if dialect != "postgresql":
+        return Raw(compiled.string, order, fixed, {})
+    from . import pg_arrays  # (psycopg's module: PostgreSQL only)
+
+    arrays = pg_arrays.array_params(compiled.string)
+
+    def placeholder(m):
+        name = m.group(1)
+        if name in fixed:  # written into the SQL: the statement's one generic plan (db.py) then knows the
+            return _sql_literal(fixed[name])  # value, as a custom plan would ('running' tasks are few)
+        # an encoded array is sent in binary (%b): a bytea array in text form would be hex the server parses
+        return f"%({name})b" if name in arrays else m.group(0)
+    return Raw(re.sub(r"%\((\w+)\)s", placeholder, compiled.string), order, {}, arrays)
+
+
+def _sql_literal(value) -> str:
+    """A fixed parameter's value as a PostgreSQL literal in psycopg SQL (``%`` doubled)."""
+    if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+        raise ValueError(f"statements: no SQL literal for the fixed parameter value {value!r}")
+    if isinstance(value, str):
+        return "'" + value.replace("'", "''").replace("%", "%%") + "'"
+    return repr(value)
 
 
 # The key range of a probe whose key cannot narrow its candidates (dedup.key_ranges is None): every key
