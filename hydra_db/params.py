@@ -24,7 +24,7 @@ TABLE1_DT = 1e-3  # Table 1's time step, in the time unit of the same system (ep
 LENGTH_PARAMS = ("dist_ext", "tol", "tol_min", "tol_sad", "tol_diff")
 EXTENSIONS = ("random", "particle")
 INTERPOLATIONS = ("linear", "spline")
-FAST_INTEGRATORS = ("rkl", "euler")
+FAST_INTEGRATORS = ("rkl", "rkl2", "euler")
 
 
 @dataclass(frozen=True)

@@ -124,16 +124,17 @@ class ClimbingString:
                     float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters)
 
     def run_rkl(self, n_step_max: int, lam_max: float, move_cap: float, h_cap: float, handoff_gtol: float = 0.0,
-                stop_time: float | None = None) -> int:
+                stop_time: float | None = None, order: int = 1) -> int:
         """Like :meth:`run` with the RKL1 integrator (see loops.climb_rkl_loop); ``stop_time``: the flow time
-        per which tol_diff is judged (default: the paper's step dt * paper_grad_scale)."""
+        per which tol_diff is judged (default: the paper's step dt * paper_grad_scale); ``order``: 1 (RKL1) or 2
+        (RKL2)."""
         loop = loops.compiled("climb_rkl", self.args)
         if stop_time is None:
             stop_time = self.params.dt * self.params.paper_grad_scale
         return loop(self.fn, self.args, self.X, self.E, self.G, self.period, float(lam_max), float(move_cap),
                     float(h_cap), float(self.params.nu), float(self.params.tol_diff), int(n_step_max), self.interp,
                     float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters,
-                    float(stop_time))
+                    float(stop_time), int(order))
 
     def irun(self, n_step_max: int | None = None):
         """Generator: one step per iteration (ASE ``irun`` style); yields (step, code or None)."""
@@ -573,15 +574,23 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         timings[key] = 0.0
     for attempt in range(params.handoff_attempts + 1):
         final = attempt == params.handoff_attempts
+        if final and failure is not None and failure[1].status == Status.NOT_LINKED:
+            # the last attempt (no hand-off: the string runs until it stops) would only creep on from a verified
+            # saddle that does not link: its verdict stands, and the bridge takes it up (alpha = 1.5, disks N = 64,
+            # string 6: 3170 steps of 5000 spent so, then not_converged)
+            break
         t0 = time.perf_counter()
-        if params.fast_integrator == "rkl":
-            code = string.run_rkl(budget, lam_max, params.move_cap * params.dist_ext / (params.n_images - 1),
-                                  h_cap, handoff_gtol=0.0 if final else gtol, stop_time=stop_time)
+        if params.fast_integrator in ("rkl", "rkl2"):
+            move = params.move_cap * params.dist_ext / (params.n_images - 1)
+            code = string.run_rkl(budget, lam_max, move, h_cap, handoff_gtol=0.0 if final else gtol,
+                                  stop_time=stop_time, order=2 if params.fast_integrator == "rkl2" else 1)
         else:
             code = string.run(budget, handoff_gtol=0.0 if final else gtol)
         t1 = time.perf_counter()
         timings["integrate_s"] += t1 - t0
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
+            if failure is not None and failure[1].status == Status.NOT_LINKED:
+                break  # an earlier hand-off verified a saddle that does not link: its verdict is the climb's
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
         tau = potential.displacement(string.X[-1], string.X[-2])

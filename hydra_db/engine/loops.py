@@ -26,6 +26,8 @@ from .strings import (
     max_move,
     interp_workspace,
     reinterpolate_into,
+    rkl2_b,
+    rkl2_plan,
     rkl_plan,
     row_abs_max,
     string_force,
@@ -149,7 +151,7 @@ def climb_loop(fn, args, X, E, G, period, h, nu, tol_diff, n_step_max, interp, h
 
 
 def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_diff, n_step_max, interp,
-                   handoff_gtol, energy_cap, min_length, max_length, counters, stop_time):
+                   handoff_gtol, energy_cap, min_length, max_length, counters, stop_time, order):
     """The fast method's climb: the same climbing-string flow as :func:`climb_loop`, integrated by the first-order
     Runge-Kutta-Legendre scheme RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102 (2012); J. Comput. Phys. 257, 594
     (2014)) instead of explicit Euler.
@@ -165,6 +167,12 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     every step as in climb_loop, except that "no image moves more than tol_diff" is judged per ``stop_time``
     of flow (a move of m in a step h counts as m * stop_time / h): the paper's rule at the paper's step, scaled
     to this step, so the string stops where paper's would instead of needing a move ~h/dt times smaller.
+
+    ``order`` 2 integrates with RKL2 instead (second order; same paper, J. Comput. Phys. 257, 594, Eq. 16-17:
+    s >= 2 stages with (s^2 + s - 2) / 2 >= 1.25 h lambda_max, ~1.4x RKL1's stages at the same step). Its error
+    per unit of flow time falls as h^2 instead of h, so the climb follows paper's path more closely at the same
+    move cap: which saddle a string reaches hangs on when the cuts fire, and those on small energy differences
+    between interior images (docs/engine.md).
     """
     m = X.shape[0]
     ndof = X.shape[1]
@@ -177,6 +185,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     Yp = np.empty_like(X)
     Ypp = np.empty_like(X)
     F = np.empty_like(X)
+    F0 = np.empty_like(X)
     Es = np.empty_like(E)
     Gs = np.empty_like(G)
     e_limit = E[0] + energy_cap
@@ -190,19 +199,43 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
             a = row_abs_max(F, i)
             if a > fmax:
                 fmax = a
-        h, s, w1 = rkl_plan(fmax, h_local, move_cap, lam)
+        if order == 2:
+            h, s, w1 = rkl2_plan(fmax, h_local, move_cap, lam)
+        else:
+            h, s, w1 = rkl_plan(fmax, h_local, move_cap, lam)
         X0[:, :] = X
         E0[:] = E
         G0[:, :] = G
-        # stage 1 from the force at X; stages j >= 2 by the Legendre three-term recurrence
         Ypp[:, :] = X
-        for i in range(1, m):
-            for q in range(ndof):
-                Yp[i, q] = X[i, q] + w1 * h * F[i, q]
+        if order == 2:
+            # RKL2: Y_j = mu Y_{j-1} + nu Y_{j-2} + (1 - mu - nu) Y_0 + mu w1 h F(Y_{j-1}) - (1 - b_{j-1}) mu w1 h F(Y_0)
+            F0[:, :] = F
+            c1 = rkl2_b(1) * w1 * h
+            for i in range(1, m):
+                for q in range(ndof):
+                    Yp[i, q] = X[i, q] + c1 * F[i, q]
+        else:
+            # stage 1 from the force at X; stages j >= 2 by the Legendre three-term recurrence
+            for i in range(1, m):
+                for q in range(ndof):
+                    Yp[i, q] = X[i, q] + w1 * h * F[i, q]
         Yp[0, :] = X[0]
         for j in range(2, s + 1):
             _evaluate_moving(fn, args, Yp, Es, Gs, counters)
             string_force(Yp, Gs, m, nu, period, tau, F)
+            if order == 2:
+                bj, bj1, bj2 = rkl2_b(j), rkl2_b(j - 1), rkl2_b(j - 2)
+                mu = (2.0 * j - 1.0) / j * bj / bj1
+                nuj = -(j - 1.0) / j * bj / bj2
+                rest = 1.0 - mu - nuj
+                cf = mu * w1 * h
+                c0 = -(1.0 - bj1) * cf
+                for i in range(1, m):
+                    for q in range(ndof):
+                        y = mu * Yp[i, q] + nuj * Ypp[i, q] + rest * X0[i, q] + cf * F[i, q] + c0 * F0[i, q]
+                        Ypp[i, q] = Yp[i, q]
+                        Yp[i, q] = y
+                continue
             mu = (2.0 * j - 1.0) / j
             nuj = (1.0 - j) / j
             for i in range(1, m):
@@ -396,7 +429,7 @@ def _signature(name, kt, at):
     if name == "climb":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV)
     if name == "climb_rkl":
-        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV, _F8)
+        return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, _IV, _F8, _I8)
     if name == "descent_string":
         return _I8(kt, at, _M, _V, _M, _V, _F8, _F8, _F8, _I8, _I8, _IV)
     if name == "flow":

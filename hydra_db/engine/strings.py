@@ -278,3 +278,25 @@ def rkl_plan(fmax, h_cap, move_cap, lam):
     while s * s + s < 1.25 * h * lam:
         s += 1
     return h, s, 2.0 / (s * s + s)
+
+
+@numba.njit(cache=True)
+def rkl2_plan(fmax, h_cap, move_cap, lam):
+    """Time step and stages of one RKL2 step (second order; Meyer, Balsara & Aslam, J. Comput. Phys. 257, 594
+    (2014)): h as in :func:`rkl_plan`; the fewest stages s >= 2 with (s^2 + s - 2) / 2 >= 1.25 h lam (RKL2 is
+    stable for h lam <= (s^2 + s - 2) / 2). Returns (h, s, w1 = 4 / (s^2 + s - 2))."""
+    h = h_cap
+    if fmax > 0.0 and move_cap / fmax < h:
+        h = move_cap / fmax
+    s = 2
+    while s * s + s - 2 < 2.5 * h * lam:
+        s += 1
+    return h, s, 4.0 / (s * s + s - 2)
+
+
+@numba.njit(cache=True, inline="always")
+def rkl2_b(j):
+    """The RKL2 coefficient b_j (b_0 = b_1 = b_2 = 1/3)."""
+    if j <= 2:
+        return 1.0 / 3.0
+    return (j * j + j - 2.0) / (2.0 * j * (j + 1.0))

@@ -39,7 +39,7 @@ def test_every_knob_is_recorded_and_read_back():
 
 
 @pytest.mark.parametrize("change, match", [
-    ({"fast_integrator": "leapfrog"}, "fast_integrator must be one of rkl, euler"),
+    ({"fast_integrator": "leapfrog"}, "fast_integrator must be one of rkl, rkl2, euler"),
     ({"handoff_attempts": -1}, "handoff_attempts must be an integer >= 0"),
     ({"fast_max_steps": 0}, "fast_max_steps must be an integer >= 1"),
     ({"h_cap_stiff": 0.0}, "h_cap_stiff must be a finite number > 0"),
@@ -265,3 +265,36 @@ def test_a_bridge_that_misses_the_ridge_aims_at_where_the_first_string_left_the_
     monkeypatch.setattr(climbing, "_bridge_along", lambda *args: (None, 0))
     aimed_only = climb(pot, x_min, params, string_seed(1, 2))
     assert aimed_only.status == Status.NOT_LINKED, aimed_only.message
+
+
+@pytest.mark.parametrize("then", ["last_attempt", "budget"])
+def test_a_verified_unlinked_saddle_is_the_verdict_when_the_string_would_only_creep_on(monkeypatch,
+                                                                                        paper24_minimum, then):
+    """Once a hand-off has verified a saddle that does not link, the climb's verdict is that saddle (so the bridge
+    can take it up), not the not_converged of a string creeping on: the last attempt (no hand-off, the string runs
+    until it stops) is skipped, and a later attempt that runs out of budget hands the verdict back. alpha = 1.5,
+    disks N = 64, string 6 under RKL2 spent 3170 more steps that way and ended not_converged, unbridged. Here the
+    link check is made to fail on paper24, and (``budget``) the second stretch of climbing to run out of steps."""
+    from hydra_db.engine import climbing, loops
+
+    pot, x_min = paper24_minimum
+    params = HSMParams.for_system(pot, method="fast", bridge_unlinked=False,
+                                  handoff_attempts=1 if then == "last_attempt" else 2)
+    real_check, real_run = climbing.check_saddle, climbing.ClimbingString.run_rkl
+    runs = []
+
+    def unlinked(potential, saddle, x0, p):
+        check = real_check(potential, saddle, x0, p)
+        assert check.status == Status.CONVERGED  # the saddle is a real one: only its link is denied
+        return dataclasses.replace(check, status=Status.NOT_LINKED, linked=False, message="made not to link")
+
+    def run(self, *args, **kwargs):
+        runs.append(1)
+        code = real_run(self, *args, **kwargs)
+        return loops.CODE_MAX_STEPS if then == "budget" and len(runs) == 2 else code
+
+    monkeypatch.setattr(climbing, "check_saddle", unlinked)
+    monkeypatch.setattr(climbing.ClimbingString, "run_rkl", run)
+    c = climb(pot, x_min, params, string_seed(1, 0))
+    assert c.status == Status.NOT_LINKED and c.message.startswith("made not to link"), c.message
+    assert len(runs) == (1 if then == "last_attempt" else 2)

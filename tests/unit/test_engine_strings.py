@@ -154,3 +154,32 @@ def test_compiled_paper_step_matches_the_numpy_reference_on_periodic_paper24():
     assert set(events) == {"step", "cut"}  # this string is cut (twice) within 700 steps
     assert np.allclose(pot.displacement(compiled.X, reference.X), 0.0, atol=1e-12)
     assert compiled.grad_calls == reference.grad_calls and compiled.n_cuts == reference.n_cuts
+
+
+def _climbing_image_on_the_x_axis(order: int, h: float, t_end: float) -> float:
+    """x of the climbing image after flowing t_end with RKL of ``order`` at the constant step h, on Paper2D with
+    the string on the axis y = 0 (G_y = 2y - pi sin(pi y) vanishes there exactly, so the string stays on it)."""
+    pot = Paper2D()
+    params = HSMParams(method="fast", tol_diff=1e-300)
+    X = initial_string(pot, np.array([-0.45, 0.0]), np.array([-0.35, 0.0]), 5)
+    string = ClimbingString(pot, X, params, h, np.inf)
+    n = int(round(t_end / h))
+    code = string.run_rkl(n, lam_max=2.0 + np.pi ** 2, move_cap=1e9, h_cap=h, stop_time=1.0, order=order)
+    assert code == 1 and string.steps == n  # loops.CODE_MAX_STEPS: no cut, no stop, no rejected step
+    assert np.all(string.X[:, 1] == 0.0)
+    return float(string.X[-1, 0])
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_the_fast_climb_integrators_converge_at_their_order(order):
+    # On the axis the climbing image alone obeys dx/dt = (nu - 1) dE/dx with E(x) = x^2 + sin(pi x) + 1 (Eq. 1
+    # with the tangent along the axis; the other images are re-spaced between it and the fixed image): solved
+    # here to 1e-12 by scipy. Halving the step divides RKL1's error by ~2 and RKL2's by ~4.
+    from scipy.integrate import solve_ivp
+
+    nu, t_end = HSMParams().nu, 0.05
+    exact = solve_ivp(lambda t, x: (nu - 1.0) * (2.0 * x + np.pi * np.cos(np.pi * x)), (0.0, t_end), [-0.35],
+                      rtol=1e-12, atol=1e-14).y[0, -1]
+    errors = [abs(_climbing_image_on_the_x_axis(order, t_end / n, t_end) - exact) for n in (20, 40, 80)]
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    assert all(2.0 ** order * 0.8 < r < 2.0 ** order * 1.25 for r in ratios), (errors, ratios)
