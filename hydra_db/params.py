@@ -81,8 +81,11 @@ class HSMParams:
     # estimate max|grad V| / softest |lambda|); Table 1's stopping rule leaves ~1e-4 on paper24.
     paper_stationary_rel: float = field(default=5e-3, metadata={
         "help": "paper: the stationarity check's distance bound, in dist_ext"})
-    # fast: RKL1 integrator ("rkl") or explicit Euler at 1/lambda_max ("euler", kept for comparison).
-    fast_integrator: str = field(default="rkl", metadata={"help": "fast: climbing integrator, rkl or euler"})
+    # fast: RKL2 integrator ("rkl2", second order), RKL1 ("rkl", first order: the default until the fifth
+    # session) or explicit Euler at 1/lambda_max ("euler", kept for comparison). Which saddle a string reaches
+    # hangs on when its cuts fire; RKL2 follows paper's path closely enough that fast reached paper's saddle on
+    # 80 of 87 strings of the scene table against 74 with RKL1, at 1.2-1.3x RKL1's CPU (docs/engine.md).
+    fast_integrator: str = field(default="rkl2", metadata={"help": "fast: climbing integrator, rkl2, rkl or euler"})
     # fast: no image moves more than move_cap * dist_ext / (n_images - 1) in one RKL step.
     move_cap: float = field(default=0.5, metadata={"help": "fast: largest image move per step, in image spacings"})
     # fast: largest RKL time step, in units of 1 / lambda_max (at most ~sqrt(1.25 * h_cap_stiff) stages a step).

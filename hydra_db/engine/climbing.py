@@ -6,7 +6,8 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
 
 ``fast`` follows the same climbing flow from the same initial string, with three changes (docs/engine.md):
 
-1. the flow is integrated by RKL1, a stiffness-stabilised explicit Runge-Kutta scheme (loops.climb_rkl_loop):
+1. the flow is integrated by RKL2, a second-order stiffness-stabilised explicit Runge-Kutta scheme
+   (loops.climb_rkl_loop; ``fast_integrator="rkl"``: its first-order sibling RKL1, the default before):
    the time step is set by accuracy (no image moves more than move_cap * dist_ext / (n_images - 1) per step)
    and the number of stages by stability at lambda_max (analytic Hessian at the two ends of the initial
    string), instead of the paper's step ~15x below the explicit stability limit; re-interpolation, the
@@ -22,6 +23,8 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
    misses, :func:`_bridge_along` aims at where the first string left x_min's basin).
 
 ``fast_integrator="euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
+A verified saddle that does not link ends the climb once the string would only creep on from it (the last,
+hand-off-free attempt is skipped, and an attempt that runs out of budget hands its verdict back), so 4. can act.
 Every knob named here is an HSMParams field (hydra_db.params), stored with the run.
 """
 
@@ -125,7 +128,7 @@ class ClimbingString:
 
     def run_rkl(self, n_step_max: int, lam_max: float, move_cap: float, h_cap: float, handoff_gtol: float = 0.0,
                 stop_time: float | None = None, order: int = 1) -> int:
-        """Like :meth:`run` with the RKL1 integrator (see loops.climb_rkl_loop); ``stop_time``: the flow time
+        """Like :meth:`run` with an RKL integrator (see loops.climb_rkl_loop); ``stop_time``: the flow time
         per which tol_diff is judged (default: the paper's step dt * paper_grad_scale); ``order``: 1 (RKL1) or 2
         (RKL2)."""
         loop = loops.compiled("climb_rkl", self.args)
@@ -271,6 +274,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
                                                                      timings, known)
         if params.bridge_unlinked and check is not None and check.far_minimum is not None:
             bridge = _bridge(potential, x_min, check.far_minimum, params, e_cap, known)
+            aimed = "towards that minimum"
             if bridge is None or bridge[5].status not in BRIDGED:
                 # aimed at m' the bridge missed the ridge (m' far off, or so near that the end sat in it): aim at
                 # where the first string itself left x_min's basin
@@ -278,6 +282,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
                 missed = along  # the bridge whose string is not reported: its work is counted here
                 if along is not None and along[5].status in BRIDGED:
                     bridge, missed = along, bridge
+                    aimed = "towards where the first string left x_min's basin"
                 if missed is not None:
                     extra_steps += missed[0].steps + missed[3]
                     extra_calls += missed[0].grad_calls + missed[4]
@@ -340,7 +345,7 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
     if first is not None:
         message = (f"{message}; bridged: the first saddle (E = {float(potential.energy(first[0])):.7g}) descended "
                    f"towards the origin into a minimum {first[1].distance:.3g} from x_min, and a string from x_min "
-                   "towards that minimum found this one")
+                   f"{aimed} found this one")
     # fast: _fast_climb has counted a failed check's descents in refine_calls already
     counted = params.method == "fast" and check.status != Status.CONVERGED
     return result(check.status, message, linked=check.linked, link_distance=check.distance, ver=check.ver,
@@ -387,8 +392,8 @@ def _bridge(potential, x_min, far_minimum, params, e_cap: float, known):
     energy maximum on its images. One more fast climb from x_min, extended dist_ext (or the whole way, if m' is
     nearer) towards m', climbs onto that ridge: the saddle there borders x_min's basin. Rattler DOF of x_min are
     left out of the direction, as in :func:`extension_end`. Returns (string, code, saddle, refine_iterations,
-    refine_calls, check, timings), or None when m' differs from x_min only on rattlers. Never bridged again:
-    one extra climb at most."""
+    refine_calls, check, timings), or None when m' differs from x_min only on rattlers. A bridge is never
+    bridged again: with :func:`_bridge_along`, two extra climbs at most."""
     step = potential.displacement(far_minimum, x_min)
     step[~(potential.free_mask & ~np.repeat(rattler_mask(potential, x_min), potential.dim))] = 0.0
     length = float(np.linalg.norm(step))

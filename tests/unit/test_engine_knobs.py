@@ -75,10 +75,13 @@ def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has
                                                                                         monkeypatch):
     """paper24 string 1 (seed string_seed(1, 1)) first hands off next to a point with two negative modes, where
     P-RFO's steps only raise max |grad V| and halve the trust radius (docs/engine.md): with the stall rule the
-    refinement gives up early; without it, it runs to max_iter. The climb ends on the same saddle either way."""
+    refinement gives up early; without it, it runs to max_iter. The climb ends on the same saddle either way.
+    The hand-off point is RKL1's (``fast_integrator="rkl"``): RKL2's path on this string hands off where P-RFO
+    converges."""
     from hydra_db.engine import climbing
 
     pot, x_min = paper24_minimum
+    rkl1 = HSMParams(fast_integrator="rkl")
     calls = []
     original = climbing.refine_saddle
 
@@ -87,7 +90,7 @@ def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has
         return original(*args, **kwargs)
 
     monkeypatch.setattr(climbing, "refine_saddle", record)
-    without = climb(pot, x_min, HSMParams(refine_stall_trust=0.0), string_seed(1, 1))
+    without = climb(pot, x_min, rkl1.replace(refine_stall_trust=0.0), string_seed(1, 1))
     args, kwargs = calls[0]
     kwargs = {k: v for k, v in kwargs.items() if k != "stall_trust"}
     stuck = original(*args, **kwargs)
@@ -98,7 +101,7 @@ def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has
     assert stalled.stop == Stop.STALLED and not stalled.converged
     assert stalled.iterations < stuck.iterations // 2
     calls.clear()
-    with_rule = climb(pot, x_min, HSMParams(), string_seed(1, 1))
+    with_rule = climb(pot, x_min, rkl1, string_seed(1, 1))
     assert calls[0][1]["stall_trust"] == HSMParams().refine_stall_trust
     assert with_rule.success and without.success
     assert np.abs(pot.displacement(with_rule.saddle, without.saddle)).max() < 1e-6
@@ -295,6 +298,6 @@ def test_a_verified_unlinked_saddle_is_the_verdict_when_the_string_would_only_cr
 
     monkeypatch.setattr(climbing, "check_saddle", unlinked)
     monkeypatch.setattr(climbing.ClimbingString, "run_rkl", run)
-    c = climb(pot, x_min, params, string_seed(1, 0))
+    c = climb(pot, x_min, params, string_seed(1, 3))  # its first hand-off refines to a saddle (E = 0.380164)
     assert c.status == Status.NOT_LINKED and c.message.startswith("made not to link"), c.message
     assert len(runs) == (1 if then == "last_attempt" else 2)
