@@ -36,17 +36,26 @@ def _encoded_class(type_name: str, array_oid: int):
 
 
 def _fixed(fmt: str):
-    """Encode the elements of a fixed-size type (``struct`` code ``fmt``): length, then the value."""
+    """The encoders of a fixed-size type (``struct`` code ``fmt``), each element its length then its value:
+    ``(one element, a whole array without NULLs)``. The whole array is packed in one call (the usual case:
+    packing element by element cost about a tenth of a batch's database time, bench_store)."""
     element = struct.Struct(">i" + fmt)
     size = element.size - 4
-    return lambda v: element.pack(size, v)
+
+    def whole(values: list) -> bytes:
+        args = [size] * (2 * len(values))
+        args[1::2] = values
+        return struct.pack(">" + ("i" + fmt) * len(values), *args)
+
+    return (lambda v: element.pack(size, v)), whole
 
 
 def _varlen(to_bytes):
-    return lambda v: (lambda b: _LENGTH.pack(len(b)) + b)(to_bytes(v))
+    """The encoders of a variable-length type: ``(one element, None)`` (its arrays go element by element)."""
+    return (lambda v: (lambda b: _LENGTH.pack(len(b)) + b)(to_bytes(v))), None
 
 
-# element type -> (oid, array oid, element encoder); the names are those the statements cast to
+# element type -> (oid, array oid, its encoders); the names are those the statements cast to
 _TYPES = {
     "int4": (23, 1007, _fixed("i")),
     "int8": (20, 1016, _fixed("q")),
@@ -66,16 +75,20 @@ def encoder_for(sql_type: str):
     if base not in _SQL_TYPES:
         raise ValueError(f"pg_arrays: no binary encoding for arrays of {sql_type!r}")
     name = _SQL_TYPES[base]
-    oid, _, element = _TYPES[name]
+    oid, _, (element, whole) = _TYPES[name]
     encoded = _CLASSES[name][0]
 
     def encode(values) -> _Encoded:
         values = list(values)
+        has_null = None in values
         try:
-            body = b"".join(_NULL if v is None else element(v) for v in values)
+            if has_null or whole is None:
+                body = b"".join(_NULL if v is None else element(v) for v in values)
+            else:
+                body = whole(values)
         except (struct.error, TypeError, AttributeError) as exc:
             raise ValueError(f"pg_arrays: {values!r} is not an array of {sql_type} ({exc})") from None
-        return encoded(_HEADER.pack(1, int(None in values), oid, len(values), 1) + body)
+        return encoded(_HEADER.pack(1, int(has_null), oid, len(values), 1) + body)
     return encode
 
 

@@ -15,7 +15,9 @@ from hydra_db.store.statements import send  # noqa: E402
 VALUES = [("INTEGER", [1, None, -5, 2**31 - 1, np.int64(7)]), ("BIGINT", [2**62, None, 0]),
           ("FLOAT8", [1.5, None, -2e300, float("inf"), np.float64(0.25)]), ("FLOAT", [3]),
           ("VARCHAR(16)", ["todo", None, "héllo"]), ("TEXT", ["a" * 5000]), ("BYTEA", [b"\x00\x01", None, b""]),
-          ("INTEGER", [])]
+          ("INTEGER", []),
+          # no NULL: packed in one call (pg_arrays._fixed's whole-array encoder)
+          ("INTEGER", [3, -2**31, np.int32(9)]), ("BIGINT", [-(2**63), np.int64(5)]), ("FLOAT8", [0, -0.5, np.float64(1e-300)])]
 
 
 def test_array_params_finds_each_cast_once_and_refuses_two_types():
@@ -32,6 +34,15 @@ def test_bad_arrays_are_clear_errors():
         encoder_for("INTEGER")([2**31])
     with pytest.raises(ValueError, match="not an array of BYTEA"):
         encoder_for("BYTEA")([1.5])
+
+
+def test_an_array_without_nulls_packed_at_once_is_the_same_bytes_as_element_by_element():
+    for sql_type, values in [("INTEGER", [1, -7, np.int64(2**31 - 1)]), ("BIGINT", [2**62, -1]), ("FLOAT8", [1.5, 3, -1e300])]:
+        with_null, without = encoder_for(sql_type)(values + [None]), encoder_for(sql_type)(values)
+        # the header's has-NULL flag and length differ; the elements before the NULL are the same bytes
+        assert with_null[20:-4] == without[20:] and len(without) == 20 + len(values) * (4 + (4 if sql_type == "INTEGER" else 8))
+    with pytest.raises(ValueError, match="not an array of BIGINT"):
+        encoder_for("BIGINT")([1, 2.5])
 
 
 @pytest.mark.postgres
