@@ -9,7 +9,7 @@ that commit (exported with ``git archive``, run in a subprocess) just before thi
 after measured side by side under the same load (``baseline`` and ``pg_share_after_over_before`` in the file).
 
 1. **Overhead** (target <= 5 %): ``explore`` on paper24 (method fast, Table 1) with one worker, ``max_minima``
-   minima opened, with the default task batching (``--batch-seconds`` 0.2 s on SQLite, 0.5 s on PostgreSQL)
+   minima opened, with the default task batching (``--batch-seconds`` 0.2 s on SQLite, 2 s on PostgreSQL)
    and, side by side, one task per claim (``batch_s=0``). Each worker splits its own time into executor work (``busy_s``: engine plus preparing the
    state's columns) and database transactions (``db_s`` = claim with inputs + commit of results); the overhead
    is ``db_s / (busy_s + db_s)``. Start-up (spawn, imports, numba cache loading) and idle polling are in
@@ -80,11 +80,11 @@ def overhead(url: str, max_minima: int, batch_s: float) -> dict:
     busy = sum(s.busy_s for s in r.summaries)
     db_s = sum(s.db_s for s in r.summaries)
     done = sum(s.done for s in r.summaries)
-    from hydra_db.worker import DEFAULT_BATCH_S
+    from hydra_db.worker import DEFAULT_LEASE_S, default_batch_s
 
     backend = url.split(":")[0]
     if batch_s is None:
-        batch_s = DEFAULT_BATCH_S["sqlite" if backend == "sqlite" else "postgresql"]
+        batch_s = default_batch_s("sqlite" if backend == "sqlite" else "postgresql", DEFAULT_LEASE_S)
     return {
         "backend": backend, "batch_s": batch_s, "max_minima": max_minima, "tasks": done, "busy_s": busy,
         "db_s": db_s,

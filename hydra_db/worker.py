@@ -70,8 +70,15 @@ MAX_LEASE_S = 7 * 86400.0
 # of the time in the database. Batches of ~0.2 s bring SQLite to ~3.5 % and still leave a minimum's 24
 # strings to a few batches, so a second worker does not wait for the first one's minimum; a PostgreSQL round
 # trip costs several times more (and more again across a network), so its batches are larger
-# (benchmarks/bench_store.py).
-DEFAULT_BATCH_S = {"sqlite": 0.2, "postgresql": 0.5}
+# (benchmarks/bench_store.py). Most of a PostgreSQL batch's cost is per statement (about 20 per batch, each
+# with its server-side execution and its psycopg send), not per row, so a lone worker's database share falls
+# with the batch: 6.0 / 4.8 / 3.8 % at 0.5 / 1 / 2 s on paper24 under load. Sharing does not depend on it:
+# a claim never takes more than ceil(todo / live workers) tasks (queue.claim_tasks), so two workers split a
+# minimum's 24 strings 12/12 at any batch of 0.5 s or more; two workers exploring paper24 kept the same
+# throughput and balance at 0.5, 1 and 2 s (bench_store --batch-sharing). What a larger batch costs is the
+# work a killed worker loses (its uncommitted batch, redone after the lease) and how late its new minima
+# reach the queue -- 2 s of computation at most.
+DEFAULT_BATCH_S = {"sqlite": 0.2, "postgresql": 2.0}
 MAX_BATCH = 64
 
 class WorkerInterrupted(BaseException):
@@ -273,6 +280,12 @@ def check_batch_s(batch_s: float | None, lease_s: float) -> None:
                               f"got {batch_s!r}")
 
 
+def default_batch_s(backend: str, lease_s: float) -> float:
+    """The batch a worker claims when none is given: the backend's DEFAULT_BATCH_S, but never more than a
+    quarter of the lease (the bound check_batch_s puts on a batch given explicitly)."""
+    return min(DEFAULT_BATCH_S[backend], lease_s / 4)
+
+
 class BatchSizer:
     """How many tasks to claim at once: enough that a batch holds about ``batch_s`` seconds of computation
     (so the per-transaction cost is shared), never more than ``max_batch``. The task time is a running mean;
@@ -368,7 +381,7 @@ def _start_worker(db: RidingDatabase, run_id: int | None, executor_factory, leas
     from .systems import system_from_spec
 
     if batch_s is None:
-        batch_s = DEFAULT_BATCH_S["sqlite" if db.is_sqlite else "postgresql"]
+        batch_s = default_batch_s("sqlite" if db.is_sqlite else "postgresql", lease_s)
     run = db.read(select_run, run_id)
     if run is None:
         raise HydraInputError("--db: the database has no run yet; start one with `hydra-db explore`")

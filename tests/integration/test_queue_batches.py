@@ -18,7 +18,7 @@ from hydra_db.store.models import Edge, Minimum, Run, Saddle, StringAttempt, Tas
 from hydra_db.store.queue import claim_task, claim_tasks, now_expr, task_counts
 from hydra_db.store.results import ClimbRecord, Finished, RunInfo, complete_tasks
 from hydra_db.systems import get_system
-from hydra_db.worker import BatchSizer, run_worker
+from hydra_db.worker import DEFAULT_BATCH_S, DEFAULT_LEASE_S, BatchSizer, check_batch_s, default_batch_s, run_worker
 
 from test_queue import make_run
 
@@ -124,6 +124,13 @@ def test_batch_sizer():
         sizer.observe(1.0)
     assert sizer.size() == 1  # long tasks one at a time
     assert BatchSizer(batch_s=0.0, max_batch=16).size() == 1
+
+
+def test_the_default_batch_is_the_backends_and_fits_a_quarter_of_the_lease():
+    assert default_batch_s("postgresql", DEFAULT_LEASE_S) == DEFAULT_BATCH_S["postgresql"] == 2.0
+    assert default_batch_s("sqlite", DEFAULT_LEASE_S) == DEFAULT_BATCH_S["sqlite"] == 0.2
+    assert default_batch_s("postgresql", 4.0) == 1.0  # a short lease: its quarter, as an explicit batch must be
+    check_batch_s(default_batch_s("postgresql", 4.0), 4.0)
 
 
 def test_bad_batch_seconds_is_refused_before_anything_is_written(tmp_path):
