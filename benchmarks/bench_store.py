@@ -1,6 +1,7 @@
 """Store benchmarks: database overhead of exploring workers, dedup lookups in a large table, 1 vs 2 workers.
 
     /work/venv/bin/python -m benchmarks.bench_store [--quick] [--out DIR] [--no-postgres] [--overhead-only N]
+    /work/venv/bin/python -m benchmarks.bench_store --batch-sharing N [--out DIR]
 
 ``--overhead-only N`` runs measurement 1 only, SQLite and PostgreSQL interleaved N times, and counts the
 statements (PostgreSQL: round trips) a worker sends per task (``statements_per_task``), into
@@ -24,6 +25,10 @@ after measured side by side under the same load (``baseline`` and ``pg_share_aft
    alternating runs into fresh SQLite files; throughput = tasks done / span between the first and last task
    completion (database clock), so process start-up is not counted. On a 2-core machine shared with other
    jobs the ratio is bounded by the free cores (bench_workers also measures that ceiling).
+
+``--batch-sharing N`` runs two PostgreSQL workers on paper24 at batch_s 0.5, 1 and 2 s, interleaved N times
+(:func:`batch_sharing`): the evidence that the PostgreSQL default batch (worker.DEFAULT_BATCH_S) does not
+starve a second worker, into ``<out>/pg_batch_sharing.json``.
 
 Results go to ``<out>/store.json`` (default benchmarks/results/).
 """
@@ -463,6 +468,43 @@ def overhead_side_by_side(repeats: int, max_minima: int = 8, out_dir=None, basel
     return result
 
 
+def sharing_run(url: str, batch_s: float, max_minima: int = 8) -> dict:
+    """Two workers exploring paper24 (method fast) at ``batch_s``: their throughput, and how evenly they
+    shared the work (``balance``: the smaller worker's tasks over the larger's)."""
+    r = _explore(url, 2, max_minima, batch_s)
+    done = [s.done for s in r.summaries]
+    return {"batch_s": batch_s, "wall_s": r.wall_s, "tasks": sum(done), "tasks_per_s": sum(done) / r.wall_s,
+            "done": done, "busy_s": [s.busy_s for s in r.summaries], "db_s": [s.db_s for s in r.summaries],
+            "balance": min(done) / max(done) if max(done) else None, "minima": r.n_minima, "saddles": r.n_saddles}
+
+
+def batch_sharing(repeats: int, batch_values=(0.5, 1.0, 2.0), out_dir=None) -> dict:
+    """Whether a larger PostgreSQL batch starves a second worker: two workers on paper24 at each ``batch_s``,
+    the values interleaved (0.5, 1, 2, 0.5, ...) ``repeats`` times, each run on a fresh schema. Per value the
+    spread of tasks per second (start-up included, alike for all) and of the balance. Written to
+    ``<out>/pg_batch_sharing.json``."""
+    _warm_numba_cache()
+    runs, loadavg_before = [], os.getloadavg()
+    for r in range(repeats):
+        for batch_s in batch_values:
+            url, cleanup = _pg_schema_url()
+            if url is None:
+                raise SystemExit("--batch-sharing needs a PostgreSQL server")
+            try:
+                runs.append({**sharing_run(url, batch_s), "repeat": r})
+            finally:
+                cleanup()
+            o = runs[-1]
+            log(f"sharing batch_s={batch_s:g} (repeat {r}): {o['tasks_per_s']:.2f} tasks/s, done {o['done']}")
+    by = {f"{b:g}": [o for o in runs if o["batch_s"] == b] for b in batch_values}
+    result = {"benchmark": "pg_batch_sharing", "workers": 2, "repeats": repeats, "runs": runs,
+              "tasks_per_s": {b: spread([o["tasks_per_s"] for o in rows]) for b, rows in by.items()},
+              "balance": {b: spread([o["balance"] for o in rows]) for b, rows in by.items()},
+              "loadavg_before": loadavg_before, "loadavg_after": os.getloadavg()}
+    write_json(result, "pg_batch_sharing.json", out_dir)
+    return result
+
+
 def table(result: dict) -> str:
     lines = ["| measurement | backend | value | target |", "|---|---|---|---|"]
     for o in result.get("overhead", []):
@@ -491,7 +533,15 @@ def main(argv=None) -> int:
                         help="only the database share of worker time, SQLite and PostgreSQL interleaved REPEATS times")
     parser.add_argument("--baseline", default=None, metavar="COMMIT",
                         help="with --overhead-only: also run each repeat with the code of COMMIT (before/after)")
+    parser.add_argument("--batch-sharing", type=int, default=0, metavar="REPEATS",
+                        help="only two PostgreSQL workers at batch_s 0.5, 1 and 2 s, interleaved REPEATS times")
     args = parser.parse_args(argv)
+    if args.batch_sharing:
+        result = batch_sharing(args.batch_sharing, out_dir=args.out)
+        for b in result["tasks_per_s"]:
+            print(f"batch_s {b} s: {result['tasks_per_s'][b]['median']:.2f} tasks/s, balance "
+                  f"{result['balance'][b]['median']:.2f} (medians of {args.batch_sharing})")
+        return 0
     if args.baseline and not args.overhead_only:
         parser.error("--baseline needs --overhead-only")
     if args.overhead_only:

@@ -60,6 +60,13 @@ def _add_db_retry_arg(p: argparse.ArgumentParser) -> None:
                         f"with backoff (default {DEFAULT_DB_RETRY_S:g} s)")
 
 
+def _add_batch_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batch-seconds", type=float, default=None, metavar="SECONDS", dest="batch_s",
+                   help="claim short tasks in batches of about this much computation (default 0.2 s on SQLite, 2 s "
+                        "on PostgreSQL, at most a quarter of the lease; 0: one task at a time); larger batches cut "
+                        "database round trips, e.g. to a PostgreSQL server across a network")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("init", help="create the hydra-db schema in a database")
     add_db_arg(p)
@@ -85,10 +92,7 @@ def register(subparsers) -> None:
                    help="which minimum to explore next: bfs (the paper's; default) or lowest energy first")
     p.add_argument("--seed", type=int, default=None, help="run seed (new runs: 0); every string's seed derives from it")
     p.add_argument("--lease", type=float, default=None, metavar="SECONDS", help="task lease (default 120 s)")
-    p.add_argument("--batch-seconds", type=float, default=None, metavar="SECONDS", dest="batch_s",
-                   help="claim short tasks in batches of about this much computation (default 0.2 s on SQLite, 0.5 s "
-                        "on PostgreSQL; 0: one task at a time); larger batches cut database round trips, e.g. to "
-                        "a PostgreSQL server across a network")
+    _add_batch_arg(p)
     _add_db_retry_arg(p)
     p.add_argument("--quiet", action="store_true",
                    help="no progress bar (there is none anyway when stdout is not a terminal)")
@@ -101,10 +105,7 @@ def register(subparsers) -> None:
     add_hsm_args(p)
     _add_run_arg(p)
     p.add_argument("--lease", type=float, default=None, metavar="SECONDS", help="task lease (default 120 s)")
-    p.add_argument("--batch-seconds", type=float, default=None, metavar="SECONDS", dest="batch_s",
-                   help="claim short tasks in batches of about this much computation (default 0.2 s on SQLite, 0.5 s "
-                        "on PostgreSQL; 0: one task at a time); larger batches cut database round trips, e.g. to "
-                        "a PostgreSQL server across a network")
+    _add_batch_arg(p)
     p.add_argument("--max-tasks", type=_positive_int, default=None, help="stop after this many tasks")
     p.add_argument("--wait", action="store_true", help="keep polling when the run is finished (for new work)")
     _add_db_retry_arg(p)
