@@ -66,9 +66,8 @@ DEFAULT_LEASE_S = 120.0
 # heartbeat's wait (a quarter lease) far below threading.TIMEOUT_MAX.
 MAX_LEASE_S = 7 * 86400.0
 # Seconds of computation claimed at once, per backend (``batch_s=None``): a paper24 string took ~12 ms (35-50 ms
-# on the fifth session's slower, loaded machine) and a
-# claim plus commit ~1.5 ms on SQLite and ~8 ms on PostgreSQL over loopback here, so single tasks spend 10-30 %
-# of the time in the database. Batches of ~0.2 s bring SQLite to ~3.5 % and still leave a minimum's 24
+# on the fifth session's slower, loaded machine) and a claim plus commit ~1.5 ms on SQLite and ~8 ms on
+# PostgreSQL over loopback here, so single tasks spend 10-30 % of the time in the database. Batches of ~0.2 s bring SQLite to ~3.5 % and still leave a minimum's 24
 # strings to a few batches, so a second worker does not wait for the first one's minimum; a PostgreSQL round
 # trip costs several times more (and more again across a network), so its batches are larger
 # (benchmarks/bench_store.py). Most of a PostgreSQL batch's cost is per statement (about 20 per batch, each
@@ -272,19 +271,24 @@ def check_lease_s(lease_s: float) -> None:
                               f"got {lease_s!r}")
 
 
+def max_batch_s(lease_s: float) -> float:
+    """The largest batch a lease allows, given or default: a quarter of it, so a batch fits well inside."""
+    return lease_s / 4
+
+
 def check_batch_s(batch_s: float | None, lease_s: float) -> None:
-    """A valid lease (:func:`check_lease_s`), and a batch that fits well inside it: 0 <= batch_s <= lease_s / 4;
-    None: the default."""
+    """A valid lease (:func:`check_lease_s`), and a batch that fits well inside it: 0 <= batch_s <=
+    :func:`max_batch_s`; None: the default."""
     check_lease_s(lease_s)
-    if batch_s is not None and not (0 <= batch_s <= lease_s / 4):
-        raise HydraInputError(f"--batch-seconds must be between 0 and a quarter of the lease ({lease_s / 4:g} s), "
-                              f"got {batch_s!r}")
+    if batch_s is not None and not (0 <= batch_s <= max_batch_s(lease_s)):
+        raise HydraInputError(f"--batch-seconds must be between 0 and a quarter of the lease "
+                              f"({max_batch_s(lease_s):g} s), got {batch_s!r}")
 
 
 def default_batch_s(backend: str, lease_s: float) -> float:
-    """The batch a worker claims when none is given: the backend's DEFAULT_BATCH_S, but never more than a
-    quarter of the lease (the bound check_batch_s puts on a batch given explicitly)."""
-    return min(DEFAULT_BATCH_S[backend], lease_s / 4)
+    """The batch a worker claims when none is given: the backend's DEFAULT_BATCH_S, but never more than
+    :func:`max_batch_s`."""
+    return min(DEFAULT_BATCH_S[backend], max_batch_s(lease_s))
 
 
 class BatchSizer:

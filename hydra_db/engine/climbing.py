@@ -579,10 +579,12 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         timings[key] = 0.0
     for attempt in range(params.handoff_attempts + 1):
         final = attempt == params.handoff_attempts
-        if final and failure is not None and failure[1].status == Status.NOT_LINKED:
-            # the last attempt (no hand-off: the string runs until it stops) would only creep on from a verified
-            # saddle that does not link: its verdict stands, and the bridge takes it up (alpha = 1.5, disks N = 64,
-            # string 6: 3170 steps of 5000 spent so, then not_converged)
+        # a hand-off has verified a saddle that does not link: from there the string would only creep on, so that
+        # verdict is the climb's and the bridge takes it up (alpha = 1.5, disks N = 64, string 6: 3170 steps of
+        # 5000 spent creeping, then not_converged). The last attempt (no hand-off: the string runs until it stops)
+        # is skipped, and an attempt that runs out of budget hands the verdict back.
+        settled = failure is not None and failure[1].status == Status.NOT_LINKED
+        if final and settled:
             break
         t0 = time.perf_counter()
         if params.fast_integrator in ("rkl", "rkl2"):
@@ -594,8 +596,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         t1 = time.perf_counter()
         timings["integrate_s"] += t1 - t0
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
-            if failure is not None and failure[1].status == Status.NOT_LINKED:
-                break  # an earlier hand-off verified a saddle that does not link: its verdict is the climb's
+            if settled:
+                break
             return code, string.X[-1].copy(), iters, calls, None
         start = string.X[-1].copy()
         tau = potential.displacement(string.X[-1], string.X[-2])

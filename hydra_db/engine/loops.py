@@ -29,6 +29,7 @@ from .strings import (
     rkl2_b,
     rkl2_plan,
     rkl_plan,
+    rkl_stage,
     row_abs_max,
     string_force,
 )
@@ -185,7 +186,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
     Yp = np.empty_like(X)
     Ypp = np.empty_like(X)
     F = np.empty_like(X)
-    F0 = np.empty_like(X)
+    F0 = np.zeros_like(X)  # RKL2 only; RKL1's stages weigh it by 0 (zeros: never 0 * NaN)
     Es = np.empty_like(E)
     Gs = np.empty_like(G)
     e_limit = E[0] + energy_cap
@@ -208,39 +209,20 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
         G0[:, :] = G
         Ypp[:, :] = X
         if order == 2:
-            # RKL2: Y_j = mu Y_{j-1} + nu Y_{j-2} + (1 - mu - nu) Y_0 + mu w1 h F(Y_{j-1}) - (1 - b_{j-1}) mu w1 h F(Y_0)
             F0[:, :] = F
-            c1 = rkl2_b(1) * w1 * h
-            for i in range(1, m):
-                for q in range(ndof):
-                    Yp[i, q] = X[i, q] + c1 * F[i, q]
-        else:
-            # stage 1 from the force at X; stages j >= 2 by the Legendre three-term recurrence
-            for i in range(1, m):
-                for q in range(ndof):
-                    Yp[i, q] = X[i, q] + w1 * h * F[i, q]
+        # stage 1 from the force at X (RKL2: weighted by b_1); stages j >= 2 by the recurrence of rkl_stage
+        c1 = (rkl2_b(1) if order == 2 else 1.0) * w1 * h
+        for i in range(1, m):
+            for q in range(ndof):
+                Yp[i, q] = X[i, q] + c1 * F[i, q]
         Yp[0, :] = X[0]
         for j in range(2, s + 1):
             _evaluate_moving(fn, args, Yp, Es, Gs, counters)
             string_force(Yp, Gs, m, nu, period, tau, F)
-            if order == 2:
-                bj, bj1, bj2 = rkl2_b(j), rkl2_b(j - 1), rkl2_b(j - 2)
-                mu = (2.0 * j - 1.0) / j * bj / bj1
-                nuj = -(j - 1.0) / j * bj / bj2
-                rest = 1.0 - mu - nuj
-                cf = mu * w1 * h
-                c0 = -(1.0 - bj1) * cf
-                for i in range(1, m):
-                    for q in range(ndof):
-                        y = mu * Yp[i, q] + nuj * Ypp[i, q] + rest * X0[i, q] + cf * F[i, q] + c0 * F0[i, q]
-                        Ypp[i, q] = Yp[i, q]
-                        Yp[i, q] = y
-                continue
-            mu = (2.0 * j - 1.0) / j
-            nuj = (1.0 - j) / j
+            mu, nuj, rest, cf, c0 = rkl_stage(order, j, w1, h)
             for i in range(1, m):
                 for q in range(ndof):
-                    y = mu * Yp[i, q] + nuj * Ypp[i, q] + mu * w1 * h * F[i, q]
+                    y = mu * Yp[i, q] + nuj * Ypp[i, q] + rest * X0[i, q] + cf * F[i, q] + c0 * F0[i, q]
                     Ypp[i, q] = Yp[i, q]
                     Yp[i, q] = y
         X[:, :] = Yp

@@ -266,14 +266,20 @@ def string_force(X, G, m, nu, period, tau, F):
         F[m - 1, q] = -G[m - 1, q] + nu * gt * tau[q]
 
 
+@numba.njit(cache=True, inline="always")
+def _accuracy_step(fmax, h_cap, move_cap):
+    """The RKL time step set by accuracy: h = min(h_cap, move_cap / fmax) (no image moves more than move_cap)."""
+    if fmax > 0.0 and move_cap / fmax < h_cap:
+        return move_cap / fmax
+    return h_cap
+
+
 @numba.njit(cache=True)
 def rkl_plan(fmax, h_cap, move_cap, lam):
     """Time step and stages of one RKL1 step: h = min(h_cap, move_cap / fmax); the fewest stages s with
     s^2 + s >= 1.25 h lam (RKL1 is stable for h lam <= s^2 + s; the 1.25 keeps the stiffest mode damped).
     Returns (h, s, w1 = 2 / (s^2 + s))."""
-    h = h_cap
-    if fmax > 0.0 and move_cap / fmax < h:
-        h = move_cap / fmax
+    h = _accuracy_step(fmax, h_cap, move_cap)
     s = 1
     while s * s + s < 1.25 * h * lam:
         s += 1
@@ -285,9 +291,7 @@ def rkl2_plan(fmax, h_cap, move_cap, lam):
     """Time step and stages of one RKL2 step (second order; Meyer, Balsara & Aslam, J. Comput. Phys. 257, 594
     (2014)): h as in :func:`rkl_plan`; the fewest stages s >= 2 with (s^2 + s - 2) / 2 >= 1.25 h lam (RKL2 is
     stable for h lam <= (s^2 + s - 2) / 2). Returns (h, s, w1 = 4 / (s^2 + s - 2))."""
-    h = h_cap
-    if fmax > 0.0 and move_cap / fmax < h:
-        h = move_cap / fmax
+    h = _accuracy_step(fmax, h_cap, move_cap)
     s = 2
     while s * s + s - 2 < 2.5 * h * lam:
         s += 1
@@ -300,3 +304,18 @@ def rkl2_b(j):
     if j <= 2:
         return 1.0 / 3.0
     return (j * j + j - 2.0) / (2.0 * j * (j + 1.0))
+
+
+@numba.njit(cache=True, inline="always")
+def rkl_stage(order, j, w1, h):
+    """Coefficients of RKL stage j >= 2, Y_j = mu Y_{j-1} + nu Y_{j-2} + rest Y_0 + cf F(Y_{j-1}) + c0 F(Y_0):
+    RKL1, the Legendre three-term recurrence (rest = c0 = 0); RKL2, Meyer et al. 2014, Eq. 16-17 (rest =
+    1 - mu - nu, c0 = -(1 - b_{j-1}) cf). Returns (mu, nu, rest, cf, c0)."""
+    if order == 2:
+        bj1 = rkl2_b(j - 1)
+        mu = (2.0 * j - 1.0) / j * rkl2_b(j) / bj1
+        nu = -(j - 1.0) / j * rkl2_b(j) / rkl2_b(j - 2)
+        cf = mu * w1 * h
+        return mu, nu, 1.0 - mu - nu, cf, -(1.0 - bj1) * cf
+    mu = (2.0 * j - 1.0) / j
+    return mu, (1.0 - j) / j, 0.0, mu * w1 * h, 0.0
