@@ -15,9 +15,8 @@ bench_scenes measured. Writes ``fast_variants.json`` (default benchmarks/results
 from __future__ import annotations
 
 import argparse
-import time
 
-from benchmarks.bench_scenes import SCENES_BY_NAME, SEED
+from benchmarks.bench_scenes import SCENES_BY_NAME, SEED, _string
 from benchmarks.bench_scenes_fast import _knob
 from benchmarks.common import log, ratio_spread, spread, write_json
 
@@ -27,20 +26,13 @@ def _variant(text: str) -> dict:
 
 
 def _one_round(pot, x_min, params, n_strings: int) -> tuple[float, int, int]:
-    """CPU seconds, gradient calls and linked strings of one pass over the scene's strings."""
-    from hydra_db.engine import climb, descend_from_saddle
+    """CPU seconds, gradient calls and linked strings of one pass over the scene's strings, each string climbed
+    and descended as bench_scenes times it (bench_scenes._string)."""
     from hydra_db.engine.hydra import string_seed
 
-    c0 = time.process_time()
-    calls = linked = 0
-    for i in range(n_strings):
-        c = climb(pot, x_min, params, string_seed(SEED, i))
-        calls += c.grad_calls
-        if c.success:
-            d = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
-            calls += d.grad_calls
-            linked += d.status == "converged"
-    return time.process_time() - c0, calls, linked
+    records = [_string(pot, x_min, params, string_seed(SEED, i)) for i in range(n_strings)]
+    return (sum(r["cpu_s"] for r in records), sum(r["grad_calls"] for r in records),
+            sum(r["linked"] for r in records))
 
 
 def run_scene(name: str, variants: list[dict], repeats: int) -> dict:
