@@ -573,6 +573,11 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     h_cap = params.h_cap_stiff / lam_max
     stop_time = params.stop_time_stiff / lam_max
     refine_gtol = gradient_tolerance(potential, params)
+    # the stall rule reads a shrinking trust radius as a refinement stuck next to a higher-index point. Where the
+    # contact curvature diverges (alpha < 2) a step that crosses a contact edge shrinks it too, and converging
+    # refinements dip below the rule's threshold and recover (alpha = 1.5, disks N = 64, string 1: stopped at
+    # 1e-3 of its start, it converged onto paper's saddle in 24 iterations without the rule)
+    stall_trust = (params.refine_stall_trust or None) if potential.bounded_curvature else None
     failure = None
     budget = min(params.n_step_max, params.fast_max_steps)
     for key in ("integrate_s", "refine_s", "link_s"):
@@ -604,7 +609,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
                             max_trust=params.refine_max_trust * params.dist_ext, max_distance=radius,
                             max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative,
-                            stall_trust=params.refine_stall_trust or None)
+                            stall_trust=stall_trust)
         iters += ref.iterations
         calls += ref.grad_calls
         t2 = time.perf_counter()

@@ -107,6 +107,36 @@ def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has
     assert np.abs(pot.displacement(with_rule.saddle, without.saddle)).max() < 1e-6
 
 
+def test_the_stall_rule_is_off_where_the_contact_curvature_diverges(monkeypatch):
+    # alpha = 1.5 (benchmarks' alpha1.5-disks64 scene, string 1): the last hand-off's refinement dips below the
+    # stall threshold while it crosses contact edges; with the rule it stopped there and the string ended
+    # not_converged, without it the refinement converges and the saddle links
+    from hydra_db.engine import climbing, descend_from_saddle
+
+    system = get_system("disks", n=64, phi=0.9, alpha=1.5, seed=0)
+    pot = system.potential
+    assert not pot.bounded_curvature
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    original = climbing.refine_saddle
+    passed = []
+
+    def record(*args, **kwargs):
+        passed.append(kwargs["stall_trust"])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(climbing, "refine_saddle", record)
+    c = climb(pot, x_min, params, string_seed(1, 1))
+    assert passed and all(s is None for s in passed)
+    assert c.success, c.message
+    d = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
+    assert d.status == Status.CONVERGED
+    monkeypatch.setattr(climbing, "refine_saddle",
+                        lambda *a, **k: original(*a, **{**k, "stall_trust": params.refine_stall_trust}))
+    with_rule = climb(pot, x_min, params, string_seed(1, 1))
+    assert not with_rule.success and "stalled" in with_rule.message
+
+
 def test_refine_stall_trust_outside_its_range_is_refused():
     for bad in (-0.1, 1.0, "x", True):
         with pytest.raises(HydraInputError, match="refine_stall_trust must be a number in \\[0, 1\\)"):
