@@ -120,6 +120,10 @@ class HSMParams:
     # its images. Climb once more from x_min, extended towards m', for the saddle on that ridge (linked to x_min).
     bridge_unlinked: bool = field(default=True, metadata={
         "help": "fast: after a not_linked saddle, climb once more from x_min towards the minimum its descent reached"})
+    # fast: a rattler that only touches its neighbours (overlaps far below the packing's) is relaxed back to
+    # touching at every refinement iterate, and the step is taken on the rest (refine.refine_saddle).
+    refine_relax_rattlers: bool = field(default=True, metadata={
+        "help": "fast: relax rattlers that only touch during saddle refinement, refining the rest"})
     # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
     refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
     refine_stall_trust: float = field(default=1e-3, metadata={
@@ -185,7 +189,7 @@ class HSMParams:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
             raise HydraInputError(f"refine_stall_trust must be a number in [0, 1) (0: never stop), got {v!r}")
         choice("fast_integrator", FAST_INTEGRATORS)
-        for name in ("handoff_kick", "bridge_unlinked"):
+        for name in ("handoff_kick", "bridge_unlinked", "refine_relax_rattlers"):
             if not isinstance(getattr(self, name), bool):
                 raise HydraInputError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.refine_max_trust < self.refine_trust:

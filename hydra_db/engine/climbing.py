@@ -609,7 +609,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
                             max_trust=params.refine_max_trust * params.dist_ext, max_distance=radius,
                             max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative,
-                            stall_trust=stall_trust)
+                            stall_trust=stall_trust,
+                            relax_rattlers=params.refine_relax_rattlers)
         iters += ref.iterations
         calls += ref.grad_calls
         t2 = time.perf_counter()

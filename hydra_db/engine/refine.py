@@ -36,6 +36,13 @@ LAZY_GRAD_DROP = 30.0
 # accuracy (an error d in a mode perturbs the step by ~d |g|: the convergence stays fast)
 FOLLOW_MODES = 4
 MODE_REL_TOL = 1e-6
+# A rattler whose every contact overlaps by at most this fraction of the packing's median overlap only touches:
+# it is coming free as the point converges (Potential.marginal_rattlers). Measured at failed hand-offs (spheres
+# N = 64 and 512, disks N = 4096): such rattlers touch at 1e-7 to 7e-3 of the median; gates, particles squeezed
+# between two contacts at a real negative mode (disks N = 64 phi 0.86, walls N = 64), at 0.5-1.2 of it.
+MARGINAL_OVERLAP_REL = 0.05
+# Newton steps per relaxation of such rattlers: one per contact resolves a harmonic overlap
+RELAX_MAX_ITER = 8
 
 
 class Stop(str, enum.Enum):
@@ -145,17 +152,73 @@ def _after_max_iter(x, energy, gmax, max_iter, calls, tol) -> Refinement:
                       stop=Stop.MAX_ITER)
 
 
+def _marginal_rattler_rows(potential, x) -> np.ndarray:
+    """Positions in the free-DOF vector of the DOF of the rattlers at x that only touch their neighbours."""
+    marginal = np.asarray(potential.marginal_rattlers(x, MARGINAL_OVERLAP_REL), dtype=bool)
+    if not marginal.any():
+        return np.empty(0, dtype=np.int64)
+    return np.flatnonzero(np.repeat(marginal, potential.dim)[potential.free_index])
+
+
+def _relax_marginal_rattlers(potential, x, tol: float):
+    """(x, energy, gf, gmax, gradient calls): the rattlers at x that only touch their neighbours moved back to
+    touching, the rest held, by Newton steps on each one's own dim x dim Hessian block (its positive part, the
+    contact normals' stiffness; the curvature -f/r across a contact is left alone) until their max |grad V| is
+    below ``tol``. Near jamming the refinement's steps press the backbone onto such a rattler, and P-RFO, with
+    it in the Hessian, descends along its tiny negative curvature until the contact opens and the quadratic
+    model breaks (spheres N = 64 string 2: refinement after refinement stalled so; docs/engine.md)."""
+    free = potential.free_index
+    dim = potential.dim
+    calls = 0
+    energy, gf, gmax = _free_state(potential, x)
+    calls += 1
+    for _ in range(RELAX_MAX_ITER):
+        rows = _marginal_rattler_rows(potential, x)
+        if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
+            break
+        H = potential.hessian_sparse(x) if use_sparse(potential) else potential.hessian(x)
+        step = np.zeros(rows.size)
+        for start in range(0, rows.size, dim):  # a particle's free DOF are adjacent in the free-DOF order
+            r = rows[start:start + dim]
+            block = H[r][:, r]
+            lam, V = np.linalg.eigh(block.toarray() if hasattr(block, "toarray") else block)
+            stiff = lam > ZERO_REL * float(np.abs(lam).max())
+            step[start:start + dim] = -V[:, stiff] @ ((V[:, stiff].T @ gf[r]) / lam[stiff])
+        x = x.copy()
+        x[free[rows]] += step
+        energy, gf, gmax = _free_state(potential, x)
+        calls += 1
+    return x, energy, gf, gmax, calls
+
+
 class _PRFOStep:
     """Dense P-RFO: maximise along the Hessian mode that overlaps most with the followed direction, minimise
-    (RFO shift) along all others, zero modes left alone."""
+    (RFO shift) along all others, zero modes left alone. ``relax_rattlers``: the DOF of rattlers that only
+    touch are left out of the Hessian and the step (_relax_marginal_rattlers moves them)."""
 
-    def __init__(self, potential, max_negative: int | None = None) -> None:
+    def __init__(self, potential, max_negative: int | None = None, relax_rattlers: bool = False) -> None:
+        self.potential = potential
         self.hessian = _LazyEigen(potential)
         self.max_negative = max_negative
+        self.relax_rattlers = relax_rattlers
         self.n_negative = 0
 
     def __call__(self, x, gf, gmax, follow):
-        lam, V, _ = self.hessian.at(x, gmax)
+        rows = _marginal_rattler_rows(self.potential, x) if self.relax_rattlers else ()
+        if len(rows) == 0:
+            lam, V, _ = self.hessian.at(x, gmax)
+            return self._step(lam, V, gf, follow)
+        keep = np.setdiff1d(np.arange(gf.size), rows)
+        lam, V = eigh(self.potential.hessian(x)[np.ix_(keep, keep)])
+        self.hessian.lam = None  # the lazy decomposition was of the whole Hessian
+        step, followed = self._step(lam, V, gf[keep], None if follow is None else follow[keep])
+        if step is None:
+            return None, follow
+        full_step, full_follow = np.zeros(gf.size), np.zeros(gf.size)
+        full_step[keep], full_follow[keep] = step, followed
+        return full_step, full_follow
+
+    def _step(self, lam, V, gf, follow):
         self.n_negative = int(np.count_nonzero(lam < -zero_threshold(lam)))
         if self.max_negative is not None and self.n_negative > self.max_negative:
             return None, follow
@@ -181,13 +244,13 @@ class _SparseBlock:
     at -zero_tol: solves with H + zero_tol I (a Levenberg shift of 1e-9 lambda_max, which keeps rigid
     translations and other zero modes finite) and the exact count of eigenvalues below -zero_tol."""
 
-    def __init__(self, potential, x) -> None:
+    def __init__(self, potential, x, left_out=()) -> None:
         H = potential.hessian_sparse(x)
         self.lam_max = spectral_radius(H)
         self.zero_tol = ZERO_REL * self.lam_max
         bb = backbone(potential, x, H, rows_only=True)
-        self.keep = bb.keep
-        self.H = H if bb.everything else H[self.keep][:, self.keep]
+        self.keep = np.setdiff1d(bb.keep, left_out) if len(left_out) else bb.keep
+        self.H = H if self.keep.size == H.shape[0] else H[self.keep][:, self.keep]
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
     def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None):
@@ -215,8 +278,10 @@ class _MinModeStep:
     left as it is, since flipping it would step downhill along it.) The factorisation and modes are reused while
     the gradient falls LAZY_GRAD_DROP x per step, as in the dense P-RFO."""
 
-    def __init__(self, potential, max_negative: int | None = None) -> None:
+    def __init__(self, potential, max_negative: int | None = None, relax_rattlers: bool = False) -> None:
         self.potential = potential
+        self.relax_rattlers = relax_rattlers
+        self.left_out = np.empty(0, dtype=np.int64)
         self.block = None
         self.previous_gmax = np.inf
         self.guess = None
@@ -225,8 +290,11 @@ class _MinModeStep:
 
     def __call__(self, x, gf, gmax, follow):
         nfree = self.potential.nfree
-        if self.block is None or gmax > self.previous_gmax / LAZY_GRAD_DROP:
-            self.block = _SparseBlock(self.potential, x)
+        left_out = _marginal_rattler_rows(self.potential, x) if self.relax_rattlers else self.left_out
+        changed = not np.array_equal(left_out, self.left_out)
+        self.left_out = left_out
+        if self.block is None or changed or gmax > self.previous_gmax / LAZY_GRAD_DROP:
+            self.block = _SparseBlock(self.potential, x, left_out)
             self.n_negative = self.block.shifted.n_below  # exact, before any eigensolve
             if self.max_negative is not None and self.n_negative > self.max_negative:
                 self.block = None
@@ -268,7 +336,8 @@ def negative_modes(potential, x, sparse: bool | None = None) -> tuple[np.ndarray
 
 def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
                   max_distance: float | None = None, sparse: bool | None = None,
-                  max_negative: int | None = None, stall_trust: float | None = None) -> Refinement:
+                  max_negative: int | None = None, stall_trust: float | None = None,
+                  relax_rattlers: bool = False) -> Refinement:
     """Saddle refinement with mode following until max |grad V| over free DOF <= tol: dense P-RFO (maximise along
     the Hessian mode that overlaps most with ``tangent``, then with the previously followed mode; minimise along
     all others) below the sparse crossover, sparse min-mode following above it (``sparse`` forces either). The
@@ -279,16 +348,24 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     higher-index point P-RFO can sit in a fixed point where every step raises max |grad V| and only halves the
     trust radius: on paper24 and the walled Hertzian scene such refinements shrank it monotonically to 1e-9 and
     used 55 % of the refinement time running to max_iter, while every converging one kept it above 5e-3.
+    ``relax_rattlers``: at the start and at every trial point, rattlers that only touch their neighbours are
+    relaxed back to touching (_relax_marginal_rattlers) before the point is judged, and the step is taken on the
+    rest of the DOF.
     """
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
     follow = np.asarray(tangent, dtype=np.float64)[free].copy()
     nrm = np.linalg.norm(follow)
     follow = follow / nrm if nrm > 0 else None
-    energy, gf, gmax = _free_state(potential, x)
-    calls = 1
+
+    def evaluate(point):
+        if relax_rattlers:
+            return _relax_marginal_rattlers(potential, point, tol)
+        return (point, *_free_state(potential, point), 1)
+
+    x, energy, gf, gmax, calls = evaluate(x)
     use = use_sparse(potential) if sparse is None else bool(sparse)
-    propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative)
+    propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative, relax_rattlers)
     trust0 = float(trust)
     for it in range(max_iter):
         done = _stop(x, energy, gmax, it, calls, tol)
@@ -309,8 +386,8 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         while True:
             x_try = x.copy()
             x_try[free] += step
-            e_try, g_try, gmax_try = _free_state(potential, x_try)
-            calls += 1
+            x_try, e_try, g_try, gmax_try, c = evaluate(x_try)
+            calls += c
             if np.isfinite(gmax_try) and gmax_try <= 2.0 * gmax:
                 break
             trust = 0.25 * length

@@ -127,6 +127,11 @@ class Potential:
         """Pairs (i, j), i < j, of particles in contact; none for systems without particles in contact."""
         return np.empty((0, 2), dtype=np.int64)
 
+    def marginal_rattlers(self, x: np.ndarray, rel: float) -> np.ndarray:
+        """True for rattlers that only touch: every contact's overlap at most ``rel`` times the median overlap of
+        the packing's contacts (none for systems without particles in contact)."""
+        return np.zeros(self.n_particles, dtype=bool)
+
     def rattler_mask(self, x: np.ndarray) -> np.ndarray:
         """True for particles that are rattlers (fewer than dim+1 contacts, removed recursively)."""
         return np.zeros(self.n_particles, dtype=bool)

@@ -266,6 +266,27 @@ class SoftDisks(Potential):
         walls = self.wall_contacts(x)[:, 0].copy()
         return kernels._rattlers(self.n_particles, self.dim, self.contact_pairs(x), walls)
 
+    def marginal_rattlers(self, x, rel: float) -> np.ndarray:
+        """True for rattlers (rattler_mask) whose every contact overlaps by at most ``rel`` times the median
+        relative overlap 1 - r/sigma of the packing's contacts, and that touch no wall: particles coming free.
+        A gate (a rattler squeezed between two contacts at the packing's own force, a real negative mode) is
+        not one."""
+        x = self._flat(x)
+        out = self.rattler_mask(x)
+        if not out.any():
+            return out
+        pressed = np.zeros(self.n_particles, dtype=bool)
+        pressed[self.wall_contacts(x)[:, 0]] = True
+        pairs = self.contact_pairs(x)
+        if pairs.shape[0]:
+            P = x.reshape(-1, self.dim)
+            gap = self.displacement(P[pairs[:, 0]], P[pairs[:, 1]])
+            overlap = 1.0 - np.linalg.norm(gap, axis=1) / (self.radii[pairs[:, 0]] + self.radii[pairs[:, 1]])
+            big = overlap > rel * float(np.median(overlap))
+            pressed[pairs[big, 0]] = True
+            pressed[pairs[big, 1]] = True
+        return out & ~pressed
+
     def hessian(self, x) -> np.ndarray:
         """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
         return kernels._dense_from_coo(*self._hessian_triplets(x), self.nfree)

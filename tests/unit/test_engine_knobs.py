@@ -18,7 +18,7 @@ from hydra_db.systems import get_system
 KNOBS = ("runaway_length", "paper_stationary_rel", "fast_integrator", "move_cap", "h_cap_stiff", "stop_time_stiff",
          "fast_max_steps", "handoff_rel", "handoff_attempts", "handoff_radius", "handoff_max_negative",
          "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel",
-         "bridge_unlinked")
+         "bridge_unlinked", "refine_relax_rattlers")
 
 
 @pytest.fixture(scope="module")
@@ -135,6 +135,27 @@ def test_the_stall_rule_is_off_where_the_contact_curvature_diverges(monkeypatch)
                         lambda *a, **k: original(*a, **{**k, "stall_trust": params.refine_stall_trust}))
     with_rule = climb(pot, x_min, params, string_seed(1, 1))
     assert not with_rule.success and "stalled" in with_rule.message
+
+
+def test_a_refinement_relaxes_rattlers_that_only_touch_and_reaches_papers_saddle():
+    # spheres N = 64, phi = 0.68 (benchmarks' spheres64-phi0.68 scene), string 2: at every hand-off the backbone
+    # pressed on a rattler at overlaps 1e-7 to 7e-3 of the packing's median, and P-RFO, descending along its
+    # tiny negative curvature, stalled; paper reached the saddle at E = 0.0484733 (benchmarks/results/
+    # scenes.json, paper, string 2)
+    system = get_system("disks", n=64, phi=0.68, dim=3, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    relaxed = climb(pot, x_min, params, string_seed(1, 2))
+    assert relaxed.success, relaxed.message
+    assert relaxed.energy == pytest.approx(0.0484733, rel=1e-5)
+    plain = climb(pot, x_min, params.replace(refine_relax_rattlers=False), string_seed(1, 2))
+    assert not plain.success and "refinement" in plain.message
+
+
+def test_refine_relax_rattlers_is_validated():
+    with pytest.raises(HydraInputError, match="refine_relax_rattlers must be true or false"):
+        HSMParams(refine_relax_rattlers=1)
 
 
 def test_refine_stall_trust_outside_its_range_is_refused():

@@ -208,6 +208,24 @@ def test_non_rattler_survives():
     np.testing.assert_array_equal(q.rattler_mask(x), [False, False, False, True])
 
 
+def test_marginal_rattlers_touch_their_neighbours_while_gates_are_pressed():
+    # a chain 0 - 1 - 2 along x with overlaps 1 - r/sigma = 0.05 (disk 1 squeezed between two contacts at the
+    # packing's force: a gate), and disks 3 - 4 touching at an overlap 1e-4 of it. Every disk has fewer than 3
+    # contacts, so all are rattlers; only 3 and 4 (overlap far below the median, 0.05) only touch.
+    p = SoftDisks([0.1] * 5, [4.0, 4.0], pinned=[])
+    d = 0.2 * (1 - 0.05)
+    x = np.array([(1.0, 1.0), (1.0 + d, 1.0), (1.0 + 2 * d, 1.0), (3.0, 3.0), (3.0 + 0.2 * (1 - 5e-6), 3.0)]).ravel()
+    np.testing.assert_array_equal(p.rattler_mask(x), [True] * 5)
+    np.testing.assert_array_equal(p.marginal_rattlers(x, 0.05), [False, False, False, True, True])
+    # a rattler touching a wall is never marginal (a wall's overlap is not among the pair overlaps); one that
+    # touches nothing is
+    q = SoftDisks([0.1] * 2, [1.0, 1.0], boundary="walls")
+    y = np.array([0.5, 0.0999999, 0.5, 0.6])
+    assert q.wall_contacts(y).tolist() == [[0, 1, 0]] and q.contact_pairs(y).size == 0
+    assert q.rattler_mask(y).tolist() == [True, True]
+    assert q.marginal_rattlers(y, 0.05).tolist() == [False, True]
+
+
 # -- validation ------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "kwargs, word",
