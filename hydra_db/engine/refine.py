@@ -161,7 +161,7 @@ def _marginal_rattler_rows(potential, x) -> np.ndarray:
 
 
 def _relax_marginal_rattlers(potential, x, tol: float):
-    """(x, energy, gf, gmax, gradient calls): the rattlers at x that only touch their neighbours moved back to
+    """(x, energy, gf, gmax, gradient calls, their rows at x): the rattlers at x that only touch their neighbours moved back to
     touching, the rest held, by Newton steps on each one's own dim x dim Hessian block (its positive part, the
     contact normals' stiffness; the curvature -f/r across a contact is left alone) until their max |grad V| is
     below ``tol``. Near jamming the refinement's steps press the backbone onto such a rattler, and P-RFO, with
@@ -169,11 +169,10 @@ def _relax_marginal_rattlers(potential, x, tol: float):
     model breaks (spheres N = 64 string 2: refinement after refinement stalled so; docs/engine.md)."""
     free = potential.free_index
     dim = potential.dim
-    calls = 0
     energy, gf, gmax = _free_state(potential, x)
-    calls += 1
+    calls = 1
+    rows = _marginal_rattler_rows(potential, x)
     for _ in range(RELAX_MAX_ITER):
-        rows = _marginal_rattler_rows(potential, x)
         if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
             break
         H = potential.hessian_sparse(x) if use_sparse(potential) else potential.hessian(x)
@@ -188,23 +187,22 @@ def _relax_marginal_rattlers(potential, x, tol: float):
         x[free[rows]] += step
         energy, gf, gmax = _free_state(potential, x)
         calls += 1
-    return x, energy, gf, gmax, calls
+        rows = _marginal_rattler_rows(potential, x)
+    return x, energy, gf, gmax, calls, rows
 
 
 class _PRFOStep:
     """Dense P-RFO: maximise along the Hessian mode that overlaps most with the followed direction, minimise
-    (RFO shift) along all others, zero modes left alone. ``relax_rattlers``: the DOF of rattlers that only
-    touch are left out of the Hessian and the step (_relax_marginal_rattlers moves them)."""
+    (RFO shift) along all others, zero modes left alone."""
 
-    def __init__(self, potential, max_negative: int | None = None, relax_rattlers: bool = False) -> None:
+    def __init__(self, potential, max_negative: int | None = None) -> None:
         self.potential = potential
         self.hessian = _LazyEigen(potential)
         self.max_negative = max_negative
-        self.relax_rattlers = relax_rattlers
         self.n_negative = 0
 
-    def __call__(self, x, gf, gmax, follow):
-        rows = _marginal_rattler_rows(self.potential, x) if self.relax_rattlers else ()
+    def __call__(self, x, gf, gmax, follow, rows=()):
+        """``rows``: the free-DOF positions left out of the step (_marginal_rattler_rows at x)."""
         if len(rows) == 0:
             lam, V, _ = self.hessian.at(x, gmax)
             return self._step(lam, V, gf, follow)
@@ -278,9 +276,8 @@ class _MinModeStep:
     left as it is, since flipping it would step downhill along it.) The factorisation and modes are reused while
     the gradient falls LAZY_GRAD_DROP x per step, as in the dense P-RFO."""
 
-    def __init__(self, potential, max_negative: int | None = None, relax_rattlers: bool = False) -> None:
+    def __init__(self, potential, max_negative: int | None = None) -> None:
         self.potential = potential
-        self.relax_rattlers = relax_rattlers
         self.left_out = np.empty(0, dtype=np.int64)
         self.block = None
         self.previous_gmax = np.inf
@@ -288,9 +285,10 @@ class _MinModeStep:
         self.max_negative = max_negative
         self.n_negative = 0
 
-    def __call__(self, x, gf, gmax, follow):
+    def __call__(self, x, gf, gmax, follow, left_out=()):
+        """``left_out``: the free-DOF positions left out of the block and the step."""
         nfree = self.potential.nfree
-        left_out = _marginal_rattler_rows(self.potential, x) if self.relax_rattlers else self.left_out
+        left_out = np.asarray(left_out, dtype=np.int64)
         changed = not np.array_equal(left_out, self.left_out)
         self.left_out = left_out
         if self.block is None or changed or gmax > self.previous_gmax / LAZY_GRAD_DROP:
@@ -358,21 +356,23 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     nrm = np.linalg.norm(follow)
     follow = follow / nrm if nrm > 0 else None
 
+    no_rows = np.empty(0, dtype=np.int64)
+
     def evaluate(point):
         if relax_rattlers:
             return _relax_marginal_rattlers(potential, point, tol)
-        return (point, *_free_state(potential, point), 1)
+        return (point, *_free_state(potential, point), 1, no_rows)
 
-    x, energy, gf, gmax, calls = evaluate(x)
+    x, energy, gf, gmax, calls, rows = evaluate(x)
     use = use_sparse(potential) if sparse is None else bool(sparse)
-    propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative, relax_rattlers)
+    propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative)
     trust0 = float(trust)
     for it in range(max_iter):
         done = _stop(x, energy, gmax, it, calls, tol)
         if done is not None:
             return done
         try:
-            step, follow = propose(x, gf, gmax, follow)
+            step, follow = propose(x, gf, gmax, follow, rows)
         except SpectralError as exc:
             return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}", stop=Stop.SPECTRUM)
         if step is None:
@@ -386,7 +386,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         while True:
             x_try = x.copy()
             x_try[free] += step
-            x_try, e_try, g_try, gmax_try, c = evaluate(x_try)
+            x_try, e_try, g_try, gmax_try, c, rows_try = evaluate(x_try)
             calls += c
             if np.isfinite(gmax_try) and gmax_try <= 2.0 * gmax:
                 break
@@ -399,7 +399,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
             trust = min(2.0 * trust, max_trust)
         elif gmax_try >= gmax:
             trust = max(0.5 * length, TRUST_FLOOR_REL * trust0)
-        x, energy, gf, gmax = x_try, e_try, g_try, gmax_try
+        x, energy, gf, gmax, rows = x_try, e_try, g_try, gmax_try, rows_try
         if max_distance is not None and np.linalg.norm(potential.displacement(x, x0)) > max_distance:
             return Refinement(False, x, energy, gmax, it + 1, calls, "refinement moved beyond max_distance",
                               stop=Stop.MAX_DISTANCE)

@@ -243,11 +243,15 @@ class SoftDisks(Potential):
             raise HydraInputError(f"positions must have {self.ndof} = n_particles*dim entries, got {x.size}")
         return x
 
+    def _pairs(self, x) -> np.ndarray:
+        # contact_pairs in the cell search's order: what only counts contacts needs no sort
+        return kernels._contacts_cells(x, self.radii, self.box, self.periodic, self._n_cells, self._strides,
+                                       self._cell_table)
+
     def contact_pairs(self, x) -> np.ndarray:
         """(k, 2) int array of pairs i < j with r_ij < sigma_ij, sorted lexicographically."""
         x = self._flat(x)
-        pairs = kernels._contacts_cells(x, self.radii, self.box, self.periodic, self._n_cells, self._strides,
-                                        self._cell_table)
+        pairs = self._pairs(x)
         if pairs.shape[0]:
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
         return pairs
@@ -264,7 +268,7 @@ class SoftDisks(Potential):
         """True for rattlers: fewer than dim+1 contacts (wall contacts count), removed recursively."""
         x = self._flat(x)
         walls = self.wall_contacts(x)[:, 0].copy()
-        return kernels._rattlers(self.n_particles, self.dim, self.contact_pairs(x), walls)
+        return kernels._rattlers(self.n_particles, self.dim, self._pairs(x), walls)
 
     def marginal_rattlers(self, x, rel: float) -> np.ndarray:
         """True for rattlers (rattler_mask) whose every contact overlaps by at most ``rel`` times the median
@@ -277,7 +281,7 @@ class SoftDisks(Potential):
             return out
         pressed = np.zeros(self.n_particles, dtype=bool)
         pressed[self.wall_contacts(x)[:, 0]] = True
-        pairs = self.contact_pairs(x)
+        pairs = self._pairs(x)
         if pairs.shape[0]:
             P = x.reshape(-1, self.dim)
             gap = self.displacement(P[pairs[:, 0]], P[pairs[:, 1]])
