@@ -121,9 +121,10 @@ class HSMParams:
     bridge_unlinked: bool = field(default=True, metadata={
         "help": "fast: after a not_linked saddle, climb once more from x_min towards the minimum its descent reached"})
     # fast: a rattler that only touches its neighbours (overlaps far below the packing's) is relaxed back to
-    # touching at every refinement iterate, and the step is taken on the rest (refine.refine_saddle).
+    # touching at every refinement iterate, and the step is taken on the rest (refine.refine_saddle and
+    # refine.refine_minimum, the Newton end of fast descents).
     refine_relax_rattlers: bool = field(default=True, metadata={
-        "help": "fast: relax rattlers that only touch during saddle refinement, refining the rest"})
+        "help": "fast: relax rattlers that only touch during saddle and minimum refinement, refining the rest"})
     # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
     refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
     refine_stall_trust: float = field(default=1e-3, metadata={

@@ -176,7 +176,8 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
                 break
         if code == loops.CODE_RUNAWAY:
             return x, False, steps, calls, np.concatenate(trajs), code
-        ref = refine_minimum(potential, x, tol, trust=params.refine_max_trust * params.dist_ext)
+        ref = refine_minimum(potential, x, tol, trust=params.refine_max_trust * params.dist_ext,
+                             relax_rattlers=params.refine_relax_rattlers)
         calls += ref.grad_calls
         steps += ref.iterations
         if ref.converged:

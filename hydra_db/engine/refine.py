@@ -410,11 +410,25 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     return _after_max_iter(x, energy, gmax, max_iter, calls, tol)
 
 
-def _dense_newton(potential, x, gf):
+def _dense_newton(potential, x, gf, left_out=()):
     """(step over the free DOF, lowest mode over the free DOF or None): Newton by Cholesky (rattler rows, all
     zero, left out), ~20x cheaper than an eigendecomposition; only when it fails (a negative or a zero mode
-    outside the rattlers) is the spectrum looked at. A step of None means negative curvature."""
+    outside the rattlers) is the spectrum looked at. A step of None means negative curvature. ``left_out``:
+    free-DOF positions left out of the Hessian and the step."""
     H = potential.hessian(x)
+    if len(left_out):
+        keep = np.setdiff1d(np.arange(gf.size), left_out)
+        step, low = _dense_newton_on(H[np.ix_(keep, keep)], gf[keep])
+        full = np.zeros(gf.size)
+        if step is None:
+            full[keep] = low
+            return None, full
+        full[keep] = step
+        return full, None
+    return _dense_newton_on(H, gf)
+
+
+def _dense_newton_on(H, gf):
     step, positive_definite = newton_step(H, gf)
     if positive_definite:
         return step, None
@@ -427,10 +441,10 @@ def _dense_newton(potential, x, gf):
     return V[:, pos] @ (-F[pos] / lam[pos]), None
 
 
-def _sparse_newton(potential, x, gf):
+def _sparse_newton(potential, x, gf, left_out=()):
     """As _dense_newton, on the sparse backbone block: the inertia of the factorisation at -zero_tol tells a
     negative curvature (then the lowest mode by shift-invert Lanczos), else its solve is the Newton step."""
-    block = _SparseBlock(potential, x)
+    block = _SparseBlock(potential, x, left_out)
     if block.shifted.n_below > 0:
         lam, V = block.lowest(1)
         return None, block.to_free(V[:, 0], potential.nfree)
@@ -438,22 +452,30 @@ def _sparse_newton(potential, x, gf):
 
 
 def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
-                   sparse: bool | None = None) -> Refinement:
+                   sparse: bool | None = None, relax_rattlers: bool = False) -> Refinement:
     """Newton steps on the free-DOF Hessian (zero modes left alone) with a trust radius and backtracking, until
     max |grad V| <= tol; dense (Cholesky) below the sparse crossover, a sparse factorisation above it. At a
     negative curvature it stops, not converged, with ``stop`` = Stop.NEGATIVE_CURVATURE and the lowest mode in
-    ``mode``, so the caller can step off along it."""
+    ``mode``, so the caller can step off along it. ``relax_rattlers``: as in refine_saddle, rattlers that only
+    touch are relaxed at every trial point and left out of the Newton step (disks N = 1024, phi = 0.9, string
+    2: the descent from the saddle met the negative curvature of such a rattler three times and gave up)."""
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
-    energy, gf, gmax = _free_state(potential, x)
-    calls = 1
+    no_rows = np.empty(0, dtype=np.int64)
+
+    def evaluate(point):
+        if relax_rattlers:
+            return _relax_marginal_rattlers(potential, point, tol)
+        return (point, *_free_state(potential, point), 1, no_rows)
+
+    x, energy, gf, gmax, calls, rows = evaluate(x)
     use = use_sparse(potential) if sparse is None else bool(sparse)
     for it in range(max_iter):
         done = _stop(x, energy, gmax, it, calls, tol)
         if done is not None:
             return done
         try:
-            step, low = (_sparse_newton if use else _dense_newton)(potential, x, gf)
+            step, low = (_sparse_newton if use else _dense_newton)(potential, x, gf, rows)
         except SpectralError as exc:
             return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}", stop=Stop.SPECTRUM)
         if step is None:
@@ -467,8 +489,8 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
         for _ in range(30):
             x_try = x.copy()
             x_try[free] += step
-            e_try, g_try, gmax_try = _free_state(potential, x_try)
-            calls += 1
+            x_try, e_try, g_try, gmax_try, c, rows_try = evaluate(x_try)
+            calls += c
             # accept a step that lowers the gradient (near the minimum the energy change is below rounding)
             if np.isfinite(gmax_try) and (gmax_try < gmax or e_try < energy - 1e-12 * abs(energy)):
                 break
@@ -476,5 +498,5 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
         else:
             return Refinement(False, x, energy, gmax, it, calls, "no Newton step reduced the gradient",
                               stop=Stop.NO_DESCENT_STEP)
-        x, energy, gf, gmax = x_try, e_try, g_try, gmax_try
+        x, energy, gf, gmax, rows = x_try, e_try, g_try, gmax_try, rows_try
     return _after_max_iter(x, energy, gmax, max_iter, calls, tol)

@@ -153,6 +153,25 @@ def test_a_refinement_relaxes_rattlers_that_only_touch_and_reaches_papers_saddle
     assert not plain.success and "refinement" in plain.message
 
 
+def test_a_descent_relaxes_rattlers_that_only_touch_and_reaches_a_minimum():
+    # disks N = 1024, phi = 0.9 (benchmarks' disks1024-phi0.9 scene), string 2: the descent from its verified
+    # saddle met the negative curvature of a rattler that only touches at every Newton attempt and ended
+    # unconverged (before: not_minimum, two negative modes); relaxing such rattlers it reaches a minimum
+    from hydra_db.engine import descend_from_saddle
+
+    system = get_system("disks", n=1024, phi=0.9, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    c = climb(pot, x_min, params, string_seed(1, 2))
+    assert c.success, c.message
+    relaxed = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
+    assert relaxed.status == Status.CONVERGED, relaxed.message
+    assert relaxed.n_negative == 0
+    plain = descend_from_saddle(pot, c.saddle, x_min, params.replace(refine_relax_rattlers=False), c.unstable_mode)
+    assert plain.status != Status.CONVERGED
+
+
 def test_refine_relax_rattlers_is_validated():
     with pytest.raises(HydraInputError, match="refine_relax_rattlers must be true or false"):
         HSMParams(refine_relax_rattlers=1)
