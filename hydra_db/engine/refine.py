@@ -191,6 +191,19 @@ def _relax_marginal_rattlers(potential, x, tol: float):
     return x, energy, gf, gmax, calls, rows
 
 
+def _evaluator(potential, tol: float, relax_rattlers: bool):
+    """point -> (point, energy, gf, gmax, gradient calls, rows of the rattlers that only touch): how a
+    refinement judges its start and trial points, relaxing those rattlers first when ``relax_rattlers``."""
+    no_rows = np.empty(0, dtype=np.int64)
+
+    def evaluate(point):
+        if relax_rattlers:
+            return _relax_marginal_rattlers(potential, point, tol)
+        return (point, *_free_state(potential, point), 1, no_rows)
+
+    return evaluate
+
+
 class _PRFOStep:
     """Dense P-RFO: maximise along the Hessian mode that overlaps most with the followed direction, minimise
     (RFO shift) along all others, zero modes left alone."""
@@ -356,13 +369,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     nrm = np.linalg.norm(follow)
     follow = follow / nrm if nrm > 0 else None
 
-    no_rows = np.empty(0, dtype=np.int64)
-
-    def evaluate(point):
-        if relax_rattlers:
-            return _relax_marginal_rattlers(potential, point, tol)
-        return (point, *_free_state(potential, point), 1, no_rows)
-
+    evaluate = _evaluator(potential, tol, relax_rattlers)
     x, energy, gf, gmax, calls, rows = evaluate(x)
     use = use_sparse(potential) if sparse is None else bool(sparse)
     propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative)
@@ -461,13 +468,7 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
     2: the descent from the saddle met the negative curvature of such a rattler three times and gave up)."""
     free = potential.free_index
     x = np.array(x0, dtype=np.float64)
-    no_rows = np.empty(0, dtype=np.int64)
-
-    def evaluate(point):
-        if relax_rattlers:
-            return _relax_marginal_rattlers(potential, point, tol)
-        return (point, *_free_state(potential, point), 1, no_rows)
-
+    evaluate = _evaluator(potential, tol, relax_rattlers)
     x, energy, gf, gmax, calls, rows = evaluate(x)
     use = use_sparse(potential) if sparse is None else bool(sparse)
     for it in range(max_iter):
