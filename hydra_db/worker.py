@@ -67,7 +67,8 @@ DEFAULT_LEASE_S = 120.0
 MAX_LEASE_S = 7 * 86400.0
 # Seconds of computation claimed at once, per backend (``batch_s=None``): a paper24 string took ~12 ms (35-50 ms
 # on the fifth session's slower, loaded machine) and a claim plus commit ~1.5 ms on SQLite and ~8 ms on
-# PostgreSQL over loopback here, so single tasks spend 10-30 % of the time in the database. Batches of ~0.2 s bring SQLite to ~3.5 % and still leave a minimum's 24
+# PostgreSQL over loopback here, so single tasks spend 10-30 % of the time in the database. Batches of ~0.2 s
+# bring SQLite to ~3.5 % and still leave a minimum's 24
 # strings to a few batches, so a second worker does not wait for the first one's minimum; a PostgreSQL round
 # trip costs several times more (and more again across a network), so its batches are larger
 # (benchmarks/bench_store.py). Most of a PostgreSQL batch's cost is per statement (about 20 per batch, each

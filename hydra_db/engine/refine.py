@@ -129,6 +129,12 @@ class _LazyEigen:
         self.previous_gmax = gmax
         return self.lam, self.V, fresh
 
+    def of_block(self, x, keep: np.ndarray):
+        """The decomposition of the Hessian at x restricted to the free-DOF positions ``keep``, always fresh;
+        the next ``at`` decomposes the whole Hessian again."""
+        self.lam = self.V = None
+        return eigh(self.potential.hessian(x)[np.ix_(keep, keep)])
+
 
 def _free_state(potential, x):
     energy, g = potential.energy_gradient(x)
@@ -160,11 +166,18 @@ def _marginal_rattler_rows(potential, x) -> np.ndarray:
     return np.flatnonzero(np.repeat(marginal, potential.dim)[potential.free_index])
 
 
+def _to_free(v: np.ndarray, keep: np.ndarray, nfree: int) -> np.ndarray:
+    """v over the free-DOF positions ``keep``, scattered into a free-DOF vector (0 elsewhere)."""
+    out = np.zeros(nfree)
+    out[keep] = v
+    return out
+
+
 def _relax_marginal_rattlers(potential, x, tol: float):
-    """(x, energy, gf, gmax, gradient calls, their rows at x): the rattlers at x that only touch their neighbours moved back to
-    touching, the rest held, by Newton steps on each one's own dim x dim Hessian block (its positive part, the
-    contact normals' stiffness; the curvature -f/r across a contact is left alone) until their max |grad V| is
-    below ``tol``. Near jamming the refinement's steps press the backbone onto such a rattler, and P-RFO, with
+    """(x, energy, gf, gmax, gradient calls, their rows at x): the rattlers at x that only touch their
+    neighbours moved back to touching, the rest held, by Newton steps on each one's own dim x dim Hessian block
+    (its positive part, the contact normals' stiffness; the curvature -f/r across a contact is left alone) until
+    their max |grad V| is below ``tol``. Near jamming the refinement's steps press the backbone onto such a rattler, and P-RFO, with
     it in the Hessian, descends along its tiny negative curvature until the contact opens and the quadratic
     model breaks (spheres N = 64 string 2: refinement after refinement stalled so; docs/engine.md)."""
     free = potential.free_index
@@ -220,14 +233,11 @@ class _PRFOStep:
             lam, V, _ = self.hessian.at(x, gmax)
             return self._step(lam, V, gf, follow)
         keep = np.setdiff1d(np.arange(gf.size), rows)
-        lam, V = eigh(self.potential.hessian(x)[np.ix_(keep, keep)])
-        self.hessian.lam = None  # the lazy decomposition was of the whole Hessian
+        lam, V = self.hessian.of_block(x, keep)
         step, followed = self._step(lam, V, gf[keep], None if follow is None else follow[keep])
         if step is None:
             return None, follow
-        full_step, full_follow = np.zeros(gf.size), np.zeros(gf.size)
-        full_step[keep], full_follow[keep] = step, followed
-        return full_step, full_follow
+        return _to_free(step, keep, gf.size), _to_free(followed, keep, gf.size)
 
     def _step(self, lam, V, gf, follow):
         self.n_negative = int(np.count_nonzero(lam < -zero_threshold(lam)))
@@ -275,9 +285,7 @@ class _SparseBlock:
         return lam, V
 
     def to_free(self, v: np.ndarray, nfree: int) -> np.ndarray:
-        out = np.zeros(nfree)
-        out[self.keep] = v
-        return out
+        return _to_free(v, self.keep, nfree)
 
 
 class _MinModeStep:
@@ -426,12 +434,9 @@ def _dense_newton(potential, x, gf, left_out=()):
     if len(left_out):
         keep = np.setdiff1d(np.arange(gf.size), left_out)
         step, low = _dense_newton_on(H[np.ix_(keep, keep)], gf[keep])
-        full = np.zeros(gf.size)
         if step is None:
-            full[keep] = low
-            return None, full
-        full[keep] = step
-        return full, None
+            return None, _to_free(low, keep, gf.size)
+        return _to_free(step, keep, gf.size), None
     return _dense_newton_on(H, gf)
 
 
