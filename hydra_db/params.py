@@ -107,6 +107,13 @@ class HSMParams:
     # paper on one more paper24 string of 24 (22 vs 21) but linked 1 of 3 strings at N = 1024 against 2 of 3.
     handoff_radius: float = field(default=0.25, metadata={
         "help": "fast: the refined saddle stays within this many dist_ext of the climbing image"})
+    # fast: a climb whose step budget runs out (no verdict yet) gets one last refinement from its climbing image,
+    # allowed this many dist_ext (0: none). Such strings creep along a flat ridge towards a saddle beyond
+    # handoff_radius: disks N = 1024, phi 0.95, string 1 hands off three times, each refinement walks out of
+    # 0.25 dist_ext, and with 1.0 the one from its third hand-off converges 0.96 dist_ext away. The rescue acts
+    # only on strings that would end not_converged, so it cannot cost a string that links without it.
+    creep_rescue_radius: float = field(default=1.0, metadata={
+        "help": "fast: a climb out of step budget gets a last refinement within this many dist_ext (0: none)"})
     # fast: a hand-off point with more negative Hessian modes than this is not near an index-1 saddle.
     handoff_max_negative: int = field(default=3, metadata={
         "help": "fast: most negative Hessian modes at a hand-off point"})
@@ -186,6 +193,9 @@ class HSMParams:
         integer_at_least("handoff_attempts", 0)
         integer_at_least("handoff_max_negative", 1)
         integer_at_least("refine_max_iter", 1)
+        v = self.creep_rescue_radius
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise HydraInputError(f"creep_rescue_radius must be a finite number >= 0 (0: no rescue), got {v!r}")
         v = self.refine_stall_trust
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
             raise HydraInputError(f"refine_stall_trust must be a number in [0, 1) (0: never stop), got {v!r}")

@@ -30,6 +30,7 @@ Every knob named here is an HSMParams field (hydra_db.params), stored with the r
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -566,7 +567,10 @@ def _kick_off_ridges(potential, string: ClimbingString, tau) -> int:
 def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings, known=()):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     handoff_radius * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
-    resumes with a 10x tighter threshold. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
+    resumes with a 10x tighter threshold. A climb that runs out of its step budget before any verdict gets one
+    last refinement from its climbing image within creep_rescue_radius dist_ext; a saddle it verifies (linked or
+    not: the bridge takes a not_linked one up) is the climb's verdict. Returns (code, saddle, refine_iterations,
+    refine_calls, SaddleCheck)."""
     gtol = params.handoff_rel * lam_max * params.dist_ext
     iters = calls = 0
     radius = params.handoff_radius * params.dist_ext
@@ -582,6 +586,35 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     budget = min(params.n_step_max, params.fast_max_steps)
     for key in ("integrate_s", "refine_s", "link_s"):
         timings[key] = 0.0
+
+    def refine_from_climbing_image(max_distance):
+        """Refine from the climbing image within ``max_distance`` of it: (start, tangent, Refinement, check),
+        check None unless the refinement converged, then known_saddle or check_saddle's verdict (the gradient
+        calls of a verdict other than converged are counted here, a converged one's by the caller)."""
+        nonlocal iters, calls
+        t1 = time.perf_counter()
+        start = string.X[-1].copy()
+        tau = potential.displacement(string.X[-1], string.X[-2])
+        ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
+                            max_trust=params.refine_max_trust * params.dist_ext, max_distance=max_distance,
+                            max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative,
+                            stall_trust=stall_trust, relax_rattlers=params.refine_relax_rattlers)
+        iters += ref.iterations
+        calls += ref.grad_calls
+        t2 = time.perf_counter()
+        timings["refine_s"] += t2 - t1
+        if not ref.converged:
+            return start, tau, ref, None
+        hit = match_known_saddle(potential, ref.x, known, params.tol_sad)
+        if hit >= 0:
+            return start, tau, ref, SaddleCheck(Status.KNOWN_SADDLE, f"stopped after the refinement: known saddle {hit}",
+                                                known=hit)
+        check = check_saddle(potential, ref.x, x_min, params)
+        timings["link_s"] += time.perf_counter() - t2
+        if check.status != Status.CONVERGED:
+            calls += check.grad_calls
+        return start, tau, ref, check
+
     for attempt in range(params.handoff_attempts + 1):
         final = attempt == params.handoff_attempts
         # a hand-off has verified a saddle that does not link: from there the string would only creep on, so that
@@ -603,28 +636,17 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
             if settled:
                 break
+            if code == loops.CODE_MAX_STEPS and params.creep_rescue_radius > 0:
+                _, _, ref, check = refine_from_climbing_image(params.creep_rescue_radius * params.dist_ext)
+                if check is not None and check.status in (*BRIDGED, Status.NOT_LINKED):
+                    return loops.CODE_CONVERGED, ref.x, iters, calls, dataclasses.replace(check, message=(
+                        f"the step budget ran out before a hand-off verified a saddle; a last refinement from the climbing image "
+                        f"(creep_rescue_radius = {params.creep_rescue_radius:g} dist_ext): {check.message}"))
             return code, string.X[-1].copy(), iters, calls, None
-        start = string.X[-1].copy()
-        tau = potential.displacement(string.X[-1], string.X[-2])
-        ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
-                            max_trust=params.refine_max_trust * params.dist_ext, max_distance=radius,
-                            max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative,
-                            stall_trust=stall_trust,
-                            relax_rattlers=params.refine_relax_rattlers)
-        iters += ref.iterations
-        calls += ref.grad_calls
-        t2 = time.perf_counter()
-        timings["refine_s"] += t2 - t1
+        start, tau, ref, check = refine_from_climbing_image(radius)
+        if check is not None and check.status in BRIDGED:
+            return loops.CODE_CONVERGED, ref.x, iters, calls, check  # the caller counts check.grad_calls
         if ref.converged:
-            hit = match_known_saddle(potential, ref.x, known, params.tol_sad)
-            if hit >= 0:
-                return loops.CODE_CONVERGED, ref.x, iters, calls, SaddleCheck(
-                    Status.KNOWN_SADDLE, f"stopped after the refinement: known saddle {hit}", known=hit)
-            check = check_saddle(potential, ref.x, x_min, params)
-            timings["link_s"] += time.perf_counter() - t2
-            if check.status == Status.CONVERGED:
-                return loops.CODE_CONVERGED, ref.x, iters, calls, check  # the caller counts check.grad_calls
-            calls += check.grad_calls
             repeated = failure is not None and failure[1].ver is not None and state_gap(
                 potential, failure[0], ref.x) <= params.tol_sad
             failure = (ref.x, check)

@@ -18,7 +18,7 @@ from hydra_db.systems import get_system
 KNOBS = ("runaway_length", "paper_stationary_rel", "fast_integrator", "move_cap", "h_cap_stiff", "stop_time_stiff",
          "fast_max_steps", "handoff_rel", "handoff_attempts", "handoff_radius", "handoff_max_negative",
          "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel",
-         "bridge_unlinked", "refine_relax_rattlers")
+         "bridge_unlinked", "refine_relax_rattlers", "creep_rescue_radius")
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +45,8 @@ def test_every_knob_is_recorded_and_read_back():
     ({"h_cap_stiff": 0.0}, "h_cap_stiff must be a finite number > 0"),
     ({"move_cap": float("nan")}, "move_cap must be a finite number > 0"),
     ({"refine_trust": 0.2, "refine_max_trust": 0.1}, "refine_max_trust must be >= refine_trust"),
+    ({"creep_rescue_radius": -1.0}, "creep_rescue_radius must be a finite number >= 0"),
+    ({"creep_rescue_radius": float("inf")}, "creep_rescue_radius must be a finite number >= 0"),
 ])
 def test_bad_knobs_are_refused_with_their_name(change, match):
     with pytest.raises(HydraInputError, match=match):
@@ -59,6 +61,22 @@ def test_the_step_budget_knob_bounds_a_fast_climb(paper24_minimum):
     assert result.climb_steps <= 5
     assert "fast_max_steps = 5" in result.message
     assert climb(pot, x_min, HSMParams(), string_seed(1, 0)).climb_steps > 5  # the default budget is not binding
+
+
+def test_a_climb_out_of_step_budget_gets_one_last_refinement(paper24_minimum):
+    """paper24 string 0 (string_seed(1, 0)) hands off after ~150 steps with the default budget. Cut at 120 steps,
+    before any hand-off, its climbing image lies 5e-3 from that saddle: the last refinement (creep_rescue_radius)
+    converges onto the same saddle, verified and linked; without it the climb ends not_converged. (The strings
+    it is for creep: disks N = 1024, phi 0.95, string 1, results/scenes_fast_only.json.)"""
+    pot, x_min = paper24_minimum
+    full = climb(pot, x_min, HSMParams(), string_seed(1, 0))
+    plain = climb(pot, x_min, HSMParams(fast_max_steps=120, creep_rescue_radius=0.0), string_seed(1, 0))
+    rescued = climb(pot, x_min, HSMParams(fast_max_steps=120), string_seed(1, 0))
+    assert full.success and full.climb_steps > 120
+    assert plain.status == Status.NOT_CONVERGED and not plain.linked
+    assert rescued.success and rescued.linked and rescued.n_negative == 1
+    assert "creep_rescue_radius" in rescued.message
+    assert np.abs(pot.displacement(rescued.saddle, full.saddle)).max() < 1e-6
 
 
 def test_a_refinement_stopped_by_max_distance_says_so_in_its_stop_reason(paper24_minimum):
