@@ -107,13 +107,20 @@ class HSMParams:
     # paper on one more paper24 string of 24 (22 vs 21) but linked 1 of 3 strings at N = 1024 against 2 of 3.
     handoff_radius: float = field(default=0.25, metadata={
         "help": "fast: the refined saddle stays within this many dist_ext of the climbing image"})
-    # fast: a climb whose step budget runs out (no verdict yet) gets one last refinement from its climbing image,
-    # allowed this many dist_ext (0: none). Such strings creep along a flat ridge towards a saddle beyond
-    # handoff_radius: disks N = 1024, phi 0.95, string 1 hands off three times, each refinement walks out of
-    # 0.25 dist_ext, and with 1.0 the one from its third hand-off converges 0.96 dist_ext away. The rescue acts
-    # only on strings that would end not_converged, so it cannot cost a string that links without it.
+    # fast: a string that creeps (still climbing creep_handoff_steps steps after its last hand-off, or its start,
+    # or out of step budget, with no verdict yet) is refined from its climbing image, allowed creep_rescue_radius
+    # dist_ext (0: never); a saddle verified there, linked or not (the bridge takes a not_linked one up), is the
+    # climb's verdict, else the climb goes on. Creeping strings slide along a flat ridge towards a saddle beyond
+    # handoff_radius (disks N = 1024, phi 0.95, string 1: three hand-offs walk out of 0.25 dist_ext; from the
+    # third, 1.0 converges 0.96 dist_ext away), or jitter next to one with max |grad V| above the threshold
+    # (N = 4096, phi 0.95, string 1: 4672 steps after its second hand-off, 0.04 dist_ext from the saddle, 160x
+    # the threshold; 4 iterations from there converge). Measured (docs/engine.md): 1000 steps changes no outcome
+    # of the 104 strings of the 13 scenes up to N = 512, and ends those two strings linked.
     creep_rescue_radius: float = field(default=1.0, metadata={
-        "help": "fast: a climb out of step budget gets a last refinement within this many dist_ext (0: none)"})
+        "help": "fast: a creeping climb is refined from its climbing image within this many dist_ext (0: never)"})
+    creep_handoff_steps: int = field(default=1000, metadata={
+        "help": "fast: refine from a string still climbing this many steps after its last hand-off (0: only when "
+                "the step budget runs out)"})
     # fast: a hand-off point with more negative Hessian modes than this is not near an index-1 saddle.
     handoff_max_negative: int = field(default=3, metadata={
         "help": "fast: most negative Hessian modes at a hand-off point"})
@@ -193,6 +200,7 @@ class HSMParams:
         integer_at_least("handoff_attempts", 0)
         integer_at_least("handoff_max_negative", 1)
         integer_at_least("refine_max_iter", 1)
+        integer_at_least("creep_handoff_steps", 0)
         v = self.creep_rescue_radius
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
             raise HydraInputError(f"creep_rescue_radius must be a finite number >= 0 (0: no rescue), got {v!r}")

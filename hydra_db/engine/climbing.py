@@ -25,6 +25,8 @@ monotonicity cut, and the ``tol_diff`` stopping rule.
 ``fast_integrator="euler"`` switches 1. to explicit Euler at FAST_STEP / lambda_max (kept for comparison).
 A verified saddle that does not link ends the climb once the string would only creep on from it (the last,
 hand-off-free attempt is skipped, and an attempt that runs out of budget hands its verdict back), so 4. can act.
+A string that creeps with no verdict (still climbing creep_handoff_steps steps after its last hand-off, or out
+of budget) is refined from its climbing image with the wider creep_rescue_radius.
 Every knob named here is an HSMParams field (hydra_db.params), stored with the run.
 """
 
@@ -567,10 +569,10 @@ def _kick_off_ridges(potential, string: ClimbingString, tau) -> int:
 def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timings, known=()):
     """Climb with guarded hand-offs to P-RFO. A hand-off is accepted when the refined point is within
     handoff_radius * dist_ext of the climbing image, has index 1 and is linked to x_min; otherwise the climb
-    resumes with a 10x tighter threshold. A climb that runs out of its step budget before any verdict gets one
-    last refinement from its climbing image within creep_rescue_radius dist_ext; a saddle it verifies (linked or
-    not: the bridge takes a not_linked one up) is the climb's verdict. Returns (code, saddle, refine_iterations,
-    refine_calls, SaddleCheck)."""
+    resumes with a 10x tighter threshold. A string that creeps (creep_handoff_steps steps since its last hand-off,
+    or out of step budget, with no verdict yet) is refined from its climbing image within creep_rescue_radius
+    dist_ext; a saddle verified there (linked or not: the bridge takes a not_linked one up) is the climb's
+    verdict, else the climb goes on. Returns (code, saddle, refine_iterations, refine_calls, SaddleCheck)."""
     gtol = params.handoff_rel * lam_max * params.dist_ext
     iters = calls = 0
     radius = params.handoff_radius * params.dist_ext
@@ -624,24 +626,32 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         settled = failure is not None and failure[1].status == Status.NOT_LINKED
         if final and settled:
             break
-        t0 = time.perf_counter()
-        if params.fast_integrator in ("rkl", "rkl2"):
-            move = params.move_cap * params.dist_ext / (params.n_images - 1)
-            code = string.run_rkl(budget, lam_max, move, h_cap, handoff_gtol=0.0 if final else gtol,
-                                  stop_time=stop_time, order=2 if params.fast_integrator == "rkl2" else 1)
-        else:
-            code = string.run(budget, handoff_gtol=0.0 if final else gtol)
-        t1 = time.perf_counter()
-        timings["integrate_s"] += t1 - t0
-        if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
-            if settled:
+        while True:
+            # in chunks of creep_handoff_steps: a string still climbing after that many steps since its last
+            # hand-off creeps, and the refinement from its climbing image (within creep_rescue_radius) is tried
+            limit = budget if settled or not params.creep_handoff_steps else min(
+                budget, string.steps + params.creep_handoff_steps)
+            t0 = time.perf_counter()
+            if params.fast_integrator in ("rkl", "rkl2"):
+                move = params.move_cap * params.dist_ext / (params.n_images - 1)
+                code = string.run_rkl(limit, lam_max, move, h_cap, handoff_gtol=0.0 if final else gtol,
+                                      stop_time=stop_time, order=2 if params.fast_integrator == "rkl2" else 1)
+            else:
+                code = string.run(limit, handoff_gtol=0.0 if final else gtol)
+            timings["integrate_s"] += time.perf_counter() - t0
+            if code != loops.CODE_MAX_STEPS or settled:
                 break
-            if code == loops.CODE_MAX_STEPS and params.creep_rescue_radius > 0:
+            if params.creep_rescue_radius > 0:
                 _, _, ref, check = refine_from_climbing_image(params.creep_rescue_radius * params.dist_ext)
                 if check is not None and check.status in (*BRIDGED, Status.NOT_LINKED):
                     return loops.CODE_CONVERGED, ref.x, iters, calls, dataclasses.replace(check, message=(
-                        f"the step budget ran out before a hand-off verified a saddle; a last refinement from the climbing image "
+                        f"the string crept for {string.steps} steps; a refinement from its climbing image "
                         f"(creep_rescue_radius = {params.creep_rescue_radius:g} dist_ext): {check.message}"))
+            if string.steps >= budget:
+                break
+        if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
+            if settled:
+                break
             return code, string.X[-1].copy(), iters, calls, None
         start, tau, ref, check = refine_from_climbing_image(radius)
         if check is not None and check.status in BRIDGED:

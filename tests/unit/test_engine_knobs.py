@@ -18,7 +18,8 @@ from hydra_db.systems import get_system
 KNOBS = ("runaway_length", "paper_stationary_rel", "fast_integrator", "move_cap", "h_cap_stiff", "stop_time_stiff",
          "fast_max_steps", "handoff_rel", "handoff_attempts", "handoff_radius", "handoff_max_negative",
          "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel",
-         "bridge_unlinked", "refine_relax_rattlers", "creep_rescue_radius")
+         "bridge_unlinked", "refine_relax_rattlers", "creep_rescue_radius",
+         "creep_handoff_steps")
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +48,8 @@ def test_every_knob_is_recorded_and_read_back():
     ({"refine_trust": 0.2, "refine_max_trust": 0.1}, "refine_max_trust must be >= refine_trust"),
     ({"creep_rescue_radius": -1.0}, "creep_rescue_radius must be a finite number >= 0"),
     ({"creep_rescue_radius": float("inf")}, "creep_rescue_radius must be a finite number >= 0"),
+    ({"creep_handoff_steps": -1}, "creep_handoff_steps must be an integer >= 0"),
+    ({"creep_handoff_steps": 10.5}, "creep_handoff_steps must be an integer >= 0"),
 ])
 def test_bad_knobs_are_refused_with_their_name(change, match):
     with pytest.raises(HydraInputError, match=match):
@@ -77,6 +80,21 @@ def test_a_climb_out_of_step_budget_gets_one_last_refinement(paper24_minimum):
     assert rescued.success and rescued.linked and rescued.n_negative == 1
     assert "creep_rescue_radius" in rescued.message
     assert np.abs(pot.displacement(rescued.saddle, full.saddle)).max() < 1e-6
+
+
+def test_a_string_still_climbing_after_creep_handoff_steps_is_refined_from_its_climbing_image(paper24_minimum):
+    """With the hand-off threshold and the stop rule out of reach (handoff_rel 1e-12, tol_diff 1e-300), paper24
+    string 0 first hands off after 315 steps, when its climbing image's gradient is ~1e-11. With
+    creep_handoff_steps = 200 the refinement from its climbing image at step 200 converges onto the same saddle,
+    linked, and the climb ends there."""
+    pot, x_min = paper24_minimum
+    unreachable = HSMParams(handoff_rel=1e-12, tol_diff=1e-300)
+    waits = climb(pot, x_min, unreachable.replace(creep_handoff_steps=0), string_seed(1, 0))
+    creeps = climb(pot, x_min, unreachable.replace(creep_handoff_steps=200), string_seed(1, 0))
+    assert waits.success and waits.climb_steps > 200
+    assert creeps.success and creeps.linked and creeps.climb_steps == 200
+    assert "crept for 200 steps" in creeps.message
+    assert np.abs(pot.displacement(creeps.saddle, waits.saddle)).max() < 1e-6
 
 
 def test_a_refinement_stopped_by_max_distance_says_so_in_its_stop_reason(paper24_minimum):
