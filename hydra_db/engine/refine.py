@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from scipy import sparse
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
 from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs
@@ -129,11 +130,12 @@ class _LazyEigen:
         self.previous_gmax = gmax
         return self.lam, self.V, fresh
 
-    def of_block(self, x, keep: np.ndarray):
-        """The decomposition of the Hessian at x restricted to the free-DOF positions ``keep``, always fresh;
-        the next ``at`` decomposes the whole Hessian again."""
+    def of_block(self, x, keep: np.ndarray, held: np.ndarray):
+        """The decomposition of the Hessian at x over the free-DOF positions ``keep``, the rattler DOF ``held``
+        following them (_with_rattlers_following), always fresh; the next ``at`` decomposes the whole Hessian
+        again."""
         self.lam = self.V = None
-        return eigh(self.potential.hessian(x)[np.ix_(keep, keep)])
+        return eigh(_with_rattlers_following(self.potential.hessian(x), keep, held))
 
 
 def _free_state(potential, x):
@@ -173,18 +175,51 @@ def _to_free(v: np.ndarray, keep: np.ndarray, nfree: int) -> np.ndarray:
     return out
 
 
-def _relax_marginal_rattlers(potential, x, tol: float):
+def _with_rattlers_following(H, keep: np.ndarray, held: np.ndarray):
+    """H (dense or scipy.sparse) over the free-DOF positions ``keep`` when the rattler DOF ``held`` follow the
+    rest, as _relax_marginal_rattlers makes them: the Schur complement H_kk - H_kh P H_hk, P the pseudo-inverse
+    of the positive part of H_hh (the part that relaxation inverts). A rattler that only touches a backbone
+    particle then adds no stiffness to it; with H_kk alone the model holds that particle on a spring to a rattler
+    that in fact moves away, and near jamming P-RFO's trial steps raised max |grad V| on such particles until its
+    trust radius collapsed (disks N = 1024, phi 0.86, string 0: particles 225 and 990, each touching a rattler at
+    1e-5 of the median overlap)."""
+    sparse_in = hasattr(H, "tocsr")
+    H_kk = H[keep][:, keep] if sparse_in else H[np.ix_(keep, keep)]
+    held = np.asarray(held, dtype=np.int64)
+    if held.size == 0:
+        return H_kk
+    H_hh = H[held][:, held] if sparse_in else H[np.ix_(held, held)]
+    lam, V = np.linalg.eigh(H_hh.toarray() if sparse_in else H_hh)
+    pos = lam > ZERO_REL * float(np.abs(lam).max()) if lam.size else np.zeros(0, dtype=bool)
+    if not pos.any():
+        return H_kk
+    H_kh = H[keep][:, held] if sparse_in else H[np.ix_(keep, held)]
+    if sparse_in:
+        touched = np.unique(H_kh.nonzero()[0])  # the kept DOF coupled to a held one: only they change
+        C = np.asarray(H_kh[touched].toarray()) @ V[:, pos]
+        correction = (C / lam[pos]) @ C.T
+        rows, cols = np.meshgrid(touched, touched, indexing="ij")
+        return (H_kk - sparse.csr_matrix((correction.ravel(), (rows.ravel(), cols.ravel())),
+                                          shape=H_kk.shape)).tocsr()
+    C = H_kh @ V[:, pos]
+    return H_kk - (C / lam[pos]) @ C.T
+
+
+def _relax_marginal_rattlers(potential, x, tol: float, held=()):
     """(x, energy, gf, gmax, gradient calls, their rows at x): the rattlers at x that only touch their
     neighbours moved back to touching, the rest held, by Newton steps on each one's own dim x dim Hessian block
     (its positive part, the contact normals' stiffness; the curvature -f/r across a contact is left alone) until
     their max |grad V| is below ``tol``. Near jamming the refinement's steps press the backbone onto such a rattler, and P-RFO, with
     it in the Hessian, descends along its tiny negative curvature until the contact opens and the quadratic
-    model breaks (spheres N = 64 string 2: refinement after refinement stalled so; docs/engine.md)."""
+    model breaks (spheres N = 64 string 2: refinement after refinement stalled so; docs/engine.md). ``held``:
+    the rows held out of the step that led to x, relaxed here too even if the step pressed the backbone into
+    them so hard that they no longer only touch (disks N = 1024, phi 0.86, string 0: rattler 959)."""
     free = potential.free_index
     dim = potential.dim
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
-    rows = _marginal_rattler_rows(potential, x)
+    held = np.asarray(held, dtype=np.int64)
+    rows = np.union1d(held, _marginal_rattler_rows(potential, x))
     for _ in range(RELAX_MAX_ITER):
         if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
             break
@@ -200,7 +235,7 @@ def _relax_marginal_rattlers(potential, x, tol: float):
         x[free[rows]] += step
         energy, gf, gmax = _free_state(potential, x)
         calls += 1
-        rows = _marginal_rattler_rows(potential, x)
+        rows = np.union1d(held, _marginal_rattler_rows(potential, x))
     return x, energy, gf, gmax, calls, rows
 
 
@@ -209,9 +244,9 @@ def _evaluator(potential, tol: float, relax_rattlers: bool):
     refinement judges its start and trial points, relaxing those rattlers first when ``relax_rattlers``."""
     no_rows = np.empty(0, dtype=np.int64)
 
-    def evaluate(point):
+    def evaluate(point, held=no_rows):
         if relax_rattlers:
-            return _relax_marginal_rattlers(potential, point, tol)
+            return _relax_marginal_rattlers(potential, point, tol, held)
         return (point, *_free_state(potential, point), 1, no_rows)
 
     return evaluate
@@ -233,7 +268,7 @@ class _PRFOStep:
             lam, V, _ = self.hessian.at(x, gmax)
             return self._step(lam, V, gf, follow)
         keep = np.setdiff1d(np.arange(gf.size), rows)
-        lam, V = self.hessian.of_block(x, keep)
+        lam, V = self.hessian.of_block(x, keep, np.asarray(rows, dtype=np.int64))
         step, followed = self._step(lam, V, gf[keep], None if follow is None else follow[keep])
         if step is None:
             return None, follow
@@ -271,7 +306,8 @@ class _SparseBlock:
         self.zero_tol = ZERO_REL * self.lam_max
         bb = backbone(potential, x, H, rows_only=True)
         self.keep = np.setdiff1d(bb.keep, left_out) if len(left_out) else bb.keep
-        self.H = H if self.keep.size == H.shape[0] else H[self.keep][:, self.keep]
+        self.H = H if self.keep.size == H.shape[0] else _with_rattlers_following(
+            H, self.keep, np.asarray(left_out, dtype=np.int64))
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
     def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None):
@@ -401,7 +437,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         while True:
             x_try = x.copy()
             x_try[free] += step
-            x_try, e_try, g_try, gmax_try, c, rows_try = evaluate(x_try)
+            x_try, e_try, g_try, gmax_try, c, rows_try = evaluate(x_try, rows)
             calls += c
             if np.isfinite(gmax_try) and gmax_try <= 2.0 * gmax:
                 break
@@ -433,7 +469,7 @@ def _dense_newton(potential, x, gf, left_out=()):
     H = potential.hessian(x)
     if len(left_out):
         keep = np.setdiff1d(np.arange(gf.size), left_out)
-        step, low = _dense_newton_on(H[np.ix_(keep, keep)], gf[keep])
+        step, low = _dense_newton_on(_with_rattlers_following(H, keep, np.asarray(left_out, dtype=np.int64)), gf[keep])
         if step is None:
             return None, _to_free(low, keep, gf.size)
         return _to_free(step, keep, gf.size), None
@@ -495,7 +531,7 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
         for _ in range(30):
             x_try = x.copy()
             x_try[free] += step
-            x_try, e_try, g_try, gmax_try, c, rows_try = evaluate(x_try)
+            x_try, e_try, g_try, gmax_try, c, rows_try = evaluate(x_try, rows)
             calls += c
             # accept a step that lowers the gradient (near the minimum the energy change is below rounding)
             if np.isfinite(gmax_try) and (gmax_try < gmax or e_try < energy - 1e-12 * abs(energy)):

@@ -192,19 +192,23 @@ def test_a_refinement_relaxes_rattlers_that_only_touch_and_reaches_papers_saddle
 def test_a_descent_relaxes_rattlers_that_only_touch_and_reaches_a_minimum():
     # disks N = 1024, phi = 0.9 (benchmarks' disks1024-phi0.9 scene), string 2: the descent from its verified
     # saddle met the negative curvature of a rattler that only touches at every Newton attempt and ended
-    # unconverged (before: not_minimum, two negative modes); relaxing such rattlers it reaches a minimum
+    # unconverged (before: not_minimum, two negative modes); relaxing such rattlers it reaches a minimum. The
+    # saddle is stored (tests/data/README.md): later changes to the climb may end the string elsewhere
+    from pathlib import Path
+
     from hydra_db.engine import descend_from_saddle
+    from hydra_db.engine.verification import verify
 
     system = get_system("disks", n=1024, phi=0.9, seed=0)
     pot = system.potential
     params = HSMParams.for_system(pot, method="fast")
-    x_min = descend(pot, system.start, params).x
-    c = climb(pot, x_min, params, string_seed(1, 2))
-    assert c.success, c.message
-    relaxed = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
+    stored = np.load(Path(__file__).parents[1] / "data" / "disks1024_phi0.9_string2_saddle.npz")
+    saddle, mode, x_min = stored["saddle"], stored["unstable_mode"], stored["x_min"]
+    assert verify(pot, saddle, 1).ok
+    relaxed = descend_from_saddle(pot, saddle, x_min, params, mode)
     assert relaxed.status == Status.CONVERGED, relaxed.message
     assert relaxed.n_negative == 0
-    plain = descend_from_saddle(pot, c.saddle, x_min, params.replace(refine_relax_rattlers=False), c.unstable_mode)
+    plain = descend_from_saddle(pot, saddle, x_min, params.replace(refine_relax_rattlers=False), mode)
     assert plain.status != Status.CONVERGED
 
 
@@ -407,3 +411,37 @@ def test_a_verified_unlinked_saddle_is_the_verdict_when_the_string_would_only_cr
     c = climb(pot, x_min, params, string_seed(1, 3))  # its first hand-off refines to a saddle (E = 0.380164)
     assert c.status == Status.NOT_LINKED and c.message.startswith("made not to link"), c.message
     assert len(runs) == (1 if then == "last_attempt" else 2)
+
+
+def test_rattlers_that_follow_add_no_stiffness_to_the_particles_they_touch():
+    """_with_rattlers_following: a backbone DOF of its own stiffness a, touching a rattler DOF by a spring k.
+    Held out of the step and relaxed, the rattler follows, so the backbone DOF feels a alone (the Schur
+    complement k + a - k (1/k) k); the negative part of the rattler's block (curvature -f/r across a contact)
+    is not inverted. Dense and sparse Hessians agree."""
+    from scipy import sparse
+
+    from hydra_db.engine.refine import _with_rattlers_following
+
+    a, k = 3.0, 5.0
+    H = np.array([[k + a, -k, 0.0], [-k, k, 0.0], [0.0, 0.0, -1e-3]])  # DOF 2: a negative, rattler-only mode
+    keep, held = np.array([0]), np.array([1, 2])
+    dense = _with_rattlers_following(H, keep, held)
+    assert dense.shape == (1, 1) and dense[0, 0] == pytest.approx(a, rel=1e-12)
+    from_sparse = _with_rattlers_following(sparse.csr_matrix(H), keep, held)
+    assert from_sparse.toarray()[0, 0] == pytest.approx(a, rel=1e-12)
+    assert _with_rattlers_following(H, keep, np.array([], dtype=np.int64))[0, 0] == k + a  # nothing held
+
+
+def test_a_refinement_next_to_touching_rattlers_converges_with_them_following():
+    # disks N = 1024, phi = 0.86 (benchmarks' disks1024-phi0.86 scene), string 0: its last hand-offs sat where
+    # backbone particles 225 and 990 each touch a rattler at 1e-5 of the median overlap; with those rattlers held
+    # but their springs left in the model, every P-RFO trial step raised max |grad V| and the refinements
+    # stalled (not_converged after 910 steps). With the rattlers following, the string reaches a verified
+    # index-1 saddle linked to its minimum.
+    system = get_system("disks", n=1024, phi=0.86, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    c = climb(pot, x_min, params, string_seed(1, 0))
+    assert c.success and c.linked, c.message
+    assert c.n_negative == 1
