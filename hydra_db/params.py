@@ -243,6 +243,11 @@ class HSMParams:
             raise HydraInputError(f"unknown HSM parameter(s) {unknown}")
         return cls(**{**scaled, **overrides})
 
+    @property
+    def paper_step(self) -> float:
+        """The paper method's explicit Euler step on grad V: dt on paper_grad_scale * grad V (the authors' code)."""
+        return self.dt * self.paper_grad_scale
+
     def replace(self, **changes: Any) -> "HSMParams":
         return dataclasses.replace(self, **changes)
 

@@ -136,7 +136,7 @@ class ClimbingString:
         (RKL2)."""
         loop = loops.compiled("climb_rkl", self.args)
         if stop_time is None:
-            stop_time = self.params.dt * self.params.paper_grad_scale
+            stop_time = self.params.paper_step
         return loop(self.fn, self.args, self.X, self.E, self.G, self.period, float(lam_max), float(move_cap),
                     float(h_cap), float(self.params.nu), float(self.params.tol_diff), int(n_step_max), self.interp,
                     float(handoff_gtol), self.energy_cap, self.min_length, self.max_length, self.counters,
@@ -263,9 +263,8 @@ def climb(potential, x_min, params, seed, known_saddles=None) -> ClimbResult:
     x_end = extension_end(potential, x_min, params, rng)
     X = initial_string(potential, x_min, x_end, params.n_images)
     e_cap = float("inf") if params.energy_cap is None else params.energy_cap
-    paper_h = params.dt * params.paper_grad_scale
     if params.method == "paper":
-        string = ClimbingString(potential, X, params, paper_h, e_cap)
+        string = ClimbingString(potential, X, params, params.paper_step, e_cap)
         code = string.run(params.n_step_max)
         saddle = string.X[-1].copy()
         refine_iter = 0
@@ -370,19 +369,25 @@ def _bridge_along(potential, X, x_min, params, e_cap: float, known):
             inside = mid
         else:
             outside = mid
-    string, lam_max = _fast_string(potential, x_min, initial_string(potential, x_min, X[outside], params.n_images),
+    return _bridge_climb(potential, x_min, X[outside], params, e_cap, known), calls
+
+
+def _bridge_climb(potential, x_min, x_end, params, e_cap: float, known):
+    """A bridge's fast climb from x_min on the straight initial string to ``x_end``: (string, code, saddle,
+    refine_iterations, refine_calls, check, timings), or None when it ended without a verdict."""
+    string, lam_max = _fast_string(potential, x_min, initial_string(potential, x_min, x_end, params.n_images),
                                    params, e_cap)
     timings = {}
-    code, saddle, iters, c, check = _fast_climb(potential, string, x_min, params, lam_max, timings, known)
+    code, saddle, iters, calls, check = _fast_climb(potential, string, x_min, params, lam_max, timings, known)
     if check is None:
-        return None, calls
-    return (string, code, saddle, iters, c, check, timings), calls
+        return None
+    return string, code, saddle, iters, calls, check, timings
 
 
 def _fast_string(potential, x_min, X, params, e_cap: float) -> tuple[ClimbingString, float]:
     """The fast method's climbing string from the initial images ``X``, and lambda_max (the analytic Hessian's
     largest eigenvalue at its two ends), which sets the RKL stages and step caps."""
-    paper_h = params.dt * params.paper_grad_scale
+    paper_h = params.paper_step
     lam_max = max(stiffness(potential, x_min), stiffness(potential, X[-1]))
     if not (np.isfinite(lam_max) and lam_max > 0):
         lam_max = 1.0 / paper_h
@@ -402,13 +407,7 @@ def _bridge(potential, x_min, far_minimum, params, e_cap: float, known):
     length = float(np.linalg.norm(step))
     if not length > 0.0:
         return None
-    X = initial_string(potential, x_min, x_min + step * min(1.0, params.dist_ext / length), params.n_images)
-    string, lam_max = _fast_string(potential, x_min, X, params, e_cap)
-    timings = {}
-    code, saddle, iters, calls, check = _fast_climb(potential, string, x_min, params, lam_max, timings, known)
-    if check is None:
-        return None
-    return string, code, saddle, iters, calls, check, timings
+    return _bridge_climb(potential, x_min, x_min + step * min(1.0, params.dist_ext / length), params, e_cap, known)
 
 
 def _unjammed_start(potential, x_min) -> str:

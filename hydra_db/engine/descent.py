@@ -139,7 +139,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
     whose gradient is already within the refinement tolerance returns at once (the caller verifies it)."""
     n_step_max = params.n_step_max * max(1, params.n_images)
     if params.method == "paper":
-        h = params.dt * params.paper_grad_scale
+        h = params.paper_step
         code, steps, calls, traj = _flow(potential, x, h, paper_descent_gradient_tolerance(params), 0.0,
                                          n_step_max, record_ds)
         return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
@@ -276,7 +276,7 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         counters = np.zeros(3, dtype=np.int64)
         X = np.ascontiguousarray(X)
         code = loops.compiled("descent_string", args)(
-            fn, args, X, E, G, period_of(potential), float(params.dt * params.paper_grad_scale),
+            fn, args, X, E, G, period_of(potential), float(params.paper_step),
             paper_descent_gradient_tolerance(params), float(params.tol_diff), int(params.n_step_max),
             INTERP_CODES[params.interp],
             counters)
