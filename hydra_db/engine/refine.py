@@ -224,11 +224,14 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
         if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
             break
         H = potential.hessian_sparse(x) if use_sparse(potential) else potential.hessian(x)
+        # one slice for all of them (a slice of a sparse matrix per rattler was 57 % of a refinement's time at
+        # N = 4096), then each particle's own block from it
+        held_block = H[rows][:, rows]
+        held_block = held_block.toarray() if hasattr(held_block, "toarray") else held_block
         step = np.zeros(rows.size)
         for start in range(0, rows.size, dim):  # a particle's free DOF are adjacent in the free-DOF order
             r = rows[start:start + dim]
-            block = H[r][:, r]
-            lam, V = np.linalg.eigh(block.toarray() if hasattr(block, "toarray") else block)
+            lam, V = np.linalg.eigh(held_block[start:start + dim, start:start + dim])
             stiff = lam > ZERO_REL * float(np.abs(lam).max())
             step[start:start + dim] = -V[:, stiff] @ ((V[:, stiff].T @ gf[r]) / lam[stiff])
         x = x.copy()
