@@ -628,6 +628,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         while True:
             # in chunks of creep_handoff_steps: a string still climbing after that many steps since its last
             # hand-off creeps, and the refinement from its climbing image (within creep_rescue_radius) is tried
+            # (a chunk starts the RKL step control afresh, as every attempt does)
             limit = budget if settled or not params.creep_handoff_steps else min(
                 budget, string.steps + params.creep_handoff_steps)
             t0 = time.perf_counter()
