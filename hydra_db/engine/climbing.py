@@ -585,6 +585,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     stall_trust = (params.refine_stall_trust or None) if potential.bounded_curvature else None
     failure = None
     budget = min(params.n_step_max, params.fast_max_steps)
+    move = params.move_cap * params.dist_ext / (params.n_images - 1)  # RKL: the largest image move per step
     for key in ("integrate_s", "refine_s", "link_s"):
         timings[key] = 0.0
 
@@ -633,7 +634,6 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
                 budget, string.steps + params.creep_handoff_steps)
             t0 = time.perf_counter()
             if params.fast_integrator in ("rkl", "rkl2"):
-                move = params.move_cap * params.dist_ext / (params.n_images - 1)
                 code = string.run_rkl(limit, lam_max, move, h_cap, handoff_gtol=0.0 if final else gtol,
                                       stop_time=stop_time, order=2 if params.fast_integrator == "rkl2" else 1)
             else:

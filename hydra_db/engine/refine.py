@@ -184,16 +184,17 @@ def _with_rattlers_following(H, keep: np.ndarray, held: np.ndarray):
     trust radius collapsed (disks N = 1024, phi 0.86, string 0: particles 225 and 990, each touching a rattler at
     1e-5 of the median overlap)."""
     sparse_in = hasattr(H, "tocsr")
-    H_kk = H[keep][:, keep] if sparse_in else H[np.ix_(keep, keep)]
+    H_k = H[keep] if sparse_in else None  # the kept rows, sliced once (8000 rows at N = 4096)
+    H_kk = H_k[:, keep] if sparse_in else H[np.ix_(keep, keep)]
     held = np.asarray(held, dtype=np.int64)
     if held.size == 0:
         return H_kk
     H_hh = H[held][:, held] if sparse_in else H[np.ix_(held, held)]
     lam, V = np.linalg.eigh(H_hh.toarray() if sparse_in else H_hh)
-    pos = lam > ZERO_REL * float(np.abs(lam).max()) if lam.size else np.zeros(0, dtype=bool)
+    pos = lam > ZERO_REL * float(np.abs(lam).max())
     if not pos.any():
         return H_kk
-    H_kh = H[keep][:, held] if sparse_in else H[np.ix_(keep, held)]
+    H_kh = H_k[:, held] if sparse_in else H[np.ix_(keep, held)]
     if sparse_in:
         touched = np.unique(H_kh.nonzero()[0])  # the kept DOF coupled to a held one: only they change
         C = np.asarray(H_kh[touched].toarray()) @ V[:, pos]
@@ -226,12 +227,12 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
         H = potential.hessian_sparse(x) if use_sparse(potential) else potential.hessian(x)
         # one slice for all of them (a slice of a sparse matrix per rattler was 57 % of a refinement's time at
         # N = 4096), then each particle's own block from it
-        held_block = H[rows][:, rows]
-        held_block = held_block.toarray() if hasattr(held_block, "toarray") else held_block
+        rattler_block = H[rows][:, rows]
+        rattler_block = rattler_block.toarray() if hasattr(rattler_block, "toarray") else rattler_block
         step = np.zeros(rows.size)
         for start in range(0, rows.size, dim):  # a particle's free DOF are adjacent in the free-DOF order
             r = rows[start:start + dim]
-            lam, V = np.linalg.eigh(held_block[start:start + dim, start:start + dim])
+            lam, V = np.linalg.eigh(rattler_block[start:start + dim, start:start + dim])
             stiff = lam > ZERO_REL * float(np.abs(lam).max())
             step[start:start + dim] = -V[:, stiff] @ ((V[:, stiff].T @ gf[r]) / lam[stiff])
         x = x.copy()
@@ -271,7 +272,7 @@ class _PRFOStep:
             lam, V, _ = self.hessian.at(x, gmax)
             return self._step(lam, V, gf, follow)
         keep = np.setdiff1d(np.arange(gf.size), rows)
-        lam, V = self.hessian.of_block(x, keep, np.asarray(rows, dtype=np.int64))
+        lam, V = self.hessian.of_block(x, keep, rows)
         step, followed = self._step(lam, V, gf[keep], None if follow is None else follow[keep])
         if step is None:
             return None, follow
@@ -309,8 +310,7 @@ class _SparseBlock:
         self.zero_tol = ZERO_REL * self.lam_max
         bb = backbone(potential, x, H, rows_only=True)
         self.keep = np.setdiff1d(bb.keep, left_out) if len(left_out) else bb.keep
-        self.H = H if self.keep.size == H.shape[0] else _with_rattlers_following(
-            H, self.keep, np.asarray(left_out, dtype=np.int64))
+        self.H = H if self.keep.size == H.shape[0] else _with_rattlers_following(H, self.keep, left_out)
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
     def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None):
@@ -472,7 +472,7 @@ def _dense_newton(potential, x, gf, left_out=()):
     H = potential.hessian(x)
     if len(left_out):
         keep = np.setdiff1d(np.arange(gf.size), left_out)
-        step, low = _dense_newton_on(_with_rattlers_following(H, keep, np.asarray(left_out, dtype=np.int64)), gf[keep])
+        step, low = _dense_newton_on(_with_rattlers_following(H, keep, left_out), gf[keep])
         if step is None:
             return None, _to_free(low, keep, gf.size)
         return _to_free(step, keep, gf.size), None
