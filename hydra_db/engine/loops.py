@@ -422,6 +422,43 @@ def _signature(name, kt, at):
 _PY_LOOPS = {"climb": climb_loop, "climb_rkl": climb_rkl_loop, "descent_string": descent_string_loop, "flow": flow_loop}
 
 
+def _memoize_kernel_addresses() -> None:
+    """Remember the addresses numba looks up each time a compiled loop is called with a kernel.
+
+    Unboxing the first-class kernel argument calls numba.experimental.function_type's _get_wrapper_address and
+    _get_jit_address, and each resolves the kernel's overload by hashing its whole signature (the kernel-args
+    tuple type, recursively): 170 us per call of a loop on paper24, against 17 us with these memoised, ~4 % of a
+    fast string there (~4 loop calls per string). A compiled overload of a dispatcher never moves, and the
+    signature object is numba's own memoised constant, so (id(kernel), id(signature)) names one address; the
+    entry keeps both alive, so neither id can be reused. Only dispatchers are memoised (an object with
+    ``__wrapper_address__`` may answer differently each time); without the hooks (another numba) nothing changes."""
+    try:
+        from numba.core.dispatcher import Dispatcher
+        from numba.experimental import function_type
+    except ImportError:
+        return
+    for name in ("_get_wrapper_address", "_get_jit_address"):
+        original = getattr(function_type, name, None)
+        if original is None or getattr(original, "memoized_by_hydra", False):
+            continue
+        memo: dict = {}
+
+        def memoized(func, sig, original=original, memo=memo):
+            if not isinstance(func, Dispatcher):
+                return original(func, sig)
+            key = (id(func), id(sig))
+            hit = memo.get(key)
+            if hit is None or hit[1] is not func or hit[2] is not sig:
+                hit = memo[key] = (original(func, sig), func, sig)
+            return hit[0]
+
+        memoized.memoized_by_hydra = True
+        setattr(function_type, name, memoized)
+
+
+_memoize_kernel_addresses()
+
+
 @functools.lru_cache(maxsize=None)
 def _compiled(name: str, args_type):
     kt = types.FunctionType(types.void(_M, _V, _M, args_type))

@@ -220,7 +220,7 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
     energy, gf, gmax = _free_state(potential, x)
     calls = 1
     held = np.asarray(held, dtype=np.int64)
-    rows = np.union1d(held, _marginal_rattler_rows(potential, x))
+    rows = _held_and_marginal(held, _marginal_rattler_rows(potential, x))
     for _ in range(RELAX_MAX_ITER):
         if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
             break
@@ -239,8 +239,16 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
         x[free[rows]] += step
         energy, gf, gmax = _free_state(potential, x)
         calls += 1
-        rows = np.union1d(held, _marginal_rattler_rows(potential, x))
+        rows = _held_and_marginal(held, _marginal_rattler_rows(potential, x))
     return x, energy, gf, gmax, calls, rows
+
+
+def _held_and_marginal(held: np.ndarray, marginal: np.ndarray) -> np.ndarray:
+    """np.union1d(held, marginal), sorted and unique; most points have neither, and union1d costs ~5 us even
+    then (a refinement judges every trial point)."""
+    if held.size == 0 and marginal.size == 0:
+        return marginal
+    return np.union1d(held, marginal)
 
 
 def _evaluator(potential, tol: float, relax_rattlers: bool):

@@ -378,6 +378,16 @@ def _contacts_cells(x, radii, box, periodic, n_cells, strides, table):
     return pairs
 
 
+@numba.njit(cache=True)
+def _sorted_pairs(pairs, n):
+    """The pairs (i < j, each once) in lexicographic order: as given when they already are (the all-pairs search
+    finds them so), else sorted by the key i * n + j (distinct per pair, so the order is np.lexsort's)."""
+    for p in range(1, pairs.shape[0]):
+        if pairs[p - 1, 0] * n + pairs[p - 1, 1] > pairs[p, 0] * n + pairs[p, 1]:
+            return pairs[np.argsort(pairs[:, 0] * n + pairs[:, 1])]
+    return pairs
+
+
 # -- Verlet lists -------------------------------------------------------------------------------------------
 # One list per row of the kernel's X (slot = row % slots), kept between calls: the rows of a string move little
 # between calls (RKL stages, steps). A row's list holds every pair with r < sigma_ij + skin at its reference

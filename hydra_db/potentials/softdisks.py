@@ -154,6 +154,8 @@ class SoftDisks(Potential):
             self.method = "all_pairs"
         self._strides = kernels.row_major_strides(self._n_cells)
         self._cell_table = kernels.neighbour_cell_table(self._n_cells, self.periodic)
+        self._sides_all = np.tile(self.box, n)  # box side per DOF (_sides)
+        self._sides_all.setflags(write=False)
         self._free_pos = np.full(self.ndof, -1, dtype=np.int64)  # row of each DOF among the free DOF (-1: pinned)
         self._free_pos[self.free_index] = np.arange(self.nfree)
         slots, capacity = (VERLET_SLOTS, self._verlet_capacity(diameter + self._skin)) if self.method == "verlet_lists" else (1, 1)
@@ -250,11 +252,7 @@ class SoftDisks(Potential):
 
     def contact_pairs(self, x) -> np.ndarray:
         """(k, 2) int array of pairs i < j with r_ij < sigma_ij, sorted lexicographically."""
-        x = self._flat(x)
-        pairs = self._pairs(x)
-        if pairs.shape[0]:
-            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-        return pairs
+        return kernels._sorted_pairs(self._pairs(self._flat(x)), self.n_particles)
 
     def wall_contacts(self, x) -> np.ndarray:
         """(k, 3) int rows (particle, axis, side) of disks touching a wall (side 0: wall at 0, 1: wall at L).
@@ -313,6 +311,8 @@ class SoftDisks(Potential):
         # box side per entry of a (..., k*dim) array of flat positions (k = n_particles or any subset)
         if len(shape) == 0 or shape[-1] % self.dim:
             raise HydraInputError(f"positions need a last axis that is a multiple of dim={self.dim}, got shape {shape}")
+        if shape[-1] == self.ndof:  # the common case, kept: np.tile was half of a displacement's time
+            return self._sides_all
         return np.tile(self.box, shape[-1] // self.dim)
 
     def period(self, dof: int) -> float | None:

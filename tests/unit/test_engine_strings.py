@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 
+import numba
 import numpy as np
 import pytest
 
@@ -183,3 +184,45 @@ def test_the_fast_climb_integrators_converge_at_their_order(order):
     errors = [abs(_climbing_image_on_the_x_axis(order, t_end / n, t_end) - exact) for n in (20, 40, 80)]
     ratios = [errors[0] / errors[1], errors[1] / errors[2]]
     assert all(2.0 ** order * 0.8 < r < 2.0 ** order * 1.25 for r in ratios), (errors, ratios)
+
+
+def test_memoised_kernel_addresses_are_numbas_and_change_no_result():
+    """loops memoises numba's per-call address lookup of the first-class kernel (170 us a call on paper24): the
+    memo must hand back exactly what numba's own lookup gives, per kernel and signature, and a loop run with it
+    must give the same descent as one run without it."""
+    from numba.experimental import function_type
+
+    from hydra_db.engine import loops
+
+    memoised = function_type._get_wrapper_address
+    assert getattr(memoised, "memoized_by_hydra", False)
+    original = memoised.__defaults__[0]
+    system = get_system("paper24")
+    params = HSMParams.for_system(system.potential, method="fast")
+    x_min = system.start.ravel()
+    X = initial_string(system.potential, x_min, extension_end(system.potential, x_min, params, np.random.default_rng(3)),
+                       params.n_images)
+
+    def run_flow():
+        fn, args = system.potential.numba_kernel()
+        x = X[-1].copy()
+        path = np.empty((4, x.size))
+        state = np.zeros(1, dtype=loops.FLOW_STATE)
+        controls = loops.flow_controls(params.paper_step, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 50)
+        loops.compiled("flow", args)(fn, args, x, controls, path, state)
+        return x
+
+    with_memo = run_flow()
+    try:
+        function_type._get_wrapper_address = original
+        function_type._get_jit_address = function_type._get_jit_address.__defaults__[0]
+        without = run_flow()
+    finally:
+        loops._memoize_kernel_addresses()
+    assert function_type._get_wrapper_address is not original
+    np.testing.assert_array_equal(with_memo, without)
+    assert not np.array_equal(with_memo, X[-1])  # the flow moved: the comparison is not trivially true
+    fn, args = system.potential.numba_kernel()
+    kernel_type = numba.types.FunctionType(numba.types.void(loops._M, loops._V, loops._M, numba.typeof(args)))
+    sig = kernel_type.signature
+    assert function_type._get_wrapper_address(fn, sig) == original(fn, sig)

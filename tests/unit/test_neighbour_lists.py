@@ -174,3 +174,16 @@ def test_neighbour_cell_table_lists_each_adjacent_pair_of_cells_once(n_cells, pe
 def test_neighbour_methods_are_named_in_the_error():
     with pytest.raises(Exception, match="verlet_lists"):
         SoftDisks([0.1] * 4, [1.0, 1.0], neighbor="kd_tree")
+
+
+def test_contact_pairs_come_in_lexicographic_order_from_any_search_order():
+    """kernels._sorted_pairs replaced np.lexsort in contact_pairs (the Hessian sums its triplets in this order):
+    a shuffled list comes back in np.lexsort's order, and a sorted one is returned as it is."""
+    system = get_system("disks", n=64, phi=0.9, seed=0)
+    pairs = system.potential.contact_pairs(system.start)
+    assert pairs.shape[0] > 50
+    shuffled = pairs[np.random.default_rng(0).permutation(pairs.shape[0])]
+    expected = shuffled[np.lexsort((shuffled[:, 1], shuffled[:, 0]))]
+    np.testing.assert_array_equal(kernels._sorted_pairs(shuffled, 64), expected)
+    np.testing.assert_array_equal(pairs, expected)
+    assert np.shares_memory(kernels._sorted_pairs(pairs, 64), pairs)  # no copy, no sort
