@@ -4,8 +4,8 @@
     (--only re-runs those and keeps the other benchmarks' last results in SUMMARY.md)
     hydra-db bench [--quick] ...                    (the same, from a source checkout)
 
-Benchmarks, in order: kernels, sweep, skips, pele (in pele's own interpreter, see bench_pele), workers, blas, and
-the other engineers' engine, store and service benchmarks when their modules exist. The ones defined here
+Benchmarks, in order: kernels, sweep, skips, pele (in pele's own interpreter, see bench_pele), workers, blas,
+dispatch, and the other engineers' engine, store and service benchmarks when their modules exist. The ones defined here
 run in this process through their ``run(quick, out_dir)``; the others run as subprocesses through their own
 command lines (so a crash in one does not stop the rest), and their JSON files are summarised. Each result
 file and figure lands in the output directory; every benchmark's status and wall time goes into summary.json.
@@ -25,7 +25,7 @@ from pathlib import Path
 
 from .common import RESULTS_DIR, ROOT, fmt, log, machine_info, markdown_table, write_json
 
-OWN = ("kernels", "sweep", "skips", "pele", "workers", "blas")
+OWN = ("kernels", "sweep", "skips", "pele", "workers", "blas", "dispatch")
 # benchmarks other modules own: command-line arguments for (quick, full) runs and the JSON file they write
 EXTERNAL = {
     "engine": {"quick": ["--n-strings", "4", "--repeats", "1"], "full": [], "out": "dir", "json": "engine.json"},
@@ -117,6 +117,11 @@ def headline(name: str, entry: dict) -> str:
         if name == "blas":
             return "; ".join(f"{case}: as is / OMP_NUM_THREADS=1 by hand {fmt(c['ratio_as_is_over_by_hand']['median'])}"
                              for case, c in r["cases"].items())
+        if name == "dispatch":
+            call, ratio = r["loop_call_s"]["times_s"], r["paper24_memo_over_numba_lookup"]
+            return (f"compiled-loop call {fmt(1e6 * call['memo']['median'])} us memoised, "
+                    f"{fmt(1e6 * call['numba_lookup']['median'])} us with numba's lookup; paper24 fast strings "
+                    f"{fmt(ratio['median'])}x the CPU (same strings: {r['same_strings']})")
         if name == "skips":
             c = r["cell_list"]["cases"][-1]
             return (f"cells save {100 * c['time_saved_fraction']:.0f}% at N={c['n']}; freeze images: "

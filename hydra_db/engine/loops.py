@@ -422,41 +422,54 @@ def _signature(name, kt, at):
 _PY_LOOPS = {"climb": climb_loop, "climb_rkl": climb_rkl_loop, "descent_string": descent_string_loop, "flow": flow_loop}
 
 
-def _memoize_kernel_addresses() -> None:
-    """Remember the addresses numba looks up each time a compiled loop is called with a kernel.
+# numba.experimental.function_type's lookups of a first-class kernel's addresses: name -> (numba's, memoised)
+_ADDRESS_LOOKUPS: dict = {}
+
+
+def _memoised(original):
+    from numba.core.dispatcher import Dispatcher
+
+    memo: dict = {}
+
+    def lookup(func, sig):
+        if not isinstance(func, Dispatcher):
+            return original(func, sig)
+        key = (id(func), id(sig))
+        hit = memo.get(key)
+        if hit is None or hit[1] is not func or hit[2] is not sig:
+            hit = memo[key] = (original(func, sig), func, sig)
+        return hit[0]
+
+    return lookup
+
+
+def use_kernel_address_memo(on: bool = True) -> bool:
+    """Memoise (``on``, the default at import) or restore numba's lookups of the kernel's addresses, which run
+    each time a compiled loop is called with a kernel; True when the hooks exist.
 
     Unboxing the first-class kernel argument calls numba.experimental.function_type's _get_wrapper_address and
     _get_jit_address, and each resolves the kernel's overload by hashing its whole signature (the kernel-args
-    tuple type, recursively): 170 us per call of a loop on paper24, against 17 us with these memoised, ~4 % of a
-    fast string there (~4 loop calls per string). A compiled overload of a dispatcher never moves, and the
-    signature object is numba's own memoised constant, so (id(kernel), id(signature)) names one address; the
+    tuple type, recursively): 170 us per call of a loop on paper24, against 17 us memoised, and a fast string
+    calls ~4 loops (benchmarks/bench_dispatch.py). A compiled overload of a dispatcher never moves, and the
+    signature object is numba's own memoised constant, so (id(kernel), id(signature)) names one address; an
     entry keeps both alive, so neither id can be reused. Only dispatchers are memoised (an object with
-    ``__wrapper_address__`` may answer differently each time); without the hooks (another numba) nothing changes."""
+    ``__wrapper_address__`` may answer differently each time). Without the hooks (another numba) nothing
+    changes."""
     try:
-        from numba.core.dispatcher import Dispatcher
         from numba.experimental import function_type
     except ImportError:
-        return
+        return False
     for name in ("_get_wrapper_address", "_get_jit_address"):
-        original = getattr(function_type, name, None)
-        if original is None or getattr(original, "memoized_by_hydra", False):
-            continue
-        memo: dict = {}
-
-        def memoized(func, sig, original=original, memo=memo):
-            if not isinstance(func, Dispatcher):
-                return original(func, sig)
-            key = (id(func), id(sig))
-            hit = memo.get(key)
-            if hit is None or hit[1] is not func or hit[2] is not sig:
-                hit = memo[key] = (original(func, sig), func, sig)
-            return hit[0]
-
-        memoized.memoized_by_hydra = True
-        setattr(function_type, name, memoized)
+        if name not in _ADDRESS_LOOKUPS:
+            original = getattr(function_type, name, None)
+            if original is None:
+                return False
+            _ADDRESS_LOOKUPS[name] = (original, _memoised(original))
+        setattr(function_type, name, _ADDRESS_LOOKUPS[name][1 if on else 0])
+    return True
 
 
-_memoize_kernel_addresses()
+use_kernel_address_memo()
 
 
 @functools.lru_cache(maxsize=None)

@@ -194,9 +194,8 @@ def test_memoised_kernel_addresses_are_numbas_and_change_no_result():
 
     from hydra_db.engine import loops
 
+    assert loops.use_kernel_address_memo(True)
     memoised = function_type._get_wrapper_address
-    assert getattr(memoised, "memoized_by_hydra", False)
-    original = memoised.__defaults__[0]
     system = get_system("paper24")
     params = HSMParams.for_system(system.potential, method="fast")
     x_min = system.start.ravel()
@@ -214,15 +213,16 @@ def test_memoised_kernel_addresses_are_numbas_and_change_no_result():
 
     with_memo = run_flow()
     try:
-        function_type._get_wrapper_address = original
-        function_type._get_jit_address = function_type._get_jit_address.__defaults__[0]
+        loops.use_kernel_address_memo(False)
+        original = function_type._get_wrapper_address
         without = run_flow()
     finally:
-        loops._memoize_kernel_addresses()
-    assert function_type._get_wrapper_address is not original
+        loops.use_kernel_address_memo(True)
+    assert original is not memoised and function_type._get_wrapper_address is memoised
     np.testing.assert_array_equal(with_memo, without)
     assert not np.array_equal(with_memo, X[-1])  # the flow moved: the comparison is not trivially true
     fn, args = system.potential.numba_kernel()
     kernel_type = numba.types.FunctionType(numba.types.void(loops._M, loops._V, loops._M, numba.typeof(args)))
     sig = kernel_type.signature
-    assert function_type._get_wrapper_address(fn, sig) == original(fn, sig)
+    assert memoised(fn, sig) == original(fn, sig) > 0
+    assert memoised(fn, sig) == original(fn, sig)  # the second answer comes from the memo
