@@ -584,6 +584,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     # 1e-3 of its start, it converged onto paper's saddle in 24 iterations without the rule)
     stall_trust = (params.refine_stall_trust or None) if potential.bounded_curvature else None
     failure = None
+    unconverged = []  # why each hand-off's refinement did not converge, in order (for the verdict's message)
     budget = min(params.n_step_max, params.fast_max_steps)
     move = params.move_cap * params.dist_ext / (params.n_images - 1)  # RKL: the largest image move per step
     for key in ("integrate_s", "refine_s", "link_s"):
@@ -663,6 +664,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             if repeated and check.status == Status.NOT_LINKED:
                 break  # the string keeps handing off into the same verified saddle: its verdict is final
         else:
+            unconverged.append(ref.message)
             if failure is None or failure[1].status == Status.LEFT_BASIN:
                 status = Status.LEFT_BASIN if ref.stop == Stop.MAX_DISTANCE else Status.NOT_CONVERGED
                 message = (f"refined saddle moved beyond {params.handoff_radius:g} dist_ext from the climbing image"
@@ -682,4 +684,9 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             break  # the string itself has stopped moving: no closer hand-off point will come
         gtol *= 0.1
     saddle, check = failure
+    if len(unconverged) > 1 and check.status in (Status.LEFT_BASIN, Status.NOT_CONVERGED):
+        # the verdict names the first hand-off that failed; the later ones may have failed otherwise (disks
+        # N = 4096, phi 0.86: first too many negative modes, then three refinements that walked away)
+        check = dataclasses.replace(check, message=(
+            f"{check.message}; {len(unconverged)} hand-offs, no refinement converged, the last: {unconverged[-1]}"))
     return loops.CODE_CONVERGED, saddle, iters, calls, check

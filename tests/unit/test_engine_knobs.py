@@ -4,6 +4,7 @@ stored with the run (to_dict / from_dict), and honoured by the engine."""
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -445,3 +446,18 @@ def test_a_refinement_next_to_touching_rattlers_converges_with_them_following():
     c = climb(pot, x_min, params, string_seed(1, 0))
     assert c.success and c.linked, c.message
     assert c.n_negative == 1
+
+
+def test_a_climb_whose_every_hand_off_fails_says_how_many_failed_and_why_the_last_did(paper24_minimum):
+    """The verdict names the first hand-off that failed; when several failed, the message also gives their
+    number and the last one's reason (at N = 4096, phi 0.86 the first failed on negative modes and the three after
+    it walked away, which the first reason alone hid). One refinement iteration per hand-off: none converges."""
+    pot, x_min = paper24_minimum
+    params = HSMParams.for_system(pot, method="fast", refine_max_iter=1, creep_rescue_radius=0.0)
+    result = climb(pot, x_min, params, string_seed(1, 0))
+    assert result.status == Status.NOT_CONVERGED
+    found = re.search(r"; (\d+) hand-offs, no refinement converged, the last: (.+)$", result.message)
+    assert found is not None, result.message
+    assert 2 <= int(found.group(1)) <= params.handoff_attempts + 1
+    assert found.group(2).startswith("max_iter reached")
+    assert result.message.startswith("saddle refinement: max_iter reached")
