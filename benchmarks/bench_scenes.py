@@ -4,7 +4,7 @@
 
 Scenes: paper24; periodic harmonic disks at N = 64, 256, 1024, 4096 and phi = 0.86, 0.90, 0.95; Hertzian
 (alpha = 2.5) disks in walled boxes (N = 19 close to jamming, N = 64); disks at N = 64 with epsilon = 1e-6 (an
-energy scale other than 1); alpha = 1.5 disks; 3-D spheres at N = 64 and 512. Every scene runs in its own process (one BLAS thread; its peak RSS is the process's), descends its
+energy scale other than 1); alpha = 1.5 and alpha = 3 disks; 3-D spheres at N = 64 and 512. Every scene runs in its own process (one BLAS thread; its peak RSS is the process's), descends its
 start with ``fast`` to a verified minimum and climbs the same strings (seeds ``string_seed(SEED, i)``) with
 both methods, interleaved paper, fast, paper, ... so a noisy neighbour hits both alike. Parameters are Table 1
 in the system's units (``HSMParams.for_system``).
@@ -64,6 +64,8 @@ SCENES = (
        Scene("hertz-walls64", "disks", {"n": 64, "phi": 0.88, "alpha": 2.5, "boundary": "walls", "seed": 0}, 8, True),
        _disks(64, 0.9, 8, True, epsilon=1e-6),  # any energy scale: the same strings as disks64-phi0.9
        Scene("alpha1.5-disks64", "disks", {"n": 64, "phi": 0.9, "alpha": 1.5, "seed": 0}, 8, True),
+       # the top of the supported range of contact exponents (issue 10: the hand-off works for alpha 1.5 to 3)
+       Scene("alpha3-disks64", "disks", {"n": 64, "phi": 0.9, "alpha": 3.0, "seed": 0}, 8, True),
        Scene("spheres64-phi0.68", "disks", {"n": 64, "phi": 0.68, "dim": 3, "seed": 0}, 6, True),
        Scene("spheres512-phi0.68", "disks", {"n": 512, "phi": 0.68, "dim": 3, "seed": 0}, 2, False)]
 )

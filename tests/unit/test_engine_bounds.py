@@ -12,6 +12,7 @@ import pytest
 
 from hydra_db.engine import Status, climb, descend
 from hydra_db.engine.hydra import string_seed
+from hydra_db.engine.scales import gradient_tolerance
 from hydra_db.errors import HydraInputError
 from hydra_db.params import HSMParams
 from hydra_db.potentials.softdisks import SoftDisks
@@ -40,6 +41,22 @@ def test_alpha_1_5_descends_and_climbs_within_bounds():
     assert time.perf_counter() - t0 < 120.0  # a generous hang guard, not a speed target (benchmarks/)
     assert all(r.status in Status.ALL and r.message for r in results)
     assert any(r.success for r in results), [r.message for r in results]
+
+
+def test_alpha_3_climbs_hand_off_to_verified_linked_saddles():
+    # the top of the supported range (issue 10: the hand-off works for alpha from 1.5 to 3): the contact
+    # curvature vanishes at contact (phi'' ~ overlap), the softest law the engine supports
+    system = random_disks(n=32, phi=0.9, alpha=3.0, seed=1)
+    pot = system.potential
+    params = HSMParams.for_system(pot)
+    m = descend(pot, system.start, params)
+    assert m.status == Status.CONVERGED, m.message
+    results = [climb(pot, m.x, params, string_seed(3, i)) for i in range(4)]
+    linked = [r for r in results if r.success]
+    assert len(linked) >= 3, [r.message for r in results]
+    tol = gradient_tolerance(pot, params)
+    assert all(r.n_negative == 1 and r.linked and r.grad_max <= tol for r in linked), \
+        [(r.n_negative, r.grad_max, tol) for r in linked]
 
 
 def test_no_free_degrees_of_freedom_is_refused():
