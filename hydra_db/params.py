@@ -105,7 +105,9 @@ class HSMParams:
     handoff_attempts: int = field(default=4, metadata={"help": "fast: hand-offs tried, each 10x tighter"})
     # fast: the refined saddle must stay within handoff_radius * dist_ext of the climbing image. 0.1 agreed with
     # paper on one more paper24 string of 24 (22 vs 21) but linked 1 of 3 strings at N = 1024 against 2 of 3.
-    handoff_radius: float = field(default=0.25, metadata={
+    # 0.5 (eighth session; 0.25 before): paper24 string 21 ends on paper's saddle (23 of 24), and every other
+    # string of the 20 scenes, N = 1024 and 4096 included, ends exactly as with 0.25 (bench_scenes_fast)
+    handoff_radius: float = field(default=0.5, metadata={
         "help": "fast: the refined saddle stays within this many dist_ext of the climbing image"})
     # fast: a string that creeps (still climbing creep_handoff_steps steps after its last hand-off, or its start,
     # or out of step budget, with no verdict yet) is refined from its climbing image, allowed creep_rescue_radius
