@@ -461,3 +461,18 @@ def test_a_climb_whose_every_hand_off_fails_says_how_many_failed_and_why_the_las
     assert 2 <= int(found.group(1)) <= params.handoff_attempts + 1
     assert found.group(2).startswith("max_iter reached")
     assert result.message.startswith("saddle refinement: max_iter reached")
+
+
+def test_a_hand_off_may_refine_half_a_dist_ext_away_and_reaches_papers_saddle(paper24_minimum):
+    """handoff_radius 0.5 (0.25 before): paper24 string 21 refines towards paper's saddle, which lies beyond 0.25
+    dist_ext of the climbing image. Paper's saddle energy, 0.4855146, is the recorded paper run's
+    (benchmarks/results/scenes.json, paper24, string 21, status converged)."""
+    pot, x_min = paper24_minimum
+    papers = 0.48551459106253064
+    default = HSMParams.for_system(pot, method="fast")
+    assert default.handoff_radius == 0.5
+    now = climb(pot, x_min, default, string_seed(1, 21))
+    before = climb(pot, x_min, default.replace(handoff_radius=0.25), string_seed(1, 21))
+    assert now.success and before.success
+    assert abs(now.energy - papers) <= 1e-6 * papers
+    assert abs(before.energy - papers) > 1e-2 * papers  # 0.25 stopped it: the string linked another saddle
