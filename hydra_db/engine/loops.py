@@ -459,12 +459,14 @@ def use_kernel_address_memo(on: bool = True) -> bool:
         from numba.experimental import function_type
     except ImportError:
         return False
-    for name in ("_get_wrapper_address", "_get_jit_address"):
-        if name not in _ADDRESS_LOOKUPS:
-            original = getattr(function_type, name, None)
-            if original is None:
-                return False
+    names = ("_get_wrapper_address", "_get_jit_address")
+    if not _ADDRESS_LOOKUPS:
+        if not all(hasattr(function_type, name) for name in names):
+            return False  # both or neither: never one memoised beside one not
+        for name in names:
+            original = getattr(function_type, name)
             _ADDRESS_LOOKUPS[name] = (original, _memoised(original))
+    for name in names:
         setattr(function_type, name, _ADDRESS_LOOKUPS[name][1 if on else 0])
     return True
 
