@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -388,10 +389,26 @@ def _fast_string(potential, x_min, X, params, e_cap: float) -> tuple[ClimbingStr
     """The fast method's climbing string from the initial images ``X``, and lambda_max (the analytic Hessian's
     largest eigenvalue at its two ends), which sets the RKL stages and step caps."""
     paper_h = params.paper_step
-    lam_max = max(stiffness(potential, x_min), stiffness(potential, X[-1]))
+    lam_max = max(_stiffness_at_minimum(potential, x_min), stiffness(potential, X[-1]))
     if not (np.isfinite(lam_max) and lam_max > 0):
         lam_max = 1.0 / paper_h
     return ClimbingString(potential, X, params, max(FAST_STEP / lam_max, paper_h), e_cap), lam_max
+
+
+# the last minimum's stiffness, (weak reference to the potential, x_min's bytes, value): every string of a minimum
+# starts there (~70 us per string on paper24). One tuple, replaced whole: a thread never reads a torn entry.
+_last_minimum_stiffness = (None, b"", 0.0)
+
+
+def _stiffness_at_minimum(potential, x_min) -> float:
+    """linalg.stiffness(potential, x_min), remembered for the last (potential, x_min) asked."""
+    global _last_minimum_stiffness
+    ref, key, value = _last_minimum_stiffness
+    data = np.ascontiguousarray(x_min, dtype=np.float64).tobytes()
+    if ref is None or ref() is not potential or key != data:
+        value = stiffness(potential, x_min)
+        _last_minimum_stiffness = (weakref.ref(potential), data, value)
+    return value
 
 
 def _bridge(potential, x_min, far_minimum, params, e_cap: float, known):

@@ -287,24 +287,53 @@ class _PRFOStep:
         return _to_free(step, keep, gf.size), _to_free(followed, keep, gf.size)
 
     def _step(self, lam, V, gf, follow):
-        self.n_negative = int(np.count_nonzero(lam < -zero_threshold(lam)))
+        self.n_negative = _count_negative(lam)
         if self.max_negative is not None and self.n_negative > self.max_negative:
             return None, follow
         F = V.T @ gf
         k = 0 if follow is None else int(np.argmax(np.abs(V.T @ follow)))
         follow = V[:, k] * np.sign(V[:, k] @ follow) if follow is not None else V[:, k]
-        zero = np.abs(lam) <= zero_threshold(lam)
-        others = np.ones(lam.size, dtype=bool)
-        others[k] = False
-        active = others & ~zero
-        lam_p = 0.5 * lam[k] + 0.5 * np.sqrt(lam[k] ** 2 + 4.0 * F[k] ** 2)
-        step_coef = np.zeros(lam.size)
-        denom_k = lam[k] - lam_p
-        step_coef[k] = -F[k] / denom_k if denom_k != 0.0 else 0.0
-        if active.any():
-            lam_n = _lowest_rfo_shift(np.ascontiguousarray(lam[active]), np.ascontiguousarray(F[active]))
-            step_coef[active] = -F[active] / (lam[active] - lam_n)
-        return V @ step_coef, follow
+        return V @ _prfo_coefficients(lam, F, k), follow
+
+
+@numba.njit(cache=True)
+def _zero_tol(lam):
+    """verification.zero_threshold, compiled (the same ZERO_REL * max |lambda|, bit for bit)."""
+    top = 0.0
+    for i in range(lam.shape[0]):
+        top = max(top, abs(lam[i]))
+    return ZERO_REL * top
+
+
+@numba.njit(cache=True)
+def _count_negative(lam):
+    tol = _zero_tol(lam)
+    n = 0
+    for i in range(lam.shape[0]):
+        n += lam[i] < -tol
+    return n
+
+
+@numba.njit(cache=True)
+def _prfo_coefficients(lam, F, k):
+    """The P-RFO step in the eigenbasis (lam, F = V^T g): maximise along mode k (shift lam_p), minimise along
+    every other mode that is not a zero mode (the RFO shift of those modes), zero modes left alone. A P-RFO
+    iteration called it from numpy, ~60 us of small array operations on paper24, as much as its Hessian."""
+    tol = _zero_tol(lam)
+    coef = np.zeros(lam.shape[0])
+    lam_p = 0.5 * lam[k] + 0.5 * np.sqrt(lam[k] ** 2 + 4.0 * F[k] ** 2)
+    denom_k = lam[k] - lam_p
+    coef[k] = -F[k] / denom_k if denom_k != 0.0 else 0.0
+    active = np.abs(lam) > tol
+    active[k] = False
+    n_active = 0
+    for i in range(lam.shape[0]):
+        n_active += active[i]
+    if n_active:
+        lam_a = lam[active]
+        lam_n = _lowest_rfo_shift(lam_a, F[active])
+        coef[active] = -F[active] / (lam_a - lam_n)
+    return coef
 
 
 class _SparseBlock:

@@ -235,6 +235,18 @@ def _bin_into_cells(w, dim, box, n_cells, strides, cell_of, start, order):
     start[0] = 0
 
 
+@numba.njit(cache=True, inline="always")
+def _pair_r2(x, i, j, box, periodic, dim):
+    """|x_i - x_j|^2, minimum image where periodic."""
+    r2 = 0.0
+    for a in range(dim):
+        d = x[i * dim + a] - x[j * dim + a]
+        if periodic:
+            d = _min_image(d, box[a], 1.0 / box[a])
+        r2 += d * d
+    return r2
+
+
 @numba.njit(cache=True)
 def _pairs_within(x, w, radii, box, periodic, n_cells, strides, table, extra, cell_of, start, order, out_i, out_j):
     """Pairs i < j with r_ij < sigma_ij + extra (minimum image, distances from ``x``; ``w`` is x wrapped, for the
@@ -259,13 +271,7 @@ def _pairs_within(x, w, radii, box, periodic, n_cells, strides, table, extra, ce
                 for q in range(p + 1 if o < 0 else start[other], start[other + 1]):
                     j = order[q]
                     reach = radii[i] + radii[j] + extra
-                    r2 = 0.0
-                    for a in range(dim):
-                        d = x[i * dim + a] - x[j * dim + a]
-                        if periodic:
-                            d = _min_image(d, box[a], 1.0 / box[a])
-                        r2 += d * d
-                    if r2 < reach * reach:
+                    if _pair_r2(x, i, j, box, periodic, dim) < reach * reach:
                         if count == cap:
                             return -1
                         out_i[count] = min(i, j)
@@ -358,6 +364,8 @@ def _contacts_cells(x, radii, box, periodic, n_cells, strides, table):
     """(k, 2) contact pairs (i < j, r < sigma), unsorted, through the cell grid (one cell: all pairs). Not a hot
     path: allocates its own work arrays."""
     n = radii.shape[0]
+    if table.shape[0] == 1:
+        return _contacts_all_pairs(x, radii, box, periodic)
     w = np.empty(x.shape[0])
     _wrap_into(x, w, box, periodic)
     cell_of = np.empty(n, dtype=np.int64)
@@ -376,6 +384,48 @@ def _contacts_cells(x, radii, box, periodic, n_cells, strides, table):
     pairs[:, 0] = pairs_i[:count]
     pairs[:, 1] = pairs_j[:count]
     return pairs
+
+
+@numba.njit(cache=True)
+def _first_coincident(x, pairs, radii, box, periodic, rel):
+    """Row of the first pair in ``pairs`` whose centres are closer than ``rel`` sigma_ij (minimum image, the
+    arithmetic of softdisks._check_coincident), or -1."""
+    dim = box.shape[0]
+    for p in range(pairs.shape[0]):
+        i, j = pairs[p, 0], pairs[p, 1]
+        r2 = 0.0
+        for a in range(dim):
+            d = x[i * dim + a] - x[j * dim + a]
+            if periodic:
+                d -= box[a] * np.floor(d / box[a] + 0.5)
+            r2 += d * d
+        if math.sqrt(r2) < rel * (radii[i] + radii[j]):
+            return p
+    return -1
+
+
+@numba.njit(cache=True)
+def _contacts_all_pairs(x, radii, box, periodic):
+    """_contacts_cells on a one-cell grid (small systems): the same pairs in the same (lexicographic) order, the
+    same arithmetic as _pairs_within, without binning or its work arrays (half the call on paper24)."""
+    n = radii.shape[0]
+    dim = box.shape[0]
+    cap = 4 * n + 16
+    while True:  # bounded: once cap >= n(n-1)/2 every pair fits
+        cap = min(cap, n * (n - 1) // 2 + 1)
+        pairs = np.empty((cap, 2), dtype=np.int64)
+        count = 0
+        for i in range(n):
+            for j in range(i + 1, n):
+                reach = radii[i] + radii[j]
+                if _pair_r2(x, i, j, box, periodic, dim) < reach * reach:
+                    if count < cap:
+                        pairs[count, 0] = i
+                        pairs[count, 1] = j
+                    count += 1
+        if count <= cap:
+            return pairs[:count].copy()
+        cap = count
 
 
 @numba.njit(cache=True)
@@ -680,3 +730,24 @@ def _hessian_coo(x, pairs, radii, box, periodic, walls, alpha, epsilon, free_pos
                         vals[count] = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (R * R)
                         count += 1
     return rows[:count].copy(), cols[:count].copy(), vals[:count].copy()
+
+
+# -- one dispatch per query (the small systems' refinements ask for them at every trial point) -----------------
+@numba.njit(cache=True)
+def _dense_hessian(x, radii, box, periodic, alpha, epsilon, free_pos, nfree, n_cells, strides, table):
+    """The dense free-DOF Hessian at x: contact search, sorted pairs, _hessian_coo and _dense_from_coo in one
+    compiled call (the same arithmetic in the same order as calling them one by one)."""
+    pairs = _sorted_pairs(_contacts_cells(x, radii, box, periodic, n_cells, strides, table), radii.shape[0])
+    rows, cols, vals = _hessian_coo(x, pairs, radii, box, periodic, not periodic, alpha, epsilon, free_pos)
+    return _dense_from_coo(rows, cols, vals, nfree)
+
+
+@numba.njit(cache=True)
+def _rattlers_at(x, radii, box, periodic, n_cells, strides, table):
+    """_rattlers of the configuration x (its contacts and, in a walled box, its wall contacts) in one call."""
+    pairs = _contacts_cells(x, radii, box, periodic, n_cells, strides, table)
+    if periodic:
+        walls = np.empty(0, dtype=np.int64)
+    else:
+        walls = _wall_contacts(x, radii, box)[:, 0].copy()
+    return _rattlers(radii.shape[0], box.shape[0], pairs, walls)

@@ -42,6 +42,8 @@ VERLET_SKIN_FRACTION = 0.2
 # Verlet lists kept per potential, one per row of a batch (a climbing string has n_images - 1 moving rows); rows
 # beyond share slots (row % slots) and then rebuild more often, with the same result.
 VERLET_SLOTS = 16
+# Two centres closer than this fraction of their contact distance coincide: no force direction between them.
+COINCIDENT_REL = 1e-12
 
 
 def _finite_positive(value: Any, name: str) -> float:
@@ -264,9 +266,8 @@ class SoftDisks(Potential):
 
     def rattler_mask(self, x) -> np.ndarray:
         """True for rattlers: fewer than dim+1 contacts (wall contacts count), removed recursively."""
-        x = self._flat(x)
-        walls = self.wall_contacts(x)[:, 0].copy()
-        return kernels._rattlers(self.n_particles, self.dim, self._pairs(x), walls)
+        return kernels._rattlers_at(self._flat(x), self.radii, self.box, self.periodic, self._n_cells, self._strides,
+                                    self._cell_table)
 
     def marginal_rattlers(self, x, rel: float) -> np.ndarray:
         """True for rattlers (rattler_mask) whose every contact overlaps by at most ``rel`` times the median
@@ -291,7 +292,8 @@ class SoftDisks(Potential):
 
     def hessian(self, x) -> np.ndarray:
         """Analytic Hessian over the free DOF, shape (nfree, nfree)."""
-        return kernels._dense_from_coo(*self._hessian_triplets(x), self.nfree)
+        return kernels._dense_hessian(self._flat(x), self.radii, self.box, self.periodic, self.alpha, self.epsilon,
+                                      self._free_pos, self.nfree, self._n_cells, self._strides, self._cell_table)
 
     def _hessian_triplets(self, x):
         x = self._flat(x)
@@ -390,7 +392,12 @@ def check_positions(potential: Potential, x) -> np.ndarray:
 
 
 def _check_coincident(potential: SoftDisks, flat: np.ndarray) -> None:
-    # only pairs in contact can be closer than 1e-12 sigma, so the contact list is a complete candidate set
+    # only pairs in contact can be closer than 1e-12 sigma, so the contact list is a complete candidate set;
+    # a compiled pass over the unsorted list finds none in the common case (every API call checks its input:
+    # ~60 us in numpy on paper24, a few percent of a fast string), the sorted one below names the first pair
+    if kernels._first_coincident(flat, potential._pairs(flat), potential.radii, potential.box, potential.periodic,
+                                 COINCIDENT_REL) < 0:
+        return
     pairs = potential.contact_pairs(flat)
     if pairs.shape[0] == 0:
         return
@@ -400,7 +407,7 @@ def _check_coincident(potential: SoftDisks, flat: np.ndarray) -> None:
         d -= potential.box * np.floor(d / potential.box + 0.5)
     r = np.sqrt(np.sum(d * d, axis=1))
     sigma = potential.radii[pairs[:, 0]] + potential.radii[pairs[:, 1]]
-    close = np.flatnonzero(r < 1e-12 * sigma)
+    close = np.flatnonzero(r < COINCIDENT_REL * sigma)
     if close.size:
         i, j = pairs[close[0]]
         raise HydraInputError(f"positions: particles {int(i)} and {int(j)} coincide (distance {r[close[0]]:.3g})")
