@@ -24,6 +24,7 @@ from .strings import (
     euler_climb_step,
     first_cut,
     max_move,
+    max_step_move,
     interp_workspace,
     reinterpolate_into,
     rkl2_b,
@@ -226,7 +227,7 @@ def climb_rkl_loop(fn, args, X, E, G, period, lam_max, move_cap, h_cap, nu, tol_
                     Ypp[i, q] = Yp[i, q]
                     Yp[i, q] = y
         X[:, :] = Yp
-        moved = max_move(X, X0, period, work[4])
+        moved = max_step_move(X, X0, period)
         if not moved <= 4.0 * h * fmax + 1e-300 or not all_finite(X, E):
             X[:, :] = X0
             E[:] = E0

@@ -227,6 +227,24 @@ def max_move(X, X0, period, d):
 
 
 @numba.njit(cache=True)
+def max_step_move(X, X0, period):
+    """max_move for X one integrator step from X0 (nothing wraps between them), bit for bit: a coordinate that
+    moved at most a quarter period is its own minimum image (floor(d / L + 0.5) = 0 there), so only a larger
+    move pays for the floor and the division (the fast climb checks every step: ~1 us of its ~75)."""
+    worst = 0.0
+    for i in range(X.shape[0]):
+        for q in range(X.shape[1]):
+            d = X[i, q] - X0[i, q]
+            L = period[q]
+            if L > 0.0 and not abs(d) <= 0.25 * L:
+                d -= L * math.floor(d / L + 0.5)
+            a = abs(d)
+            if a > worst:
+                worst = a
+    return worst
+
+
+@numba.njit(cache=True)
 def row_abs_max(G, i):
     worst = 0.0
     for q in range(G.shape[1]):

@@ -395,8 +395,8 @@ def _check_coincident(potential: SoftDisks, flat: np.ndarray) -> None:
     # only pairs in contact can be closer than 1e-12 sigma, so the contact list is a complete candidate set;
     # a compiled pass over the unsorted list finds none in the common case (every API call checks its input:
     # ~60 us in numpy on paper24, a few percent of a fast string), the sorted one below names the first pair
-    if kernels._first_coincident(flat, potential._pairs(flat), potential.radii, potential.box, potential.periodic,
-                                 COINCIDENT_REL) < 0:
+    if not kernels._any_coincident(flat, potential.radii, potential.box, potential.periodic, potential._n_cells,
+                                   potential._strides, potential._cell_table, COINCIDENT_REL):
         return
     pairs = potential.contact_pairs(flat)
     if pairs.shape[0] == 0:

@@ -91,6 +91,7 @@ def test_the_compiled_coincidence_check_finds_a_pair_through_the_boundary_and_na
     p = SoftDisks([0.1, 0.1, 0.1], [1.0, 1.0])
     x = np.array([0.0, 0.5, 0.3, 0.3, 1.0, 0.5])  # particles 0 and 2 coincide through the boundary
     assert kernels._first_coincident(x, p._pairs(x), p.radii, p.box, p.periodic, 1e-12) >= 0
+    assert kernels._any_coincident(x, p.radii, p.box, p.periodic, p._n_cells, p._strides, p._cell_table, 1e-12)
     with pytest.raises(HydraInputError, match="particles 0 and 2 coincide"):
         check_positions(p, x)
     x[4] = 1.0 - 1e-9 * 0.2  # 1e-9 sigma apart: close, not coincident
@@ -127,3 +128,14 @@ def test_a_one_cell_contact_search_finds_every_contact_in_lexicographic_order(bo
     pairs = pot._pairs(x)
     assert pairs.shape[0] > 20  # a jammed packing: the comparison is not vacuous
     np.testing.assert_array_equal(pairs, np.stack([i, j], axis=1))
+
+
+def test_a_step_move_is_the_minimum_image_move_bit_for_bit():
+    from hydra_db.engine.strings import max_move, max_step_move
+
+    rng = np.random.default_rng(7)
+    period = np.array([1.0, 1.0, 0.0, 2.0] * 6)
+    X0 = rng.uniform(-1.0, 3.0, (5, period.size))
+    for scale in (1e-6, 0.1, 0.3, 0.6):  # below and beyond a quarter period, and through the wrap
+        X = X0 + rng.normal(0, scale, X0.shape)
+        assert max_step_move(X, X0, period) == max_move(X, X0, period, np.empty(period.size))
