@@ -42,6 +42,13 @@ MODE_REL_TOL = 1e-6
 # N = 64 and 512, disks N = 4096): such rattlers touch at 1e-7 to 7e-3 of the median; gates, particles squeezed
 # between two contacts at a real negative mode (disks N = 64 phi 0.86, walls N = 64), at 0.5-1.2 of it.
 MARGINAL_OVERLAP_REL = 0.05
+# A refinement whose trust radius has shrunk below WALK_AWAY_TRUST * stall_trust of its start while its max
+# |grad V| has risen to WALK_AWAY_RISE times the lowest it reached is walking away from a stationary point: it
+# stops (Stop.STALLED) before running on to stall_trust. Measured on the 12 scenes up to N = 256 with walls,
+# alpha 3 and spheres 64, and on N = 1024, 4096 and spheres 512 (ninth session): none of the converging
+# refinements did both, the stalling ones reached it a few to a dozen iterations before stall_trust.
+WALK_AWAY_TRUST = 10.0
+WALK_AWAY_RISE = 2.0
 # Newton steps per relaxation of such rattlers: one per contact resolves a harmonic overlap
 RELAX_MAX_ITER = 8
 
@@ -442,7 +449,10 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
     ``stall_trust``: stop (not converged) once the trust radius is below that fraction of ``trust``. Next to a
     higher-index point P-RFO can sit in a fixed point where every step raises max |grad V| and only halves the
     trust radius: on paper24 and the walled Hertzian scene such refinements shrank it monotonically to 1e-9 and
-    used 55 % of the refinement time running to max_iter, while every converging one kept it above 5e-3.
+    used 55 % of the refinement time running to max_iter, while every converging one kept it above 5e-3. It
+    also stops once the trust radius is below WALK_AWAY_TRUST * stall_trust of its start while max |grad V| is
+    WALK_AWAY_RISE times its lowest so far: the steps are walking away from the stationary point they had
+    approached (docs/engine.md: no converging refinement of the scene table did both).
     ``relax_rattlers``: at the start and at every trial point, rattlers that only touch their neighbours are
     relaxed back to touching (_relax_marginal_rattlers) before the point is judged, and the step is taken on the
     rest of the DOF.
@@ -455,6 +465,7 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
 
     evaluate = _evaluator(potential, tol, relax_rattlers)
     x, energy, gf, gmax, calls, rows = evaluate(x)
+    best = gmax  # the lowest max |grad V| so far
     use = use_sparse(potential) if sparse is None else bool(sparse)
     propose = (_MinModeStep if use else _PRFOStep)(potential, max_negative)
     trust0 = float(trust)
@@ -494,10 +505,16 @@ def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: f
         if max_distance is not None and np.linalg.norm(potential.displacement(x, x0)) > max_distance:
             return Refinement(False, x, energy, gmax, it + 1, calls, "refinement moved beyond max_distance",
                               stop=Stop.MAX_DISTANCE)
-        if stall_trust is not None and trust < stall_trust * trust0 and gmax > tol:
-            return Refinement(False, x, energy, gmax, it + 1, calls,
-                              f"stalled: trust radius {trust / trust0:.2g} of its start, max |grad V| = {gmax:.3g}",
-                              stop=Stop.STALLED)
+        best = min(best, gmax)
+        if stall_trust is not None and gmax > tol:
+            if trust < stall_trust * trust0:
+                return Refinement(False, x, energy, gmax, it + 1, calls,
+                                  f"stalled: trust radius {trust / trust0:.2g} of its start, max |grad V| = "
+                                  f"{gmax:.3g}", stop=Stop.STALLED)
+            if trust < WALK_AWAY_TRUST * stall_trust * trust0 and gmax > WALK_AWAY_RISE * best:
+                return Refinement(False, x, energy, gmax, it + 1, calls,
+                                  f"stalled: trust radius {trust / trust0:.2g} of its start and max |grad V| = "
+                                  f"{gmax:.3g}, {gmax / best:.2g}x its lowest ({best:.3g})", stop=Stop.STALLED)
     return _after_max_iter(x, energy, gmax, max_iter, calls, tol)
 
 

@@ -759,3 +759,18 @@ def _rattlers_at(x, radii, box, periodic, n_cells, strides, table):
     else:
         walls = _wall_contacts(x, radii, box)[:, 0].copy()
     return _rattlers(radii.shape[0], box.shape[0], pairs, walls)
+
+
+@numba.njit(cache=True)
+def _min_image_difference(a, b, side):
+    """a - b per coordinate with the minimum image of period ``side`` (every entry periodic): SoftDisks.displacement
+    of two configurations in one call, the same operations in the same order as its numpy path."""
+    d = np.empty(a.shape[0])
+    for q in range(a.shape[0]):
+        v = a[q] - b[q]
+        shift = v / side[q]
+        shift += 0.5
+        shift = np.floor(shift)
+        shift *= side[q]
+        d[q] = v - shift
+    return d

@@ -323,7 +323,11 @@ class SoftDisks(Potential):
     def displacement(self, a, b) -> np.ndarray:
         """a - b with the minimum image per particle coordinate (periodic); plain difference for walls.
         Works on (..., ndof) arrays, and on (..., k*dim) slices of particles."""
-        d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+        a = np.asarray(a, dtype=np.float64)
+        b = np.asarray(b, dtype=np.float64)
+        if self.periodic and a.shape == b.shape == (self.ndof,):  # two configurations: the engine's common case
+            return kernels._min_image_difference(a, b, self._sides_all)
+        d = a - b
         if not self.periodic:
             return d
         side = self._sides(d.shape)

@@ -139,3 +139,13 @@ def test_a_step_move_is_the_minimum_image_move_bit_for_bit():
     for scale in (1e-6, 0.1, 0.3, 0.6):  # below and beyond a quarter period, and through the wrap
         X = X0 + rng.normal(0, scale, X0.shape)
         assert max_step_move(X, X0, period) == max_move(X, X0, period, np.empty(period.size))
+
+
+def test_the_displacement_of_two_configurations_equals_the_stacked_numpy_path_bit_for_bit():
+    pot = get_system("paper24").potential
+    rng = np.random.default_rng(11)
+    a, b = rng.uniform(-2.0, 3.0, (2, pot.ndof))
+    one = pot.displacement(a, b)  # the compiled path
+    stacked = pot.displacement(np.stack([a, a]), b)  # the numpy path
+    np.testing.assert_array_equal(one, stacked[0])
+    assert np.all(np.abs(one) <= 0.5 * np.tile(pot.box, pot.n_particles))

@@ -144,6 +144,39 @@ def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has
     assert np.abs(pot.displacement(with_rule.saddle, without.saddle)).max() < 1e-6
 
 
+def test_a_refinement_walking_away_from_where_it_converged_stops_before_its_trust_radius_collapses(
+        paper24_minimum, monkeypatch):
+    """paper24 string 0 (seed string_seed(1, 0)): its first refinement approaches a point (max |grad V| from
+    1.0e-2 to 7.6e-3), then every step raises max |grad V| and halves the trust radius (to 3.3e-2 in 22
+    iterations, stopped by stall_trust). Once its trust radius is below 10 stall_trust and max |grad V| twice its
+    lowest it stops, stalled, three iterations earlier; the climb then goes on exactly as before."""
+    from hydra_db.engine import climbing, refine
+
+    pot, x_min = paper24_minimum
+    params = HSMParams()
+    calls = []
+    original = climbing.refine_saddle
+
+    def record(*args, **kwargs):
+        calls.append((args, kwargs))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(climbing, "refine_saddle", record)
+    early = climb(pot, x_min, params, string_seed(1, 0))
+    args, kwargs = calls[0]
+    first = original(*args, **kwargs)
+    assert first.stop == Stop.STALLED and "its lowest" in first.message
+    monkeypatch.setattr(refine, "WALK_AWAY_RISE", np.inf)  # the trust-radius rule alone
+    late = original(*args, **kwargs)
+    assert late.stop == Stop.STALLED and "its lowest" not in late.message
+    assert first.iterations < late.iterations and late.grad_max > first.grad_max
+    calls.clear()
+    before = climb(pot, x_min, params, string_seed(1, 0))
+    assert early.success and before.success and early.energy == before.energy
+    np.testing.assert_array_equal(early.saddle, before.saddle)
+    assert early.climb_steps == before.climb_steps and early.refine_steps < before.refine_steps
+
+
 def test_the_stall_rule_is_off_where_the_contact_curvature_diverges(monkeypatch):
     # alpha = 1.5 (benchmarks' alpha1.5-disks64 scene, string 1): the last hand-off's refinement dips below the
     # stall threshold while it crosses contact edges; with the rule it stopped there and the string ended
