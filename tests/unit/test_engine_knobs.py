@@ -108,17 +108,10 @@ def test_a_refinement_stopped_by_max_distance_says_so_in_its_stop_reason(paper24
     assert ref.stop == Stop.MAX_DISTANCE
 
 
-def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has_collapsed(paper24_minimum,
-                                                                                        monkeypatch):
-    """paper24 string 1 (seed string_seed(1, 1)) first hands off next to a point with two negative modes, where
-    P-RFO's steps only raise max |grad V| and halve the trust radius (docs/engine.md): with the stall rule the
-    refinement gives up early; without it, it runs to max_iter. The climb ends on the same saddle either way.
-    The hand-off point is RKL1's (``fast_integrator="rkl"``): RKL2's path on this string hands off where P-RFO
-    converges."""
+def _record_refinements(monkeypatch):
+    """Record the (args, kwargs) of every saddle refinement a climb starts: (calls, the unpatched function)."""
     from hydra_db.engine import climbing
 
-    pot, x_min = paper24_minimum
-    rkl1 = HSMParams(fast_integrator="rkl")
     calls = []
     original = climbing.refine_saddle
 
@@ -127,6 +120,19 @@ def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has
         return original(*args, **kwargs)
 
     monkeypatch.setattr(climbing, "refine_saddle", record)
+    return calls, original
+
+
+def test_a_refinement_next_to_an_index_two_point_stops_when_its_trust_radius_has_collapsed(paper24_minimum,
+                                                                                        monkeypatch):
+    """paper24 string 1 (seed string_seed(1, 1)) first hands off next to a point with two negative modes, where
+    P-RFO's steps only raise max |grad V| and halve the trust radius (docs/engine.md): with the stall rule the
+    refinement gives up early; without it, it runs to max_iter. The climb ends on the same saddle either way.
+    The hand-off point is RKL1's (``fast_integrator="rkl"``): RKL2's path on this string hands off where P-RFO
+    converges."""
+    pot, x_min = paper24_minimum
+    rkl1 = HSMParams(fast_integrator="rkl")
+    calls, original = _record_refinements(monkeypatch)
     without = climb(pot, x_min, rkl1.replace(refine_stall_trust=0.0), string_seed(1, 1))
     args, kwargs = calls[0]
     kwargs = {k: v for k, v in kwargs.items() if k != "stall_trust"}
@@ -150,18 +156,11 @@ def test_a_refinement_walking_away_from_where_it_converged_stops_before_its_trus
     1.0e-2 to 7.6e-3), then every step raises max |grad V| and halves the trust radius (to 3.3e-2 in 22
     iterations, stopped by stall_trust). Once its trust radius is below 10 stall_trust and max |grad V| twice its
     lowest it stops, stalled, three iterations earlier; the climb then goes on exactly as before."""
-    from hydra_db.engine import climbing, refine
+    from hydra_db.engine import refine
 
     pot, x_min = paper24_minimum
     params = HSMParams()
-    calls = []
-    original = climbing.refine_saddle
-
-    def record(*args, **kwargs):
-        calls.append((args, kwargs))
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(climbing, "refine_saddle", record)
+    calls, original = _record_refinements(monkeypatch)
     early = climb(pot, x_min, params, string_seed(1, 0))
     args, kwargs = calls[0]
     first = original(*args, **kwargs)
