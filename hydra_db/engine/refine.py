@@ -145,12 +145,6 @@ class _LazyEigen:
         return eigh(_with_rattlers_following(self.potential.hessian(x), keep, held))
 
 
-def _free_state(potential, x):
-    energy, g = potential.energy_gradient(x)
-    gf = g[potential.free_index]
-    return energy, gf, (float(np.max(np.abs(gf))) if gf.size else 0.0)
-
-
 def _stop(x, energy, gmax, it, calls, tol) -> Refinement | None:
     """The result when an iteration has nothing left to do (converged, or a non-finite gradient), else None."""
     if not np.isfinite(gmax):
@@ -167,8 +161,11 @@ def _after_max_iter(x, energy, gmax, max_iter, calls, tol) -> Refinement:
                       stop=Stop.MAX_ITER)
 
 
-def _marginal_rattler_rows(potential, x) -> np.ndarray:
-    """Positions in the free-DOF vector of the DOF of the rattlers at x that only touch their neighbours."""
+def _marginal_rattler_rows(potential, x, rattlers=None) -> np.ndarray:
+    """Positions in the free-DOF vector of the DOF of the rattlers at x that only touch their neighbours.
+    ``rattlers``: the rattler mask at x if known; none there, none that only touch."""
+    if rattlers is not None and not rattlers.any():
+        return np.empty(0, dtype=np.int64)
     marginal = np.asarray(potential.marginal_rattlers(x, MARGINAL_OVERLAP_REL), dtype=bool)
     if not marginal.any():
         return np.empty(0, dtype=np.int64)
@@ -224,10 +221,10 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
     them so hard that they no longer only touch (disks N = 1024, phi 0.86, string 0: rattler 959)."""
     free = potential.free_index
     dim = potential.dim
-    energy, gf, gmax = _free_state(potential, x)
+    energy, gf, gmax, rattlers = potential.free_state(x)
     calls = 1
     held = np.asarray(held, dtype=np.int64)
-    rows = _held_and_marginal(held, _marginal_rattler_rows(potential, x))
+    rows = _held_and_marginal(held, _marginal_rattler_rows(potential, x, rattlers))
     for _ in range(RELAX_MAX_ITER):
         if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
             break
@@ -244,9 +241,9 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
             step[start:start + dim] = -V[:, stiff] @ ((V[:, stiff].T @ gf[r]) / lam[stiff])
         x = x.copy()
         x[free[rows]] += step
-        energy, gf, gmax = _free_state(potential, x)
+        energy, gf, gmax, rattlers = potential.free_state(x)
         calls += 1
-        rows = _held_and_marginal(held, _marginal_rattler_rows(potential, x))
+        rows = _held_and_marginal(held, _marginal_rattler_rows(potential, x, rattlers))
     return x, energy, gf, gmax, calls, rows
 
 
@@ -266,7 +263,7 @@ def _evaluator(potential, tol: float, relax_rattlers: bool):
     def evaluate(point, held=no_rows):
         if relax_rattlers:
             return _relax_marginal_rattlers(potential, point, tol, held)
-        return (point, *_free_state(potential, point), 1, no_rows)
+        return (point, *potential.free_state(point)[:3], 1, no_rows)
 
     return evaluate
 

@@ -93,6 +93,13 @@ class Potential:
     def gradient(self, x: np.ndarray) -> np.ndarray:
         return self.energy_gradient(x)[1]
 
+    def free_state(self, x: np.ndarray) -> tuple[float, np.ndarray, float, np.ndarray]:
+        """(energy, gradient over the free DOF, its max |.|, rattler_mask) at x: what a refinement judges at
+        every trial point (a subclass may answer in one compiled call)."""
+        energy, g = self.energy_gradient(x)
+        gf = g[self.free_index]
+        return energy, gf, (float(np.max(np.abs(gf))) if gf.size else 0.0), self.rattler_mask(x)
+
     def numba_kernel(self):
         """``(fn, args)`` such that ``fn(X, E, G, args)`` fills E (m,) and G (m, ndof) for images X and can be
         called from nopython code, so an engine loop can be compiled end to end. G is zero on pinned DOF."""

@@ -774,3 +774,23 @@ def _min_image_difference(a, b, side):
         shift *= side[q]
         d[q] = v - shift
     return d
+
+
+@numba.njit(cache=True)
+def _free_state_at(X, E, G, args, free_index, radii, box, periodic, n_cells, strides, table):
+    """What a refinement judges at a trial point, in one call: the kernel's E and G for the one configuration
+    X (1, ndof), the gradient over the free DOF, its max |.| (NaN if any entry is NaN, as np.max gives), and the
+    rattler mask (_rattlers_at)."""
+    soft_disks_kernel(X, E, G, args)
+    gf = np.empty(free_index.shape[0])
+    top = 0.0
+    nan = False
+    for k in range(free_index.shape[0]):
+        v = G[0, free_index[k]]
+        gf[k] = v
+        a = abs(v)
+        if a > top:
+            top = a
+        elif a != a:
+            nan = True
+    return gf, (np.nan if nan else top), _rattlers_at(X[0], radii, box, periodic, n_cells, strides, table)

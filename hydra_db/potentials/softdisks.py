@@ -241,6 +241,15 @@ class SoftDisks(Potential):
     def _energy_gradient_batch(self, X, E, G):
         kernels.soft_disks_kernel(X, E, G, self._kernel_args)
 
+    def free_state(self, x) -> tuple[float, np.ndarray, float, np.ndarray]:
+        # one compiled call instead of four Python-level ones (~30 -> ~10 us on paper24, every trial point)
+        X = self._flat(x).reshape(1, -1)
+        E = np.empty(1)
+        G = np.empty((1, self.ndof))
+        gf, gmax, rattlers = kernels._free_state_at(X, E, G, self._kernel_args, self.free_index, self.radii, self.box,
+                                                    self.periodic, self._n_cells, self._strides, self._cell_table)
+        return float(E[0]), gf, (float(gmax) if gf.size else 0.0), rattlers
+
     def _flat(self, x) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
         if x.size != self.ndof:

@@ -149,3 +149,32 @@ def test_the_displacement_of_two_configurations_equals_the_stacked_numpy_path_bi
     stacked = pot.displacement(np.stack([a, a]), b)  # the numpy path
     np.testing.assert_array_equal(one, stacked[0])
     assert np.all(np.abs(one) <= 0.5 * np.tile(pot.box, pot.n_particles))
+
+
+@pytest.mark.parametrize("case", range(4))
+def test_the_refinement_state_in_one_call_equals_the_protocol_methods(case):
+    from hydra_db.potentials.base import Potential
+
+    pot, x = list(_systems())[case]
+    y = x + np.random.default_rng(case).normal(0, 0.01 * pot.length_scale, x.size)
+    if not pot.periodic:
+        y = np.clip(y, 1e-3, pot.box[0] - 1e-3)
+    energy, gf, gmax, rattlers = pot.free_state(y)
+    e_ref, gf_ref, gmax_ref, rattlers_ref = Potential.free_state(pot, y)  # the base class's composition
+    assert energy == e_ref and gmax == gmax_ref
+    np.testing.assert_array_equal(gf, gf_ref)
+    np.testing.assert_array_equal(rattlers, rattlers_ref)
+    assert gf.size == pot.nfree
+
+
+def test_a_non_finite_coordinate_gives_the_same_refinement_state_both_ways():
+    from hydra_db.potentials.base import Potential
+
+    pot = get_system("paper24").potential
+    x = get_system("paper24").start.copy()
+    x[5] = np.nan  # refused by check_positions at the door; inside the engine both paths must agree
+    with pytest.raises(HydraInputError):
+        check_positions(pot, x)
+    one, ref = pot.free_state(x), Potential.free_state(pot, x)
+    assert (one[0] == ref[0] or np.isnan(one[0]) and np.isnan(ref[0])) and one[2] == ref[2]
+    np.testing.assert_array_equal(one[1], ref[1])
