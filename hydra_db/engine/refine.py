@@ -324,19 +324,32 @@ def _prfo_coefficients(lam, F, k):
     every other mode that is not a zero mode (the RFO shift of those modes), zero modes left alone. A P-RFO
     iteration called it from numpy, ~60 us of small array operations on paper24, as much as its Hessian."""
     tol = _zero_tol(lam)
-    coef = np.zeros(lam.shape[0])
-    lam_p = 0.5 * lam[k] + 0.5 * np.sqrt(lam[k] ** 2 + 4.0 * F[k] ** 2)
+    n = lam.shape[0]
+    coef = np.zeros(n)
+    lam_p = 0.5 * lam[k] + 0.5 * math.sqrt(lam[k] ** 2 + 4.0 * F[k] ** 2)
     denom_k = lam[k] - lam_p
     coef[k] = -F[k] / denom_k if denom_k != 0.0 else 0.0
-    active = np.abs(lam) > tol
-    active[k] = False
+    # the active modes (not k, not zero) gathered by plain loops: boolean-mask indexing made this function's
+    # compiled code ~5x larger and its first compilation seconds longer
     n_active = 0
-    for i in range(lam.shape[0]):
-        n_active += active[i]
+    for i in range(n):
+        if i != k and abs(lam[i]) > tol:
+            n_active += 1
     if n_active:
-        lam_a = lam[active]
-        lam_n = _lowest_rfo_shift(lam_a, F[active])
-        coef[active] = -F[active] / (lam_a - lam_n)
+        lam_a = np.empty(n_active)
+        F_a = np.empty(n_active)
+        j = 0
+        for i in range(n):
+            if i != k and abs(lam[i]) > tol:
+                lam_a[j] = lam[i]
+                F_a[j] = F[i]
+                j += 1
+        lam_n = _lowest_rfo_shift(lam_a, F_a)
+        j = 0
+        for i in range(n):
+            if i != k and abs(lam[i]) > tol:
+                coef[i] = -F_a[j] / (lam_a[j] - lam_n)
+                j += 1
     return coef
 
 
