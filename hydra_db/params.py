@@ -144,8 +144,9 @@ class HSMParams:
     # fast: P-RFO / min-mode iterations per hand-off, and its trust radius (start, largest) in dist_ext.
     refine_max_iter: int = field(default=30, metadata={"help": "fast: saddle refinement iterations per hand-off"})
     refine_stall_trust: float = field(default=1e-3, metadata={
-        "help": "fast: a refinement stops once its trust radius is below this fraction of its first one (0: never; "
-                "not applied where the contact curvature diverges, alpha < 2)"})
+        "help": "fast: a refinement stops once its trust radius is below this fraction of its first one, or below "
+                "10x it while max |grad V| is twice its lowest (0: never; not applied where the contact curvature "
+                "diverges, alpha < 2)"})
     refine_trust: float = field(default=0.05, metadata={"help": "fast: refinement's first trust radius, in dist_ext"})
     refine_max_trust: float = field(default=0.1, metadata={
         "help": "fast: refinement's largest trust radius, in dist_ext"})
