@@ -24,7 +24,7 @@ from scipy import sparse
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
 from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs
-from .verification import ZERO_REL, zero_threshold
+from .verification import ZERO_REL, compiled_zero_threshold, zero_threshold
 
 # The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
 # caller gave); a shrunk trust radius never goes below TRUST_FLOOR_REL of it.
@@ -301,17 +301,8 @@ class _PRFOStep:
 
 
 @numba.njit(cache=True)
-def _zero_tol(lam):
-    """verification.zero_threshold, compiled (the same ZERO_REL * max |lambda|, bit for bit)."""
-    top = 0.0
-    for i in range(lam.shape[0]):
-        top = max(top, abs(lam[i]))
-    return ZERO_REL * top
-
-
-@numba.njit(cache=True)
 def _count_negative(lam):
-    tol = _zero_tol(lam)
+    tol = compiled_zero_threshold(lam)
     n = 0
     for i in range(lam.shape[0]):
         n += lam[i] < -tol
@@ -323,33 +314,29 @@ def _prfo_coefficients(lam, F, k):
     """The P-RFO step in the eigenbasis (lam, F = V^T g): maximise along mode k (shift lam_p), minimise along
     every other mode that is not a zero mode (the RFO shift of those modes), zero modes left alone. A P-RFO
     iteration called it from numpy, ~60 us of small array operations on paper24, as much as its Hessian."""
-    tol = _zero_tol(lam)
+    tol = compiled_zero_threshold(lam)
     n = lam.shape[0]
     coef = np.zeros(n)
     lam_p = 0.5 * lam[k] + 0.5 * math.sqrt(lam[k] ** 2 + 4.0 * F[k] ** 2)
     denom_k = lam[k] - lam_p
     coef[k] = -F[k] / denom_k if denom_k != 0.0 else 0.0
-    # the active modes (not k, not zero) gathered by plain loops: boolean-mask indexing made this function's
+    # the active modes (not k, not zero) gathered by a plain loop: boolean-mask indexing made this function's
     # compiled code ~5x larger and its first compilation seconds longer
+    active = np.empty(n, dtype=np.int64)
     n_active = 0
     for i in range(n):
         if i != k and abs(lam[i]) > tol:
+            active[n_active] = i
             n_active += 1
     if n_active:
         lam_a = np.empty(n_active)
         F_a = np.empty(n_active)
-        j = 0
-        for i in range(n):
-            if i != k and abs(lam[i]) > tol:
-                lam_a[j] = lam[i]
-                F_a[j] = F[i]
-                j += 1
+        for j in range(n_active):
+            lam_a[j] = lam[active[j]]
+            F_a[j] = F[active[j]]
         lam_n = _lowest_rfo_shift(lam_a, F_a)
-        j = 0
-        for i in range(n):
-            if i != k and abs(lam[i]) > tol:
-                coef[i] = -F_a[j] / (lam_a[j] - lam_n)
-                j += 1
+        for j in range(n_active):
+            coef[active[j]] = -F_a[j] / (lam_a[j] - lam_n)
     return coef
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from scipy.sparse.linalg import eigsh
@@ -37,6 +38,15 @@ LOWEST_REPORTED = 6  # sparse: eigenvalues computed and reported at least (calle
 def zero_threshold(eigenvalues: np.ndarray) -> float:
     """The zero-mode threshold for a spectrum: ZERO_REL * max |lambda| (0 for an empty or zero spectrum)."""
     return ZERO_REL * float(np.max(np.abs(eigenvalues))) if np.size(eigenvalues) else 0.0
+
+
+@numba.njit(cache=True)
+def compiled_zero_threshold(eigenvalues):
+    """zero_threshold for compiled callers: the same ZERO_REL * max |lambda|, bit for bit, on a finite spectrum."""
+    top = 0.0
+    for i in range(eigenvalues.shape[0]):
+        top = max(top, abs(eigenvalues[i]))
+    return ZERO_REL * top
 
 
 def free_grad_max(potential, g: np.ndarray) -> float:

@@ -387,17 +387,8 @@ def _contacts_cells(x, radii, box, periodic, n_cells, strides, table):
 
 
 @numba.njit(cache=True)
-def _any_coincident(x, radii, box, periodic, n_cells, strides, table, rel):
-    """True when two particles in contact are closer than ``rel`` sigma_ij (minimum image, the arithmetic of
-    softdisks._check_coincident): contact search and test in one call."""
-    return _first_coincident(x, _contacts_cells(x, radii, box, periodic, n_cells, strides, table), radii, box,
-                             periodic, rel) >= 0
-
-
-@numba.njit(cache=True)
 def _first_coincident(x, pairs, radii, box, periodic, rel):
-    """Row of the first pair in ``pairs`` whose centres are closer than ``rel`` sigma_ij (minimum image, the
-    arithmetic of softdisks._check_coincident), or -1."""
+    """Row of the first pair in ``pairs`` whose centres are closer than ``rel`` sigma_ij (minimum image), or -1."""
     dim = box.shape[0]
     for p in range(pairs.shape[0]):
         i, j = pairs[p, 0], pairs[p, 1]

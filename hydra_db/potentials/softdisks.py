@@ -242,13 +242,13 @@ class SoftDisks(Potential):
         kernels.soft_disks_kernel(X, E, G, self._kernel_args)
 
     def free_state(self, x) -> tuple[float, np.ndarray, float, np.ndarray]:
-        # one compiled call instead of four Python-level ones (~30 -> ~10 us on paper24, every trial point)
+        # one compiled call instead of four Python-level ones (~30 -> ~14 us on paper24, every trial point)
         X = self._flat(x).reshape(1, -1)
         E = np.empty(1)
         G = np.empty((1, self.ndof))
         gf, gmax, rattlers = kernels._free_state_at(X, E, G, self._kernel_args, self.free_index, self.radii, self.box,
                                                     self.periodic, self._n_cells, self._strides, self._cell_table)
-        return float(E[0]), gf, (float(gmax) if gf.size else 0.0), rattlers
+        return float(E[0]), gf, float(gmax), rattlers
 
     def _flat(self, x) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
@@ -405,22 +405,14 @@ def check_positions(potential: Potential, x) -> np.ndarray:
 
 
 def _check_coincident(potential: SoftDisks, flat: np.ndarray) -> None:
-    # only pairs in contact can be closer than 1e-12 sigma, so the contact list is a complete candidate set;
-    # a compiled pass over the unsorted list finds none in the common case (every API call checks its input:
-    # ~60 us in numpy on paper24, a few percent of a fast string), the sorted one below names the first pair
-    if not kernels._any_coincident(flat, potential.radii, potential.box, potential.periodic, potential._n_cells,
-                                   potential._strides, potential._cell_table, COINCIDENT_REL):
-        return
+    # only pairs in contact can be closer than COINCIDENT_REL sigma, so the contact list is a complete candidate
+    # set; sorted, so that the message names the first such pair (one compiled pass: every API call checks its
+    # input, and the numpy version was ~60 us on paper24, a few percent of a fast string)
     pairs = potential.contact_pairs(flat)
-    if pairs.shape[0] == 0:
+    p = kernels._first_coincident(flat, pairs, potential.radii, potential.box, potential.periodic, COINCIDENT_REL)
+    if p < 0:
         return
-    pts = flat.reshape(potential.n_particles, potential.dim)
-    d = pts[pairs[:, 0]] - pts[pairs[:, 1]]
-    if potential.periodic:
-        d -= potential.box * np.floor(d / potential.box + 0.5)
-    r = np.sqrt(np.sum(d * d, axis=1))
-    sigma = potential.radii[pairs[:, 0]] + potential.radii[pairs[:, 1]]
-    close = np.flatnonzero(r < COINCIDENT_REL * sigma)
-    if close.size:
-        i, j = pairs[close[0]]
-        raise HydraInputError(f"positions: particles {int(i)} and {int(j)} coincide (distance {r[close[0]]:.3g})")
+    i, j = (int(k) for k in pairs[p])
+    dim = potential.dim
+    r = float(np.linalg.norm(potential.displacement(flat[i * dim:(i + 1) * dim], flat[j * dim:(j + 1) * dim])))
+    raise HydraInputError(f"positions: particles {i} and {j} coincide (distance {r:.3g})")

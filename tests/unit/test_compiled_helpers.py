@@ -8,7 +8,7 @@ import pytest
 
 from hydra_db.engine import climbing, descend, refine
 from hydra_db.engine.linalg import eigh, stiffness
-from hydra_db.engine.verification import zero_threshold
+from hydra_db.engine.verification import compiled_zero_threshold, zero_threshold
 from hydra_db.errors import HydraInputError
 from hydra_db.params import HSMParams
 from hydra_db.potentials import kernels
@@ -50,6 +50,7 @@ def test_prfo_coefficients_equal_the_numpy_chain_bit_for_bit(seed):
     for k in (0, 1, n - 1):
         np.testing.assert_array_equal(refine._prfo_coefficients(lam, F, k), _prfo_coefficients_numpy(lam, F, k))
     assert refine._count_negative(lam) == int(np.count_nonzero(lam < -zero_threshold(lam)))
+    assert compiled_zero_threshold(lam) == zero_threshold(lam)
 
 
 def test_a_prfo_step_at_paper24s_hand_off_point_equals_the_numpy_chain(paper24_minimum):
@@ -91,7 +92,6 @@ def test_the_compiled_coincidence_check_finds_a_pair_through_the_boundary_and_na
     p = SoftDisks([0.1, 0.1, 0.1], [1.0, 1.0])
     x = np.array([0.0, 0.5, 0.3, 0.3, 1.0, 0.5])  # particles 0 and 2 coincide through the boundary
     assert kernels._first_coincident(x, p._pairs(x), p.radii, p.box, p.periodic, 1e-12) >= 0
-    assert kernels._any_coincident(x, p.radii, p.box, p.periodic, p._n_cells, p._strides, p._cell_table, 1e-12)
     with pytest.raises(HydraInputError, match="particles 0 and 2 coincide"):
         check_positions(p, x)
     x[4] = 1.0 - 1e-9 * 0.2  # 1e-9 sigma apart: close, not coincident
