@@ -120,6 +120,14 @@ class HSMParams:
     # of the 104 strings of the 13 scenes up to N = 512, and ends those two strings linked.
     creep_rescue_radius: float = field(default=1.0, metadata={
         "help": "fast: a creeping climb is refined from its climbing image within this many dist_ext (0: never)"})
+    # fast: a climb whose hand-offs all failed to converge (the string stopped or ran out of attempts) is relaxed
+    # once more from the failed hand-off point with the lowest max |grad V|: hybrid eigenvector-following, uphill
+    # along the unstable mode and L-BFGS on the energy orthogonal to it (refine.relax_to_saddle), allowed this
+    # many dist_ext (0: never). Near jamming at large N the saddle lies along extended soft modes the flow has not
+    # relaxed: disks N = 4096, phi 0.86, the relaxation converged 0.2-3.4 dist_ext from the hand-off point (ninth
+    # and tenth sessions); strings whose hand-offs verify a saddle never reach it.
+    tangent_rescue_radius: float = field(default=4.0, metadata={
+        "help": "fast: after hand-offs that all failed, relax to a saddle within this many dist_ext (0: never)"})
     creep_handoff_steps: int = field(default=1000, metadata={
         "help": "fast: refine from a string still climbing this many steps after its last hand-off (0: only when "
                 "the step budget runs out)"})
@@ -207,6 +215,9 @@ class HSMParams:
         v = self.creep_rescue_radius
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
             raise HydraInputError(f"creep_rescue_radius must be a finite number >= 0 (0: no rescue), got {v!r}")
+        v = self.tangent_rescue_radius
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise HydraInputError(f"tangent_rescue_radius must be a finite number >= 0 (0: no rescue), got {v!r}")
         v = self.refine_stall_trust
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
             raise HydraInputError(f"refine_stall_trust must be a number in [0, 1) (0: never stop), got {v!r}")

@@ -47,7 +47,7 @@ from .adapter import kernel_of, period_of
 from .descent import (UNJAMMED_ENERGY, _descend_point, check_positions, descend_along, resample_path,
                       step_off_negative_mode, unjammed_energy_scale)
 from .linalg import stiffness
-from .refine import Stop, negative_modes, refine_saddle
+from .refine import Stop, negative_modes, refine_saddle, relax_to_saddle
 from .spectral import SpectralError
 from .results import ClimbResult, Status
 from .scales import gradient_tolerance
@@ -602,38 +602,62 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     stall_trust = (params.refine_stall_trust or None) if potential.bounded_curvature else None
     failure = None
     unconverged = []  # why each hand-off's refinement did not converge, in order (for the verdict's message)
+    rescue_points = []  # (start, tangent, hand-off number) of the hand-offs whose refinement ran and failed
     budget = min(params.n_step_max, params.fast_max_steps)
     move = params.move_cap * params.dist_ext / (params.n_images - 1)  # RKL: the largest image move per step
     for key in ("integrate_s", "refine_s", "link_s"):
         timings[key] = 0.0
 
-    def refine_from_climbing_image(max_distance):
-        """Refine from the climbing image within ``max_distance`` of it: (start, tangent, Refinement, check),
-        check None unless the refinement converged, then known_saddle or check_saddle's verdict (the gradient
-        calls of a verdict other than converged are counted here, a converged one's by the caller)."""
+    def refine(start, tangent, max_distance):
+        """refine_saddle from ``start`` with the hand-off's settings, its work counted."""
         nonlocal iters, calls
-        t1 = time.perf_counter()
-        start = string.X[-1].copy()
-        tau = potential.displacement(string.X[-1], string.X[-2])
-        ref = refine_saddle(potential, start, tau, refine_gtol, trust=params.refine_trust * params.dist_ext,
+        ref = refine_saddle(potential, start, tangent, refine_gtol, trust=params.refine_trust * params.dist_ext,
                             max_trust=params.refine_max_trust * params.dist_ext, max_distance=max_distance,
                             max_iter=params.refine_max_iter, max_negative=params.handoff_max_negative,
                             stall_trust=stall_trust, relax_rattlers=params.refine_relax_rattlers)
         iters += ref.iterations
         calls += ref.grad_calls
-        t2 = time.perf_counter()
-        timings["refine_s"] += t2 - t1
+        return ref
+
+    def refine_from_climbing_image(max_distance):
+        """Refine from the climbing image within ``max_distance`` of it: (start, tangent, Refinement, check),
+        check None unless the refinement converged, then known_saddle or check_saddle's verdict (the gradient
+        calls of a verdict other than converged are counted here, a converged one's by the caller)."""
+        t1 = time.perf_counter()
+        start = string.X[-1].copy()
+        tau = potential.displacement(string.X[-1], string.X[-2])
+        ref = refine(start, tau, max_distance)
+        timings["refine_s"] += time.perf_counter() - t1
         if not ref.converged:
             return start, tau, ref, None
+        return start, tau, ref, verdict(ref)
+
+    def verdict(ref):
+        """known_saddle or check_saddle's verdict on a converged refinement (the gradient calls of a verdict other
+        than converged are counted here, a converged one's by the caller)."""
+        nonlocal calls
+        t2 = time.perf_counter()
         hit = match_known_saddle(potential, ref.x, known, params.tol_sad)
         if hit >= 0:
-            return start, tau, ref, SaddleCheck(Status.KNOWN_SADDLE, f"stopped after the refinement: known saddle {hit}",
-                                                known=hit)
+            return SaddleCheck(Status.KNOWN_SADDLE, f"stopped after the refinement: known saddle {hit}", known=hit)
         check = check_saddle(potential, ref.x, x_min, params)
         timings["link_s"] += time.perf_counter() - t2
         if check.status != Status.CONVERGED:
             calls += check.grad_calls
-        return start, tau, ref, check
+        return check
+
+    def relax_from(start, tau):
+        """The tangent-space rescue (refine.relax_to_saddle, within tangent_rescue_radius of ``start``, then
+        refine_saddle within handoff_radius): (Refinement, check or None)."""
+        nonlocal iters, calls
+        t1 = time.perf_counter()
+        rel = relax_to_saddle(potential, start, tau, step=params.refine_trust * params.dist_ext,
+                              max_distance=params.tangent_rescue_radius * params.dist_ext)
+        iters += rel.iterations
+        calls += rel.grad_calls
+        ref = refine(rel.x, rel.mode, radius) if rel.converged else rel
+        timings["refine_s"] += time.perf_counter() - t1
+        return ref, (verdict(ref) if ref.converged else None)
 
     for attempt in range(params.handoff_attempts + 1):
         final = attempt == params.handoff_attempts
@@ -682,6 +706,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
                 break  # the string keeps handing off into the same verified saddle: its verdict is final
         else:
             unconverged.append(ref.message)
+            if ref.stop != Stop.MAX_NEGATIVE:
+                rescue_points.append((start, tau, len(unconverged)))
             if failure is None or failure[1].status == Status.LEFT_BASIN:
                 status = Status.LEFT_BASIN if ref.stop == Stop.MAX_DISTANCE else Status.NOT_CONVERGED
                 message = (f"refined saddle moved beyond {params.handoff_radius:g} dist_ext from the climbing image"
@@ -701,6 +727,21 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             break  # the string itself has stopped moving: no closer hand-off point will come
         gtol *= 0.1
     saddle, check = failure
+    if rescue_points and params.tangent_rescue_radius > 0 and check.status in (Status.LEFT_BASIN,
+                                                                                 Status.NOT_CONVERGED):
+        # no hand-off verified a saddle: relax in the space orthogonal to the unstable mode, from the failed
+        # hand-off point closest to stationary (refine.relax_to_saddle; disks N = 4096, phi 0.86)
+        gmax = [free_grad_max(potential, potential.gradient(p[0])) for p in rescue_points]
+        calls += len(gmax)
+        rescue = rescue_points[int(np.argmin(gmax))]
+        ref, found = relax_from(rescue[0], rescue[1])
+        if found is not None and found.status in (*BRIDGED, Status.NOT_LINKED):
+            return loops.CODE_CONVERGED, ref.x, iters, calls, dataclasses.replace(found, message=(
+                f"{found.message}; the saddle of a tangent-space relaxation (tangent_rescue_radius = "
+                f"{params.tangent_rescue_radius:g} dist_ext) from hand-off {rescue[2]} of {len(unconverged)}, "
+                f"whose refinements did not converge"))
+        unconverged.append(f"tangent-space relaxation from hand-off {rescue[2]}: "
+                           + (ref.message if found is None else f"{found.status.value}: {found.message}"))
     if len(unconverged) > 1 and check.status in (Status.LEFT_BASIN, Status.NOT_CONVERGED):
         # the verdict names the first hand-off that failed; the later ones may have failed otherwise (disks
         # N = 4096, phi 0.86: first too many negative modes, then three refinements that walked away)

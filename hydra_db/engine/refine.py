@@ -23,7 +23,7 @@ import numpy as np
 from scipy import sparse
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
-from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs
+from .spectral import ShiftedFactor, SpectralError, _nearest, backbone, lowest_eigenpairs
 from .verification import ZERO_REL, compiled_zero_threshold, zero_threshold
 
 # The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
@@ -77,7 +77,7 @@ class Refinement:
     grad_calls: int
     message: str
     # at "negative curvature" (refine_minimum): the unit lowest Hessian mode (ndof, 0 on pinned DOF), so the
-    # caller can step off along it; None otherwise
+    # caller can step off along it; relax_to_saddle, converged: the followed mode (the same layout); else None
     mode: np.ndarray | None = None
     stop: Stop = Stop.CONVERGED
 
@@ -596,3 +596,212 @@ def refine_minimum(potential, x0, tol: float, trust: float, max_iter: int = 50,
                               stop=Stop.NO_DESCENT_STEP)
         x, energy, gf, gmax, rows = x_try, e_try, g_try, gmax_try, rows_try
     return _after_max_iter(x, energy, gmax, max_iter, calls, tol)
+
+
+# Tangent-space relaxation (hybrid eigenvector-following: Munro & Wales, Phys. Rev. B 59, 3969 (1999); pele's
+# FindTransitionState). Near jamming at large N the point a climb hands off sits off the saddle along extended
+# soft modes: disks N = 4096, phi 0.86, the last hand-off of string 0 has lambda_2 = 1.15e-6 lambda_max spread
+# over 3300 particles, along which the quadratic model puts the saddle 1.2 dist_ext away, where the contacts
+# have changed. The trust-radius refinements judge steps by max |grad V|, which anharmonic steps along such a
+# mode raise, so they walk away (ninth session). Here the energy itself is the merit in the space orthogonal to
+# the followed mode: L-BFGS, whose curvature pairs pick up the soft directions the gradient flow relaxes only at
+# their rate, minimises there between uphill steps along the mode.
+TANGENT_MAX_OUTER = 80  # uphill steps (each followed by one tangent-space relaxation)
+TANGENT_MAX_ITER = 200  # L-BFGS iterations per relaxation
+TANGENT_MEMORY = 10  # L-BFGS curvature pairs
+TANGENT_REDUCTION = 0.1  # a relaxation stops once the tangent gradient's max is this fraction of max |grad V|
+# ... or once it has moved this many uphill steps' lengths: the mode is refreshed at least that often. Measured
+# from the five failed hand-off points of disks N = 4096, phi 0.86 (strings 0 and 1) that stopped neither on
+# max_negative: unbounded (the relaxation runs on along soft modes the mode was not refreshed for) converged
+# from 2 of the 5; bounds of 2, 5 and 10 steps from 3 each, 5 from the lowest-gradient point of both strings (the
+# one the rescue starts from); the other runs walked beyond 4 dist_ext or ran out of iterations.
+TANGENT_MOVE_STEPS = 5.0
+ARMIJO = 1e-4  # sufficient decrease of the energy along an L-BFGS direction
+MAX_BACKTRACKS = 30  # halvings of an L-BFGS step (2^-30: a direction that is not downhill at any length)
+INVERSE_ITERATIONS = 3  # inverse-iteration solves refreshing the followed mode
+MODE_SHIFT = 1.1  # inverse iteration's shift: this multiple of the followed mode's last eigenvalue
+MODE_RESIDUAL_REL = 1e-2  # an inverse-iteration mode is kept when |H v - lambda v| <= this * |lambda|
+MODE_OVERLAP = 0.8  # ... and it overlaps the previous mode at least this much (else the Lanczos modes are used)
+HANDOVER_REL = 1e-2  # the relaxation hands over to refine_saddle once max |grad V| is this fraction of its start
+
+
+@dataclass(frozen=True)
+class _Mode:
+    """The followed Hessian mode: unit vector over the free DOF, its curvature at the current point, and the
+    last negative eigenvalue it had (None before any: the shift of its refreshes)."""
+    v: np.ndarray
+    lam: float
+    shift: float | None = None
+
+
+def _lowest_modes(potential, x, start: np.ndarray):
+    """(eigenvalues, modes over the free DOF as columns) of the lowest few free-DOF Hessian modes at x."""
+    if not use_sparse(potential):
+        lam, V = eigh(potential.hessian(x))
+        k = min(lam.size, FOLLOW_MODES + _count_negative(lam))
+        return lam[:k], V[:, :k]
+    block = _SparseBlock(potential, x)
+    lam, V = block.lowest(FOLLOW_MODES, start=start)
+    return lam, np.stack([block.to_free(V[:, i], potential.nfree) for i in range(lam.size)], axis=1)
+
+
+def _refreshed_mode(potential, x, mode: _Mode) -> _Mode | None:
+    """The followed mode at x by a few inverse iterations shifted just below its last (negative) eigenvalue:
+    one factorisation instead of the Lanczos run over every negative mode (marginal rattlers add tens of
+    them near jamming). None when it does not converge onto a mode overlapping the last one."""
+    if not use_sparse(potential) or mode.shift is None:
+        return None
+    H = potential.hessian_sparse(x)
+    try:
+        F = ShiftedFactor(H, MODE_SHIFT * mode.shift)
+    except SpectralError:
+        return None
+    w = mode.v
+    for _ in range(INVERSE_ITERATIONS):
+        w = F.solve(w)
+        w = w / np.linalg.norm(w)
+    Hw = H @ w
+    lam = float(w @ Hw)
+    if (lam >= 0.0 or np.linalg.norm(Hw - lam * w) > MODE_RESIDUAL_REL * abs(lam)
+            or abs(float(w @ mode.v)) < MODE_OVERLAP):
+        return None
+    return _Mode(w if w @ mode.v > 0 else -w, lam, lam)
+
+
+def _followed_mode(potential, x, mode: _Mode) -> _Mode:
+    """The mode at x that continues ``mode``: among the lowest few the one overlapping it most. When that one
+    has positive curvature (the negative mode has been relaxed away, or not reached yet) the last negative
+    direction is kept, so the uphill steps go on along it instead of climbing the softest positive mode."""
+    refreshed = _refreshed_mode(potential, x, mode)
+    if refreshed is not None:
+        return refreshed
+    try:
+        lam, V = _lowest_modes(potential, x, mode.v)
+    except SpectralError:
+        if mode.shift is None:
+            raise
+        # the certified lowest modes (every negative one: marginal rattlers too) failed; the few nearest the
+        # followed eigenvalue are enough to follow it (check_saddle certifies the index of what is found)
+        H = potential.hessian_sparse(x)
+        lam, V = _nearest(H, FOLLOW_MODES, ShiftedFactor(H, MODE_SHIFT * mode.shift), MODE_REL_TOL, mode.v)
+    k = int(np.argmax(np.abs(V.T @ mode.v)))
+    if lam[k] > 0.0 and mode.shift is not None:
+        return _Mode(mode.v, float(lam[k]), mode.shift)
+    v = V[:, k] if V[:, k] @ mode.v >= 0 else -V[:, k]
+    return _Mode(v, float(lam[k]), float(lam[k]) if lam[k] < 0.0 else mode.shift)
+
+
+def _energy_free_gradient(potential, x):
+    """(energy, gradient over the free DOF): no rattler mask, which costs 6x the gradient at N = 4096."""
+    energy, g = potential.energy_gradient(x)
+    return energy, g[potential.free_index]
+
+
+def _relax_tangent(potential, x, v: np.ndarray, max_iter: int, gtol: float, max_step: float,
+                   max_move: float = np.inf):
+    """L-BFGS on the energy over the free DOF orthogonal to the unit vector v (Armijo backtracking, steps at
+    most max_step) until the tangent gradient's max is <= gtol or x has moved max_move: (x, gradient calls)."""
+    free = potential.free_index
+    x_start = x
+    energy, gf = _energy_free_gradient(potential, x)
+    calls = 1
+    gp = gf - (gf @ v) * v
+    S, Y = [], []
+    for _ in range(max_iter):
+        if np.max(np.abs(gp)) <= gtol:
+            break
+        q = gp.copy()
+        alphas = []
+        for s, y in zip(reversed(S), reversed(Y)):
+            a = (s @ q) / (y @ s)
+            alphas.append(a)
+            q -= a * y
+        if S:
+            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
+        else:
+            q *= 0.1 * max_step / np.linalg.norm(gp)  # no curvature yet: a short steepest-descent step
+        for (s, y), a in zip(zip(S, Y), reversed(alphas)):
+            q += s * (a - (y @ q) / (y @ s))
+        d = -(q - (q @ v) * v)
+        slope = float(d @ gp)
+        if not slope < 0.0:  # the curvature pairs point uphill: restart from steepest descent
+            d = -gp * (0.1 * max_step / np.linalg.norm(gp))
+            slope = float(d @ gp)
+            S.clear()
+            Y.clear()
+        length = float(np.linalg.norm(d))
+        if length > max_step:
+            d *= max_step / length
+            slope *= max_step / length
+        t = 1.0
+        for _ in range(MAX_BACKTRACKS):
+            x_try = x.copy()
+            x_try[free] += t * d
+            e_try, g_try = _energy_free_gradient(potential, x_try)
+            calls += 1
+            if e_try <= energy + ARMIJO * t * slope:
+                break
+            t *= 0.5
+        else:
+            break  # no decrease along d at any length: nothing left to gain here
+        gp_try = g_try - (g_try @ v) * v
+        s, y = t * d, gp_try - gp
+        if s @ y > 0.0:
+            S.append(s)
+            Y.append(y)
+            if len(S) > TANGENT_MEMORY:
+                S.pop(0)
+                Y.pop(0)
+        x, energy, gp = x_try, e_try, gp_try
+        if np.linalg.norm(x[free] - x_start[free]) > max_move:
+            break
+    return x, calls
+
+
+def relax_to_saddle(potential, x0, tangent, step: float, max_distance: float,
+                    max_outer: int = TANGENT_MAX_OUTER) -> Refinement:
+    """Hybrid eigenvector-following from x0 towards an index-1 saddle: each iteration refreshes the followed
+    Hessian mode (first: the one overlapping ``tangent`` most), steps uphill along it (the eigenvector-following
+    step, at most ``step``) and minimises the energy over the orthogonal complement (_relax_tangent). Converged
+    once max |grad V| is HANDOVER_REL of its value at x0 (refine_saddle finishes from there, quadratically); not
+    converged beyond ``max_distance`` of x0, at a non-finite gradient, or after ``max_outer`` iterations."""
+    free = potential.free_index
+    x = np.array(x0, dtype=np.float64)
+    v = np.asarray(tangent, dtype=np.float64)[free]
+    nrm = float(np.linalg.norm(v))
+    if not nrm > 0.0:
+        raise ValueError("relax_to_saddle needs a non-zero tangent over the free DOF")
+    mode = _Mode(v / nrm, 1.0)  # no negative curvature known yet: the first refresh computes the lowest modes
+    energy, gf = _energy_free_gradient(potential, x)
+    gmax = float(np.max(np.abs(gf)))
+    calls = 1
+    target = HANDOVER_REL * gmax
+    for it in range(max_outer):
+        if not np.isfinite(gmax):
+            return Refinement(False, x, energy, gmax, it, calls, "non-finite gradient", stop=Stop.NON_FINITE)
+        if gmax <= target:
+            full = np.zeros_like(x)
+            full[free] = mode.v
+            return Refinement(True, x, energy, gmax, it, calls, "relaxed to the hand-over gradient", mode=full)
+        try:
+            mode = _followed_mode(potential, x, mode)
+        except SpectralError as exc:
+            return Refinement(False, x, energy, gmax, it, calls, f"sparse spectrum: {exc}", stop=Stop.SPECTRUM)
+        gv = float(gf @ mode.v)
+        if mode.lam < 0.0:  # the eigenvector-following step: bounded by |gv / lambda| and by step
+            h = 2.0 * gv / (abs(mode.lam) * (1.0 + math.sqrt(1.0 + 4.0 * gv * gv / (mode.lam * mode.lam))))
+        else:
+            h = math.copysign(step, gv)
+        x = x.copy()
+        x[free] += min(max(h, -step), step) * mode.v
+        x, c = _relax_tangent(potential, x, mode.v, TANGENT_MAX_ITER,
+                              TANGENT_REDUCTION * max(abs(gv), gmax), step, TANGENT_MOVE_STEPS * step)
+        calls += c
+        energy, gf = _energy_free_gradient(potential, x)
+        gmax = float(np.max(np.abs(gf)))
+        calls += 1
+        if np.linalg.norm(potential.displacement(x, x0)) > max_distance:
+            return Refinement(False, x, energy, gmax, it + 1, calls, "relaxation moved beyond max_distance",
+                              stop=Stop.MAX_DISTANCE)
+    return Refinement(False, x, energy, gmax, max_outer, calls,
+                      f"{max_outer} relaxations, max |grad V| = {gmax:.3g}", stop=Stop.MAX_ITER)

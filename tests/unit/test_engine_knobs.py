@@ -11,7 +11,7 @@ import pytest
 
 from hydra_db.engine import Status, climb, descend
 from hydra_db.engine.hydra import string_seed
-from hydra_db.engine.refine import Stop, refine_saddle
+from hydra_db.engine.refine import HANDOVER_REL, Refinement, Stop, refine_saddle, relax_to_saddle
 from hydra_db.errors import HydraInputError
 from hydra_db.params import HSMParams
 from hydra_db.systems import get_system
@@ -20,7 +20,7 @@ KNOBS = ("runaway_length", "paper_stationary_rel", "fast_integrator", "move_cap"
          "fast_max_steps", "handoff_rel", "handoff_attempts", "handoff_radius", "handoff_max_negative",
          "refine_max_iter", "refine_stall_trust", "refine_trust", "refine_max_trust", "descent_handoff_rel", "descent_handoff_force_rel",
          "bridge_unlinked", "refine_relax_rattlers", "creep_rescue_radius",
-         "creep_handoff_steps")
+         "creep_handoff_steps", "tangent_rescue_radius")
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +49,8 @@ def test_every_knob_is_recorded_and_read_back():
     ({"refine_trust": 0.2, "refine_max_trust": 0.1}, "refine_max_trust must be >= refine_trust"),
     ({"creep_rescue_radius": -1.0}, "creep_rescue_radius must be a finite number >= 0"),
     ({"creep_rescue_radius": float("inf")}, "creep_rescue_radius must be a finite number >= 0"),
+    ({"tangent_rescue_radius": -0.5}, "tangent_rescue_radius must be a finite number >= 0"),
+    ({"tangent_rescue_radius": float("nan")}, "tangent_rescue_radius must be a finite number >= 0"),
     ({"creep_handoff_steps": -1}, "creep_handoff_steps must be an integer >= 0"),
     ({"creep_handoff_steps": 10.5}, "creep_handoff_steps must be an integer >= 0"),
 ])
@@ -202,8 +204,11 @@ def test_the_stall_rule_is_off_where_the_contact_curvature_diverges(monkeypatch)
     assert d.status == Status.CONVERGED
     monkeypatch.setattr(climbing, "refine_saddle",
                         lambda *a, **k: original(*a, **{**k, "stall_trust": params.refine_stall_trust}))
-    with_rule = climb(pot, x_min, params, string_seed(1, 1))
+    with_rule = climb(pot, x_min, params.replace(tangent_rescue_radius=0.0), string_seed(1, 1))
     assert not with_rule.success and "stalled" in with_rule.message
+    # the tangent-space rescue (on by default) takes the stalled climb to a verified saddle all the same
+    rescued = climb(pot, x_min, params, string_seed(1, 1))
+    assert rescued.success and "tangent-space relaxation" in rescued.message, rescued.message
 
 
 def test_a_refinement_relaxes_rattlers_that_only_touch_and_reaches_papers_saddle():
@@ -218,7 +223,7 @@ def test_a_refinement_relaxes_rattlers_that_only_touch_and_reaches_papers_saddle
     relaxed = climb(pot, x_min, params, string_seed(1, 2))
     assert relaxed.success, relaxed.message
     assert relaxed.energy == pytest.approx(0.0484733, rel=1e-5)
-    plain = climb(pot, x_min, params.replace(refine_relax_rattlers=False), string_seed(1, 2))
+    plain = climb(pot, x_min, params.replace(refine_relax_rattlers=False, tangent_rescue_radius=0.0), string_seed(1, 2))
     assert not plain.success and "refinement" in plain.message
 
 
@@ -485,7 +490,8 @@ def test_a_climb_whose_every_hand_off_fails_says_how_many_failed_and_why_the_las
     number and the last one's reason (at N = 4096, phi 0.86 the first failed on negative modes and the three after
     it walked away, which the first reason alone hid). One refinement iteration per hand-off: none converges."""
     pot, x_min = paper24_minimum
-    params = HSMParams.for_system(pot, method="fast", refine_max_iter=1, creep_rescue_radius=0.0)
+    params = HSMParams.for_system(pot, method="fast", refine_max_iter=1, creep_rescue_radius=0.0,
+                                  tangent_rescue_radius=0.0)
     result = climb(pot, x_min, params, string_seed(1, 0))
     assert result.status == Status.NOT_CONVERGED
     found = re.search(r"; (\d+) hand-offs, no refinement converged, the last: (.+)$", result.message)
@@ -508,3 +514,72 @@ def test_a_hand_off_may_refine_half_a_dist_ext_away_and_reaches_papers_saddle(pa
     assert now.success and before.success
     assert abs(now.energy - papers) <= 1e-6 * papers
     assert abs(before.energy - papers) > 1e-2 * papers  # 0.25 stopped it: the string linked another saddle
+
+
+def _failing_handoffs(monkeypatch):
+    """Make every hand-off refinement of a climb fail (max_iter) until the tangent-space rescue has started; the
+    rescue, and the refine_saddle that finishes it, run unpatched. Returns the counts of both."""
+    from hydra_db.engine import climbing
+
+    counts = {"failed": 0, "rescues": 0}
+    refine, relax = climbing.refine_saddle, climbing.relax_to_saddle
+
+    def failing(potential, x0, *args, **kwargs):
+        if counts["rescues"]:
+            return refine(potential, x0, *args, **kwargs)
+        counts["failed"] += 1
+        gmax = float(np.abs(potential.gradient(x0)).max())
+        return Refinement(False, np.array(x0), float(potential.energy(x0)), gmax, 1, 1, "max_iter reached (patched)",
+                          stop=Stop.MAX_ITER)
+
+    def rescue(*args, **kwargs):
+        counts["rescues"] += 1
+        return relax(*args, **kwargs)
+
+    monkeypatch.setattr(climbing, "refine_saddle", failing)
+    monkeypatch.setattr(climbing, "relax_to_saddle", rescue)
+    return counts
+
+
+def test_a_climb_whose_hand_offs_all_fail_is_relaxed_to_its_saddle_in_tangent_space(paper24_minimum, monkeypatch):
+    """paper24 string 0 (string_seed(1, 0)) with every hand-off refinement made to fail: the tangent-space rescue
+    (refine.relax_to_saddle from the failed hand-off point with the lowest max |grad V|, then refine_saddle)
+    ends on the saddle the unpatched climb finds, verified and linked; with tangent_rescue_radius = 0 the climb
+    ends not_converged."""
+    pot, x_min = paper24_minimum
+    full = climb(pot, x_min, HSMParams(), string_seed(1, 0))
+    counts = _failing_handoffs(monkeypatch)
+    off = climb(pot, x_min, HSMParams(tangent_rescue_radius=0.0), string_seed(1, 0))
+    assert counts["failed"] >= 1 and counts["rescues"] == 0
+    assert off.status == Status.NOT_CONVERGED and not off.linked
+    rescued = climb(pot, x_min, HSMParams(), string_seed(1, 0))
+    assert counts["rescues"] == 1
+    assert rescued.success and rescued.linked and rescued.n_negative == 1
+    assert "tangent-space relaxation" in rescued.message
+    assert np.abs(pot.displacement(rescued.saddle, full.saddle)).max() < 1e-6
+
+def test_relax_to_saddle_brings_a_displaced_saddle_back_within_reach_of_refine_saddle(paper24_minimum):
+    """From paper24's string-0 saddle displaced by 0.2 dist_ext in a random direction (max |grad V| ~ 1e2 times
+    the hand-off threshold's scale), the relaxation reaches HANDOVER_REL of its starting max |grad V| and
+    refine_saddle from there converges onto the same saddle. On a 1e-9 leash it stops at max_distance."""
+    pot, x_min = paper24_minimum
+    params = HSMParams()
+    found = climb(pot, x_min, params, string_seed(1, 0))
+    assert found.success
+    kick = np.random.default_rng(3).standard_normal(pot.ndof)
+    kick[~np.isin(np.arange(pot.ndof), pot.free_index)] = 0.0
+    start = found.saddle + 0.2 * params.dist_ext * kick / np.linalg.norm(kick)
+    g0 = float(np.abs(pot.gradient(start)[pot.free_index]).max())
+    relaxed = relax_to_saddle(pot, start, found.unstable_mode, step=params.refine_trust * params.dist_ext,
+                              max_distance=4 * params.dist_ext)
+    assert relaxed.converged and relaxed.grad_max <= HANDOVER_REL * g0
+    assert relaxed.mode is not None and abs(relaxed.mode @ found.unstable_mode) > 0.9
+    done = refine_saddle(pot, relaxed.x, relaxed.mode, 1e-10, trust=0.05 * params.dist_ext,
+                         max_trust=0.1 * params.dist_ext)
+    assert done.converged
+    assert np.abs(pot.displacement(done.x, found.saddle)).max() < 1e-6
+    leashed = relax_to_saddle(pot, start, found.unstable_mode, step=params.refine_trust * params.dist_ext,
+                              max_distance=1e-9)
+    assert not leashed.converged and leashed.stop == Stop.MAX_DISTANCE
+    with pytest.raises(ValueError, match="non-zero tangent"):
+        relax_to_saddle(pot, start, np.zeros(pot.ndof), step=1e-3, max_distance=1.0)
