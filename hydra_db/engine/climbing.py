@@ -46,9 +46,9 @@ from . import loops
 from .adapter import kernel_of, period_of
 from .descent import (UNJAMMED_ENERGY, _descend_point, check_positions, descend_along, resample_path,
                       step_off_negative_mode, unjammed_energy_scale)
-from .linalg import stiffness
+from .linalg import stiffness, use_sparse
 from .refine import Stop, negative_modes, refine_saddle, relax_to_saddle
-from .spectral import SpectralError
+from .spectral import SpectralError, release_heap
 from .results import ClimbResult, Status
 from .scales import gradient_tolerance
 from .strings import INTERP_CODES
@@ -603,6 +603,7 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
     failure = None
     unconverged = []  # why each hand-off's refinement did not converge, in order (for the verdict's message)
     rescue_points = []  # (start, tangent, hand-off number) of the hand-offs whose refinement ran and failed
+    sparse_path = use_sparse(potential)
     budget = min(params.n_step_max, params.fast_max_steps)
     move = params.move_cap * params.dist_ext / (params.n_images - 1)  # RKL: the largest image move per step
     for key in ("integrate_s", "refine_s", "link_s"):
@@ -617,6 +618,8 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
                             stall_trust=stall_trust, relax_rattlers=params.refine_relax_rattlers)
         iters += ref.iterations
         calls += ref.grad_calls
+        if sparse_path:
+            release_heap()
         return ref
 
     def refine_from_climbing_image(max_distance):
@@ -655,9 +658,32 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
                               max_distance=params.tangent_rescue_radius * params.dist_ext)
         iters += rel.iterations
         calls += rel.grad_calls
+        if sparse_path:
+            release_heap()
         ref = refine(rel.x, rel.mode, radius) if rel.converged else rel
         timings["refine_s"] += time.perf_counter() - t1
         return ref, (verdict(ref) if ref.converged else None)
+
+    def tangent_rescue():
+        """After hand-offs that all failed (the string stopped, ran out of attempts or of step budget): relax in
+        the space orthogonal to the unstable mode from the failed hand-off point closest to stationary
+        (refine.relax_to_saddle; disks N = 4096, phi 0.86). The climb's result when it verifies a saddle (linked
+        or not: the bridge takes a not_linked one up), else None, its failure noted in ``unconverged``."""
+        nonlocal calls
+        if not rescue_points or params.tangent_rescue_radius <= 0:
+            return None
+        gmax = [free_grad_max(potential, potential.gradient(p[0])) for p in rescue_points]
+        calls += len(gmax)
+        start, tau, number = rescue_points[int(np.argmin(gmax))]
+        ref, found = relax_from(start, tau)
+        if found is not None and found.status in (*BRIDGED, Status.NOT_LINKED):
+            return loops.CODE_CONVERGED, ref.x, iters, calls, dataclasses.replace(found, message=(
+                f"{found.message}; the saddle of a tangent-space relaxation (tangent_rescue_radius = "
+                f"{params.tangent_rescue_radius:g} dist_ext) from hand-off {number} of {len(unconverged)}, "
+                f"whose refinements did not converge"))
+        unconverged.append(f"tangent-space relaxation from hand-off {number}: "
+                           + (ref.message if found is None else f"{found.status.value}: {found.message}"))
+        return None
 
     for attempt in range(params.handoff_attempts + 1):
         final = attempt == params.handoff_attempts
@@ -694,6 +720,9 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):
             if settled:
                 break
+            rescued = tangent_rescue() if code == loops.CODE_MAX_STEPS else None
+            if rescued is not None:
+                return rescued
             return code, string.X[-1].copy(), iters, calls, None
         start, tau, ref, check = refine_from_climbing_image(radius)
         if check is not None and check.status in BRIDGED:
@@ -727,21 +756,10 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
             break  # the string itself has stopped moving: no closer hand-off point will come
         gtol *= 0.1
     saddle, check = failure
-    if rescue_points and params.tangent_rescue_radius > 0 and check.status in (Status.LEFT_BASIN,
-                                                                                 Status.NOT_CONVERGED):
-        # no hand-off verified a saddle: relax in the space orthogonal to the unstable mode, from the failed
-        # hand-off point closest to stationary (refine.relax_to_saddle; disks N = 4096, phi 0.86)
-        gmax = [free_grad_max(potential, potential.gradient(p[0])) for p in rescue_points]
-        calls += len(gmax)
-        rescue = rescue_points[int(np.argmin(gmax))]
-        ref, found = relax_from(rescue[0], rescue[1])
-        if found is not None and found.status in (*BRIDGED, Status.NOT_LINKED):
-            return loops.CODE_CONVERGED, ref.x, iters, calls, dataclasses.replace(found, message=(
-                f"{found.message}; the saddle of a tangent-space relaxation (tangent_rescue_radius = "
-                f"{params.tangent_rescue_radius:g} dist_ext) from hand-off {rescue[2]} of {len(unconverged)}, "
-                f"whose refinements did not converge"))
-        unconverged.append(f"tangent-space relaxation from hand-off {rescue[2]}: "
-                           + (ref.message if found is None else f"{found.status.value}: {found.message}"))
+    if check.status in (Status.LEFT_BASIN, Status.NOT_CONVERGED):
+        rescued = tangent_rescue()
+        if rescued is not None:
+            return rescued
     if len(unconverged) > 1 and check.status in (Status.LEFT_BASIN, Status.NOT_CONVERGED):
         # the verdict names the first hand-off that failed; the later ones may have failed otherwise (disks
         # N = 4096, phi 0.86: first too many negative modes, then three refinements that walked away)

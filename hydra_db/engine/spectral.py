@@ -21,6 +21,27 @@ from scipy import sparse
 from scipy.sparse.linalg import LinearOperator, eigsh, splu
 
 
+def _glibc_malloc_trim():
+    try:
+        import ctypes
+
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to release this way
+        return None
+
+
+_MALLOC_TRIM = _glibc_malloc_trim()
+
+
+def release_heap() -> None:
+    """Hand the heap memory that freed factorisations left behind back to the system (glibc's malloc_trim; a
+    no-op elsewhere). SuperLU allocates each factor in many blocks; freed, they fragment glibc's heap, and the
+    next factors are placed beside the gaps: disks N = 4096, phi 0.86, string 0 peaked 20 MB higher with each
+    of its failed refinements (241 -> 303 MB over three, 341 MB over the climb), 238 MB with the heap trimmed."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 class SpectralError(RuntimeError):
     """A sparse factorisation or eigensolve that cannot be trusted (singular pivot, unsymmetric pivoting,
     inconsistent counts)."""

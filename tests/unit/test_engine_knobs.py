@@ -70,19 +70,26 @@ def test_the_step_budget_knob_bounds_a_fast_climb(paper24_minimum):
 
 
 def test_a_climb_out_of_step_budget_gets_one_last_refinement(paper24_minimum):
-    """paper24 string 0 (string_seed(1, 0)) hands off after ~150 steps with the default budget. Cut at 120 steps,
-    before any hand-off, its climbing image lies 5e-3 from that saddle: the last refinement (creep_rescue_radius)
-    converges onto the same saddle, verified and linked; without it the climb ends not_converged. (The strings
-    it is for creep: disks N = 1024, phi 0.95, string 1, results/scenes_fast_only.json.)"""
+    """paper24 string 0 (string_seed(1, 0)) hands off successfully after ~150 steps with the default budget. Cut
+    at 120 steps, after one hand-off whose refinement failed, its climbing image lies 5e-3 from that saddle: the
+    last refinement (creep_rescue_radius) converges onto the same saddle, verified and linked. Without it the
+    tangent-space relaxation from the failed hand-off (tangent_rescue_radius) finds it too; without either the
+    climb ends not_converged. (The strings it is for creep: disks N = 1024, phi 0.95, string 1, and disks
+    N = 64, phi 0.95, string 6, results/scenes_fast_only.json.)"""
     pot, x_min = paper24_minimum
     full = climb(pot, x_min, HSMParams(), string_seed(1, 0))
-    plain = climb(pot, x_min, HSMParams(fast_max_steps=120, creep_rescue_radius=0.0), string_seed(1, 0))
-    rescued = climb(pot, x_min, HSMParams(fast_max_steps=120), string_seed(1, 0))
+    cut = HSMParams(fast_max_steps=120)
+    plain = climb(pot, x_min, cut.replace(creep_rescue_radius=0.0, tangent_rescue_radius=0.0), string_seed(1, 0))
+    rescued = climb(pot, x_min, cut, string_seed(1, 0))
+    relaxed = climb(pot, x_min, cut.replace(creep_rescue_radius=0.0), string_seed(1, 0))
     assert full.success and full.climb_steps > 120
     assert plain.status == Status.NOT_CONVERGED and not plain.linked
     assert rescued.success and rescued.linked and rescued.n_negative == 1
     assert "creep_rescue_radius" in rescued.message
     assert np.abs(pot.displacement(rescued.saddle, full.saddle)).max() < 1e-6
+    assert relaxed.success and relaxed.linked and relaxed.n_negative == 1
+    assert "tangent-space relaxation" in relaxed.message
+    assert np.abs(pot.displacement(relaxed.saddle, full.saddle)).max() < 1e-6
 
 
 def test_a_string_still_climbing_after_creep_handoff_steps_is_refined_from_its_climbing_image(paper24_minimum):
