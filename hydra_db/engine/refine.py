@@ -173,8 +173,9 @@ def _marginal_rattler_rows(potential, x, rattlers=None) -> np.ndarray:
 
 
 def _to_free(v: np.ndarray, keep: np.ndarray, nfree: int) -> np.ndarray:
-    """v over the free-DOF positions ``keep``, scattered into a free-DOF vector (0 elsewhere)."""
-    out = np.zeros(nfree)
+    """v over the free-DOF positions ``keep`` (a vector, or modes as columns), scattered into the free DOF (0
+    elsewhere)."""
+    out = np.zeros((nfree, *np.shape(v)[1:]))
     out[keep] = v
     return out
 
@@ -430,7 +431,7 @@ def negative_modes(potential, x, sparse: bool | None = None) -> tuple[np.ndarray
         return np.empty(0), np.empty((potential.nfree, 0))
     lam, V = block.lowest(n_neg)
     keep = lam < -block.zero_tol
-    return lam[keep], np.stack([block.to_free(v, potential.nfree) for v in V[:, keep].T], axis=1)
+    return lam[keep], block.to_free(V[:, keep], potential.nfree)
 
 
 def refine_saddle(potential, x0, tangent, tol: float, trust: float, max_trust: float, max_iter: int = 100,
@@ -642,7 +643,7 @@ def _lowest_modes(potential, x, start: np.ndarray):
         return lam[:k], V[:, :k]
     block = _SparseBlock(potential, x)
     lam, V = block.lowest(FOLLOW_MODES, start=start)
-    return lam, np.stack([block.to_free(V[:, i], potential.nfree) for i in range(lam.size)], axis=1)
+    return lam, block.to_free(V, potential.nfree)
 
 
 def _refreshed_mode(potential, x, mode: _Mode) -> _Mode | None:
@@ -700,7 +701,8 @@ def _energy_free_gradient(potential, x):
 def _relax_tangent(potential, x, v: np.ndarray, max_iter: int, gtol: float, max_step: float,
                    max_move: float = np.inf):
     """L-BFGS on the energy over the free DOF orthogonal to the unit vector v (Armijo backtracking, steps at
-    most max_step) until the tangent gradient's max is <= gtol or x has moved max_move: (x, gradient calls)."""
+    most max_step) until the tangent gradient's max is <= gtol or x has moved max_move: (x, energy and free
+    gradient there, gradient calls)."""
     free = potential.free_index
     x_start = x
     energy, gf = _energy_free_gradient(potential, x)
@@ -752,10 +754,10 @@ def _relax_tangent(potential, x, v: np.ndarray, max_iter: int, gtol: float, max_
             if len(S) > TANGENT_MEMORY:
                 S.pop(0)
                 Y.pop(0)
-        x, energy, gp = x_try, e_try, gp_try
+        x, energy, gf, gp = x_try, e_try, g_try, gp_try
         if np.linalg.norm(x[free] - x_start[free]) > max_move:
             break
-    return x, calls
+    return x, energy, gf, calls
 
 
 def relax_to_saddle(potential, x0, tangent, step: float, max_distance: float,
@@ -794,12 +796,10 @@ def relax_to_saddle(potential, x0, tangent, step: float, max_distance: float,
             h = math.copysign(step, gv)
         x = x.copy()
         x[free] += min(max(h, -step), step) * mode.v
-        x, c = _relax_tangent(potential, x, mode.v, TANGENT_MAX_ITER,
-                              TANGENT_REDUCTION * max(abs(gv), gmax), step, TANGENT_MOVE_STEPS * step)
+        x, energy, gf, c = _relax_tangent(potential, x, mode.v, TANGENT_MAX_ITER,
+                                          TANGENT_REDUCTION * max(abs(gv), gmax), step, TANGENT_MOVE_STEPS * step)
         calls += c
-        energy, gf = _energy_free_gradient(potential, x)
         gmax = float(np.max(np.abs(gf)))
-        calls += 1
         if np.linalg.norm(potential.displacement(x, x0)) > max_distance:
             return Refinement(False, x, energy, gmax, it + 1, calls, "relaxation moved beyond max_distance",
                               stop=Stop.MAX_DISTANCE)
