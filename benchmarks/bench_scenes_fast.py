@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 
 from benchmarks.bench_scenes import PAPER_STEPS, SCENES_BY_NAME, SEED, VERIFIED_SADDLE
@@ -103,7 +104,9 @@ def run_scene(name: str, recorded: dict, overrides: dict, recheck_paper: bool = 
                                                len(paper_linked)],
             "same_saddle_where_paper_on_saddle": [sum(bool(s["same_saddle"]) for s in paper_on_saddle),
                                                   len(paper_on_saddle)],
-            "jammed": SCENES_BY_NAME[name].jammed, "strings": strings}
+            "jammed": SCENES_BY_NAME[name].jammed, "strings": strings,
+            # the process's peak so far (scenes run in order in one process: a scene's own with --scenes NAME)
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
 def main(argv=None) -> int:

@@ -514,12 +514,29 @@ def match_known_saddle(potential, x, known, tol_sad: float) -> int:
     return -1
 
 
+# A descent whose energy is this far below x_min's cannot end in x_min: the flow accepts a step only if it raises
+# the energy by at most loops.FLOW_RISE_REL |E| (rounding), so over all its steps by n_steps * FLOW_RISE_REL |E|.
+# In units of the energy's own terms (n_particles * epsilon, of which the rounding of one energy is ~64 u), at
+# least this fraction:
+LINK_FLOOR_REL = 1e-9
+
+
+def _link_floor(potential, x_min, params) -> float:
+    """The energy below which a fast descent cannot reach x_min (LINK_FLOOR_REL)."""
+    energy = float(potential.energy(x_min))
+    unit = max(abs(energy), potential.n_particles * float(potential.energy_scale))
+    steps = params.n_step_max * max(1, params.n_images)  # _descend_point's bound on flow steps
+    return energy - max(LINK_FLOOR_REL, steps * loops.FLOW_RISE_REL) * unit
+
+
 def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     """Index 1 at the saddle, then the link: the steepest descent from the saddle on one side of its unstable mode
     must come back to x_min within tol_min (rattlers excluded). The origin side (the mode pointing towards x_min)
     is tried first; when it ends elsewhere, the other side too: a steepest-descent path can leave a saddle away
     from x_min and curve back into its basin (disks N = 64, phi 0.9, string 2: the straight line from x_min picks
-    the side that descends into a minimum 0.24 away). The mode returned points away from the side that linked."""
+    the side that descends into a minimum 0.24 away). The mode returned points away from the side that linked.
+    That other descent stops once its energy is below x_min's (:func:`_link_floor`): it can no longer link (disks
+    N = 4096, phi 0.86: it ran on for 12 s to a minimum 0.0059 below)."""
     ver = verify(potential, saddle, 1)
     if not ver.ok:
         return SaddleCheck(ver.status if ver.status != Status.NOT_CONVERGED else Status.INDEX_NOT_ONE,
@@ -531,13 +548,14 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     mode = ver.lowest_mode.copy()
     if float(mode @ potential.displacement(saddle, x_min)) < 0.0:
         mode = -mode
-    back = descend_along(potential, saddle, -mode, params, lam_max=ver.eigenvalues[-1])
+    back = descend_along(potential, saddle, -mode, params, lam_max=ver.eigenvalues[-1], keep_path=False)
     calls = back.grad_calls
     dist = state_gap(potential, back.minimum, x_min) if back.status == Status.CONVERGED else float("inf")
     if dist <= params.tol_min:
         return SaddleCheck(Status.CONVERGED, f"index-1 saddle linked to x_min ({ver.message})", ver, mode, True, dist,
                            calls)
-    other = descend_along(potential, saddle, mode, params, lam_max=ver.eigenvalues[-1])
+    other = descend_along(potential, saddle, mode, params, lam_max=ver.eigenvalues[-1], keep_path=False,
+                          energy_floor=_link_floor(potential, x_min, params))
     calls += other.grad_calls
     if other.status == Status.CONVERGED:
         other_dist = state_gap(potential, other.minimum, x_min)

@@ -87,7 +87,10 @@ def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0,
           peak=None):
     """loops.flow_loop on x in place; ``peak``: a (1,) array carrying the largest gradient across calls."""
     fn, args = kernel_of(potential)
-    path = np.empty((PATH_BUFFER, potential.ndof))
+    # rows: the start, one per step at most, the end (only the two ends when nothing is recorded); a buffer of
+    # PATH_BUFFER rows per call was kept alive by the trajectory's views, ~17 MB per chunk at N = 4096
+    rows = min(PATH_BUFFER, n_step_max + 2) if record_ds > 0.0 else 2
+    path = np.empty((rows, potential.ndof))
     state = np.zeros(1, dtype=loops.FLOW_STATE)
     if peak is not None:
         state[0]["peak"] = peak[0]
@@ -133,10 +136,13 @@ def _minimum_status(potential, energy, ver, converged: bool, what: str):
     return Status.CONVERGED, f"minimum, {ver.message}"
 
 
-def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
+def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_floor=None):
     """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory, code).
     ``lam_max``: the largest Hessian eigenvalue near x if the caller knows it (else computed here). A start
-    whose gradient is already within the refinement tolerance returns at once (the caller verifies it)."""
+    whose gradient is already within the refinement tolerance returns at once (the caller verifies it).
+    ``energy_floor`` (fast only): stop with CODE_BELOW_FLOOR once the energy is below it, checked after every
+    flow chunk. Accepted flow steps never raise the energy, so a descent below the floor cannot end in a minimum
+    above it."""
     n_step_max = params.n_step_max * max(1, params.n_images)
     if params.method == "paper":
         h = params.paper_step
@@ -172,6 +178,8 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None):
             calls += c
             trajs.append(traj)
             lam_max = None
+            if energy_floor is not None and code != loops.CODE_RUNAWAY and potential.energy(x) < energy_floor:
+                return x, False, steps, calls, np.concatenate(trajs), loops.CODE_BELOW_FLOOR
             if code != loops.CODE_MAX_STEPS or steps >= n_step_max:
                 break
         if code == loops.CODE_RUNAWAY:
@@ -259,9 +267,15 @@ def oriented_mode(potential, saddle, origin, mode=None) -> np.ndarray:
 
 
 def descend_along(potential, saddle, direction, params, step_off: float | None = None,
-                  lam_max: float | None = None) -> DescentResult:
+                  lam_max: float | None = None, keep_path: bool = True,
+                  energy_floor: float | None = None) -> DescentResult:
     """Step off the saddle by ``step_off`` along the unit vector ``direction``, descend to the minimum, and keep the
-    path as ``mep_images`` images (saddle first, minimum last) equally spaced in arclength."""
+    path as ``mep_images`` images (saddle first, minimum last) equally spaced in arclength.
+
+    ``keep_path=False`` (``fast``; a link check, which needs only the minimum): the trajectory is not recorded and
+    ``path`` holds the saddle and the minimum only. Recorded, a descent near jamming at N = 4096 (disks, phi 0.86)
+    holds tens of MB of trajectory. ``energy_floor`` (``fast`` only): the descent gives up (status not_converged)
+    once its energy is below the floor, where no minimum above it can be reached (_descend_point)."""
     t0 = time.perf_counter()
     saddle = np.asarray(saddle, dtype=np.float64)
     e_sad = potential.energy(saddle)
@@ -291,12 +305,18 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         x_start, evaluations, _ = _downhill_step(potential, saddle, direction, e_sad, delta)
         calls += evaluations
         x_end = x_start.copy()
-        record_ds = params.dist_ext / 200.0
+        record_ds = params.dist_ext / 200.0 if keep_path else 0.0
         x_end, converged, steps, c, traj, code = _descend_point(potential, x_end, params, record_ds=record_ds,
-                                                                lam_max=lam_max)
+                                                                lam_max=lam_max, energy_floor=energy_floor)
         calls += c
         traj = np.concatenate([saddle[None, :], traj])
     wall = time.perf_counter() - t0
+    if code == loops.CODE_BELOW_FLOOR:
+        energy, g = potential.energy_gradient(x_end)
+        return DescentResult(Status.NOT_CONVERGED, f"the descent fell below the energy floor {energy_floor:.10g} "
+                             f"(E = {energy:.10g}): no minimum above it is reachable", x_end, float(energy),
+                             free_grad_max(potential, g), np.stack([saddle, x_end]),
+                             np.array([e_sad, energy]), steps, calls + 1, wall, -1, -1, np.empty(0))
     if code == loops.CODE_RUNAWAY:
         path = resample_path(potential, traj, params.mep_images)
         return DescentResult(Status.RUNAWAY, "the descent met non-finite energies (last finite point kept)", x_end,
@@ -305,7 +325,10 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
     energy, g = potential.energy_gradient(x_end)
     ver = verify(potential, x_end, 0)
     status, message = _minimum_status(potential, energy, ver, converged, "descent from the saddle")
-    path = resample_path(potential, traj, params.mep_images)
+    if keep_path or params.method == "paper":
+        path = resample_path(potential, traj, params.mep_images)
+    else:
+        path = np.stack([saddle, x_end])
     path[-1] = x_end
     path_e = potential.energy_batch(path)
     return DescentResult(status, message, x_end, float(energy), free_grad_max(potential, g), path, path_e, steps, calls,

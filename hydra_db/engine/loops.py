@@ -40,10 +40,12 @@ CODE_MAX_STEPS = 1
 CODE_RUNAWAY = 2
 CODE_COLLAPSED = 3
 CODE_HANDOFF = 4
+CODE_BELOW_FLOOR = 5  # a fast descent fell below its energy floor (descent._descend_point; no compiled loop returns it)
 
 # Step control of the RKL loops: a rejected step halves the step; the loop gives up (CODE_RUNAWAY) once the step
 # is below MIN_STEP_FRACTION of its cap, so a run of rejections is bounded (~40 halvings) for any input.
 MIN_STEP_FRACTION = 1e-12
+FLOW_RISE_REL = 1e-14  # flow_loop accepts a step that raises the energy by at most this fraction of it (rounding)
 RECOVER_AFTER = 8  # accepted steps in a row after which the step and the stiffness estimate relax back
 
 # The climbing loops' counters (an int64 array of 3; flow_loop has its own FLOW_STATE record): steps, gradient
@@ -366,7 +368,7 @@ def flow_loop(fn, args, x, controls, path, state):
                 Xt[0, q] = X[0, q] - hs * G[0, q]
         fn(Xt, Et, Gt, args)
         out.grad_calls += 1
-        if not Et[0] <= E[0] + 1e-14 * abs(E[0]):
+        if not Et[0] <= E[0] + FLOW_RISE_REL * abs(E[0]):
             # too large a step for the local curvature: shorten it (and, for RKL, add stages), bounded
             h_local = 0.5 * hs
             accepted_run = 0

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import sparse
 
 from .linalg import eigh, newton_step, spectral_radius, use_sparse
-from .spectral import ShiftedFactor, SpectralError, _nearest, backbone, lowest_eigenpairs
+from .spectral import ShiftedFactor, SpectralError, backbone, lowest_eigenpairs, nearest_eigenpairs
 from .verification import ZERO_REL, compiled_zero_threshold, zero_threshold
 
 # The trust radius has collapsed when a step is this fraction of the starting trust radius (the step scale the
@@ -684,7 +684,8 @@ def _followed_mode(potential, x, mode: _Mode) -> _Mode:
         # the certified lowest modes (every negative one: marginal rattlers too) failed; the few nearest the
         # followed eigenvalue are enough to follow it (check_saddle certifies the index of what is found)
         H = potential.hessian_sparse(x)
-        lam, V = _nearest(H, FOLLOW_MODES, ShiftedFactor(H, MODE_SHIFT * mode.shift), MODE_REL_TOL, mode.v)
+        lam, V = nearest_eigenpairs(H, FOLLOW_MODES, ShiftedFactor(H, MODE_SHIFT * mode.shift), MODE_REL_TOL,
+                                    mode.v)
     k = int(np.argmax(np.abs(V.T @ mode.v)))
     if lam[k] > 0.0 and mode.shift is not None:
         return _Mode(mode.v, float(lam[k]), mode.shift)

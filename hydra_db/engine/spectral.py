@@ -85,7 +85,8 @@ def _start_vector(n: int) -> np.ndarray:
 MAX_SHIFT_TRIES = 60  # doublings of the shift below the lowest eigenvalue: from -zero_tol to -lam_max takes ~30
 
 
-def _nearest(H, k: int, F: ShiftedFactor, rel_tol: float, start: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def nearest_eigenpairs(H, k: int, F: ShiftedFactor, rel_tol: float,
+                       start: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """The k eigenpairs of H nearest F's shift (ascending), by shift-invert Lanczos on F's solves, to relative
     accuracy ``rel_tol`` (ARPACK's default, machine precision, cost 300 solves per call at N = 4096 against
     tens), started from ``start`` (e.g. the mode of the last iteration) when given."""
@@ -109,7 +110,7 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
     n = H.shape[0]
     n_neg = at_zero_tol.n_below
     k = max(1, min(max(k, n_neg + 1), n - 1))
-    vals, vecs = _nearest(H, k, at_zero_tol, rel_tol, start)
+    vals, vecs = nearest_eigenpairs(H, k, at_zero_tol, rel_tol, start)
     if int(np.count_nonzero(vals < -zero_tol)) == n_neg:
         return vals, vecs, n_neg
     # the missing ones lie further below the shift than every eigenvalue found
@@ -118,7 +119,7 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
     for _ in range(MAX_SHIFT_TRIES):
         G = ShiftedFactor(H, sigma)
         if G.n_below == 0:
-            vals, vecs = _nearest(H, k, G, rel_tol, start)
+            vals, vecs = nearest_eigenpairs(H, k, G, rel_tol, start)
             if int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k):
                 raise SpectralError(f"Lanczos below the spectrum found {int(np.count_nonzero(vals < -zero_tol))} "
                                     f"eigenvalues below -zero_tol, the inertia counts {n_neg}")

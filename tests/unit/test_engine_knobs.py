@@ -590,3 +590,36 @@ def test_relax_to_saddle_brings_a_displaced_saddle_back_within_reach_of_refine_s
     assert not leashed.converged and leashed.stop == Stop.MAX_DISTANCE
     with pytest.raises(ValueError, match="non-zero tangent"):
         relax_to_saddle(pot, start, np.zeros(pot.ndof), step=1e-3, max_distance=1.0)
+
+
+def test_a_descent_below_x_mins_energy_stops_there_and_one_that_links_is_unchanged(paper24_minimum):
+    """check_saddle's second descent (the side away from x_min) gives up once its energy is below x_min's
+    (climbing._link_floor): accepted flow steps never raise the energy, so it can no longer end in x_min. On paper24
+    string_seed(1, 0) the side away from x_min descends to a minimum 0.024 below it (this test measures it first);
+    with the floor that descent stops early, below the floor, with fewer gradient calls. The side towards x_min,
+    which links, is the same descent with and without the floor, and with and without its path kept."""
+    from hydra_db.engine import descend_from_saddle, verify
+    from hydra_db.engine.climbing import _link_floor
+    from hydra_db.engine.descent import descend_along, oriented_mode
+    from hydra_db.identity import identity_distance
+
+    pot, x_min = paper24_minimum
+    params = HSMParams()
+    c = climb(pot, x_min, params, string_seed(1, 0))
+    assert c.status == Status.CONVERGED and c.linked, c.message
+    floor = _link_floor(pot, x_min, params)
+    assert floor < pot.energy(x_min)
+    away = oriented_mode(pot, c.saddle, x_min, verify(pot, c.saddle, 1).lowest_mode)
+    full = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
+    assert full.status == Status.CONVERGED and full.energy < floor  # so the floor can act on this side
+    stopped = descend_along(pot, c.saddle, away, params, keep_path=False, energy_floor=floor)
+    assert stopped.status == Status.NOT_CONVERGED and "energy floor" in stopped.message
+    assert stopped.energy < floor and stopped.grad_calls < full.grad_calls
+
+    towards = [descend_along(pot, c.saddle, -away, params, keep_path=keep, energy_floor=f)
+               for keep, f in ((True, None), (False, floor))]
+    assert all(d.status == Status.CONVERGED for d in towards)
+    assert identity_distance(pot, towards[0].minimum, x_min) <= params.tol_min
+    assert np.array_equal(towards[0].minimum, towards[1].minimum)
+    assert towards[0].grad_calls == towards[1].grad_calls
+    assert towards[0].path.shape[0] == params.mep_images and towards[1].path.shape[0] == 2
