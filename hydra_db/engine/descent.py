@@ -136,13 +136,15 @@ def _minimum_status(potential, energy, ver, converged: bool, what: str):
     return Status.CONVERGED, f"minimum, {ver.message}"
 
 
-def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_floor=None):
+def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_floor=None, from_saddle=False):
     """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory, code).
     ``lam_max``: the largest Hessian eigenvalue near x if the caller knows it (else computed here). A start
     whose gradient is already within the refinement tolerance returns at once (the caller verifies it).
     ``energy_floor`` (fast only): stop with CODE_BELOW_FLOOR once the energy is below it, checked after every
     flow chunk. Accepted flow steps never raise the energy, so a descent below the floor cannot end in a minimum
-    above it."""
+    above it. ``from_saddle``: x lies next to a saddle (a step off it). Then every round (each starts next to a
+    saddle: the first, or a step off the negative mode Newton met) leaves its first flow step out of its peak
+    gradient. ``descend``, from an arbitrary start, counts every step."""
     n_step_max = params.n_step_max * max(1, params.n_images)
     if params.method == "paper":
         h = params.paper_step
@@ -161,6 +163,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
     h_cap_stiff = params.descent_h_cap_stiff if potential.bounded_curvature else params.h_cap_stiff
     for _ in range(DESCENT_ROUNDS):
         peak = np.zeros(1)  # one peak per round: a round starts where the last one met a saddle
+        transient = from_saddle  # the round's first flow step is left out of its peak
         # the flow runs in chunks of FLOW_CHUNK steps, each with the stiffness of where it is now: a random
         # start's overlaps are far stiffer than the basin it falls into and would otherwise set the RKL stages,
         # the step cap and the hand-off for the whole descent
@@ -171,13 +174,22 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
                 lam_max = force_scale(potential) / potential.length_scale
             gtol = tighten * min(params.descent_handoff_rel * lam_max * potential.length_scale,
                                  params.descent_handoff_force_rel * force_scale(potential))
-            chunk = min(FLOW_CHUNK, n_step_max - steps)
-            code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk,
-                                     record_ds, peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak)
+            if transient:
+                # next to a saddle, the gradient where the step-off lands is mostly a stiff transient that one
+                # flow step relaxes (disks N = 4096, phi 0.86: 65x). As the round's peak it let the flow hand over
+                # at once, and Newton met the saddle's own negative curvature: three rounds lost, the hand-off
+                # tightened 1e6x, and the flow ran on to refine_tol (twice the steps)
+                code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, 0.0, 0.0, 1, record_ds,
+                                         lam_max=lam_max, move_cap=move_cap)
+                transient = False
+            else:
+                chunk = min(FLOW_CHUNK, n_step_max - steps)
+                code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk, record_ds,
+                                         peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak)
+                lam_max = None
             steps += s
             calls += c
             trajs.append(traj)
-            lam_max = None
             if energy_floor is not None and code != loops.CODE_RUNAWAY and potential.energy(x) < energy_floor:
                 return x, False, steps, calls, np.concatenate(trajs), loops.CODE_BELOW_FLOOR
             if code != loops.CODE_MAX_STEPS or steps >= n_step_max:
@@ -307,7 +319,8 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
         x_end = x_start.copy()
         record_ds = params.dist_ext / 200.0 if keep_path else 0.0
         x_end, converged, steps, c, traj, code = _descend_point(potential, x_end, params, record_ds=record_ds,
-                                                                lam_max=lam_max, energy_floor=energy_floor)
+                                                                lam_max=lam_max, energy_floor=energy_floor,
+                                                                from_saddle=True)
         calls += c
         traj = np.concatenate([saddle[None, :], traj])
     wall = time.perf_counter() - t0

@@ -104,18 +104,25 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
 
     First the k' eigenpairs nearest -zero_tol: when they hold all n_negative eigenvalues below -zero_tol (the
     inertia says how many there are), the rest of them are the lowest ones above it, so they are the k' lowest
-    (certified). Otherwise the shift is moved below the spectrum (from ``guess`` or from twice the distance of
-    the furthest one found, doubled until the inertia below the shift is 0) and the k' nearest to it are the
-    k' lowest. ``rel_tol``: Lanczos accuracy; ``start``: its start vector."""
+    (certified). Otherwise the shift is moved below the spectrum (from twice the distance of the furthest one
+    found, doubled until the inertia below the shift is 0) and the k' nearest to it are the k' lowest. A
+    ``guess`` of the lowest eigenvalue below -zero_tol, where there are negative ones, starts there at once
+    (1.25 ``guess``). ``rel_tol``: Lanczos accuracy; ``start``: its start vector."""
     n = H.shape[0]
     n_neg = at_zero_tol.n_below
     k = max(1, min(max(k, n_neg + 1), n - 1))
-    vals, vecs = nearest_eigenpairs(H, k, at_zero_tol, rel_tol, start)
-    if int(np.count_nonzero(vals < -zero_tol)) == n_neg:
-        return vals, vecs, n_neg
-    # the missing ones lie further below the shift than every eigenvalue found
-    below_found = at_zero_tol.sigma - 2.0 * float(np.max(np.abs(vals - at_zero_tol.sigma)))
-    sigma = min(1.25 * guess, below_found) if guess is not None and guess < -zero_tol else below_found
+    if n_neg > 0 and guess is not None and guess < -zero_tol:
+        # the lowest eigenvalue is known near here (the last refinement iteration's): start below it at once. The
+        # first Lanczos run, at -zero_tol, would find the negative modes only where no positive soft modes lie
+        # closer to zero (disks N = 4096, phi 0.86: never at the hand-off points, 11-21 negative modes each;
+        # skipping it cut the eigensolve by 20-30 %)
+        sigma = 1.25 * guess
+    else:
+        vals, vecs = nearest_eigenpairs(H, k, at_zero_tol, rel_tol, start)
+        if int(np.count_nonzero(vals < -zero_tol)) == n_neg:
+            return vals, vecs, n_neg
+        # the missing ones lie further below the shift than every eigenvalue found
+        sigma = at_zero_tol.sigma - 2.0 * float(np.max(np.abs(vals - at_zero_tol.sigma)))
     for _ in range(MAX_SHIFT_TRIES):
         G = ShiftedFactor(H, sigma)
         if G.n_below == 0:

@@ -623,3 +623,40 @@ def test_a_descent_below_x_mins_energy_stops_there_and_one_that_links_is_unchang
     assert np.array_equal(towards[0].minimum, towards[1].minimum)
     assert towards[0].grad_calls == towards[1].grad_calls
     assert towards[0].path.shape[0] == params.mep_images and towards[1].path.shape[0] == 2
+
+
+def test_a_descent_from_a_saddle_first_falls_off_it_before_newton_is_tried(monkeypatch):
+    """Next to a saddle the gradient where the step-off lands is mostly a stiff transient, which one flow step
+    relaxes. Counted in the round's peak gradient, it let the flow hand over to Newton at once, next to the saddle,
+    where Newton meets the saddle's own negative curvature. The round's first step is now left out of its peak.
+    disks N = 256, phi 0.86 (system seed 0), strings string_seed(1, 0..2): before, Newton was tried 6.5e-5 and
+    6.2e-4 from the saddle (strings 0 and 2, measured when the rule was added), less than the 0.1 image spacing the
+    descent steps off by. Now no attempt lies within that, and each descent still reaches a verified minimum."""
+    from hydra_db.engine import descent
+    from hydra_db.engine.descent import descend_along, oriented_mode
+
+    system = get_system("disks", n=256, phi=0.86, seed=0)
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    step_off = 0.1 * params.dist_ext / (params.n_images - 1)
+    tried = []
+    real_newton = descent.refine_minimum
+
+    def newton(potential, x, *args, **kwargs):
+        tried.append(x.copy())
+        return real_newton(potential, x, *args, **kwargs)
+
+    for i in range(3):
+        c = climb(pot, x_min, params, string_seed(1, i))
+        assert c.status == Status.CONVERGED and c.linked, c.message
+        mode = oriented_mode(pot, c.saddle, x_min, c.unstable_mode)
+        for side in (1.0, -1.0):
+            tried.clear()
+            monkeypatch.setattr(descent, "refine_minimum", newton)
+            d = descend_along(pot, c.saddle, side * mode, params)
+            monkeypatch.setattr(descent, "refine_minimum", real_newton)
+            assert d.status == Status.CONVERGED, d.message
+            assert tried
+            nearest = min(float(np.linalg.norm(pot.displacement(x, c.saddle))) for x in tried)
+            assert nearest > step_off, (i, side, nearest, step_off)
