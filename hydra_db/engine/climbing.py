@@ -536,7 +536,7 @@ def check_saddle(potential, saddle, x_min, params) -> SaddleCheck:
     from x_min and curve back into its basin (disks N = 64, phi 0.9, string 2: the straight line from x_min picks
     the side that descends into a minimum 0.24 away). The mode returned points away from the side that linked.
     That other descent stops once its energy is below x_min's (:func:`_link_floor`): it can no longer link (disks
-    N = 4096, phi 0.86: it ran on for 12 s to a minimum 0.0059 below)."""
+    N = 4096, phi 0.86, string 1: it ran on for 14 s to a minimum 0.0044 below; now 1.2 s)."""
     ver = verify(potential, saddle, 1)
     if not ver.ok:
         return SaddleCheck(ver.status if ver.status != Status.NOT_CONVERGED else Status.INDEX_NOT_ONE,
