@@ -84,7 +84,7 @@ def resample_path(potential, points: np.ndarray, n: int) -> np.ndarray:
 
 
 def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0, lam_max=0.0, move_cap=0.0,
-          peak=None):
+          peak=None, transient_steps=0):
     """loops.flow_loop on x in place; ``peak``: a (1,) array carrying the largest gradient across calls."""
     fn, args = kernel_of(potential)
     # rows: the start, one per step at most, the end (only the two ends when nothing is recorded); a buffer of
@@ -94,7 +94,8 @@ def _flow(potential, x, h, gtol, tol_move, n_step_max, record_ds, peak_frac=1.0,
     state = np.zeros(1, dtype=loops.FLOW_STATE)
     if peak is not None:
         state[0]["peak"] = peak[0]
-    controls = loops.flow_controls(h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max)
+    controls = loops.flow_controls(h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max,
+                                   transient_steps)
     code = loops.compiled("flow", args)(fn, args, x, controls, path, state)
     if peak is not None:
         peak[0] = state[0]["peak"]
@@ -174,19 +175,16 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
                 lam_max = force_scale(potential) / potential.length_scale
             gtol = tighten * min(params.descent_handoff_rel * lam_max * potential.length_scale,
                                  params.descent_handoff_force_rel * force_scale(potential))
-            if transient:
-                # next to a saddle, the gradient where the step-off lands is mostly a stiff transient that one
-                # flow step relaxes (disks N = 4096, phi 0.86: 65x). As the round's peak it let the flow hand over
-                # at once, and Newton met the saddle's own negative curvature: three rounds lost, the hand-off
-                # tightened 1e6x, and the flow ran on to refine_tol (twice the steps)
-                code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, 0.0, 0.0, 1, record_ds,
-                                         lam_max=lam_max, move_cap=move_cap)
-                transient = False
-            else:
-                chunk = min(FLOW_CHUNK, n_step_max - steps)
-                code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk, record_ds,
-                                         peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak)
-                lam_max = None
+            # next to a saddle, the gradient where the step-off lands is mostly a stiff transient that one flow
+            # step relaxes (disks N = 4096, phi 0.86: 65x). As the round's peak it let the flow hand over at once,
+            # and Newton met the saddle's own negative curvature: three rounds lost, the hand-off tightened 1e6x,
+            # and the flow ran on to refine_tol (twice the steps). So the round's first step is left out
+            chunk = min(FLOW_CHUNK, n_step_max - steps)
+            code, s, c, traj = _flow(potential, x, h_cap_stiff / lam_max, max(gtol, tol), 0.0, chunk, record_ds,
+                                     peak_frac=PEAK_FRAC, lam_max=lam_max, move_cap=move_cap, peak=peak,
+                                     transient_steps=int(transient))
+            transient = False
+            lam_max = None
             steps += s
             calls += c
             trajs.append(traj)

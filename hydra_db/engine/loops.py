@@ -278,15 +278,16 @@ def descent_string_loop(fn, args, X, E, G, period, h, gtol, tol_diff, n_step_max
 # The flow loop's inputs and outputs, as records (one-element structured arrays, shared with numba by reference)
 FLOW_CONTROLS = np.dtype([("h", np.float64), ("lam_max", np.float64), ("move_cap", np.float64), ("gtol", np.float64),
                           ("peak_frac", np.float64), ("tol_move", np.float64), ("record_ds", np.float64),
-                          ("n_step_max", np.int64)], align=True)
+                          ("n_step_max", np.int64), ("transient_steps", np.int64)], align=True)
 FLOW_STATE = np.dtype([("steps", np.int64), ("grad_calls", np.int64), ("n_path", np.int64), ("peak", np.float64)],
                       align=True)
 
 
-def flow_controls(h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max) -> np.ndarray:
+def flow_controls(h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max,
+                  transient_steps=0) -> np.ndarray:
     """One FLOW_CONTROLS record (see flow_loop)."""
     rec = np.zeros(1, dtype=FLOW_CONTROLS)
-    rec[0] = (h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max)
+    rec[0] = (h, lam_max, move_cap, gtol, peak_frac, tol_move, record_ds, n_step_max, transient_steps)
     return rec
 
 
@@ -295,9 +296,9 @@ def flow_loop(fn, args, x, controls, path, state):
     RKL1 (see climb_rkl_loop) with time step min(h, move_cap / max|grad V|) and as many stages as stability at
     lam_max needs.
 
-    ``controls`` (one FLOW_CONTROLS record) holds h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max and
-    record_ds; ``state`` (one FLOW_STATE record) the steps, gradient calls, recorded path rows and peak gradient,
-    added to / updated in place.
+    ``controls`` (one FLOW_CONTROLS record) holds h, lam_max, move_cap, gtol, peak_frac, tol_move, n_step_max,
+    record_ds and transient_steps; ``state`` (one FLOW_STATE record) the steps, gradient calls, recorded path
+    rows and peak gradient, added to / updated in place.
 
     Stops (CODE_CONVERGED) when max |grad V| <= gtol and also <= peak_frac times the largest max |grad V| met so
     far -- so a start next to a saddle, where the gradient is small, first has to fall off it -- or, if
@@ -308,12 +309,13 @@ def flow_loop(fn, args, x, controls, path, state):
     least ``record_ds`` apart (Euclidean, unwrapped trajectory) are recorded into ``path``; the number of rows
     written is returned in state.n_path (the last row is always the final point). state.peak: the largest
     max |grad V| met before this call (0 for a new descent), updated on return, so a descent run in chunks
-    keeps one peak.
+    keeps one peak. The gradients before the first ``transient_steps`` accepted steps of this call neither enter
+    the peak nor stop the flow (a stiff transient that those steps relax; see descent._descend_point).
     """
     c = controls[0]
     out = state[0]
     h, lam_max, move_cap, gtol, peak_frac = c.h, c.lam_max, c.move_cap, c.gtol, c.peak_frac
-    tol_move, record_ds, n_step_max = c.tol_move, c.record_ds, c.n_step_max
+    tol_move, record_ds, n_step_max, transient_steps = c.tol_move, c.record_ds, c.n_step_max, c.transient_steps
     ndof = x.shape[0]
     X = x.reshape((1, ndof))
     E = np.empty(1)
@@ -334,16 +336,18 @@ def flow_loop(fn, args, x, controls, path, state):
     last = x.copy()
     cap = path.shape[0]
     peak = out.peak
+    taken = 0  # accepted steps in this call
     while True:
         if not (math.isfinite(E[0])):
             out.n_path = n_rec
             return CODE_RUNAWAY
         gmax = row_abs_max(G, 0)
-        if gmax > peak:
-            peak = gmax
-        if gmax <= gtol and gmax <= peak_frac * peak:
-            code = CODE_CONVERGED
-            break
+        if taken >= transient_steps:
+            if gmax > peak:
+                peak = gmax
+            if gmax <= gtol and gmax <= peak_frac * peak:
+                code = CODE_CONVERGED
+                break
         if out.steps >= n_step_max:
             code = CODE_MAX_STEPS
             break
@@ -380,6 +384,7 @@ def flow_loop(fn, args, x, controls, path, state):
             continue
         accepted_run, lam, h_local = _after_accepted_step(accepted_run, lam, lam_max, h_local, h)
         out.steps += 1
+        taken += 1
         moved = hs * gmax
         X[0, :] = Xt[0]
         E[0] = Et[0]
