@@ -166,7 +166,7 @@ def _marginal_rattler_rows(potential, x, rattlers=None) -> np.ndarray:
     ``rattlers``: the rattler mask at x if known; none there, none that only touch."""
     if rattlers is not None and not rattlers.any():
         return np.empty(0, dtype=np.int64)
-    marginal = np.asarray(potential.marginal_rattlers(x, MARGINAL_OVERLAP_REL), dtype=bool)
+    marginal = np.asarray(potential.marginal_rattlers(x, MARGINAL_OVERLAP_REL, rattlers), dtype=bool)
     if not marginal.any():
         return np.empty(0, dtype=np.int64)
     return np.flatnonzero(np.repeat(marginal, potential.dim)[potential.free_index])
@@ -229,17 +229,15 @@ def _relax_marginal_rattlers(potential, x, tol: float, held=()):
     for _ in range(RELAX_MAX_ITER):
         if rows.size == 0 or np.max(np.abs(gf[rows])) <= tol:
             break
-        H = potential.hessian_sparse(x) if use_sparse(potential) else potential.hessian(x)
-        # one slice for all of them (a slice of a sparse matrix per rattler was 57 % of a refinement's time at
-        # N = 4096), then each particle's own block from it
-        rattler_block = H[rows][:, rows]
-        rattler_block = rattler_block.toarray() if hasattr(rattler_block, "toarray") else rattler_block
-        step = np.zeros(rows.size)
-        for start in range(0, rows.size, dim):  # a particle's free DOF are adjacent in the free-DOF order
-            r = rows[start:start + dim]
-            lam, V = np.linalg.eigh(rattler_block[start:start + dim, start:start + dim])
-            stiff = lam > ZERO_REL * float(np.abs(lam).max())
-            step[start:start + dim] = -V[:, stiff] @ ((V[:, stiff].T @ gf[r]) / lam[stiff])
+        # each particle's own block from its contacts alone (the full sparse Hessian, sliced, was 40 % of a
+        # refinement's time at N = 4096, phi 0.86: 56 such rattlers, 4-8 Newton steps at every trial point);
+        # a particle's free DOF are adjacent in the free-DOF order
+        particles = free[rows[::dim]] // dim
+        lam, V = np.linalg.eigh(potential.own_hessian_blocks(x, particles))  # (k, dim), (k, dim, dim)
+        stiff = lam > ZERO_REL * np.abs(lam).max(axis=1, keepdims=True)
+        along = np.einsum("kda,kd->ka", V, gf[rows].reshape(-1, dim))  # V^T g per particle
+        along = np.divide(along, lam, out=np.zeros_like(along), where=stiff)
+        step = -np.einsum("kda,ka->kd", V, along).reshape(-1)
         x = x.copy()
         x[free[rows]] += step
         energy, gf, gmax, rattlers = potential.free_state(x)

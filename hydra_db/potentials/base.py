@@ -134,10 +134,24 @@ class Potential:
         """Pairs (i, j), i < j, of particles in contact; none for systems without particles in contact."""
         return np.empty((0, 2), dtype=np.int64)
 
-    def marginal_rattlers(self, x: np.ndarray, rel: float) -> np.ndarray:
+    def marginal_rattlers(self, x: np.ndarray, rel: float, rattlers=None) -> np.ndarray:
         """True for rattlers that only touch: every contact's overlap at most ``rel`` times the median overlap of
-        the packing's contacts (none for systems without particles in contact)."""
+        the packing's contacts (none for systems without particles in contact). ``rattlers``: rattler_mask at x,
+        if the caller has it."""
         return np.zeros(self.n_particles, dtype=bool)
+
+    def own_hessian_blocks(self, x: np.ndarray, particles) -> np.ndarray:
+        """(k, dim, dim): the diagonal dim x dim block of the Hessian of each listed particle (every DOF of a
+        listed particle free). This default slices :meth:`hessian_sparse`; particle systems answer from the
+        contacts alone."""
+        H = self.hessian_sparse(x)
+        free_pos = np.full(self.ndof, -1, dtype=np.int64)
+        free_pos[self.free_index] = np.arange(self.nfree)
+        out = np.empty((len(particles), self.dim, self.dim))
+        for s, i in enumerate(np.asarray(particles, dtype=np.int64)):
+            rows = free_pos[i * self.dim:(i + 1) * self.dim]
+            out[s] = H[rows][:, rows].toarray()
+        return out
 
     def rattler_mask(self, x: np.ndarray) -> np.ndarray:
         """True for particles that are rattlers (fewer than dim+1 contacts, removed recursively)."""

@@ -662,6 +662,46 @@ def soft_disks_kernel(X, E, G, args):
 
 
 @numba.njit(cache=True)
+def _contact_block(x, i, j, radii, box, inv_box, periodic, alpha, epsilon, u, K):
+    """The pair (i, j)'s Hessian block K = phi'' u u^T + phi'/r (I - u u^T) (dim x dim, into K; u: the unit
+    vector from j to i), False when they do not overlap (or coincide)."""
+    dim = box.shape[0]
+    sigma = radii[i] + radii[j]
+    r2 = 0.0
+    for a in range(dim):
+        d = x[i * dim + a] - x[j * dim + a]
+        if periodic:
+            d = _min_image(d, box[a], inv_box[a])
+        u[a] = d
+        r2 += d * d
+    if r2 >= sigma * sigma or r2 == 0.0:
+        return False
+    r = math.sqrt(r2)
+    for a in range(dim):
+        u[a] /= r
+    overlap = 1.0 - r / sigma
+    dphi = -epsilon * alpha * overlap ** (alpha - 1.0) / sigma
+    d2phi = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (sigma * sigma)
+    for a in range(dim):
+        for b in range(dim):
+            K[a, b] = (d2phi - dphi / r) * u[a] * u[b]
+            if a == b:
+                K[a, b] += dphi / r
+    return True
+
+
+@numba.njit(cache=True)
+def _wall_curvature(q, R, side, wall, alpha, epsilon):
+    """phi'' of a particle of radius R at coordinate q against the wall at 0 (wall 0) or at ``side`` (wall 1);
+    0 when it does not touch it."""
+    D = q if wall == 0 else side - q
+    if D >= R:
+        return 0.0
+    overlap = 1.0 - D / R
+    return epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (R * R)
+
+
+@numba.njit(cache=True)
 def _hessian_coo(x, pairs, radii, box, periodic, walls, alpha, epsilon, free_pos):
     """The free-DOF Hessian as COO triplets (rows, cols, values; duplicates to be summed), O(pairs) memory.
 
@@ -677,30 +717,15 @@ def _hessian_coo(x, pairs, radii, box, periodic, walls, alpha, epsilon, free_pos
     vals = np.empty(cap)
     count = 0
     u = np.empty(dim)
+    K = np.empty((dim, dim))
     for p in range(pairs.shape[0]):
         i = pairs[p, 0]
         j = pairs[p, 1]
-        sigma = radii[i] + radii[j]
-        r2 = 0.0
-        for a in range(dim):
-            d = x[i * dim + a] - x[j * dim + a]
-            if periodic:
-                d = _min_image(d, box[a], inv_box[a])
-            u[a] = d
-            r2 += d * d
-        if r2 >= sigma * sigma or r2 == 0.0:
+        if not _contact_block(x, i, j, radii, box, inv_box, periodic, alpha, epsilon, u, K):
             continue
-        r = math.sqrt(r2)
-        for a in range(dim):
-            u[a] /= r
-        overlap = 1.0 - r / sigma
-        dphi = -epsilon * alpha * overlap ** (alpha - 1.0) / sigma
-        d2phi = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (sigma * sigma)
         for a in range(dim):
             for b in range(dim):
-                k = (d2phi - dphi / r) * u[a] * u[b]
-                if a == b:
-                    k += dphi / r
+                k = K[a, b]
                 for side in range(4):  # (i,i) +K, (j,j) +K, (i,j) -K, (j,i) -K
                     ra = (i if side == 0 or side == 2 else j) * dim + a
                     cb = (i if side == 0 or side == 3 else j) * dim + b
@@ -721,14 +746,47 @@ def _hessian_coo(x, pairs, radii, box, periodic, walls, alpha, epsilon, free_pos
                 if f < 0:
                     continue
                 for wall in range(2):
-                    D = q if wall == 0 else box[a] - q
-                    if D < R:
-                        overlap = 1.0 - D / R
+                    c = _wall_curvature(q, R, box[a], wall, alpha, epsilon)
+                    if c != 0.0:
                         rows[count] = f
                         cols[count] = f
-                        vals[count] = epsilon * alpha * (alpha - 1.0) * overlap ** (alpha - 2.0) / (R * R)
+                        vals[count] = c
                         count += 1
     return rows[:count].copy(), cols[:count].copy(), vals[:count].copy()
+
+
+@numba.njit(cache=True)
+def _own_blocks(x, pairs, particles, radii, box, periodic, walls, alpha, epsilon):
+    """(k, dim, dim): the diagonal dim x dim Hessian block of each of the k ``particles`` (its own curvature: +K
+    of every contact pair it is in, and its wall overlaps), with the same K as _hessian_coo, without building the
+    Hessian (a refinement relaxes tens of rattlers at every trial point: the full sparse Hessian was 40 % of a
+    refinement's time at N = 4096)."""
+    n = radii.shape[0]
+    dim = box.shape[0]
+    inv_box = 1.0 / box
+    slot = np.full(n, -1, dtype=np.int64)
+    for s in range(particles.shape[0]):
+        slot[particles[s]] = s
+    out = np.zeros((particles.shape[0], dim, dim))
+    u = np.empty(dim)
+    K = np.empty((dim, dim))
+    for p in range(pairs.shape[0]):
+        i = pairs[p, 0]
+        j = pairs[p, 1]
+        if slot[i] < 0 and slot[j] < 0:
+            continue
+        if not _contact_block(x, i, j, radii, box, inv_box, periodic, alpha, epsilon, u, K):
+            continue
+        for side in (i, j):
+            if slot[side] >= 0:
+                out[slot[side]] += K
+    if walls:
+        for s in range(particles.shape[0]):
+            i = particles[s]
+            for a in range(dim):
+                for wall in range(2):
+                    out[s, a, a] += _wall_curvature(x[i * dim + a], radii[i], box[a], wall, alpha, epsilon)
+    return out
 
 
 # -- one dispatch per query (the small systems' refinements ask for them at every trial point) -----------------

@@ -278,13 +278,13 @@ class SoftDisks(Potential):
         return kernels._rattlers_at(self._flat(x), self.radii, self.box, self.periodic, self._n_cells, self._strides,
                                     self._cell_table)
 
-    def marginal_rattlers(self, x, rel: float) -> np.ndarray:
+    def marginal_rattlers(self, x, rel: float, rattlers=None) -> np.ndarray:
         """True for rattlers (rattler_mask) whose every contact overlaps by at most ``rel`` times the median
         relative overlap 1 - r/sigma of the packing's contacts, and that touch no wall: particles coming free.
         A gate (a rattler squeezed between two contacts at the packing's own force, a real negative mode) is
         not one."""
         x = self._flat(x)
-        out = self.rattler_mask(x)
+        out = self.rattler_mask(x) if rattlers is None else np.asarray(rattlers, dtype=bool).copy()
         if not out.any():
             return out
         pressed = np.zeros(self.n_particles, dtype=bool)
@@ -308,6 +308,14 @@ class SoftDisks(Potential):
         x = self._flat(x)
         return kernels._hessian_coo(x, self.contact_pairs(x), self.radii, self.box, self.periodic, not self.periodic,
                                     self.alpha, self.epsilon, self._free_pos)
+
+    def own_hessian_blocks(self, x, particles) -> np.ndarray:
+        """(k, dim, dim): each listed particle's diagonal block of the Hessian (its own curvature), from its
+        contacts alone (kernels._own_blocks); the same numbers as the full Hessian's blocks."""
+        x = self._flat(x)
+        particles = np.asarray(particles, dtype=np.int64)
+        return kernels._own_blocks(x, self._pairs(x), particles, self.radii, self.box, self.periodic,
+                                   not self.periodic, self.alpha, self.epsilon)
 
     def hessian_sparse(self, x):
         """The free-DOF Hessian as scipy.sparse CSR (nfree, nfree), built from the contact list in O(N) memory:

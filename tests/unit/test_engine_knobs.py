@@ -660,3 +660,37 @@ def test_a_descent_from_a_saddle_first_falls_off_it_before_newton_is_tried(monke
             assert tried
             nearest = min(float(np.linalg.norm(pot.displacement(x, c.saddle))) for x in tried)
             assert nearest > step_off, (i, side, nearest, step_off)
+
+
+def test_flow_transient_steps_keep_the_first_gradient_out_of_the_peak_and_the_stop():
+    """loops.flow_loop's ``transient_steps`` (the transient rule of descents from a saddle, in one call): the
+    gradient before the first step neither counts in the peak nor stops the flow. From a point next to paper24's
+    minimum whose gradient is already below gtol, the flow stops at once without it; with transient_steps = 1
+    it takes exactly one explicit Euler step, x - h grad V(x), and then stops, with that new point's max
+    |grad V| as its peak."""
+    from hydra_db.engine import loops
+
+    system = get_system("paper24")
+    pot = system.potential
+    params = HSMParams.for_system(pot, method="fast")
+    x_min = descend(pot, system.start, params).x
+    x0 = x_min + 1e-6 * np.random.default_rng(2).standard_normal(x_min.size) * pot.free_mask
+    g0 = pot.gradient(x0)
+    h = 0.5 * params.paper_step
+    gtol = 10.0 * float(np.max(np.abs(g0)))
+    fn, args = pot.numba_kernel()
+
+    def run(transient_steps):
+        x = x0.copy()
+        state = np.zeros(1, dtype=loops.FLOW_STATE)
+        controls = loops.flow_controls(h, 0.0, 0.0, gtol, 1.0, 0.0, 0.0, 50, transient_steps)
+        code = loops.compiled("flow", args)(fn, args, x, controls, np.empty((2, x.size)), state)
+        return code, x, state[0]
+
+    code, x, state = run(0)
+    assert code == loops.CODE_CONVERGED and state["steps"] == 0 and state["peak"] == np.max(np.abs(g0))
+    np.testing.assert_array_equal(x, x0)
+    code, x, state = run(1)
+    assert code == loops.CODE_CONVERGED and state["steps"] == 1
+    np.testing.assert_array_equal(x, x0 - h * g0)
+    assert state["peak"] == np.max(np.abs(pot.gradient(x))) != np.max(np.abs(g0))

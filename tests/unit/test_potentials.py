@@ -217,6 +217,9 @@ def test_marginal_rattlers_touch_their_neighbours_while_gates_are_pressed():
     x = np.array([(1.0, 1.0), (1.0 + d, 1.0), (1.0 + 2 * d, 1.0), (3.0, 3.0), (3.0 + 0.2 * (1 - 5e-6), 3.0)]).ravel()
     np.testing.assert_array_equal(p.rattler_mask(x), [True] * 5)
     np.testing.assert_array_equal(p.marginal_rattlers(x, 0.05), [False, False, False, True, True])
+    # the caller's rattler mask stands in for the contact search; a mask with none gives none
+    np.testing.assert_array_equal(p.marginal_rattlers(x, 0.05, p.rattler_mask(x)), [False, False, False, True, True])
+    assert not p.marginal_rattlers(x, 0.05, np.zeros(5, dtype=bool)).any()
     # a rattler touching a wall is never marginal (a wall's overlap is not among the pair overlaps); one that
     # touches nothing is
     q = SoftDisks([0.1] * 2, [1.0, 1.0], boundary="walls")

@@ -45,6 +45,28 @@ def test_sparse_hessian_equals_dense(kw):
     assert abs(Hs - Hs.T).max() <= 1e-14 * scale
 
 
+@pytest.mark.parametrize("kw", CASES, ids=lambda kw: f"{kw['dim']}d-{kw['boundary']}-a{kw['alpha']}")
+def test_own_hessian_blocks_are_the_diagonal_blocks_of_the_hessian(kw):
+    """SoftDisks.own_hessian_blocks (from the contacts alone) against the dense Hessian's diagonal blocks and
+    against the generic default, which slices the sparse Hessian."""
+    from hydra_db.potentials.base import Potential
+
+    pot, x = _case(kw)
+    d = pot.dim
+    row = np.full(pot.ndof, -1)
+    row[pot.free_index] = np.arange(pot.nfree)  # each DOF's row among the free DOF
+    particles = np.array([i for i in range(1, pot.n_particles, 3) if (row[i * d:(i + 1) * d] >= 0).all()])
+    blocks = pot.own_hessian_blocks(x, particles)
+    H = pot.hessian(x)
+    scale = np.abs(H).max()
+    assert blocks.shape == (particles.size, d, d) and particles.size >= 10
+    for s, i in enumerate(particles):
+        rows = row[i * d:(i + 1) * d]
+        np.testing.assert_allclose(blocks[s], H[np.ix_(rows, rows)], rtol=0, atol=1e-12 * scale)
+    assert np.abs(blocks).max() > 1e-3 * scale  # contacts (and, walled, walls) among the listed particles
+    np.testing.assert_allclose(Potential.own_hessian_blocks(pot, x, particles), blocks, rtol=0, atol=1e-12 * scale)
+
+
 def test_sparse_hessian_with_pinned_particles_drops_their_dof():
     system = get_system("disks", n=30, phi=1.0, seed=2)
     base = system.potential
