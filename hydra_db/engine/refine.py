@@ -353,14 +353,15 @@ class _SparseBlock:
         self.H = H if self.keep.size == H.shape[0] else _with_rattlers_following(H, self.keep, left_out)
         self.shifted = ShiftedFactor(self.H, -self.zero_tol)
 
-    def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None):
+    def lowest(self, k: int, guess: float | None = None, start: np.ndarray | None = None,
+               slice_on_miss: bool = False):
         """The max(k, n_negative + 1) lowest eigenpairs of the block (Lanczos from ``start``, over the free DOF,
-        when given)."""
+        when given; ``slice_on_miss``: see spectral.lowest_eigenpairs)."""
         if start is not None:
             start = start[self.keep]
             start = start if np.any(start) else None
         lam, V, _ = lowest_eigenpairs(self.H, k, self.zero_tol, self.lam_max, self.shifted, guess, MODE_REL_TOL,
-                                      start)
+                                      start, slice_on_miss)
         return lam, V
 
     def to_free(self, v: np.ndarray, nfree: int) -> np.ndarray:
@@ -640,7 +641,7 @@ def _lowest_modes(potential, x, start: np.ndarray):
         k = min(lam.size, FOLLOW_MODES + _count_negative(lam))
         return lam[:k], V[:, :k]
     block = _SparseBlock(potential, x)
-    lam, V = block.lowest(FOLLOW_MODES, start=start)
+    lam, V = block.lowest(FOLLOW_MODES, start=start, slice_on_miss=True)  # the rescue's last chance (string 7)
     return lam, block.to_free(V, potential.nfree)
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
-from scipy.sparse.linalg import LinearOperator, eigsh, splu
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh, splu
 
 
 def _glibc_malloc_trim():
@@ -96,9 +96,44 @@ def nearest_eigenpairs(H, k: int, F: ShiftedFactor, rel_tol: float,
     return vals[order], vecs[:, order]
 
 
+def _below_the_window(H, k: int, n_neg: int, zero_tol: float, below: ShiftedFactor, rel_tol: float, start, near):
+    """The k lowest eigenpairs from ``near`` (the k nearest -zero_tol, which hold every eigenvalue in their window
+    around it) and the negative ones they missed, all below that window: only those are computed from ``below``
+    (a shift below the spectrum). None when that does not hold together. Asked for all k lowest at once, the
+    run below the spectrum must also tell the negative eigenvalues next to zero from the positive soft modes,
+    which the far shift maps next to each other; at a disks N = 4096, phi 0.86 ridge (46 negative modes, 34 of
+    them nearest -zero_tol) it took 630 solves, and where it came back short, the rescue of the string had to
+    give up (string_seed(1, 7): 11 found, 14 counted)."""
+    vals, vecs = near
+    missing = n_neg - int(np.count_nonzero(vals < -zero_tol))
+    if not 0 < missing < k:
+        return None
+    low, low_vecs = nearest_eigenpairs(H, missing, below, rel_tol, start)
+    if not (np.all(low < -zero_tol) and float(np.max(low)) < float(np.min(vals))):
+        return None  # not strictly below the window: the first run did not hold all of it
+    both, both_vecs = np.concatenate([low, vals]), np.concatenate([low_vecs, vecs], axis=1)
+    order = np.argsort(both, kind="stable")[:k]
+    return both[order], both_vecs[:, order]
+
+
+def _recover(H, k: int, n_neg: int, zero_tol: float, at_zero_tol: ShiftedFactor, below: ShiftedFactor, rel_tol: float,
+             start, near):
+    """The k lowest eigenpairs after the run below the spectrum came back short: from the k nearest -zero_tol
+    (computed here if the caller skipped that run) and _below_the_window; None if that fails too."""
+    try:
+        if near is None:
+            near = nearest_eigenpairs(H, k, at_zero_tol, rel_tol, start)
+            if int(np.count_nonzero(near[0] < -zero_tol)) == n_neg:
+                return near
+        return _below_the_window(H, k, n_neg, zero_tol, below, rel_tol, start, near)
+    except ArpackNoConvergence:
+        return None
+
+
 def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol: ShiftedFactor,
                       guess: float | None = None, rel_tol: float = 1e-10,
-                      start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+                      start: np.ndarray | None = None,
+                      slice_on_miss: bool = False) -> tuple[np.ndarray, np.ndarray, int]:
     """The k' = max(k, n_negative + 1) lowest eigenpairs of H (ascending) and the exact number n_negative of
     eigenvalues below -zero_tol (the inertia of ``at_zero_tol``, the factor of H + zero_tol I).
 
@@ -107,10 +142,15 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
     (certified). Otherwise the shift is moved below the spectrum (from twice the distance of the furthest one
     found, doubled until the inertia below the shift is 0) and the k' nearest to it are the k' lowest. A
     ``guess`` of the lowest eigenvalue below -zero_tol, where there are negative ones, starts there at once
-    (1.25 ``guess``). ``rel_tol``: Lanczos accuracy; ``start``: its start vector."""
+    (1.25 ``guess``). ``rel_tol``: Lanczos accuracy; ``start``: its start vector. ``slice_on_miss``: where the
+    run below the spectrum finds fewer negative eigenvalues than the inertia counts, compute only the ones the
+    run nearest -zero_tol missed (_below_the_window) before giving up. Only the tangent-space rescue asks for
+    it: elsewhere the changed rounding of a spectrum that would have been found anyway sends strings near
+    jamming down other paths (docs/engine.md)."""
     n = H.shape[0]
     n_neg = at_zero_tol.n_below
     k = max(1, min(max(k, n_neg + 1), n - 1))
+    near = None  # the k nearest -zero_tol, when they were computed and missed some negative ones
     if n_neg > 0 and guess is not None and guess < -zero_tol:
         # the lowest eigenvalue is known near here (the last refinement iteration's): start below it at once. The
         # first Lanczos run, at -zero_tol, would find the negative modes only where no positive soft modes lie
@@ -121,15 +161,27 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
         vals, vecs = nearest_eigenpairs(H, k, at_zero_tol, rel_tol, start)
         if int(np.count_nonzero(vals < -zero_tol)) == n_neg:
             return vals, vecs, n_neg
+        near = (vals, vecs)
         # the missing ones lie further below the shift than every eigenvalue found
         sigma = at_zero_tol.sigma - 2.0 * float(np.max(np.abs(vals - at_zero_tol.sigma)))
     for _ in range(MAX_SHIFT_TRIES):
         G = ShiftedFactor(H, sigma)
         if G.n_below == 0:
-            vals, vecs = nearest_eigenpairs(H, k, G, rel_tol, start)
-            if int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k):
-                raise SpectralError(f"Lanczos below the spectrum found {int(np.count_nonzero(vals < -zero_tol))} "
-                                    f"eigenvalues below -zero_tol, the inertia counts {n_neg}")
+            try:
+                vals, vecs = nearest_eigenpairs(H, k, G, rel_tol, start)
+                found = f"found {int(np.count_nonzero(vals < -zero_tol))}"
+                short = int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k)
+            except ArpackNoConvergence:  # on a constructed spectrum of that kind it did not converge at all
+                if not slice_on_miss:
+                    raise
+                found, short = "did not converge", True
+            if short:
+                recovered = (_recover(H, k, n_neg, zero_tol, at_zero_tol, G, rel_tol, start, near)
+                             if slice_on_miss else None)
+                if recovered is not None:
+                    return (*recovered, n_neg)
+                raise SpectralError(f"Lanczos below the spectrum {found} eigenvalues below -zero_tol, the inertia "
+                                    f"counts {n_neg}")
             return vals, vecs, n_neg
         if sigma < -4.0 * lam_scale:  # below any eigenvalue of a matrix of spectral radius ~lam_scale
             break

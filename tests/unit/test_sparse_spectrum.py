@@ -76,6 +76,38 @@ def test_lowest_eigenpairs_with_a_certified_shift(disks64):
     np.testing.assert_allclose(got2, lam2[: got2.size], rtol=1e-9)
 
 
+@pytest.mark.parametrize("n_soft", [40, 10], ids=["none-found-near-zero", "some-found-near-zero"])
+def test_lowest_eigenpairs_recover_the_negative_ones_the_run_below_the_spectrum_misses(n_soft):
+    """Many negative eigenvalues over five decades beside positive soft modes next to zero (a ridge near
+    jamming, as at disks N = 4096, phi 0.86). Asked for all 31 lowest at once below the spectrum, ARPACK does
+    not converge on the spectrum with 40 soft modes, since the far shift maps the negative eigenvalues next to
+    zero onto the soft modes. With slice_on_miss, only the negative ones the run nearest -zero_tol missed are computed there
+    (spectral._below_the_window). The result is then the 31 lowest, as np.linalg.eigvalsh gives them, with
+    orthonormal eigenvectors."""
+    from scipy.sparse.linalg import ArpackNoConvergence
+
+    rng = np.random.default_rng(5)
+    lam = np.concatenate([-np.geomspace(1e-3, 1e2, 30), np.geomspace(1e-6, 1e-4, n_soft),
+                          np.geomspace(1e-2, 1e3, 300)])
+    Q, _ = np.linalg.qr(rng.standard_normal((lam.size, lam.size)))
+    H = sparse.csr_matrix((Q * lam) @ Q.T)
+    exact = np.linalg.eigvalsh(H.toarray())
+    scale = float(np.abs(exact).max())
+    tol = ZERO_REL * scale
+    got, vec, n_neg = lowest_eigenpairs(H, 4, tol, scale, ShiftedFactor(H, -tol), slice_on_miss=True)
+    if n_soft == 40:
+        with pytest.raises(ArpackNoConvergence):
+            lowest_eigenpairs(H, 4, tol, scale, ShiftedFactor(H, -tol))
+    else:  # fewer soft modes: the run below the spectrum finds them all, and slice_on_miss changes nothing
+        plain, plain_vec, _ = lowest_eigenpairs(H, 4, tol, scale, ShiftedFactor(H, -tol))
+        np.testing.assert_array_equal(got, plain)
+        np.testing.assert_array_equal(vec, plain_vec)
+    assert n_neg == 30 and got.size == 31
+    np.testing.assert_allclose(got, exact[:31], rtol=1e-6, atol=1e-12 * scale)
+    np.testing.assert_allclose(H @ vec, vec * got, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(vec.T @ vec, np.eye(31), atol=1e-6)
+
+
 def test_sparse_verify_equals_dense_at_minimum_and_saddle(disks64):
     pot, x_min, saddle = disks64
     _agree(pot, x_min, 0)
