@@ -89,9 +89,13 @@ def nearest_eigenpairs(H, k: int, F: ShiftedFactor, rel_tol: float,
                        start: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """The k eigenpairs of H nearest F's shift (ascending), by shift-invert Lanczos on F's solves, to relative
     accuracy ``rel_tol`` (ARPACK's default, machine precision, cost 300 solves per call at N = 4096 against
-    tens), started from ``start`` (e.g. the mode of the last iteration) when given."""
+    tens), started from ``start`` (e.g. the mode of the last iteration) when given. SpectralError when ARPACK
+    does not converge."""
     v0 = _start_vector(H.shape[0]) if start is None else np.asarray(start, dtype=np.float64)
-    vals, vecs = eigsh(H, k=k, sigma=F.sigma, which="LM", OPinv=F.operator(), v0=v0, tol=rel_tol)
+    try:
+        vals, vecs = eigsh(H, k=k, sigma=F.sigma, which="LM", OPinv=F.operator(), v0=v0, tol=rel_tol)
+    except ArpackNoConvergence as exc:  # a RuntimeError no caller catches: it ended the climb with a traceback
+        raise SpectralError(f"Lanczos at shift {F.sigma:.3g} did not converge ({exc})") from None
     order = np.argsort(vals)
     return vals[order], vecs[:, order]
 
@@ -126,7 +130,7 @@ def _recover(H, k: int, n_neg: int, zero_tol: float, at_zero_tol: ShiftedFactor,
             if int(np.count_nonzero(near[0] < -zero_tol)) == n_neg:
                 return near
         return _below_the_window(H, k, n_neg, zero_tol, below, rel_tol, start, near)
-    except ArpackNoConvergence:
+    except SpectralError:
         return None
 
 
@@ -169,19 +173,18 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
         if G.n_below == 0:
             try:
                 vals, vecs = nearest_eigenpairs(H, k, G, rel_tol, start)
-                found = f"found {int(np.count_nonzero(vals < -zero_tol))}"
+                found = f"found {int(np.count_nonzero(vals < -zero_tol))} eigenvalues below -zero_tol,"
                 short = int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k)
-            except ArpackNoConvergence:  # on a constructed spectrum of that kind it did not converge at all
+            except SpectralError:  # did not converge (on a constructed spectrum of that kind, not at all)
                 if not slice_on_miss:
                     raise
-                found, short = "did not converge", True
+                found, short = "did not converge;", True
             if short:
                 recovered = (_recover(H, k, n_neg, zero_tol, at_zero_tol, G, rel_tol, start, near)
                              if slice_on_miss else None)
                 if recovered is not None:
                     return (*recovered, n_neg)
-                raise SpectralError(f"Lanczos below the spectrum {found} eigenvalues below -zero_tol, the inertia "
-                                    f"counts {n_neg}")
+                raise SpectralError(f"Lanczos below the spectrum {found} the inertia counts {n_neg}")
             return vals, vecs, n_neg
         if sigma < -4.0 * lam_scale:  # below any eigenvalue of a matrix of spectral radius ~lam_scale
             break

@@ -84,7 +84,7 @@ def test_lowest_eigenpairs_recover_the_negative_ones_the_run_below_the_spectrum_
     zero onto the soft modes. With slice_on_miss, only the negative ones the run nearest -zero_tol missed are computed there
     (spectral._below_the_window). The result is then the 31 lowest, as np.linalg.eigvalsh gives them, with
     orthonormal eigenvectors."""
-    from scipy.sparse.linalg import ArpackNoConvergence
+    from hydra_db.engine.spectral import SpectralError
 
     rng = np.random.default_rng(5)
     lam = np.concatenate([-np.geomspace(1e-3, 1e2, 30), np.geomspace(1e-6, 1e-4, n_soft),
@@ -95,8 +95,8 @@ def test_lowest_eigenpairs_recover_the_negative_ones_the_run_below_the_spectrum_
     scale = float(np.abs(exact).max())
     tol = ZERO_REL * scale
     got, vec, n_neg = lowest_eigenpairs(H, 4, tol, scale, ShiftedFactor(H, -tol), slice_on_miss=True)
-    if n_soft == 40:
-        with pytest.raises(ArpackNoConvergence):
+    if n_soft == 40:  # ARPACK's non-convergence comes back as the SpectralError every caller handles
+        with pytest.raises(SpectralError, match="did not converge"):
             lowest_eigenpairs(H, 4, tol, scale, ShiftedFactor(H, -tol))
     else:  # fewer soft modes: the run below the spectrum finds them all, and slice_on_miss changes nothing
         plain, plain_vec, _ = lowest_eigenpairs(H, 4, tol, scale, ShiftedFactor(H, -tol))
