@@ -173,19 +173,19 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
         if G.n_below == 0:
             try:
                 vals, vecs = nearest_eigenpairs(H, k, G, rel_tol, start)
-                found = f"found {int(np.count_nonzero(vals < -zero_tol))} eigenvalues below -zero_tol,"
-                short = int(np.count_nonzero(vals < -zero_tol)) != min(n_neg, k)
+                n_found = int(np.count_nonzero(vals < -zero_tol))
             except SpectralError:  # did not converge (on a constructed spectrum of that kind, not at all)
                 if not slice_on_miss:
                     raise
-                found, short = "did not converge;", True
-            if short:
-                recovered = (_recover(H, k, n_neg, zero_tol, at_zero_tol, G, rel_tol, start, near)
-                             if slice_on_miss else None)
-                if recovered is not None:
-                    return (*recovered, n_neg)
-                raise SpectralError(f"Lanczos below the spectrum {found} the inertia counts {n_neg}")
-            return vals, vecs, n_neg
+                n_found = None
+            if n_found == min(n_neg, k):
+                return vals, vecs, n_neg
+            recovered = (_recover(H, k, n_neg, zero_tol, at_zero_tol, G, rel_tol, start, near)
+                         if slice_on_miss else None)
+            if recovered is not None:
+                return (*recovered, n_neg)
+            found = "did not converge;" if n_found is None else f"found {n_found} eigenvalues below -zero_tol,"
+            raise SpectralError(f"Lanczos below the spectrum {found} the inertia counts {n_neg}")
         if sigma < -4.0 * lam_scale:  # below any eigenvalue of a matrix of spectral radius ~lam_scale
             break
         sigma *= 2.0
