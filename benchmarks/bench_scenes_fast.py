@@ -1,7 +1,7 @@
 """``fast`` alone on the scenes of bench_scenes, against the paper outcomes a full bench_scenes run recorded.
 
     python -m benchmarks.bench_scenes_fast --against benchmarks/results/scenes.json [--scenes NAME,...]
-                                           [--set KNOB=VALUE ...] [--out DIR]
+                                           [--set KNOB=VALUE ...] [--strings N] [--out DIR]
 
 The paper method costs 100-400x fast's time per string (hours for the whole scene table on this machine), and
 its outcome does not change while only ``fast`` does: the same minimum (descended with ``fast``'s defaults, as
@@ -63,7 +63,10 @@ def _paper_again(pot, x_min, seed: int) -> dict:
             "energy": c.energy, "rechecked": True}
 
 
-def run_scene(name: str, recorded: dict, overrides: dict, recheck_paper: bool = False) -> dict:
+def run_scene(name: str, recorded: dict, overrides: dict, recheck_paper: bool = False,
+              n_strings: int | None = None) -> dict:
+    """fast on the scene's strings (``n_strings``, default the scene's own count; strings beyond the recorded
+    ones have no recorded outcome to compare with, only fast's own)."""
     from hydra_db.engine import climb, descend, descend_from_saddle
     from hydra_db.engine.hydra import string_seed
     from hydra_db.params import HSMParams
@@ -75,7 +78,9 @@ def run_scene(name: str, recorded: dict, overrides: dict, recheck_paper: bool = 
     x_min = descend(pot, system.start, HSMParams.for_system(pot, method="fast")).x
     fast = HSMParams.for_system(pot, method="fast", **overrides)
     strings = []
-    for i, rec in enumerate(recorded["strings"][:scene.n_strings]):
+    n_strings = scene.n_strings if n_strings is None else n_strings
+    for i in range(n_strings):
+        rec = recorded["strings"][i] if i < len(recorded["strings"]) else {"fast": {}}
         c0 = time.process_time()
         c = climb(pot, x_min, fast, string_seed(SEED, i))
         d = descend_from_saddle(pot, c.saddle, x_min, fast, c.unstable_mode) if c.success else None
@@ -93,11 +98,15 @@ def run_scene(name: str, recorded: dict, overrides: dict, recheck_paper: bool = 
                                   if paper["status"] in VERIFIED_SADDLE else None)
         strings.append(out)
         log(f"{name} {i}: {c.status} linked={out['linked']} E={energy} (bridged from {unlinked}) | recorded fast "
-            f"{rec['fast']['status']} | paper {paper and paper['status']} same={out.get('same_saddle')}")
+            f"{rec['fast'].get('status')} | paper {paper and paper['status']} same={out.get('same_saddle')} | "
+            f"{out['cpu_s']:.1f} s CPU")
     paper_linked = [s for s in strings if s.get("paper", {}).get("linked")]
     paper_on_saddle = [s for s in strings if s.get("same_saddle") is not None]
-    return {"scene": name, "n_strings": len(strings), "fast_linked": sum(s["linked"] for s in strings),
-            "recorded_fast_linked": sum(bool(s["recorded_fast"]["linked"]) for s in strings),
+    n_linked = sum(s["linked"] for s in strings)
+    return {"scene": name, "n_strings": len(strings), "fast_linked": n_linked,
+            # every string's CPU time (the first one's includes loading the compiled loops) over the linked ones
+            "cpu_per_linked_s": sum(s["cpu_s"] for s in strings) / n_linked if n_linked else None,
+            "recorded_fast_linked": sum(bool(s["recorded_fast"].get("linked")) for s in strings),
             "paper_linked": len(paper_linked) if "paper" in recorded["strings"][0] else None,
             "paper_rechecked": sum(bool(s.get("paper", {}).get("rechecked")) for s in strings),
             "same_saddle_where_paper_linked": [sum(s["linked"] and s["same_saddle"] for s in paper_linked),
@@ -116,8 +125,13 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KNOB=VALUE", help="an HSMParams knob for fast")
     ap.add_argument("--recheck-paper", action="store_true",
                     help="re-run paper where it ended not_linked, to judge its saddle with this tree's link check")
+    ap.add_argument("--strings", type=int, default=None, metavar="N",
+                    help="strings per scene (default: each scene's own; those beyond the recorded ones are compared "
+                         "with nothing, e.g. disks4096-phi0.86 over 8 strings for its CPU time per linked saddle)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.strings is not None and args.strings < 1:
+        ap.error(f"--strings must be a positive integer, got {args.strings}")
     from hydra_db.blas import one_blas_thread
 
     one_blas_thread()
@@ -130,7 +144,7 @@ def main(argv=None) -> int:
     overrides = dict(_knob(text) for text in args.set)
     results = []
     for name in names:
-        results.append(run_scene(name, recorded[name], overrides, args.recheck_paper))
+        results.append(run_scene(name, recorded[name], overrides, args.recheck_paper, args.strings))
         jammed = [r for r in results if r["jammed"]]
         totals = {"fast_linked": [sum(r["fast_linked"] for r in jammed), sum(r["n_strings"] for r in jammed)],
                   "recorded_fast_linked": [sum(r["recorded_fast_linked"] for r in jammed),

@@ -51,6 +51,13 @@ DESCENT_ROUNDS = 8
 FLOW_CHUNK = 256  # flow steps between two measurements of the stiffness
 # Points kept along a descent trajectory before re-sampling it to mep_images images.
 PATH_BUFFER = 4096
+# A recorded fast descent keeps at most this many points (or 4 per MEP image, if more) between flow chunks: past
+# it, every other point is dropped and the recording spacing doubled, so what a descent holds is bounded by the
+# cap, not by the length of its path. Disks N = 4096, phi 0.86, string 5: its descent to the next minimum held
+# ~300 points (20 MB), and joining them for the re-sampling was the string's peak RSS (306 MB against 252 MB
+# for the rest of it). The MEP's images move by a fraction of the points' spacing; the descent itself does not
+# change (recording only writes the path).
+TRAJECTORY_CAP = 128
 
 
 def check_positions(potential, x, name: str = "x") -> np.ndarray:
@@ -137,8 +144,17 @@ def _minimum_status(potential, energy, ver, converged: bool, what: str):
     return Status.CONVERGED, f"minimum, {ver.message}"
 
 
+def _every_other_point(points: np.ndarray) -> np.ndarray:
+    """points[::2], the last point kept as well: a recorded path at twice its spacing, both ends unchanged."""
+    if points.shape[0] % 2:
+        return points[::2].copy()
+    return np.concatenate([points[:-1:2], points[-1:]])
+
+
 def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_floor=None, from_saddle=False):
-    """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory, code).
+    """Core of both descents from a single point: returns (x, converged, steps, grad_calls, trajectory, code), the
+    trajectory as a list of (k, ndof) pieces in order (joined once, by the caller that keeps it: at N = 4096 a
+    recorded descent near jamming holds tens of MB, and each join is a copy).
     ``lam_max``: the largest Hessian eigenvalue near x if the caller knows it (else computed here). A start
     whose gradient is already within the refinement tolerance returns at once (the caller verifies it).
     ``energy_floor`` (fast only): stop with CODE_BELOW_FLOOR once the energy is below it, checked after every
@@ -151,15 +167,16 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
         h = params.paper_step
         code, steps, calls, traj = _flow(potential, x, h, paper_descent_gradient_tolerance(params), 0.0,
                                          n_step_max, record_ds)
-        return x, code == loops.CODE_CONVERGED, steps, calls, traj, code
+        return x, code == loops.CODE_CONVERGED, steps, calls, [traj], code
     tol = gradient_tolerance(potential, params)
     move_cap = params.move_cap * params.dist_ext / (params.n_images - 1)
     steps = calls = 0
     trajs = []
     code = loops.CODE_MAX_STEPS
     if free_grad_max(potential, potential.gradient(x)) <= tol:
-        return x, True, 0, 1, x[None, :].copy(), loops.CODE_CONVERGED
+        return x, True, 0, 1, [x[None, :].copy()], loops.CODE_CONVERGED
     tighten = 1.0
+    trajectory_cap = max(TRAJECTORY_CAP, 4 * params.mep_images)
     # long descent steps only where the stiffness measured here bounds the curvature a step away (alpha >= 2)
     h_cap_stiff = params.descent_h_cap_stiff if potential.bounded_curvature else params.h_cap_stiff
     for _ in range(DESCENT_ROUNDS):
@@ -188,12 +205,14 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
             steps += s
             calls += c
             trajs.append(traj)
+            if record_ds > 0.0 and sum(piece.shape[0] for piece in trajs) > trajectory_cap:
+                trajs, record_ds = [_every_other_point(np.concatenate(trajs))], 2.0 * record_ds
             if energy_floor is not None and code != loops.CODE_RUNAWAY and potential.energy(x) < energy_floor:
-                return x, False, steps, calls, np.concatenate(trajs), loops.CODE_BELOW_FLOOR
+                return x, False, steps, calls, trajs, loops.CODE_BELOW_FLOOR
             if code != loops.CODE_MAX_STEPS or steps >= n_step_max:
                 break
         if code == loops.CODE_RUNAWAY:
-            return x, False, steps, calls, np.concatenate(trajs), code
+            return x, False, steps, calls, trajs, code
         ref = refine_minimum(potential, x, tol, trust=params.refine_max_trust * params.dist_ext,
                              relax_rattlers=params.refine_relax_rattlers)
         calls += ref.grad_calls
@@ -201,7 +220,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
         if ref.converged:
             x[:] = ref.x
             trajs.append(ref.x[None, :])
-            return x, True, steps, calls, np.concatenate(trajs), loops.CODE_CONVERGED
+            return x, True, steps, calls, trajs, loops.CODE_CONVERGED
         if code == loops.CODE_MAX_STEPS or steps >= n_step_max:
             break
         # Newton met negative curvature or stalled: follow the flow closer to the minimum this time; next to a
@@ -214,7 +233,7 @@ def _descend_point(potential, x, params, record_ds=0.0, lam_max=None, energy_flo
                 break
             x[:] = kicked
             trajs.append(kicked[None, :])
-    return x, False, steps, calls, np.concatenate(trajs), code
+    return x, False, steps, calls, trajs, code
 
 
 def _downhill_step(potential, x, direction, energy: float, delta: float, halvings: int = 30):
@@ -320,7 +339,7 @@ def descend_along(potential, saddle, direction, params, step_off: float | None =
                                                                 lam_max=lam_max, energy_floor=energy_floor,
                                                                 from_saddle=True)
         calls += c
-        traj = np.concatenate([saddle[None, :], traj])
+        traj = np.concatenate([saddle[None, :], *traj])
     wall = time.perf_counter() - t0
     if code == loops.CODE_BELOW_FLOOR:
         energy, g = potential.energy_gradient(x_end)

@@ -393,6 +393,7 @@ class _MinModeStep:
         changed = not np.array_equal(left_out, self.left_out)
         self.left_out = left_out
         if self.block is None or changed or gmax > self.previous_gmax / LAZY_GRAD_DROP:
+            self.block = None  # its factor (13+ MB at N = 4096) is freed before the next one is made
             self.block = _SparseBlock(self.potential, x, left_out)
             self.n_negative = self.block.shifted.n_below  # exact, before any eigensolve
             if self.max_negative is not None and self.n_negative > self.max_negative:

@@ -21,16 +21,40 @@ from scipy import sparse
 from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh, splu
 
 
-def _glibc_malloc_trim():
+def _glibc():
     try:
         import ctypes
 
-        return ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to release this way
+        libc = ctypes.CDLL("libc.so.6")
+        return libc if hasattr(libc, "malloc_trim") and hasattr(libc, "mallopt") else None
+    except OSError:  # not glibc (macOS, musl): nothing to tune or release this way
         return None
 
 
-_MALLOC_TRIM = _glibc_malloc_trim()
+_GLIBC = _glibc()
+_MALLOC_TRIM = None if _GLIBC is None else _GLIBC.malloc_trim
+
+# glibc's M_MMAP_THRESHOLD, fixed at this many bytes. Left alone, glibc raises the threshold to the size of each
+# mmapped block freed (up to 32 MB), so after the first SuperLU factor (13+ MB at N = 4096, in blocks of a few MB)
+# is freed, the next factors are placed in the heap, whose freed gaps the process keeps. Fixed, every block this
+# large is mapped and handed back when freed. Disks N = 4096, phi 0.86, strings 0-7 in one process: peak RSS
+# 283 -> 262 MB, 203 MB after each string, CPU 0.97x (two processes side by side, 2026-12-24). A fresh mapping
+# costs page faults: one factorisation alone takes 1.05-1.15x as long (0.25 MB: 1.2-1.3x, and 1.4x a whole string
+# in an earlier session), which the strings' CPU did not show. Not set when the user set MALLOC_MMAP_THRESHOLD_
+# (glibc reads it at start-up).
+MMAP_THRESHOLD_BYTES = 2 * 1024 * 1024
+_M_MMAP_THRESHOLD = -3  # mallopt's parameter number (malloc.h)
+
+
+def _fix_mmap_threshold() -> bool:
+    import os
+
+    if _GLIBC is None or "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    return bool(_GLIBC.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+
+
+MMAP_THRESHOLD_FIXED = _fix_mmap_threshold()
 
 
 def release_heap() -> None:
@@ -188,6 +212,7 @@ def lowest_eigenpairs(H, k: int, zero_tol: float, lam_scale: float, at_zero_tol:
             raise SpectralError(f"Lanczos below the spectrum {found} the inertia counts {n_neg}")
         if sigma < -4.0 * lam_scale:  # below any eigenvalue of a matrix of spectral radius ~lam_scale
             break
+        del G  # freed before the next shift's factor is made (13+ MB each at N = 4096)
         sigma *= 2.0
     raise SpectralError(f"no shift below the lowest eigenvalue found (last {sigma:.3g})")
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from scipy.sparse.linalg import eigsh
+from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 
 from .linalg import eigh, eigvalsh, use_sparse
 from .results import Status, Verification
@@ -107,7 +107,10 @@ def _largest_magnitude(H) -> float:
     """max |lambda| of a sparse symmetric H by Lanczos (to 1e-10 relative, as exact as the dense path's)."""
     if H.shape[0] <= 2:
         return float(np.max(np.abs(np.linalg.eigvalsh(H.toarray())))) if H.shape[0] else 0.0
-    val = eigsh(H, k=1, which="LM", tol=1e-10, v0=np.ones(H.shape[0]), return_eigenvectors=False)
+    try:
+        val = eigsh(H, k=1, which="LM", tol=1e-10, v0=np.ones(H.shape[0]), return_eigenvectors=False)
+    except ArpackNoConvergence as exc:  # a RuntimeError no caller catches; verify reports a SpectralError
+        raise SpectralError(f"Lanczos for the largest |eigenvalue| did not converge ({exc})") from None
     return float(abs(val[0]))
 
 

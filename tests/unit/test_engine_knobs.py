@@ -694,3 +694,39 @@ def test_flow_transient_steps_keep_the_first_gradient_out_of_the_peak_and_the_st
     assert code == loops.CODE_CONVERGED and state["steps"] == 1
     np.testing.assert_array_equal(x, x0 - h * g0)
     assert state["peak"] == np.max(np.abs(pot.gradient(x))) != np.max(np.abs(g0))
+
+
+def test_a_recorded_descent_holds_a_bounded_path_and_descends_the_same(paper24_minimum, monkeypatch):
+    """A recorded fast descent thins its path past max(descent.TRAJECTORY_CAP, 4 mep_images) points (every other
+    point dropped, the spacing doubled), so what it holds is bounded by the cap, not by the path's length. The
+    descent itself is the same to the last bit (recording only writes the path), and the MEP keeps both ends and
+    stays on the path: within a small fraction of dist_ext of the images re-sampled from every point (paper24,
+    3 MEP images, a cap of 12 points against no cap)."""
+    from hydra_db.engine import descend_from_saddle
+    from hydra_db.engine import descent as descent_module
+
+    pot, x_min = paper24_minimum
+    params = dataclasses.replace(HSMParams(), mep_images=3)
+    c = climb(pot, x_min, params, string_seed(1, 0))
+    assert c.status == Status.CONVERGED, c.message
+    thinned = []
+    every_other_point = descent_module._every_other_point
+
+    def counted(points):
+        thinned.append(points.shape[0])
+        return every_other_point(points)
+
+    monkeypatch.setattr(descent_module, "_every_other_point", counted)
+    monkeypatch.setattr(descent_module, "TRAJECTORY_CAP", 10**9)
+    full = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
+    assert thinned == []
+    monkeypatch.setattr(descent_module, "TRAJECTORY_CAP", 8)
+    capped = descend_from_saddle(pot, c.saddle, x_min, params, c.unstable_mode)
+    assert thinned and max(thinned) <= 12 + descent_module.FLOW_CHUNK + 2  # the cap plus one chunk's points
+    assert capped.status == full.status == Status.CONVERGED
+    assert np.array_equal(capped.minimum, full.minimum) and capped.energy == full.energy
+    assert (capped.steps, capped.grad_calls) == (full.steps, full.grad_calls)
+    assert capped.path.shape == full.path.shape == (3, pot.ndof)
+    assert np.array_equal(capped.path[0], full.path[0]) and np.array_equal(capped.path[-1], full.path[-1])
+    gap = float(np.linalg.norm(pot.displacement(capped.path[1], full.path[1])))
+    assert 0.0 < gap <= 0.05 * params.dist_ext, gap

@@ -3,11 +3,16 @@ ln prod(lambda), the unstable eigenpair, min-mode following and sparse Newton.""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from scipy import sparse
 
 from hydra_db.engine import Status, climb, descend, verify
+from hydra_db.engine import spectral
 from hydra_db.engine.linalg import eigh
 from hydra_db.engine.refine import refine_minimum, refine_saddle
 from hydra_db.engine.spectral import ShiftedFactor, lowest_eigenpairs
@@ -119,6 +124,24 @@ def test_sparse_verify_equals_dense_at_minimum_and_saddle(disks64):
     assert dense.ln_prod_eig == pytest.approx(float(np.sum(np.log(dense.eigenvalues[1:]))), rel=1e-12)
 
 
+def test_sparse_verify_reports_a_largest_eigenvalue_run_that_does_not_converge(disks64, monkeypatch):
+    """ARPACK's ArpackNoConvergence from the max |lambda| run is a not_converged verification naming it, not a
+    traceback (seen raised by the other eigsh calls on a constructed spectrum; here forced)."""
+    from scipy.sparse.linalg import ArpackNoConvergence
+
+    from hydra_db.engine import verification
+
+    def no_convergence(*args, **kwargs):
+        raise ArpackNoConvergence("ARPACK error -1: No convergence", np.empty(0), np.empty((0, 0)))
+
+    pot, x_min, _ = disks64
+    monkeypatch.setattr(verification, "eigsh", no_convergence)
+    v = verify(pot, x_min, 0, sparse=True)
+    assert v.status == Status.NOT_CONVERGED and not v.ok
+    assert "largest |eigenvalue| did not converge" in v.message
+    assert verify(pot, x_min, 0, sparse=False).ok  # the dense path does not use it
+
+
 def test_sparse_verify_with_translations_and_rattler(disks64):
     """Nothing pinned in a periodic box: 2 rigid translations, the log-determinant taken on the reduced block;
     plus a small disk in a void, whose 2 DOF are removed as a rattler."""
@@ -203,3 +226,16 @@ def test_refine_saddle_stops_at_too_many_negative_modes(disks64):
         # counted over every free DOF (the refinement moves rattlers too), so at least the backbone's count
         count = int(ref.message.split()[0])
         assert count >= n_neg and ref.message == f"{count} negative Hessian modes > max_negative = 3"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
+def test_the_mmap_threshold_is_fixed_unless_the_user_set_it():
+    """spectral fixes glibc's M_MMAP_THRESHOLD at import (big SuperLU blocks are mapped and handed back when
+    freed), and leaves it alone when MALLOC_MMAP_THRESHOLD_ is set: the user's choice wins."""
+    probe = "import hydra_db.engine.spectral as s; print(s.MMAP_THRESHOLD_FIXED)"
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"}
+    fixed = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    user = subprocess.run([sys.executable, "-c", probe], env={**env, "MALLOC_MMAP_THRESHOLD_": "131072"},
+                          capture_output=True, text=True, check=True)
+    assert fixed.stdout.strip() == str(spectral._GLIBC is not None)
+    assert user.stdout.strip() == "False"
