@@ -145,9 +145,8 @@ def _minimum_status(potential, energy, ver, converged: bool, what: str):
 
 
 def _every_other_point(points: np.ndarray) -> np.ndarray:
-    """points[::2], the last point kept as well: a recorded path at twice its spacing, both ends unchanged."""
-    if points.shape[0] % 2:
-        return points[::2].copy()
+    """points[::2], the last point kept as well: a recorded path at twice its spacing, both ends unchanged (for an
+    odd count points[:-1:2] stops just before the last point, so this is points[::2] then)."""
     return np.concatenate([points[:-1:2], points[-1:]])
 
 

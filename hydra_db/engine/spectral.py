@@ -14,6 +14,7 @@ certifies that they are the lowest ones (lowest_eigenpairs).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,8 +48,6 @@ _M_MMAP_THRESHOLD = -3  # mallopt's parameter number (malloc.h)
 
 
 def _fix_mmap_threshold() -> bool:
-    import os
-
     if _GLIBC is None or "MALLOC_MMAP_THRESHOLD_" in os.environ:
         return False
     return bool(_GLIBC.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
