@@ -1,6 +1,7 @@
 """The engine on the packings users study: ``fast`` against ``paper`` from the same initial strings, per scene.
 
     python -m benchmarks.bench_scenes [--scenes NAME,...] [--quick] [--repeats R] [--out DIR]
+    python -m benchmarks.bench_scenes --merge A/scenes.json B/scenes.json [--out DIR]
 
 Scenes: paper24; periodic harmonic disks at N = 64, 256, 1024, 4096 and phi = 0.86, 0.90, 0.95; Hertzian
 (alpha = 2.5) disks in walled boxes (N = 19 close to jamming, N = 64); disks at N = 64 with epsilon = 1e-6 (an
@@ -58,8 +59,12 @@ SCENES = (
     [Scene("paper24", "paper24", {}, 24, True)]
     + [_disks(64, phi, 8, True) for phi in (0.86, 0.90, 0.95)]
     + [_disks(256, phi, 4, True) for phi in (0.86, 0.90, 0.95)]
-    + [_disks(1024, phi, 3, False) for phi in (0.86, 0.90, 0.95)]
-    + [_disks(4096, phi, 2, False) for phi in (0.86, 0.90, 0.95)]
+    # fast alone above N = 256, over as many strings as at N = 64: CPU per linked saddle varies 3-4x between
+    # strings of one scene (disks 4096 phi 0.86: 24.6-89.7 s over eight strings), so two strings could not tell
+    # the growth from N = 64 to 4096 from the sampling error (their mean, 1.6x the eight strings', put the
+    # exponent at 1.41 against 1.29)
+    + [_disks(1024, phi, 8, False) for phi in (0.86, 0.90, 0.95)]
+    + [_disks(4096, phi, 8, False) for phi in (0.86, 0.90, 0.95)]
     + [Scene("hertz-walls19", "disks", {"n": 19, "phi": 0.86, "alpha": 2.5, "boundary": "walls", "seed": 0}, 12, True),
        Scene("hertz-walls64", "disks", {"n": 64, "phi": 0.88, "alpha": 2.5, "boundary": "walls", "seed": 0}, 8, True),
        _disks(64, 0.9, 8, True, epsilon=1e-6),  # any energy scale: the same strings as disks64-phi0.9
@@ -263,6 +268,36 @@ def _summary(results, args) -> dict:
                               if len(growth) >= 2 else None}}
 
 
+def _merge(paths, out) -> int:
+    """One scenes.json from the runs in ``paths``: every scene once (a scene in two runs is refused, not
+    silently picked), in the table's order, the targets and growth recomputed; ``repeats`` becomes each
+    scene's own count."""
+    from hydra_db.errors import HydraInputError
+
+    by_name, paper_steps = {}, set()
+    for path in paths:
+        with open(path) as fh:
+            run = json.load(fh)
+        paper_steps.add(run.get("paper_steps"))
+        for r in run["scenes"]:
+            if r["scene"] in by_name:
+                raise HydraInputError(f"--merge: scene {r['scene']!r} is in {by_name[r['scene']][0]} and in {path}; "
+                                      "each scene may come from one run only")
+            by_name[r["scene"]] = (path, r)
+    if len(paper_steps) != 1:
+        raise HydraInputError(f"--merge: the runs gave paper different step budgets {sorted(map(str, paper_steps))}; "
+                              "merge only runs made with the same --paper-steps")
+    results = [by_name[s.name][1] for s in SCENES if s.name in by_name]
+    summary = _summary(results, argparse.Namespace(repeats=None, paper_steps=paper_steps.pop()))
+    summary["repeats"] = {r["scene"]: len(r["methods"]["fast"]["per_repeat"]) for r in results if "methods" in r}
+    summary["merged_from"] = list(paths)
+    path = write_json(summary, "scenes.json", out)
+    print(table(summary))
+    print(f"targets: {json.dumps(summary['targets'])}")
+    print(f"wrote {path}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
@@ -273,6 +308,9 @@ def main(argv=None) -> int:
     ap.add_argument("--paper-steps", type=int, default=PAPER_STEPS,
                     help=f"n_step_max of the paper method beyond paper24 (default {PAPER_STEPS})")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--merge", nargs="+", default=None, metavar="SCENES_JSON",
+                    help="combine the scenes of these runs (split across cores, say) into one scenes.json, in the "
+                         "table's order, the targets recomputed over all of them; nothing is run")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -284,6 +322,13 @@ def main(argv=None) -> int:
         with open(args.child_out, "w") as fh:
             json.dump(result, fh, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))
         return 0
+    if args.merge:
+        from hydra_db.errors import HydraInputError
+
+        try:
+            return _merge(args.merge, args.out)
+        except (HydraInputError, OSError, ValueError, KeyError) as exc:  # a missing, unreadable or foreign file
+            ap.error(str(exc))
     names = args.scenes.split(",") if args.scenes else (list(QUICK) if args.quick else [s.name for s in SCENES])
     unknown = [n for n in names if n not in SCENES_BY_NAME]
     if unknown:

@@ -682,14 +682,19 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
         timings["refine_s"] += time.perf_counter() - t1
         return ref, (verdict(ref) if ref.converged else None)
 
+    tangent_tried = 0  # how many rescue points there were when the tangent-space rescue last ran
+
     def tangent_rescue():
-        """After hand-offs that all failed (the string stopped, ran out of attempts or of step budget): relax in
-        the space orthogonal to the unstable mode from the failed hand-off point closest to stationary
-        (refine.relax_to_saddle; disks N = 4096, phi 0.86). The climb's result when it verifies a saddle (linked
-        or not: the bridge takes a not_linked one up), else None, its failure noted in ``unconverged``."""
-        nonlocal calls
-        if not rescue_points or params.tangent_rescue_radius <= 0:
+        """After hand-offs that all failed (the string stopped, ran out of attempts or of step budget, or crept on
+        past a failed creep rescue): relax in the space orthogonal to the unstable mode from the failed hand-off
+        point closest to stationary (refine.relax_to_saddle; disks N = 4096, phi 0.86). The climb's result when
+        it verifies a saddle (linked or not: the bridge takes a not_linked one up), else None, its failure noted
+        in ``unconverged``. Runs again only once a hand-off has failed since: from the same points it would start
+        from the same one and fail the same way."""
+        nonlocal calls, tangent_tried
+        if len(rescue_points) <= tangent_tried or params.tangent_rescue_radius <= 0:
             return None
+        tangent_tried = len(rescue_points)
         gmax = [free_grad_max(potential, potential.gradient(p[0])) for p in rescue_points]
         calls += len(gmax)
         start, tau, number = rescue_points[int(np.argmin(gmax))]
@@ -733,6 +738,13 @@ def _fast_climb(potential, string: ClimbingString, x_min, params, lam_max, timin
                     return loops.CODE_CONVERGED, ref.x, iters, calls, dataclasses.replace(check, message=(
                         f"the string crept for {string.steps} steps; a refinement from its climbing image "
                         f"(creep_rescue_radius = {params.creep_rescue_radius:g} dist_ext): {check.message}"))
+                # the refinement where it creeps failed too: the flow is not bringing the string to its saddle, and
+                # the tangent-space rescue from the failed hand-offs costs less than creeping on (disks N = 4096,
+                # phi 0.9, string_seed(1, 8): 1000 steps 6-18 s; after 4253 more steps the rescue from the same
+                # points converged in 1.7 s)
+                rescued = tangent_rescue()
+                if rescued is not None:
+                    return rescued
             if string.steps >= budget:
                 break
         if code not in (loops.CODE_HANDOFF, loops.CODE_CONVERGED):

@@ -344,8 +344,9 @@ class _SparseBlock:
     at -zero_tol: solves with H + zero_tol I (a Levenberg shift of 1e-9 lambda_max, which keeps rigid
     translations and other zero modes finite) and the exact count of eigenvalues below -zero_tol."""
 
-    def __init__(self, potential, x, left_out=()) -> None:
-        H = potential.hessian_sparse(x)
+    def __init__(self, potential, x, left_out=(), H=None) -> None:
+        """``H``: the sparse free-DOF Hessian at x, when the caller has it."""
+        H = potential.hessian_sparse(x) if H is None else H
         self.lam_max = spectral_radius(H)
         self.zero_tol = ZERO_REL * self.lam_max
         bb = backbone(potential, x, H, rows_only=True)
@@ -635,24 +636,23 @@ class _Mode:
     shift: float | None = None
 
 
-def _lowest_modes(potential, x, start: np.ndarray):
-    """(eigenvalues, modes over the free DOF as columns) of the lowest few free-DOF Hessian modes at x."""
+def _lowest_modes(potential, x, start: np.ndarray, H=None):
+    """(eigenvalues, modes over the free DOF as columns) of the lowest few free-DOF Hessian modes at x (``H``:
+    the sparse free-DOF Hessian at x, when the caller has it)."""
     if not use_sparse(potential):
         lam, V = eigh(potential.hessian(x))
         k = min(lam.size, FOLLOW_MODES + _count_negative(lam))
         return lam[:k], V[:, :k]
-    block = _SparseBlock(potential, x)
+    block = _SparseBlock(potential, x, H=H)
     lam, V = block.lowest(FOLLOW_MODES, start=start, slice_on_miss=True)  # the rescue's last chance (string 7)
     return lam, block.to_free(V, potential.nfree)
 
 
-def _refreshed_mode(potential, x, mode: _Mode) -> _Mode | None:
-    """The followed mode at x by a few inverse iterations shifted just below its last (negative) eigenvalue:
-    one factorisation instead of the Lanczos run over every negative mode (marginal rattlers add tens of
-    them near jamming). None when it does not converge onto a mode overlapping the last one."""
-    if not use_sparse(potential) or mode.shift is None:
-        return None
-    H = potential.hessian_sparse(x)
+def _refreshed_mode(potential, x, mode: _Mode, H) -> _Mode | None:
+    """The followed mode at x by a few inverse iterations shifted just below its last (negative) eigenvalue
+    (``H``: the sparse free-DOF Hessian at x): one factorisation instead of the Lanczos run over every negative
+    mode (marginal rattlers add tens of them near jamming). None when it does not converge onto a mode
+    overlapping the last one."""
     try:
         F = ShiftedFactor(H, MODE_SHIFT * mode.shift)
     except SpectralError:
@@ -673,17 +673,18 @@ def _followed_mode(potential, x, mode: _Mode) -> _Mode:
     """The mode at x that continues ``mode``: among the lowest few the one overlapping it most. When that one
     has positive curvature (the negative mode has been relaxed away, or not reached yet) the last negative
     direction is kept, so the uphill steps go on along it instead of climbing the softest positive mode."""
-    refreshed = _refreshed_mode(potential, x, mode)
+    # the sparse Hessian at x, built once for the refresh and whatever follows it
+    H = potential.hessian_sparse(x) if use_sparse(potential) and mode.shift is not None else None
+    refreshed = None if H is None else _refreshed_mode(potential, x, mode, H)
     if refreshed is not None:
         return refreshed
     try:
-        lam, V = _lowest_modes(potential, x, mode.v)
+        lam, V = _lowest_modes(potential, x, mode.v, H)
     except SpectralError:
         if mode.shift is None:
             raise
         # the certified lowest modes (every negative one: marginal rattlers too) failed; the few nearest the
         # followed eigenvalue are enough to follow it (check_saddle certifies the index of what is found)
-        H = potential.hessian_sparse(x)
         lam, V = nearest_eigenpairs(H, FOLLOW_MODES, ShiftedFactor(H, MODE_SHIFT * mode.shift), MODE_REL_TOL,
                                     mode.v)
     k = int(np.argmax(np.abs(V.T @ mode.v)))

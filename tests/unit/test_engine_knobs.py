@@ -107,6 +107,49 @@ def test_a_string_still_climbing_after_creep_handoff_steps_is_refined_from_its_c
     assert np.abs(pot.displacement(creeps.saddle, waits.saddle)).max() < 1e-6
 
 
+def test_a_string_creeping_past_a_failed_creep_rescue_gets_the_tangent_space_rescue_there(paper24_minimum):
+    """paper24 string 0: its first hand-off's refinement stalls ~100 steps in; the second hand-off, at step 149,
+    converges. With creep_handoff_steps = 20 and a creep rescue that cannot converge (creep_rescue_radius 1e-9
+    dist_ext: the refinement stops at once beyond it), the first creep rescue after the failed hand-off fails,
+    and the tangent-space rescue from that hand-off runs there instead of only after the step budget or the
+    hand-offs are spent: the climb ends before step 149, on the same saddle, linked. With tangent_rescue_radius
+    = 0 it creeps on to the second hand-off, as the default climb does. (disks N = 4096, phi 0.9, string 8 crept
+    4253 steps more before the rescue from the same hand-off points converged in 1.7 s.)"""
+    pot, x_min = paper24_minimum
+    full = climb(pot, x_min, HSMParams(), string_seed(1, 0))
+    creeping = HSMParams(creep_handoff_steps=20, creep_rescue_radius=1e-9)
+    rescued = climb(pot, x_min, creeping, string_seed(1, 0))
+    waits = climb(pot, x_min, creeping.replace(tangent_rescue_radius=0.0), string_seed(1, 0))
+    assert full.success and full.linked
+    assert rescued.success and rescued.linked and rescued.n_negative == 1
+    assert "tangent-space relaxation" in rescued.message
+    assert rescued.climb_steps < full.climb_steps
+    assert np.abs(pot.displacement(rescued.saddle, full.saddle)).max() < 1e-6
+    assert waits.success and waits.climb_steps == full.climb_steps
+    assert "tangent-space relaxation" not in waits.message
+
+
+def test_the_tangent_space_rescue_does_not_repeat_from_the_same_hand_off_points(paper24_minimum, monkeypatch):
+    """As above, but every tangent-space relaxation fails: the creep rescues after the failed hand-off (steps
+    ~120 and ~140) and the end of the climb would each start it from the same failed hand-off, with the same
+    result. It runs once; the climb goes on to its second hand-off and converges there."""
+    from hydra_db.engine import climbing
+
+    pot, x_min = paper24_minimum
+    starts = []
+
+    def fails(potential, x0, tangent, **kwargs):
+        starts.append(np.array(x0))
+        x = np.array(x0, dtype=np.float64)
+        return Refinement(False, x, float(potential.energy(x)), 1.0, 1, 1, "forced to fail", stop=Stop.MAX_ITER)
+
+    monkeypatch.setattr(climbing, "relax_to_saddle", fails)
+    result = climb(pot, x_min, HSMParams(creep_handoff_steps=20, creep_rescue_radius=1e-9), string_seed(1, 0))
+    assert len(starts) == 1
+    assert result.success and result.linked
+    assert "tangent-space relaxation" not in result.message
+
+
 def test_a_refinement_stopped_by_max_distance_says_so_in_its_stop_reason(paper24_minimum):
     pot, x_min = paper24_minimum
     # from the minimum along a random direction, a saddle search must walk further than a 1e-6 leash allows
