@@ -120,8 +120,9 @@ class HSMParams:
     # of the 104 strings of the 13 scenes up to N = 512, and ends those two strings linked.
     creep_rescue_radius: float = field(default=1.0, metadata={
         "help": "fast: a creeping climb is refined from its climbing image within this many dist_ext (0: never)"})
-    # fast: a climb whose hand-offs all failed to converge (the string stopped or ran out of attempts) is relaxed
-    # once more from the failed hand-off point with the lowest max |grad V|: hybrid eigenvector-following, uphill
+    # fast: a climb whose hand-offs all failed to converge (the string stopped, ran out of attempts or of steps, or
+    # creeps on past a failed creep rescue) is relaxed from the failed hand-off point with the lowest max |grad V|
+    # (again only after another hand-off has failed): hybrid eigenvector-following, uphill
     # along the unstable mode and L-BFGS on the energy orthogonal to it (refine.relax_to_saddle), allowed this
     # many dist_ext (0: never). Near jamming at large N the saddle lies along extended soft modes the flow has not
     # relaxed: disks N = 4096, phi 0.86, the relaxation converged 0.2-3.4 dist_ext from the hand-off point (ninth
