@@ -235,11 +235,29 @@ def table(result: dict) -> str:
 SCENES_BY_NAME = {s.name: s for s in SCENES}
 
 
+def growth_by_phi(seconds_per_scene) -> dict:
+    """Per packing fraction of the plain periodic disk scenes (no walls, alpha, epsilon or 3-D), fast's CPU per
+    linked saddle against N, from (scene name, seconds or None) pairs: ``exponent_64_4096``, the slope from
+    N = 64 to 4096 (issue 10's target, <= 1.3), and ``fitted_exponent``, the least-squares slope over every N.
+    Both ends must come from one run, on the same machine at the same time: the same code's N = 4096 strings
+    took 2.7x as long beside another N = 4096 run as alone, its N = 64 strings 2.2x (2026-12-24)."""
+    by_phi: dict[str, list] = {}
+    for name, seconds in seconds_per_scene:
+        scene = SCENES_BY_NAME[name]
+        if scene.system == "disks" and set(scene.options) == {"n", "phi", "seed"} and seconds:
+            by_phi.setdefault(f"{scene.options['phi']:g}", []).append((scene.options["n"], seconds))
+    out = {}
+    for phi, points in by_phi.items():
+        points.sort()
+        ends = dict(points)
+        out[phi] = {"points": points,
+                    "exponent_64_4096": loglog_slope([64, 4096], [ends[64], ends[4096]])
+                    if 64 in ends and 4096 in ends else None,
+                    "fitted_exponent": loglog_slope([p[0] for p in points], [p[1] for p in points])}
+    return out
+
+
 def _summary(results, args) -> dict:
-    # CPU time: on a shared machine wall time measures the neighbours as much as the engine
-    growth = [(r["n_particles"], r["methods"]["fast"]["cpu_s_per_saddle"]) for r in results
-              if r["scene"].startswith("disks") and r["scene"].endswith("-phi0.9") and "methods" in r
-              and r["methods"]["fast"].get("cpu_s_per_saddle")]
     done = [r for r in results if "methods" in r]
     compared = sum(r.get("agreement", {}).get("compared", 0) for r in done)
     same = sum(r.get("agreement", {}).get("same_saddle", 0) for r in done)
@@ -262,10 +280,10 @@ def _summary(results, args) -> dict:
                "success_above_jamming": {"linked": linked, "strings": strings,
                                          "fraction": linked / strings if strings else None},
                "scenes_where_fast_links_fewer_than_paper": behind}
+    # CPU time: on a shared machine wall time measures the neighbours as much as the engine
+    growth = growth_by_phi([(r["scene"], r["methods"]["fast"].get("cpu_s_per_saddle")) for r in done])
     return {"scenes": results, "targets": targets, "seed": SEED, "repeats": args.repeats, "paper_steps": args.paper_steps,
-            "growth_phi0.9": {"points": growth,
-                              "exponent": loglog_slope([g[0] for g in growth], [g[1] for g in growth])
-                              if len(growth) >= 2 else None}}
+            "growth": growth}
 
 
 def _merge(paths, out) -> int:
@@ -341,7 +359,9 @@ def main(argv=None) -> int:
         summary = _summary(results, args)
         path = write_json(summary, "scenes.json", args.out)  # after every scene: a cut-short run keeps its part
     print(table(summary))
-    print(f"growth exponent of fast CPU s/saddle with N (phi 0.9): {fmt(summary['growth_phi0.9']['exponent'])}")
+    for phi, g in summary["growth"].items():
+        print(f"growth of fast CPU s/saddle with N, phi {phi}: exponent N = 64 to 4096 {fmt(g['exponent_64_4096'])}, "
+              f"fitted {fmt(g['fitted_exponent'])}")
     print(f"targets: {json.dumps(summary['targets'])}")
     print(f"wrote {path}")
     return 0

@@ -25,36 +25,14 @@ import json
 import resource
 import time
 
-from benchmarks.bench_scenes import PAPER_STEPS, SCENES_BY_NAME, SEED, VERIFIED_SADDLE
-from benchmarks.common import log, loglog_slope, write_json
+from benchmarks.bench_scenes import PAPER_STEPS, SCENES_BY_NAME, SEED, VERIFIED_SADDLE, growth_by_phi
+from benchmarks.common import log, write_json
 
 SAME_ENERGY_REL = 1e-5
 
 
 def _same_energy(a, b) -> bool:
     return a is not None and b is not None and abs(a - b) <= SAME_ENERGY_REL * max(abs(a), abs(b))
-
-
-def growth(results) -> dict:
-    """Per packing fraction of the plain periodic disk scenes (no walls, alpha, epsilon or 3-D), fast's CPU per
-    linked saddle against N: ``exponent_64_4096``, the slope from N = 64 to 4096 (issue 10's target, <= 1.3),
-    and ``fitted_exponent``, the least-squares slope over every N run. Computed in one run, so that both ends
-    are measured on the same machine at the same time: the same code's N = 4096 strings took 2.7x as long
-    beside another N = 4096 run as alone, its N = 64 strings 2.2x (2026-12-24)."""
-    by_phi: dict[str, list] = {}
-    for r in results:
-        scene = SCENES_BY_NAME[r["scene"]]
-        if scene.system == "disks" and set(scene.options) == {"n", "phi", "seed"} and r["cpu_per_linked_s"]:
-            by_phi.setdefault(f"{scene.options['phi']:g}", []).append((scene.options["n"], r["cpu_per_linked_s"]))
-    out = {}
-    for phi, points in by_phi.items():
-        points.sort()
-        ends = dict(points)
-        out[phi] = {"points": points,
-                    "exponent_64_4096": loglog_slope([64, 4096], [ends[64], ends[4096]])
-                    if 64 in ends and 4096 in ends else None,
-                    "fitted_exponent": loglog_slope([p[0] for p in points], [p[1] for p in points])}
-    return out
 
 
 def _knob(text: str):
@@ -176,7 +154,7 @@ def main(argv=None) -> int:
             totals[key] = [sum(r[key][0] for r in results), sum(r[key][1] for r in results)]
         totals["scenes_where_fast_links_fewer_than_paper"] = [
             r["scene"] for r in results if r["paper_linked"] is not None and r["fast_linked"] < r["paper_linked"]]
-        totals["growth"] = growth(results)
+        totals["growth"] = growth_by_phi([(r["scene"], r["cpu_per_linked_s"]) for r in results])
         path = write_json({"against": args.against, "overrides": overrides, "seed": SEED, "totals": totals,
                            "scenes": results}, "scenes_fast_only.json", args.out)
         log(f"{name}: fast {results[-1]['fast_linked']}/{results[-1]['n_strings']} linked (recorded "
